@@ -1,0 +1,1 @@
+"""Anatomy: vertebral levels, TotalSegmentator label maps, morphometry, phantoms."""

@@ -1,0 +1,98 @@
+"""Adult vertebral morphometry per level (../shared/REFERENCE.md).
+
+Values are approximate adult means from the published morphometry tables
+(pedicle: Zindrick 1987 / Panjabi 1991-92 style; body and canal: Panjabi).
+Ranges in the source are replaced by their midpoints. Levels that the body
+table does not list are linearly interpolated over the level index.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .levels import PROCEDURE_LEVELS
+
+# level: (pedicle width mm, pedicle height mm, transverse angle deg, sagittal angle deg)
+_PEDICLE = {
+    "T1": (8.5, 9.5, 31.0, 15.0),
+    "T2": (7.0, 12.0, 20.0, 18.0),
+    "T3": (5.6, 12.0, 16.0, 15.0),
+    "T4": (4.6, 11.0, 14.0, 14.0),
+    "T5": (4.5, 11.0, 12.0, 13.0),
+    "T6": (5.2, 11.0, 11.0, 12.0),
+    "T7": (5.5, 11.5, 10.0, 12.0),
+    "T8": (5.9, 12.0, 9.0, 12.0),
+    "T9": (6.1, 13.0, 8.0, 11.0),
+    "T10": (6.3, 15.0, 6.0, 11.0),
+    "T11": (7.8, 17.0, 3.0, 10.0),
+    "T12": (7.7, 16.0, -5.0, 8.0),
+    "L1": (8.7, 15.0, 11.0, 4.0),
+    "L2": (8.9, 15.0, 12.0, 3.0),
+    "L3": (10.3, 15.0, 14.0, 2.0),
+    "L4": (12.9, 15.0, 18.0, 1.0),
+    "L5": (16.0, 14.0, 27.5, 0.0),
+}
+
+# level: (body width, body depth, body height, canal width, canal depth), mm
+_BODY_KNOTS = {
+    "T1": (25.0, 16.0, 15.0, 20.0, 15.0),
+    "T6": (29.0, 26.0, 18.0, 15.0, 16.0),
+    "T12": (40.0, 31.0, 23.0, 20.0, 17.0),
+    "L1": (41.0, 32.0, 25.0, 22.0, 18.0),
+    "L3": (45.0, 34.0, 25.0, 23.0, 17.0),
+    "L5": (49.0, 36.0, 24.0, 26.0, 17.0),
+}
+
+
+@dataclass(frozen=True)
+class LevelMorphometry:
+    """Mean sizes (mm) and angles (deg) of one vertebral level.
+
+    ``transverse_deg`` is the medial convergence of the pedicle axis in the
+    axial plane (positive: the axis runs towards the midline as it goes
+    anterior). ``sagittal_deg`` is the caudal inclination of the axis in the
+    sagittal plane relative to the endplates (positive: the axis descends as
+    it goes anterior, i.e. the anatomic entry lies cranial to the target).
+    """
+
+    level: str
+    pedicle_width: float
+    pedicle_height: float
+    transverse_deg: float
+    sagittal_deg: float
+    body_width: float
+    body_depth: float
+    body_height: float
+    canal_width: float
+    canal_depth: float
+
+
+def morphometry(level: str) -> LevelMorphometry:
+    """Morphometry of one procedure level (T1-L5)."""
+    if level not in _PEDICLE:
+        raise KeyError(f"Expected a level within T1-L5. Got {level!r} instead.")
+    idx = PROCEDURE_LEVELS.index(level)
+    knots_x = [PROCEDURE_LEVELS.index(k) for k in _BODY_KNOTS]
+    knots_y = np.array(list(_BODY_KNOTS.values()))
+    body = [float(np.interp(idx, knots_x, knots_y[:, j])) for j in range(knots_y.shape[1])]
+    return LevelMorphometry(level, *_PEDICLE[level], *body)
+
+
+# Cervical bodies (C3-C7 means; C1/C2 are atypical but of the same order) and S1.
+_OTHER_BODIES = {"C": (17.0, 16.0, 14.0), "S1": (50.0, 34.0, 28.0)}
+
+
+def expected_vertebra_volume_ml(level: str) -> float:
+    """Rough whole-vertebra volume (ml): an elliptic-cylinder body times a
+    factor for the posterior elements. Only used to tell label maps apart,
+    where a wrong map is off by a factor of two or more."""
+    if level in _PEDICLE:
+        m = morphometry(level)
+        w, d, h = m.body_width, m.body_depth, m.body_height
+    elif level.startswith("C"):
+        w, d, h = _OTHER_BODIES["C"]
+    else:
+        w, d, h = _OTHER_BODIES["S1"]
+    return 1.8 * np.pi / 4 * w * d * h / 1000.0

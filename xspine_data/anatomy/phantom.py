@@ -1,0 +1,584 @@
+"""Procedural thoracolumbar CT phantoms with TotalSegmentator-style masks.
+
+A phantom is composed from signed distance functions in each vertebra's
+local frame (x: patient right, y: anterior, z: superior, mm): a D-shaped
+vertebral body with a cortical shell and cancellous core, hourglass pedicles
+at the level's transverse and sagittal angles (../shared/REFERENCE.md), the
+laminar arch round the spinal canal, spinous, transverse and articular
+processes; discs between bodies; spinal cord and CSF in the canal; a torso
+of muscle under a fat layer, lungs over the thoracic levels, bowel gas over
+the lumbar ones, air outside. Vertebrae are stacked along a kyphotic /
+lordotic curve. Every size, angle and HU value varies per subject from a
+generator seeded by the spec's ``seed`` alone, so a spec names one volume.
+
+Because every pedicle is built along a known axis, the phantom also returns
+its ground truth (isthmus centre and size, axis, entry, target) for testing
+planners.
+
+Ribs are not modelled (documented limitation): they matter for full-field AP
+realism but not for the pedicle corridors the study crops to.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from ..errors import ConfigError
+from . import sdf
+from .levels import LABEL_MAPS, PROCEDURE_LEVELS, SPINAL_CORD_V2, parse_levels
+from .morphometry import morphometry
+
+#: Genant semi-quantitative grades -> fraction of vertebral height lost.
+FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
+FRACTURE_KINDS = ("wedge", "biconcave", "crush")
+
+HU_AIR = -1000.0
+HU_FAT = -100.0
+HU_MUSCLE = 40.0
+HU_LUNG = -850.0
+HU_DISC = 90.0
+HU_CSF = 15.0
+HU_CORD = 35.0
+
+
+@dataclass(frozen=True)
+class Fracture:
+    """A compression fracture: ``kind`` in wedge (anterior height loss),
+    biconcave (central endplate loss) or crush (uniform), Genant ``grade`` 1-3."""
+
+    level: str
+    kind: str = "wedge"
+    grade: int = 2
+
+    def __post_init__(self):
+        if self.level not in PROCEDURE_LEVELS:
+            raise ConfigError(f"Expected a fracture level within T1-L5. Got {self.level!r} instead.")
+        if self.kind not in FRACTURE_KINDS:
+            raise ConfigError(f"Expected a fracture kind in {FRACTURE_KINDS}. Got {self.kind!r} instead.")
+        if self.grade not in FRACTURE_HEIGHT_LOSS:
+            raise ConfigError(f"Expected a Genant fracture grade 1, 2 or 3. Got {self.grade!r} instead.")
+
+    def to_str(self) -> str:
+        return f"{self.level}:{self.kind}:{self.grade}"
+
+
+@dataclass(frozen=True)
+class PhantomSpec:
+    """What defines a phantom. ``to_uri`` / ``from_uri`` round-trip it as
+    ``phantom:seed=3,levels=T11-L2,fracture=L1:wedge:2``.
+
+    inplane_mm, slice_mm : voxel spacing like a clinical CT.
+    orientation : "LPS" (voxel axes run to patient left, posterior, superior,
+        as DICOM-derived NIfTI usually do) or "RAS".
+    """
+
+    seed: int
+    levels: tuple[str, ...] = ("T11", "T12", "L1", "L2")
+    fractures: tuple[Fracture, ...] = ()
+    inplane_mm: float = 0.7
+    slice_mm: float = 2.5
+    orientation: str = "LPS"
+
+    def __post_init__(self):
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"Expected a non-negative integer phantom seed. Got {self.seed!r} instead.")
+        levels = parse_levels(",".join(self.levels))
+        idx = [PROCEDURE_LEVELS.index(lv) for lv in levels]
+        if idx != list(range(idx[0], idx[-1] + 1)):
+            raise ConfigError(f"Expected a contiguous range of phantom levels. Got {self.levels!r} instead.")
+        object.__setattr__(self, "levels", levels)
+        for fr in self.fractures:
+            if fr.level not in levels:
+                raise ConfigError(f"Expected the fractured level {fr.level} among the phantom levels {levels}.")
+        if not (0.2 <= self.inplane_mm <= 3.0 and 0.2 <= self.slice_mm <= 5.0):
+            raise ConfigError(
+                f"Expected phantom spacing within 0.2-3 mm in-plane and 0.2-5 mm between slices. "
+                f"Got {self.inplane_mm} and {self.slice_mm} instead."
+            )
+        if self.orientation not in ("LPS", "RAS"):
+            raise ConfigError(f"Expected phantom orientation LPS or RAS. Got {self.orientation!r} instead.")
+
+    def to_uri(self) -> str:
+        parts = [f"seed={self.seed}", f"levels={self.levels[0]}-{self.levels[-1]}"]
+        if self.fractures:
+            parts.append("fracture=" + "+".join(f.to_str() for f in self.fractures))
+        if self.inplane_mm != 0.7:
+            parts.append(f"inplane={self.inplane_mm:g}")
+        if self.slice_mm != 2.5:
+            parts.append(f"slice={self.slice_mm:g}")
+        if self.orientation != "LPS":
+            parts.append(f"orientation={self.orientation}")
+        return "phantom:" + ",".join(parts)
+
+    @classmethod
+    def from_uri(cls, uri: str) -> "PhantomSpec":
+        if not uri.startswith("phantom:"):
+            raise ConfigError(f"Expected a phantom URI 'phantom:seed=N,levels=A-B'. Got {uri!r} instead.")
+        kv: dict[str, str] = {}
+        for part in uri[len("phantom:") :].split(","):
+            if not part.strip():
+                continue
+            if "=" not in part:
+                raise ConfigError(f"Expected key=value in phantom URI {uri!r}. Got {part!r} instead.")
+            k, v = part.split("=", 1)
+            kv[k.strip()] = v.strip()
+        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation"}
+        unknown = set(kv) - known
+        if unknown:
+            raise ConfigError(f"Expected phantom URI keys among {sorted(known)}. Got {sorted(unknown)} in {uri!r} instead.")
+        if "seed" not in kv or not re.fullmatch(r"\d+", kv["seed"]):
+            raise ConfigError(f"Expected seed=<non-negative integer> in phantom URI {uri!r}.")
+        fractures = []
+        for f in filter(None, kv.get("fracture", "").split("+")):
+            bits = f.split(":")
+            if len(bits) > 3 or (len(bits) == 3 and not bits[2].isdigit()):
+                raise ConfigError(f"Expected fracture=LEVEL[:KIND[:GRADE]] in {uri!r}. Got {f!r} instead.")
+            fractures.append(Fracture(bits[0], *(bits[1:2] or ["wedge"]), *([int(bits[2])] if len(bits) == 3 else [])))
+        try:
+            inplane = float(kv.get("inplane", 0.7))
+            slice_ = float(kv.get("slice", 2.5))
+        except ValueError:
+            raise ConfigError(f"Expected numeric inplane/slice spacing in phantom URI {uri!r}.") from None
+        return cls(
+            seed=int(kv["seed"]),
+            levels=parse_levels(kv.get("levels", "T11-L2")),
+            fractures=tuple(fractures),
+            inplane_mm=inplane,
+            slice_mm=slice_,
+            orientation=kv.get("orientation", "LPS"),
+        )
+
+
+@dataclass
+class Phantom:
+    """A generated CT with its masks and ground truth.
+
+    ct : (X, Y, Z) int16, Hounsfield units.
+    labels : (X, Y, Z) uint8, TotalSegmentator v2 ids (vertebrae, spinal cord 79).
+    affine : (4, 4) float64, voxel index -> world RAS+ mm.
+    truth : JSON-ready dict: per level, the vertebra frame and per side the
+        pedicle ground truth, all points in world RAS mm, directions unit.
+    """
+
+    spec: PhantomSpec
+    ct: np.ndarray
+    labels: np.ndarray
+    affine: np.ndarray
+    truth: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Vertebra:
+    level: str
+    centre: np.ndarray  # (3,) world RAS mm
+    axes: np.ndarray  # (3, 3) columns: right, anterior, superior (world)
+    W: float
+    D: float
+    H: float
+    cw: float
+    cd: float
+    pw: float
+    ph: float
+    theta: float  # transverse (medial) angle, rad
+    beta: float  # sagittal (caudal) angle, rad
+    fracture: Fracture | None
+    cortex: float
+    hu_cancellous: float
+    hu_cortical: float
+
+    # ---- derived landmarks in local coordinates ----
+    @property
+    def B(self) -> float:
+        return self.D / 2
+
+    @property
+    def canal_y(self) -> float:
+        return -self.B - self.cd / 2
+
+    @property
+    def lamina_t(self) -> float:
+        return 5.0 + 2.0 * _lumbar_share(self.level)
+
+    def pedicle_centre(self, side: float) -> np.ndarray:
+        return np.array([side * (self.cw / 2 + self.pw / 2 + 0.8), self.canal_y, 0.12 * self.H])
+
+    def pedicle_dir(self, side: float) -> np.ndarray:
+        d = np.array(
+            [-side * np.sin(self.theta) * np.cos(self.beta), np.cos(self.theta) * np.cos(self.beta), -np.sin(self.beta)]
+        )
+        return d / np.linalg.norm(d)
+
+    def stack_height(self) -> float:
+        """Height at the posterior wall: what sets the spacing of the column."""
+        if self.fracture and self.fracture.kind == "crush":
+            return self.H * (1 - FRACTURE_HEIGHT_LOSS[self.fracture.grade])
+        return self.H
+
+    def body_height(self, x, y) -> np.ndarray:
+        """Local body height (mm) over the axial position (x, y)."""
+        a, b, yc = self.W / 2, 1.35 * self.B, self.B - 1.35 * self.B
+        f2 = np.clip((x / a) ** 2 + ((y - yc) / b) ** 2, 0, 1)
+        h = self.H * (1 - 0.04 * (1 - f2))  # physiological endplate concavity
+        if self.fracture:
+            g = FRACTURE_HEIGHT_LOSS[self.fracture.grade]
+            if self.fracture.kind == "wedge":
+                h = h * (1 - g * np.clip((y + self.B) / (2 * self.B), 0, 1))
+            elif self.fracture.kind == "biconcave":
+                h = h * (1 - g * (1 - f2))
+            else:
+                h = h * (1 - g)
+        return h
+
+    # ---- the solid ----
+    def body_sdf(self, q: np.ndarray) -> np.ndarray:
+        x, y, z = q[..., 0], q[..., 1], q[..., 2]
+        b = 1.35 * self.B
+        d_xy = np.maximum(sdf.ellipse(x, y - (self.B - b), self.W / 2, b), -(y + self.B))
+        return np.maximum(d_xy, np.abs(z) - self.body_height(x, y) / 2)
+
+    def canal_sdf(self, q: np.ndarray) -> np.ndarray:
+        return sdf.ellipse(q[..., 0], q[..., 1] - self.canal_y, self.cw / 2, self.cd / 2)
+
+    def sdf(self, q: np.ndarray) -> np.ndarray:
+        """Signed distance (mm) of local points q (..., 3) to this vertebra."""
+        x, y, z = q[..., 0], q[..., 1], q[..., 2]
+        parts = [self.body_sdf(q)]
+        lam_t, H, B, yc = self.lamina_t, self.H, self.B, self.canal_y
+        for side in (-1.0, 1.0):
+            parts.append(self._pedicle_sdf(q, side))
+            root = np.array([side * (self.cw / 2 + self.pw + 1.0), yc - 2.0, 0.12 * H + 1.0])
+            sweep = np.deg2rad(30.0 * (1 - _lumbar_share(self.level)) + 3.0)
+            tp_len = 16.0 + 8.0 * _lumbar_share(self.level) * (self.level != "L5")
+            tp_dir = np.array([side * np.cos(sweep), -np.sin(sweep), 0.1])
+            parts.append(sdf.capsule(q, root, root + tp_len * tp_dir, 4.0 - 0.6 * _lumbar_share(self.level)))
+            sup = np.array([side * (self.cw / 2 + self.pw / 2), yc - self.cd / 2 + 1.0, 0.12 * H])
+            parts.append(sdf.capsule(q, sup, sup + np.array([0, -2.0, 0.45 * H]), 3.5))
+            inf = np.array([side * (self.cw / 2 + self.pw / 2 - 1.5), yc - self.cd / 2 - lam_t / 2, 0.0])
+            parts.append(sdf.capsule(q, inf, inf + np.array([0, -1.0, -0.45 * H]), 3.5))
+        # laminar arch: posterior half of an elliptic ring round the canal
+        outer = sdf.ellipse(x, y - yc, self.cw / 2 + lam_t, self.cd / 2 + lam_t)
+        ring = np.maximum(outer, -self.canal_sdf(q))
+        parts.append(np.maximum(np.maximum(ring, y - yc - 1.0), np.abs(z) - 0.42 * H))
+        # spinous process: a box pointing posterior and caudal
+        gamma = np.deg2rad(_spinous_angle(self.level))
+        sp_len = 30.0 - 6.0 * (self.level == "L5")
+        root = np.array([0.0, yc - self.cd / 2 - lam_t + 2.0, 0.0])
+        u = np.array([0.0, -np.cos(gamma), -np.sin(gamma)])  # along the process
+        v = np.array([0.0, np.sin(gamma), -np.cos(gamma)])  # its height direction
+        rel = q - (root + u * sp_len / 2)
+        parts.append(
+            sdf.box(rel[..., 0], rel @ u, rel @ v, 3.0 + 1.0 * _lumbar_share(self.level), sp_len / 2, 4.5 + 4.0 * _lumbar_share(self.level))
+        )
+        union = np.minimum.reduce(parts)
+        return np.maximum(union, -self.canal_sdf(q))
+
+    def _pedicle_sdf(self, q: np.ndarray, side: float) -> np.ndarray:
+        p0, d = self.pedicle_centre(side), self.pedicle_dir(side)
+        e1 = np.cross(d, [0.0, 0.0, 1.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(e1, d)
+        v = q - p0
+        t, u1, u2 = v @ d, v @ e1, v @ e2
+        half = self.cd / 2  # isthmus to either end of the pedicle proper
+        flare = 1.0 + 0.35 * np.clip(t / half, -2, 2) ** 2  # hourglass: narrowest at t = 0
+        cross = sdf.ellipse(u1, u2, self.pw / 2 * flare, self.ph / 2 * np.sqrt(flare))
+        t_front = (-self.B + 4.0 - p0[1]) / d[1]
+        t_back = -(self.cd / 2 + self.lamina_t + 1.0) / d[1]
+        return np.maximum(cross, np.maximum(t_back - t, t - t_front))
+
+    def to_world(self, q: np.ndarray) -> np.ndarray:
+        return self.centre + q @ self.axes.T
+
+    def to_local(self, p: np.ndarray) -> np.ndarray:
+        return sdf.frame_coords(p, self.centre.astype(p.dtype), self.axes.astype(p.dtype))
+
+    def local_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Local box (lo, hi), mm, that holds the whole vertebra with a margin."""
+        gamma = np.deg2rad(_spinous_angle(self.level))
+        side = self.cw / 2 + self.pw + 1.0 + 25.0 + 5.0
+        back = self.B + self.cd + self.lamina_t + 30.0 * np.cos(gamma) + 8.0
+        down = self.H / 2 + 30.0 * np.sin(gamma) + 10.0
+        return np.array([-side, -back, -down]), np.array([side, self.B + 3.0, 0.6 * self.H + 6.0])
+
+    def world_box(self, lo: np.ndarray | None = None, hi: np.ndarray | None = None):
+        """World axis-aligned box (lo, hi) of a local box (default: the vertebra's)."""
+        if lo is None:
+            lo, hi = self.local_bounds()
+        corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+        w = self.to_world(corners)
+        return w.min(axis=0), w.max(axis=0)
+
+
+def _lumbar_share(level: str) -> float:
+    """0 for thoracic levels, 1 for lumbar: blends process shapes."""
+    return 1.0 if level.startswith("L") else 0.0
+
+
+def _spinous_angle(level: str) -> float:
+    """Caudal inclination (deg) of the spinous process."""
+    if level.startswith("L"):
+        return 8.0
+    k = int(level[1:])
+    return {1: 25, 2: 30, 3: 35, 4: 45, 5: 50, 6: 55, 7: 58, 8: 58, 9: 50, 10: 40, 11: 30, 12: 20}[k]
+
+
+def _disc_height(upper: str) -> float:
+    """Disc height (mm) below a level: thin in the thorax, thick in the lumbar spine."""
+    i = PROCEDURE_LEVELS.index(upper)
+    return float(np.interp(i, [0, 11, 12, 16], [4.0, 6.5, 8.0, 11.0]))
+
+
+def _sagittal_tilt_deg(level: str, amplitude: float) -> float:
+    """Tilt of the superior axis towards anterior (deg): kyphosis T1-T12, lordosis L1-L5."""
+    i = PROCEDURE_LEVELS.index(level)
+    return amplitude * float(np.interp(i, [0, 11, 12, 16], [20.0, -12.0, -10.0, 20.0]))
+
+
+def _rot(axis: str, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    if axis == "x":
+        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra]:
+    scale = rng.uniform(0.92, 1.08)
+    amplitude = rng.uniform(0.7, 1.3)
+    hu_canc = rng.uniform(160.0, 300.0)
+    hu_cort = rng.uniform(950.0, 1300.0)
+    fractures = {f.level: f for f in spec.fractures}
+    verts = []
+    for lv in spec.levels:
+        m = morphometry(lv)
+        j = lambda: rng.uniform(0.96, 1.04)  # noqa: E731 - per-dimension jitter
+        tilt = np.deg2rad(_sagittal_tilt_deg(lv, amplitude))
+        axes = _rot("x", -tilt) @ _rot("y", np.deg2rad(rng.normal(0, 1.5))) @ _rot("z", np.deg2rad(rng.normal(0, 1.5)))
+        verts.append(
+            _Vertebra(
+                level=lv,
+                centre=np.zeros(3),
+                axes=axes,
+                W=m.body_width * scale * j(),
+                D=m.body_depth * scale * j(),
+                H=m.body_height * scale * j(),
+                cw=m.canal_width * scale * j(),
+                cd=m.canal_depth * scale * j(),
+                pw=m.pedicle_width * scale * rng.uniform(0.92, 1.08),
+                ph=m.pedicle_height * scale * rng.uniform(0.92, 1.08),
+                theta=np.deg2rad(m.transverse_deg + rng.uniform(-2, 2)),
+                beta=np.deg2rad(m.sagittal_deg + rng.uniform(-2, 2)),
+                fracture=fractures.get(lv),
+                cortex=1.0,
+                hu_cancellous=hu_canc * rng.uniform(0.9, 1.1),
+                hu_cortical=hu_cort,
+            )
+        )
+    # stack from the caudal end upwards along each body's superior axis
+    for upper, lower in zip(verts[-2::-1], verts[:0:-1]):
+        s_lo, s_up = lower.axes[:, 2], upper.axes[:, 2]
+        s_mid = (s_lo + s_up) / np.linalg.norm(s_lo + s_up)
+        upper.centre = (
+            lower.centre + s_lo * lower.stack_height() / 2 + s_mid * _disc_height(upper.level) + s_up * upper.stack_height() / 2
+        )
+    return verts
+
+
+def _torso(spec: PhantomSpec, rng: np.random.Generator) -> dict:
+    return {
+        "a": rng.uniform(140.0, 170.0),
+        "b": rng.uniform(95.0, 120.0),
+        "fat": rng.uniform(8.0, 22.0),
+        "spine_depth": rng.uniform(75.0, 95.0),  # posterior skin to body centre
+        "noise_hu": 8.0,
+    }
+
+
+def make_phantom(spec: PhantomSpec) -> Phantom:
+    """Generate the CT, masks and ground truth a spec names (deterministic)."""
+    rng = np.random.default_rng(spec.seed)
+    verts = _build_column(spec, rng)
+    torso = _torso(spec, rng)
+
+    # place the column in the torso: centred left-right, near the back, z centred
+    centres = np.array([v.centre for v in verts])
+    shift = np.array([-centres[:, 0].mean(), -torso["b"] + torso["spine_depth"] - centres[:, 1].mean(), -centres[:, 2].mean()])
+    for v in verts:
+        v.centre = v.centre + shift
+
+    # grid: voxel centres in RAS index order; LPS output is an exact flip of it
+    sx, sz = spec.inplane_mm, spec.slice_mm
+    z_lo = min(v.centre[2] for v in verts) - verts[-1].H / 2 - 20.0
+    z_hi = max(v.centre[2] for v in verts) + verts[0].H / 2 + 20.0
+    lo = np.array([-torso["a"] - 8.0, -torso["b"] - 8.0, z_lo])
+    hi = np.array([torso["a"] + 8.0, torso["b"] + 8.0, z_hi])
+    spacing = np.array([sx, sx, sz])
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / spacing).astype(int) + 1)
+    axes_1d = [lo[i] + spacing[i] * np.arange(shape[i]) for i in range(3)]
+
+    hu = _soft_tissue(axes_1d, verts, torso, rng)
+    labels = np.zeros(shape, np.uint8)
+    best = np.full(shape, np.inf, np.float32)
+    v2 = LABEL_MAPS["v2"]
+    bone_hu = np.zeros(shape, np.float32)
+    for v in verts:
+        sl, pts = _subgrid(axes_1d, *v.world_box())
+        d = v.sdf(v.to_local(pts)).astype(np.float32)
+        win = d < best[sl]
+        best[sl] = np.where(win, d, best[sl])
+        labels[sl] = np.where(win & (d < 0), np.uint8(v2[v.level]), labels[sl])
+        bone = np.where(d < -v.cortex, v.hu_cancellous, v.hu_cortical).astype(np.float32)
+        bone_hu[sl] = np.where(win, bone, bone_hu[sl])
+    _discs_and_canal(axes_1d, verts, hu, labels, best)
+    hu = np.where(best < 0, bone_hu, hu)
+
+    # partial volume / scanner PSF, then quantum-like noise
+    hu = ndimage.gaussian_filter(hu, sigma=(0.5, 0.5, 0.3))
+    hu += rng.normal(0.0, torso["noise_hu"], size=shape).astype(np.float32)
+    ct = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
+
+    affine = np.diag([sx, sx, sz, 1.0])
+    affine[:3, 3] = lo
+    if spec.orientation == "LPS":
+        ct, labels = ct[::-1, ::-1].copy(), labels[::-1, ::-1].copy()
+        affine = affine @ _flip_xy(shape)
+    truth = _truth(spec, verts)
+    return Phantom(spec=spec, ct=ct, labels=labels, affine=affine, truth=truth)
+
+
+def _flip_xy(shape) -> np.ndarray:
+    """Voxel-index map of flipping axes 0 and 1 (i -> n-1-i)."""
+    f = np.diag([-1.0, -1.0, 1.0, 1.0])
+    f[0, 3], f[1, 3] = shape[0] - 1, shape[1] - 1
+    return f
+
+
+def _subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray):
+    """Slices of the voxels inside the world box [lo, hi], and their world points (float32)."""
+    sl, coords = [], []
+    for i in range(3):
+        ax = axes_1d[i]
+        a = int(np.searchsorted(ax, lo[i]))
+        b = int(np.searchsorted(ax, hi[i]))
+        sl.append(slice(a, max(a, b)))
+        coords.append(ax[a:b])
+    grid = np.stack(np.meshgrid(*coords, indexing="ij"), axis=-1).astype(np.float32)
+    return tuple(sl), grid
+
+
+def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
+    """HU of everything but bone: air, fat, muscle, lungs, bowel gas."""
+    x, y, z = axes_1d
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    outer = sdf.ellipse(X, Y, torso["a"], torso["b"])
+    inner = sdf.ellipse(X, Y, torso["a"] - torso["fat"], torso["b"] - torso["fat"])
+    axial = np.where(outer > 0, HU_AIR, np.where(inner > 0, HU_FAT, HU_MUSCLE)).astype(np.float32)
+    hu = np.repeat(axial[:, :, None], len(z), axis=2)
+
+    # lungs over the thoracic levels, above the diaphragm (about the T11 body)
+    thoracic = [v for v in verts if v.level.startswith("T") and v.level not in ("T11", "T12")]
+    if thoracic:
+        z_top = max(v.centre[2] for v in thoracic) + 40.0
+        z_bot = min(v.centre[2] for v in thoracic) - 10.0
+        zc, hz = (z_top + z_bot) / 2, (z_top - z_bot) / 2
+        Z = z[None, None, :]
+        for side in (-1, 1):
+            cx, a, b = side * 0.5 * torso["a"], 0.38 * torso["a"], 0.72 * torso["b"]
+            lung = ((X - cx) / a) ** 2 + ((Y - 0.05 * torso["b"]) / b) ** 2
+            inside = lung[:, :, None] + ((Z - zc) / hz) ** 2 <= 1.0
+            hu[inside] = HU_LUNG
+    # bowel gas pockets in front of the lumbar levels
+    lumbar = [v for v in verts if v.level.startswith("L")]
+    for _ in range(4 * len(lumbar)):
+        v = lumbar[int(rng.integers(len(lumbar)))]
+        c = np.array([rng.uniform(-0.6, 0.6) * torso["a"], rng.uniform(0.1, 0.7) * torso["b"], v.centre[2] + rng.uniform(-15, 15)])
+        r = rng.uniform(6.0, 15.0)
+        sl, pts = _subgrid(axes_1d, c - r, c + r)
+        hu[sl] = np.where(np.linalg.norm(pts - c, axis=-1) <= r, -900.0, hu[sl])
+    return hu
+
+
+def _discs_and_canal(axes_1d, verts, hu, labels, best) -> None:
+    """Discs between bodies; CSF and spinal cord in the canal (not bone)."""
+    for upper, lower in zip(verts[:-1], verts[1:]):
+        mid = (upper.centre + lower.centre) / 2
+        r = max(lower.W, lower.D) / 2 + 4.0
+        sl, pts = _subgrid(axes_1d, mid - r, mid + r)
+        ql, qu = lower.to_local(pts), upper.to_local(pts)
+        a, b = lower.W / 2 * 0.96, 1.35 * lower.B * 0.96
+        d_xy = np.maximum(sdf.ellipse(ql[..., 0], ql[..., 1] - (lower.B - 1.35 * lower.B), a, b), -(ql[..., 1] + lower.B * 0.96))
+        disc = (d_xy < 0) & (ql[..., 2] > 0) & (qu[..., 2] < 0) & (best[sl] >= 0)
+        hu[sl] = np.where(disc, HU_DISC, hu[sl])
+    for v in verts:
+        lo = np.array([-v.cw, v.canal_y - v.cd, -v.H / 2 - 6.0])
+        hi = np.array([v.cw, v.canal_y + v.cd, v.H / 2 + 6.0])
+        sl, pts = _subgrid(axes_1d, *v.world_box(lo, hi))
+        q = v.to_local(pts)
+        span = np.abs(q[..., 2]) < v.H / 2 + 6.0
+        canal = (v.canal_sdf(q) < 0) & span & (best[sl] >= 0)
+        cord = sdf.ellipse(q[..., 0], q[..., 1] - v.canal_y, 0.3 * v.cw, 0.35 * v.cd) < 0
+        hu[sl] = np.where(canal, np.where(cord, HU_CORD, HU_CSF), hu[sl])
+        labels[sl] = np.where(canal & cord, np.uint8(SPINAL_CORD_V2), labels[sl])
+
+
+def _truth(spec: PhantomSpec, verts: list[_Vertebra]) -> dict:
+    """Pedicle ground truth in world RAS mm (see module docstring)."""
+    out = {"spec": spec.to_uri(), "frame": "world RAS+, mm", "levels": {}}
+    for v in verts:
+        lv = {
+            "centre": v.centre.tolist(),
+            "axes": v.axes.tolist(),
+            "body_mm": [v.W, v.D, v.H],
+            "canal_mm": [v.cw, v.cd],
+            "fracture": v.fracture.to_str() if v.fracture else None,
+            "pedicles": {},
+        }
+        for name, side in (("left", -1.0), ("right", 1.0)):
+            p0, d = v.pedicle_centre(side), v.pedicle_dir(side)
+            entry_t = _exit_distance(v, p0, -d)
+            target_t = _target_distance(v, p0, d)
+            entry, target = p0 - entry_t * d, p0 + target_t * d
+            ts = np.linspace(-v.cd / 2, target_t, 200)  # pedicle proper to target
+            clearance = float(-v.sdf(p0 + ts[:, None] * d).max())
+            lv["pedicles"][name] = {
+                "isthmus_centre": v.to_world(p0).tolist(),
+                "direction": (v.axes @ d).tolist(),
+                "isthmus_width_mm": v.pw,
+                "isthmus_height_mm": v.ph,
+                "transverse_deg": float(np.rad2deg(v.theta)),
+                "sagittal_deg": float(np.rad2deg(v.beta)),
+                "entry": v.to_world(entry).tolist(),
+                "target": v.to_world(target).tolist(),
+                "min_clearance_mm": clearance,
+            }
+        out["levels"][v.level] = lv
+    return out
+
+
+def _target_distance(v: _Vertebra, p0: np.ndarray, d: np.ndarray) -> float:
+    """Distance along the axis from the isthmus to the target: the anterior
+    third of the body, or the midline if the axis crosses it first, or short
+    of the point where the axis comes within 3 mm of the body's wall (a
+    divergent T12 axis would otherwise leave the body laterally)."""
+    t_ant = (v.B / 3 - p0[1]) / d[1]
+    if abs(d[0]) > 1e-9 and 0 < -p0[0] / d[0] < t_ant:
+        t_ant = -p0[0] / d[0]
+    t_body = (-v.B + 5.0 - p0[1]) / d[1]  # 5 mm into the body
+    ts = np.arange(t_body, t_ant, 0.1)
+    near_wall = np.nonzero(v.body_sdf(p0 + ts[:, None] * d) > -3.0)[0]
+    return float(ts[near_wall[0]] - 0.1) if len(near_wall) else float(t_ant)
+
+
+def _exit_distance(v: _Vertebra, start: np.ndarray, direction: np.ndarray) -> float:
+    """Distance along ``direction`` from ``start`` (inside) to the vertebra's surface."""
+    ts = np.arange(0.0, 80.0, 0.02)
+    d = v.sdf(start + ts[:, None] * direction)
+    outside = np.nonzero(d > 0)[0]
+    if len(outside) == 0:
+        raise RuntimeError(f"phantom pedicle axis of {v.level} never leaves the bone")  # construction bug
+    return float(ts[outside[0]])

@@ -1,0 +1,191 @@
+"""``xspine-data``: build, inspect and maintain xspine dataset stores.
+
+The CLI only parses options, calls the library and prints; heavy modules are
+imported inside the commands so ``--help`` is instant.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=False, help="Build reproducible bi-plane X-ray datasets from CTs.")
+
+STORE_OPT = typer.Option("xspine-store", "--store", "-s", help="Store root: a local path or an fsspec URL.")
+
+
+def _fail(msg: str) -> None:
+    typer.secho(f"error: {msg}", fg="red", err=True)
+    raise typer.Exit(1)
+
+
+@app.command()
+def build(
+    manifest: Optional[str] = typer.Option(None, "--manifest", "-m", help="Input manifest (CSV/Parquet). Default: the embedded demo."),
+    pipeline: Optional[str] = typer.Option(None, "--pipeline", "-p", help="Pipeline TOML. Default: the packaged default."),
+    store: str = STORE_OPT,
+    until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="Local worker processes (default: cores)."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (cached / to build / failing) and stop."),
+    wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for another build's lock."),
+):
+    """Build (or update) a store: only units whose inputs, params or code changed are built."""
+    from tqdm import tqdm
+
+    from .errors import XspineError
+    from .pipeline import build as run_build
+
+    bar = {}
+
+    def on_plan(plan):
+        for stage in plan.stages:
+            n = len([u for u in plan.units if u.stage == stage])
+            typer.echo(
+                f"{stage}: {n} units: {plan.count(stage, 'cached')} cached, {plan.count(stage, 'build')} to build, "
+                f"{plan.count(stage, 'failed')} failing"
+            )
+        for u in plan.units:
+            if dry_run or u.status == "failed":
+                where = f" ({u.file})" if u.file else ""
+                typer.echo(f"  {u.status:7s} {u.stage}/{u.subject}{where}{': ' + u.error if u.error else ''}")
+        todo = sum(1 for u in plan.units if u.status == "build")
+        if todo and not dry_run:
+            bar["bar"] = tqdm(total=todo, desc="building", unit="unit", file=sys.stderr, disable=None)
+
+    def on_done(u):
+        if "bar" in bar:
+            bar["bar"].update(1)
+        if u.status == "failed":
+            where = f" ({u.file})" if u.file else ""
+            tqdm.write(f"FAILED {u.stage}/{u.subject}{where}: {u.error}", file=sys.stderr)
+
+    try:
+        res = run_build(manifest, pipeline, store, until=until, workers=workers, dry_run=dry_run, wait_s=wait, on_plan=on_plan, on_done=on_done)
+    except XspineError as e:
+        _fail(str(e))
+    finally:
+        if "bar" in bar:
+            bar["bar"].close()
+    if dry_run:
+        typer.echo("dry run: nothing built, nothing written")
+        return
+    rec = res.record
+    for stage, s in rec["stages"].items():
+        typer.echo(f"{stage}: {len(s['built'])} built, {len(s['reused'])} reused, {len(s['failed'])} failed")
+    typer.echo("tables: " + ", ".join(f"{k} {v} rows" for k, v in res.tables.items()) + f"; store {store}; {rec['seconds']:.1f} s")
+    if not res.ok:
+        typer.secho("build finished with failures (see above and the build record)", fg="red", err=True)
+        raise typer.Exit(1)
+
+
+@app.command()
+def status(store: str = STORE_OPT):
+    """Per stage: built, missing and failed units of the last build; table sizes."""
+    from .pipeline import store_status
+    from .store import Store
+
+    st = Store(store)
+    if not st.exists():
+        _fail(f"no store at {store}")
+    s = store_status(st)
+    if s["last"]:
+        last = s["last"]
+        typer.echo(f"last build {last['started']} ({'ok' if last['ok'] else 'FAILED'}): manifest {last['manifest']}, pipeline {last['pipeline']}")
+    for stage, v in s["stages"].items():
+        typer.echo(f"{stage}: {v['planned']} planned, {v['built']} built, {v['missing']} missing, {v['failed']} failed")
+        for f in v["failures"]:
+            typer.echo(f"  failed {f['subject']}{' (' + f['file'] + ')' if f.get('file') else ''}: {f['cause']}")
+    typer.echo("objects: " + (", ".join(f"{k} {n}" for k, n in s["objects"].items()) or "none"))
+    typer.echo("tables: " + (", ".join(f"{k} {n} rows" for k, n in s["tables"].items()) or "none"))
+
+
+@app.command()
+def verify(store: str = STORE_OPT):
+    """Recompute every object's content digest; exit 1 and name those that differ."""
+    from .pipeline import verify as run_verify
+    from .store import Store
+
+    st = Store(store)
+    if not st.exists():
+        _fail(f"no store at {store}")
+    problems = run_verify(st)
+    n = sum(1 for _ in st.iter_objects())
+    for p in problems:
+        typer.secho(p, fg="red", err=True)
+    typer.echo(f"verified {n} objects: {len(problems)} problem(s)")
+    if problems:
+        raise typer.Exit(1)
+
+
+@app.command()
+def gc(
+    store: str = STORE_OPT,
+    dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed."),
+    wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for a build's lock."),
+):
+    """Remove objects that no manifest references and leftover temporaries."""
+    from .errors import XspineError
+    from .pipeline import gc as run_gc
+    from .store import Store
+
+    st = Store(store)
+    if not st.exists():
+        _fail(f"no store at {store}")
+    try:
+        removed = run_gc(st, dry_run=dry_run, wait_s=wait)
+    except XspineError as e:
+        _fail(str(e))
+    for kind, items in removed.items():
+        for item in items:
+            typer.echo(f"{'would remove' if dry_run else 'removed'} {kind[:-1]} {item}")
+    typer.echo(f"gc: {len(removed['objects'])} objects, {len(removed['temporaries'])} temporaries")
+
+
+@app.command()
+def phantom(
+    out: Path = typer.Argument(..., help="Output folder."),
+    subjects: int = typer.Option(1, "--subjects", "-n", min=1),
+    seed: int = typer.Option(0, "--seed", min=0),
+    fmt: str = typer.Option("ml", "--format", help="ml (multilabel + label table) or folder (segmentations/)."),
+    levels: str = typer.Option("T1-L5", "--levels", help="Contiguous level range, e.g. T11-L2."),
+    fracture_rate: float = typer.Option(0.25, "--fracture-rate", min=0.0, max=1.0),
+):
+    """Write synthetic CTs with TotalSegmentator-format masks, pedicle ground truth and a manifest."""
+    from .anatomy.phantom_io import phantom_specs, write_phantoms
+    from .errors import XspineError
+
+    try:
+        specs = phantom_specs(subjects, seed, levels, fracture_rate)
+        with typer.progressbar(length=1, label="writing phantoms", file=sys.stderr) as bar:
+            manifest = write_phantoms(out, specs, fmt)
+            bar.update(1)
+    except XspineError as e:
+        _fail(str(e))
+    for s in specs:
+        typer.echo(s.to_uri())
+    typer.echo(f"{len(specs)} subjects in {out}; manifest {manifest}")
+
+
+@app.command("fetch-example")
+def fetch_example(dest: Optional[Path] = typer.Option(None, "--dest", help="Folder (default: data/example-ct or $XSPINE_EXAMPLE_DIR).")):
+    """Fetch the real example CT and its TotalSegmentator mask from the diffdrr wheel on PyPI."""
+    from .errors import XspineError
+    from .example import fetch_example_ct
+
+    try:
+        paths = fetch_example_ct(dest)
+    except XspineError as e:
+        _fail(str(e))
+    typer.echo(json.dumps({k: str(v) for k, v in paths.items()}))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Geometry: grids and resampling, meshes, poses."""

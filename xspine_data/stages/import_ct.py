@@ -1,0 +1,223 @@
+"""Stage ``import`` (per subject): CT + TotalSegmentator masks -> subject store.
+
+Steps: load and validate (3-D, finite, same grid and affine), read the
+segmentation in either format and label map, crop to the configured levels
+plus a margin, resample onto an isotropic RAS grid (CT trilinear then
+smoothed; vertebra masks by per-label interpolation, smoothing and a 0.5 cut,
+which keeps labels exclusive), assign materials, mesh each vertebra.
+
+Subject store (one Zarr group)::
+
+    ct          (X, Y, Z) int16   HU on the output grid
+    labels      (X, Y, Z) uint8   TotalSegmentator v2 ids of the kept levels
+    materials   (X, Y, Z) uint8   0 air, 1 soft tissue, 2 bone
+    meshes/<level>/vertices  (N, 3) float64  world RAS+ mm
+    meshes/<level>/faces     (M, 3) int32    outward-facing triangles
+    attrs: subject, affine (voxel index -> world RAS+ mm), spacing_mm,
+           levels, label_map, label_map_source, materials, source
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from nibabel.orientations import aff2axcodes
+from scipy import ndimage
+
+from ..anatomy import totalseg
+from ..anatomy.levels import LABEL_MAPS, PROCEDURE_LEVELS
+from ..anatomy.phantom import PhantomSpec, make_phantom
+from ..config import ImportParams
+from ..errors import InputError
+from ..geometry.mesh import mask_to_mesh
+from ..geometry.resample import Grid, index_box_to_world, resample
+from ..manifest import SubjectInput
+from ..sim.materials import MATERIALS, assign_materials
+from ..store.hashing import DigestCache, artifact_key
+
+NAME = "import"
+VERSION = "1"  # bump when the outputs for the same inputs change
+TABLES = ("subjects", "vertebrae")
+
+
+def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
+    """What identifies a subject's import besides the params: ids and file digests.
+
+    Raises InputError (naming the file) when an input does not exist."""
+    if subject.is_phantom:
+        try:
+            spec = PhantomSpec.from_uri(subject.ct)
+        except Exception as e:
+            raise InputError(str(e), subject=subject.subject, file="ct column") from None
+        return {"subject": subject.subject, "ct": spec.to_uri()}
+    out = {"subject": subject.subject, "label_map": subject.label_map}
+    for role, path in (("ct", subject.ct), ("seg", subject.seg)):
+        p = Path(path)
+        if not p.exists():
+            raise InputError("file does not exist", subject=subject.subject, file=path)
+        if p.is_dir():
+            names = [f.name for f in p.iterdir() if f.name.endswith(totalseg.NIFTI_SUFFIXES)]
+            out[role] = "tree:" + cache.tree_digest(p, names)
+        else:
+            out[role] = cache.digest(p)
+    return out
+
+
+def key_for(params: ImportParams, inputs: dict) -> str:
+    return artifact_key(NAME, VERSION, params.to_dict(), inputs)
+
+
+def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
+    """Import one subject into ``store`` under ``key``; return its manifest rows."""
+    sid = subject.subject
+    if subject.is_phantom:
+        ph = make_phantom(PhantomSpec.from_uri(subject.ct))
+        ct = totalseg.Volume(ph.ct, ph.affine, subject.ct)
+        seg = totalseg.Segmentation(ph.labels, "v2", "phantom")
+    else:
+        ct = totalseg.load_volume(subject.ct, sid)
+        seg = totalseg.read_segmentation(subject.seg, ct, sid, subject.label_map)
+    out = _process(sid, ct, seg, params)
+    rows = _rows(subject, inputs, key, ct, seg, out)
+    meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": rows}
+    attrs = {
+        "subject": sid,
+        "affine": out["grid"].affine.tolist(),
+        "frame": "affine maps voxel index (i, j, k) to world RAS+ mm",
+        "spacing_mm": params.spacing_mm,
+        "levels": out["levels"],
+        "label_map": seg.label_map,
+        "label_map_source": seg.map_source,
+        "labels": "TotalSegmentator v2 ids",
+        "materials": list(MATERIALS),
+        "source": {"shape": list(ct.data.shape), "affine": ct.affine.tolist()},
+    }
+    arrays = {"ct": (out["ct"], None), "labels": (out["labels"], None), "materials": (out["materials"], None)}
+    for lv, m in out["meshes"].items():
+        arrays[f"meshes/{lv}/vertices"] = (m.vertices, None)
+        arrays[f"meshes/{lv}/faces"] = (m.faces, None)
+    store.write_object(NAME, key, arrays, attrs, meta)
+    return rows
+
+
+def _process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, params: ImportParams) -> dict:
+    v2 = LABEL_MAPS["v2"]
+    wanted = {v2[lv]: lv for lv in params.level_list}
+    boxes = ndimage.find_objects(seg.labels)
+    present = {k: lv for k, lv in wanted.items() if k <= len(boxes) and boxes[k - 1] is not None}
+    if not present:
+        found = sorted({int(v) for v in np.unique(seg.labels)} - {0})
+        raise InputError(
+            f"no vertebra of levels {params.levels} in the segmentation (read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
+            subject=sid,
+            file=ct.path,
+        )
+    # crop: world box of the kept vertebrae + margin, within the image
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for k in present:
+        b = boxes[k - 1]
+        wlo, whi = index_box_to_world(ct.affine, [s.start for s in b], [s.stop - 1 for s in b])
+        lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
+    ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
+    lo, hi = np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi)
+    grid = Grid.covering(lo, hi, params.spacing_mm)
+
+    hu = resample(ct.data, ct.affine, grid, order=1, cval=-1000.0)
+    if params.ct_smooth_sigma_mm > 0:
+        hu = ndimage.gaussian_filter(hu, params.ct_smooth_sigma_mm / params.spacing_mm)
+    hu = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
+
+    labels = np.zeros(grid.shape, np.uint8)
+    best = np.zeros(grid.shape, np.float32)
+    inv = np.linalg.inv(grid.affine)
+    truncated = {}
+    for k, lv in sorted(present.items(), key=lambda t: PROCEDURE_LEVELS.index(t[1])):
+        b = boxes[k - 1]
+        truncated[lv] = any(s.start == 0 or s.stop == n for s, n in zip(b, ct.data.shape))
+        pad = [slice(max(s.start - 2, 0), min(s.stop + 2, n)) for s, n in zip(b, ct.data.shape)]
+        indicator = (seg.labels[tuple(pad)] == k).astype(np.float32)
+        sub_aff = ct.affine.copy()
+        sub_aff[:3, 3] = ct.affine[:3, :3] @ [s.start for s in pad] + ct.affine[:3, 3]
+        wlo, whi = index_box_to_world(sub_aff, [0, 0, 0], np.array(indicator.shape) - 1)
+        olo = np.maximum(np.floor(inv[:3, :3] @ wlo + inv[:3, 3]).astype(int) - 1, 0)
+        ohi = np.minimum(np.ceil(inv[:3, :3] @ whi + inv[:3, 3]).astype(int) + 2, grid.shape)
+        if np.any(ohi <= olo):
+            continue
+        osl = tuple(slice(a, b_) for a, b_ in zip(olo, ohi))
+        val = resample(indicator, sub_aff, grid, osl, order=1, cval=0.0)
+        if params.mask_smooth_sigma_mm > 0:
+            val = ndimage.gaussian_filter(val, params.mask_smooth_sigma_mm / params.spacing_mm)
+        win = (val > 0.5) & (val > best[osl])
+        best[osl] = np.where(win, val, best[osl])
+        labels[osl] = np.where(win, np.uint8(k), labels[osl])
+
+    materials = assign_materials(hu, labels > 0, params.air_below_hu, params.bone_above_hu)
+    meshes, kept, offsets = {}, {}, {}
+    out_boxes = ndimage.find_objects(labels)
+    for k, lv in present.items():
+        box = out_boxes[k - 1] if k <= len(out_boxes) else None
+        if box is None:
+            continue  # lost at the crop edge
+        mask = labels[box] == k
+        if mask.sum() < 8:
+            continue  # a sliver at the crop edge: no vertebra to mesh
+        sub = grid.affine.copy()
+        sub[:3, 3] += grid.spacing * np.array([s.start for s in box])
+        meshes[lv] = mask_to_mesh(mask, sub, params.mesh_smooth_sigma_vox)
+        offsets[lv] = sub
+        kept[lv] = k
+    levels = [lv for lv in PROCEDURE_LEVELS if lv in meshes]
+    return {"grid": grid, "ct": hu, "labels": labels, "materials": materials, "meshes": meshes, "levels": levels, "truncated": truncated, "ids": kept, "box_affines": offsets}
+
+
+def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[str, list[dict]]:
+    grid: Grid = out["grid"]
+    vox_ml = grid.spacing**3 / 1000.0
+    src_spacing = np.sqrt((ct.affine[:3, :3] ** 2).sum(axis=0))
+    srow = {
+        "subject": subject.subject,
+        "dataset": subject.dataset,
+        "key": key,
+        "source": subject.ct if subject.is_phantom else "file",
+        "ct_digest": inputs.get("ct", ""),
+        "seg_digest": inputs.get("seg", ""),
+        "label_map": seg.label_map,
+        "label_map_source": seg.map_source,
+        "source_shape": [int(n) for n in ct.data.shape],
+        "source_spacing_mm": [float(v) for v in src_spacing],
+        "source_orientation": "".join(aff2axcodes(ct.affine)),
+        "shape": list(grid.shape),
+        "spacing_mm": grid.spacing,
+        "origin_mm": list(grid.origin),
+        "levels": out["levels"],
+        "n_vertebrae": len(out["levels"]),
+        "tags": subject.tags,
+    }
+    vrows = []
+    for lv in out["levels"]:
+        m = out["meshes"][lv]
+        idx = np.argwhere(m.kept)
+        aff = out["box_affines"][lv]
+        world = idx @ aff[:3, :3].T + aff[:3, 3]
+        vrows.append(
+            {
+                "subject": subject.subject,
+                "dataset": subject.dataset,
+                "level": lv,
+                "label": int(out["ids"][lv]),
+                "key": key,
+                "centroid_mm": [float(v) for v in world.mean(axis=0)],
+                "bbox_min_mm": [float(v) for v in world.min(axis=0)],
+                "bbox_max_mm": [float(v) for v in world.max(axis=0)],
+                "volume_ml": float(len(idx) * vox_ml),
+                "mesh_volume_ml": m.volume_mm3 / 1000.0,
+                "mesh_area_mm2": m.area_mm2,
+                "n_vertices": int(len(m.vertices)),
+                "n_faces": int(len(m.faces)),
+                "watertight": m.watertight,
+                "truncated": bool(out["truncated"][lv]),
+                "dropped_fragment_ml": m.dropped_voxels * vox_ml,
+            }
+        )
+    return {"subjects": [srow], "vertebrae": vrows}

@@ -1,0 +1,310 @@
+"""Content-addressed Zarr objects, Parquet manifests and build records.
+
+Layout (../shared/DESIGN.md)::
+
+    <root>/objects/<stage>/<key[:2]>/<key>.zarr   immutable
+    <root>/manifests/<table>.parquet              written last, atomically
+    <root>/builds/<utc-time>.json                 one record per build
+    <root>/cache/file-digests.json                input-file digest cache
+
+Publishing: on a local filesystem an object is written under a temporary
+name (``.tmp-<key>-<nonce>.zarr`` beside its final place) and renamed into
+place; ``os.replace`` onto a new name is atomic, so a crash leaves at most a
+temporary that ``gc`` removes and readers never see. On an object store
+(any other fsspec URL) there is no rename: the object is written at its
+content address and a ``<key>.zarr.complete`` marker is written last; an
+object without its marker does not exist for readers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import os
+import shutil
+import socket
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Iterator
+
+import fsspec
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import zarr
+from filelock import FileLock, Timeout
+
+from ..errors import StoreError, StoreLockedError
+from .hashing import array_digest_update, canonical_json
+
+COMPRESSOR = zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
+TMP_PREFIX = ".tmp-"
+MARKER = ".complete"
+
+
+@dataclass(frozen=True)
+class ObjectRef:
+    stage: str
+    key: str
+
+
+class Store:
+    """An artifact store rooted at a local path or an fsspec URL."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = str(root)
+        self.fs, self.base = fsspec.core.url_to_fs(self.root)
+        self.local = "file" in (self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
+        if self.local:
+            self.base = os.path.abspath(self.base)
+
+    # ---------- paths ----------
+    def _path(self, *parts: str) -> str:
+        return "/".join([self.base.rstrip("/"), *parts])
+
+    def _url(self, path: str) -> str:
+        return path if self.local else self.fs.unstrip_protocol(path)
+
+    def object_path(self, stage: str, key: str) -> str:
+        return self._path("objects", stage, key[:2], f"{key}.zarr")
+
+    def exists(self) -> bool:
+        return self.fs.exists(self._path("objects")) or self.fs.exists(self._path("manifests"))
+
+    # ---------- objects ----------
+    def has(self, stage: str, key: str) -> bool:
+        p = self.object_path(stage, key)
+        if self.local:
+            return os.path.exists(os.path.join(p, "zarr.json"))
+        return self.fs.exists(p + MARKER)
+
+    def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
+        """Publish an object holding ``arrays`` (name -> (array, chunks)),
+        user ``attrs`` and xspine ``meta``; returns its content digest.
+
+        A key that already exists is never rewritten (its content is the
+        same by construction); the existing digest is returned.
+        """
+        final = self.object_path(stage, key)
+        attrs, meta = json.loads(canonical_json(attrs)), json.loads(canonical_json(meta))
+        if self.has(stage, key):
+            return self.read_meta(stage, key)["digest"]
+        target = f"{os.path.dirname(final)}/{TMP_PREFIX}{key}-{uuid.uuid4().hex[:8]}.zarr" if self.local else final
+        if self.local:
+            os.makedirs(os.path.dirname(final), exist_ok=True)
+        try:
+            root = zarr.open_group(self._url(target), mode="w", zarr_format=3)
+            h = hashlib.sha256()
+            for name in sorted(arrays):
+                arr, chunks = arrays[name]
+                arr = np.ascontiguousarray(arr)
+                parent, _, leaf = name.rpartition("/")
+                grp = root.require_group(parent) if parent else root
+                z = grp.create_array(leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), compressors=COMPRESSOR)
+                if arr.size:
+                    z[...] = arr
+                array_digest_update(h, name, arr)
+            meta = {**meta, "stage": stage, "key": key}
+            h.update(canonical_json({"attrs": attrs, "xspine": meta}).encode())
+            digest = h.hexdigest()
+            root.attrs.update({**attrs, "xspine": {**meta, "digest": digest}})
+        except BaseException:
+            if self.local:
+                shutil.rmtree(target, ignore_errors=True)
+            raise
+        if self.local:
+            try:
+                os.replace(target, final)
+            except OSError:
+                shutil.rmtree(target, ignore_errors=True)  # a concurrent writer published the same key
+                if not self.has(stage, key):
+                    raise
+        else:
+            self.fs.pipe(final + MARKER, digest.encode())
+        return digest
+
+    def open_object(self, stage: str, key: str) -> zarr.Group:
+        if not self.has(stage, key):
+            raise StoreError(f"Expected object {stage}/{key[:12]} in store {self.root}. It is missing or incomplete.")
+        return zarr.open_group(self._url(self.object_path(stage, key)), mode="r")
+
+    def read_meta(self, stage: str, key: str) -> dict:
+        return dict(self.open_object(stage, key).attrs["xspine"])
+
+    def iter_objects(self) -> Iterator[ObjectRef]:
+        """Every published object (sorted by stage and key)."""
+        top = self._path("objects")
+        if not self.fs.exists(top):
+            return
+        for stage in sorted(_names(self.fs, top)):
+            for prefix in sorted(_names(self.fs, f"{top}/{stage}")):
+                for name in sorted(_names(self.fs, f"{top}/{stage}/{prefix}")):
+                    if name.endswith(".zarr") and not name.startswith(TMP_PREFIX):
+                        key = name[: -len(".zarr")]
+                        if self.has(stage, key):
+                            yield ObjectRef(stage, key)
+
+    def iter_temporaries(self) -> Iterator[str]:
+        """Leftovers of interrupted writes: temporaries, and remote objects without a marker."""
+        top = self._path("objects")
+        if not self.fs.exists(top):
+            return
+        for stage in _names(self.fs, top):
+            for prefix in _names(self.fs, f"{top}/{stage}"):
+                for name in _names(self.fs, f"{top}/{stage}/{prefix}"):
+                    path = f"{top}/{stage}/{prefix}/{name}"
+                    if name.startswith(TMP_PREFIX):
+                        yield path
+                    elif not self.local and name.endswith(".zarr") and not self.fs.exists(path + MARKER):
+                        yield path
+        for d in ("manifests", "cache"):
+            if self.fs.exists(self._path(d)):
+                for name in _names(self.fs, self._path(d)):
+                    if name.startswith(TMP_PREFIX):
+                        yield self._path(d, name)
+
+    def verify_object(self, ref: ObjectRef) -> str | None:
+        """None if the object's arrays and attrs still hash to its recorded digest, else why not."""
+        try:
+            root = self.open_object(ref.stage, ref.key)
+            attrs = dict(root.attrs)
+            meta = dict(attrs.pop("xspine"))
+            recorded = meta.pop("digest")
+            h = hashlib.sha256()
+            arrays = sorted((name, a) for name, a in root.members(max_depth=None) if isinstance(a, zarr.Array))
+            for name, arr in arrays:
+                array_digest_update(h, name, arr[...])
+            h.update(canonical_json({"attrs": attrs, "xspine": meta}).encode())
+        except Exception as e:  # any damage: unreadable chunk, broken metadata
+            return f"unreadable ({type(e).__name__}: {str(e)[:200]})"
+        if h.hexdigest() != recorded:
+            return f"content digest {h.hexdigest()[:12]} differs from the recorded {recorded[:12]}"
+        return None
+
+    def remove(self, path: str) -> None:
+        if self.local:
+            if os.path.isdir(path):
+                shutil.rmtree(path, ignore_errors=True)
+            elif os.path.exists(path):
+                os.remove(path)
+        else:
+            if self.fs.exists(path + MARKER):
+                self.fs.rm(path + MARKER)
+            if self.fs.exists(path):
+                self.fs.rm(path, recursive=True)
+
+    # ---------- tables ----------
+    def table_path(self, name: str) -> str:
+        return self._path("manifests", f"{name}.parquet")
+
+    def write_table(self, name: str, table: pa.Table) -> None:
+        """Write a manifest atomically (temp + rename locally)."""
+        buf = io.BytesIO()
+        pq.write_table(table, buf, compression="zstd")
+        self._write_bytes(self.table_path(name), buf.getvalue())
+
+    def read_table(self, name: str) -> pa.Table | None:
+        p = self.table_path(name)
+        if not self.fs.exists(p):
+            return None
+        with self.fs.open(p, "rb") as f:
+            return pq.read_table(f)
+
+    def table_names(self) -> list[str]:
+        d = self._path("manifests")
+        if not self.fs.exists(d):
+            return []
+        return sorted(n[: -len(".parquet")] for n in _names(self.fs, d) if n.endswith(".parquet") and not n.startswith(TMP_PREFIX))
+
+    # ---------- build records, caches ----------
+    def write_build_record(self, record: dict) -> str:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + f"-{uuid.uuid4().hex[:6]}"
+        path = self._path("builds", f"{stamp}.json")
+        self._write_bytes(path, json.dumps(record, indent=1, sort_keys=True).encode())
+        return path
+
+    def build_records(self) -> list[str]:
+        d = self._path("builds")
+        if not self.fs.exists(d):
+            return []
+        return sorted(self._path("builds", n) for n in _names(self.fs, d) if n.endswith(".json"))
+
+    def read_json(self, path: str) -> dict:
+        with self.fs.open(path, "rb") as f:
+            return json.load(f)
+
+    def read_cache(self, name: str) -> dict:
+        p = self._path("cache", f"{name}.json")
+        try:
+            return self.read_json(p) if self.fs.exists(p) else {}
+        except (ValueError, OSError):
+            return {}  # a damaged cache only costs re-hashing
+
+    def write_cache(self, name: str, data: dict) -> None:
+        self._write_bytes(self._path("cache", f"{name}.json"), json.dumps(data).encode())
+
+    def _write_bytes(self, path: str, data: bytes) -> None:
+        if self.local:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            tmp = f"{os.path.dirname(path)}/{TMP_PREFIX}{uuid.uuid4().hex[:8]}-{os.path.basename(path)}"
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        else:
+            self.fs.pipe(path, data)
+
+    # ---------- lock ----------
+    @contextlib.contextmanager
+    def lock(self, timeout_s: float = 0.0) -> Iterator[None]:
+        """Hold the store's build lock; a second build waits ``timeout_s``, then stops.
+
+        Local stores lock ``<root>/build.lock``; for remote stores the lock is
+        a file in the local cache named after the URL, which serialises
+        builds started on this machine (cluster-wide locking is the
+        scheduler's job)."""
+        if self.local:
+            os.makedirs(self.base, exist_ok=True)
+            lock_path = os.path.join(self.base, "build.lock")
+        else:
+            cache = os.path.join(os.path.expanduser("~"), ".cache", "xspine", "locks")
+            os.makedirs(cache, exist_ok=True)
+            lock_path = os.path.join(cache, hashlib.sha256(self.root.encode()).hexdigest()[:16] + ".lock")
+        owner = lock_path + ".owner"
+        lock = FileLock(lock_path)
+        try:
+            lock.acquire(timeout=timeout_s)
+        except Timeout:
+            who = ""
+            with contextlib.suppress(OSError, ValueError):
+                info = json.load(open(owner))
+                who = f" by pid {info['pid']} on {info['host']} since {info['since']}"
+            raise StoreLockedError(
+                f"Store {self.root} is locked{who}. Wait for that build, or pass --wait SECONDS to queue behind it."
+            ) from None
+        try:
+            with open(owner, "w") as f:
+                json.dump({"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}, f)
+            yield
+        finally:
+            with contextlib.suppress(OSError):
+                os.remove(owner)
+            lock.release()
+
+
+def _names(fs, path: str) -> list[str]:
+    return [e.rstrip("/").rsplit("/", 1)[-1] for e in fs.ls(path, detail=False)]
+
+
+def _default_chunks(arr: np.ndarray) -> tuple:
+    """About 1-4 MB chunks: cubes for volumes, row blocks for tables of points."""
+    if arr.ndim == 3:
+        return tuple(min(s, 96) for s in arr.shape)
+    if arr.ndim >= 1:
+        rows = max(1, (1 << 20) // max(1, arr[:1].nbytes))
+        return (min(arr.shape[0], rows) or 1,) + tuple(arr.shape[1:])
+    return ()
