@@ -23,6 +23,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(1)
 
 
+def _report_failure(u) -> None:
+    """One line per failed unit: stage/subject (file): cause."""
+    where = f" ({u.file})" if u.file else ""
+    typer.secho(f"FAILED {u.stage}/{u.subject}{where}: {u.error}", fg="red", err=True)
+
+
 @app.command()
 def build(
     manifest: Optional[str] = typer.Option(None, "--manifest", "-m", help="Input manifest (CSV/Parquet). Default: the embedded demo."),
@@ -49,9 +55,10 @@ def build(
                 f"{plan.count(stage, 'failed')} failing"
             )
         for u in plan.units:
-            if dry_run or u.status == "failed":
-                where = f" ({u.file})" if u.file else ""
-                typer.echo(f"  {u.status:7s} {u.stage}/{u.subject}{where}{': ' + u.error if u.error else ''}")
+            if u.status == "failed":
+                _report_failure(u)
+            elif dry_run:
+                typer.echo(f"  {u.status:7s} {u.stage}/{u.subject} {u.key[:12]}")
         todo = sum(1 for u in plan.units if u.status == "build")
         if todo and not dry_run:
             bar["bar"] = tqdm(total=todo, desc="building", unit="unit", file=sys.stderr, disable=None)
@@ -60,8 +67,7 @@ def build(
         if "bar" in bar:
             bar["bar"].update(1)
         if u.status == "failed":
-            where = f" ({u.file})" if u.file else ""
-            tqdm.write(f"FAILED {u.stage}/{u.subject}{where}: {u.error}", file=sys.stderr)
+            _report_failure(u)
 
     try:
         res = run_build(manifest, pipeline, store, until=until, workers=workers, dry_run=dry_run, wait_s=wait, on_plan=on_plan, on_done=on_done)

@@ -262,7 +262,8 @@ class _Vertebra:
         # laminar arch: posterior half of an elliptic ring round the canal
         outer = sdf.ellipse(x, y - yc, self.cw / 2 + lam_t, self.cd / 2 + lam_t)
         ring = np.maximum(outer, -self.canal_sdf(q))
-        parts.append(np.maximum(np.maximum(ring, y - yc - 1.0), np.abs(z) - 0.42 * H))
+        # behind the isthmus only, so the pedicle alone makes the isthmus (its truth width is exact)
+        parts.append(np.maximum(np.maximum(ring, y - (yc - 0.3 * self.cd)), np.abs(z) - 0.42 * H))
         # spinous process: a box pointing posterior and caudal
         gamma = np.deg2rad(_spinous_angle(self.level))
         sp_len = 30.0 - 6.0 * (self.level == "L5")

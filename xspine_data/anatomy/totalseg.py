@@ -184,6 +184,11 @@ def _read_folder(folder: Path, ct: Volume, subject: str) -> Segmentation:
         check_same_grid(ct, vol, subject)
         labels[vol.data > 0] = v2[lv]
         found += 1
+    cord = next((folder / ("spinal_cord" + s) for s in NIFTI_SUFFIXES if (folder / ("spinal_cord" + s)).exists()), None)
+    if cord is not None:
+        vol = load_volume(cord, subject, integer=True)
+        check_same_grid(ct, vol, subject)
+        labels[(vol.data > 0) & (labels == 0)] = SPINAL_CORD_V2
     if not found:
         raise InputError("expected vertebrae_*.nii.gz files in the segmentation folder. Found none", subject=subject, file=str(folder))
     return Segmentation(labels=labels, label_map="v2", map_source="folder")

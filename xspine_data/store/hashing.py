@@ -93,11 +93,13 @@ def array_digest_update(h: "hashlib._Hash", name: str, arr: np.ndarray) -> None:
     h.update(memoryview(a).cast("B"))
 
 
-def content_digest(arrays: Iterable[tuple[str, np.ndarray]], attrs: dict) -> str:
-    """Digest of named arrays (any order: sorted here) and attributes."""
+def content_digest(arrays: Iterable[tuple[str, Any]], attrs: dict) -> str:
+    """Digest of named arrays (any order: sorted here) and attributes.
+
+    Arrays may be numpy arrays or lazy ones (zarr): each is read in turn."""
     h = hashlib.sha256()
     for name, arr in sorted(arrays, key=lambda t: t[0]):
-        array_digest_update(h, name, arr)
+        array_digest_update(h, name, np.asarray(arr[...]))
     h.update(canonical_json(attrs).encode())
     return h.hexdigest()
 

@@ -38,7 +38,7 @@ import zarr
 from filelock import FileLock, Timeout
 
 from ..errors import StoreError, StoreLockedError
-from .hashing import array_digest_update, canonical_json
+from .hashing import canonical_json, content_digest
 
 COMPRESSOR = zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 TMP_PREFIX = ".tmp-"
@@ -97,7 +97,6 @@ class Store:
             os.makedirs(os.path.dirname(final), exist_ok=True)
         try:
             root = zarr.open_group(self._url(target), mode="w", zarr_format=3)
-            h = hashlib.sha256()
             for name in sorted(arrays):
                 arr, chunks = arrays[name]
                 arr = np.ascontiguousarray(arr)
@@ -106,10 +105,8 @@ class Store:
                 z = grp.create_array(leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), compressors=COMPRESSOR)
                 if arr.size:
                     z[...] = arr
-                array_digest_update(h, name, arr)
             meta = {**meta, "stage": stage, "key": key}
-            h.update(canonical_json({"attrs": attrs, "xspine": meta}).encode())
-            digest = h.hexdigest()
+            digest = content_digest(((n, a) for n, (a, _) in arrays.items()), {"attrs": attrs, "xspine": meta})
             root.attrs.update({**attrs, "xspine": {**meta, "digest": digest}})
         except BaseException:
             if self.local:
@@ -173,15 +170,12 @@ class Store:
             attrs = dict(root.attrs)
             meta = dict(attrs.pop("xspine"))
             recorded = meta.pop("digest")
-            h = hashlib.sha256()
-            arrays = sorted((name, a) for name, a in root.members(max_depth=None) if isinstance(a, zarr.Array))
-            for name, arr in arrays:
-                array_digest_update(h, name, arr[...])
-            h.update(canonical_json({"attrs": attrs, "xspine": meta}).encode())
+            arrays = [(name, a) for name, a in root.members(max_depth=None) if isinstance(a, zarr.Array)]
+            digest = content_digest(arrays, {"attrs": attrs, "xspine": meta})
         except Exception as e:  # any damage: unreadable chunk, broken metadata
             return f"unreadable ({type(e).__name__}: {str(e)[:200]})"
-        if h.hexdigest() != recorded:
-            return f"content digest {h.hexdigest()[:12]} differs from the recorded {recorded[:12]}"
+        if digest != recorded:
+            return f"content digest {digest[:12]} differs from the recorded {recorded[:12]}"
         return None
 
     def remove(self, path: str) -> None:
@@ -221,7 +215,8 @@ class Store:
 
     # ---------- build records, caches ----------
     def write_build_record(self, record: dict) -> str:
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + f"-{uuid.uuid4().hex[:6]}"
+        now = time.time()
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(now)) + f".{int(now % 1 * 1e6):06d}Z"  # sorts by time
         path = self._path("builds", f"{stamp}.json")
         self._write_bytes(path, json.dumps(record, indent=1, sort_keys=True).encode())
         return path

@@ -1,0 +1,45 @@
+"""Shared fixtures: tiny seeded phantoms, stores, the real example CT."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from xspine_data.anatomy import totalseg
+from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
+
+REPO = Path(__file__).resolve().parents[1]
+TINY_MANIFEST = REPO / "manifests" / "tiny.csv"
+TINY_PIPELINE = REPO / "pipelines" / "tiny.toml"
+
+
+@pytest.fixture(scope="session")
+def small_phantom():
+    """Two lumbar levels at a coarse clinical-like spacing (fast)."""
+    return make_phantom(PhantomSpec(seed=7, levels=("L1", "L2"), inplane_mm=1.0, slice_mm=2.5))
+
+
+@pytest.fixture
+def write_subject(tmp_path):
+    """Write a CT and a multilabel seg to tmp_path/<name>/ and return their paths."""
+
+    def _write(name, ct, labels, affine, seg_affine=None, with_table=True):
+        d = tmp_path / name
+        d.mkdir(parents=True, exist_ok=True)
+        totalseg.write_ct(d / "ct.nii.gz", ct, affine)
+        totalseg.write_multilabel(d / "seg.nii.gz", labels, affine if seg_affine is None else seg_affine, with_table=with_table)
+        return d / "ct.nii.gz", d / "seg.nii.gz"
+
+    return _write
+
+
+@pytest.fixture(scope="session")
+def example_ct(tmp_path_factory):
+    """The real diffdrr CT + TotalSegmentator mask (downloaded once per machine)."""
+    from xspine_data.example import fetch_example_ct
+
+    dest = Path(os.environ.get("XSPINE_EXAMPLE_DIR", Path.home() / ".cache" / "xspine" / "example-ct"))
+    return fetch_example_ct(dest)

@@ -1,0 +1,66 @@
+"""The xspine-data CLI: exit codes and summaries (typer's CliRunner)."""
+
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from xspine_data.cli import app
+from xspine_model.cli import app as model_app
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--manifest", str(REPO / "manifests" / "tiny.csv"), "--pipeline", str(REPO / "pipelines" / "tiny.toml")]
+runner = CliRunner()
+
+
+def test_build_status_verify_gc(tmp_path):
+    store = str(tmp_path / "store")
+    r = runner.invoke(app, ["build", *TINY, "--store", store, "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert "import: 2 built, 0 reused, 0 failed" in r.output
+    r = runner.invoke(app, ["build", *TINY, "--store", store, "--dry-run"])
+    assert r.exit_code == 0 and "2 cached, 0 to build" in r.output
+    r = runner.invoke(app, ["status", "--store", store])
+    assert r.exit_code == 0 and "import: 2 planned, 2 built, 0 missing, 0 failed" in r.output
+    r = runner.invoke(app, ["verify", "--store", store])
+    assert r.exit_code == 0 and "verified 2 objects: 0 problem(s)" in r.output
+    r = runner.invoke(app, ["gc", "--store", store])
+    assert r.exit_code == 0 and "gc: 0 objects, 0 temporaries" in r.output
+    r = runner.invoke(model_app, ["info", "--store", store])
+    assert r.exit_code == 0 and "2 subjects, 4 vertebrae" in r.output
+    # damage one chunk: verify names the object and exits 1
+    chunk = next(p for p in sorted(Path(store, "objects").rglob("*")) if p.is_file() and "c" in p.parts and "ct" in p.parts)
+    data = bytearray(chunk.read_bytes())
+    data[-1] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    r = runner.invoke(app, ["verify", "--store", store])
+    assert r.exit_code == 1 and "object import/" in r.output
+
+
+def test_build_with_a_bad_row_exits_1_and_names_it(tmp_path):
+    m = tmp_path / "m.csv"
+    m.write_text("subject,ct,seg\nok,\"phantom:seed=1,levels=L1,inplane=1.5\",\nbad,nothere.nii.gz,nothere-seg.nii.gz\n")
+    r = runner.invoke(app, ["build", "--manifest", str(m), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1"])
+    assert r.exit_code == 1
+    assert "FAILED import/bad" in r.output and "nothere.nii.gz" in r.output and "does not exist" in r.output
+    assert "import: 1 built, 0 reused, 1 failed" in r.output
+
+
+def test_config_errors_exit_1(tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text("[import]\nbogus = 1\n")
+    r = runner.invoke(app, ["build", "--manifest", TINY[1], "--pipeline", str(p), "--store", str(tmp_path / "s")])
+    assert r.exit_code == 1 and "unknown key 'bogus'" in r.output
+    r = runner.invoke(app, ["status", "--store", str(tmp_path / "nothing")])
+    assert r.exit_code == 1 and "no store" in r.output
+
+
+def test_phantom_command_writes_a_buildable_manifest(tmp_path):
+    out = tmp_path / "ph"
+    r = runner.invoke(app, ["phantom", str(out), "--subjects", "2", "--seed", "3", "--levels", "L1", "--format", "folder"])
+    assert r.exit_code == 0, r.output
+    assert (out / "phantom-000" / "segmentations" / "vertebrae_L1.nii.gz").exists()
+    assert (out / "phantom-001" / "truth.json").exists()
+    r = runner.invoke(app, ["build", "--manifest", str(out / "manifest.csv"), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["phantom", str(out), "--format", "nifti"])
+    assert r.exit_code == 1 and "--format" in r.output

@@ -1,0 +1,48 @@
+"""The real CT (diffdrr's chest-abdomen CT with its TotalSegmentator v2 mask)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from xspine_data.anatomy.levels import LABEL_MAPS
+from xspine_data.anatomy.morphometry import expected_vertebra_volume_ml
+from xspine_data.manifest import read_manifest
+from xspine_data.pipeline import build
+from xspine_data.store import Store
+
+from helpers import write_manifest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_example_manifest_resolves_beside_the_repo():
+    m = read_manifest(REPO / "manifests" / "example-ct.csv")
+    (s,) = m.subjects
+    assert s.ct == str((REPO / "data" / "example-ct" / "cxr.nii.gz").resolve()) and s.label_map == "auto"
+
+
+def test_import_real_ct(example_ct, tmp_path):
+    manifest = write_manifest(tmp_path / "m.csv", [{"subject": "cxr", "ct": str(example_ct["cxr.nii.gz"]), "seg": str(example_ct["mask.nii.gz"]), "dataset": "diffdrr"}])
+    pipe = tmp_path / "p.toml"
+    pipe.write_text("[import]\nspacing_mm = 1.5\nlevels = \"T1-L5\"\n")
+    res = build(str(manifest), str(pipe), str(tmp_path / "store"), workers=1)
+    assert res.ok, res.record
+    st = Store(tmp_path / "store")
+    subj = st.read_table("subjects").to_pylist()[0]
+    assert subj["label_map"] == "v2" and subj["label_map_source"].startswith("inferred v2")
+    assert subj["source_shape"] == [512, 512, 133] and subj["source_orientation"] == "LAS"
+    vert = st.read_table("vertebrae").to_pandas()
+    expected_levels = [f"T{k}" for k in range(1, 13)] + ["L1", "L2", "L3"]
+    assert list(vert["level"].astype(str)) == sorted(expected_levels)  # table sorted by (subject, level name)
+    assert vert["watertight"].all()
+    whole = vert[~vert["truncated"]]
+    ratio = whole["volume_ml"] / [expected_vertebra_volume_ml(lv) for lv in whole["level"].astype(str)]
+    assert ratio.between(0.6, 2.5).all(), ratio  # adult-sized vertebrae
+    assert (vert["mesh_volume_ml"] / vert["volume_ml"]).between(0.97, 1.03).all()
+    assert bool(vert.set_index("level").loc["L3", "truncated"])  # cut by the scan's lower edge
+    # vertebrae lie in RAS order: T1 superior to L3, all near the midline
+    c = {r["level"]: np.array(r["centroid_mm"]) for r in vert.to_dict("records")}
+    assert c["T1"][2] > c["T12"][2] > c["L3"][2]
+    g = st.open_object("import", subj["key"])
+    assert set(np.unique(g["labels"][...])) - {0} == {LABEL_MAPS["v2"][lv] for lv in expected_levels}

@@ -1,0 +1,146 @@
+"""Phantoms: deterministic, anatomically sized as the morphometry table says, readable as TotalSegmentator output."""
+
+import json
+
+import numpy as np
+import pytest
+
+from xspine_data.anatomy import totalseg
+from xspine_data.anatomy.levels import LABEL_MAPS, SPINAL_CORD_V2
+from xspine_data.anatomy.morphometry import morphometry
+from xspine_data.anatomy.phantom import FRACTURE_HEIGHT_LOSS, Fracture, PhantomSpec, make_phantom
+from xspine_data.anatomy.phantom_io import phantom_specs, write_phantoms
+from xspine_data.errors import ConfigError
+
+FINE = dict(inplane_mm=0.5, slice_mm=0.5)
+
+
+@pytest.fixture(scope="module")
+def fine_phantom():
+    """L1 wedge-fractured and L2 intact at 0.5 mm, for measurements on the mask."""
+    return make_phantom(PhantomSpec(seed=5, levels=("L1", "L2"), fractures=(Fracture("L1", "wedge", 3),), **FINE))
+
+
+def test_uri_roundtrip():
+    uri = "phantom:seed=3,levels=T11-L2,fracture=L1:wedge:2"
+    spec = PhantomSpec.from_uri(uri)
+    assert spec.to_uri() == uri and PhantomSpec.from_uri(spec.to_uri()) == spec
+    assert PhantomSpec.from_uri("phantom:seed=3,levels=T11-L2,fracture=L1").fractures == (Fracture("L1", "wedge", 2),)
+
+
+@pytest.mark.parametrize(
+    "uri",
+    ["phantom:levels=T1-T2", "phantom:seed=-1", "phantom:seed=1,levels=C1-C3", "phantom:seed=1,fracture=L4",
+     "phantom:seed=1,colour=red", "phantom:seed=1,fracture=L1:spiral", "phantom:seed=1,inplane=abc"],
+)
+def test_bad_uris_are_refused(uri):
+    with pytest.raises(ConfigError):
+        PhantomSpec.from_uri(uri)
+
+
+def test_deterministic(small_phantom):
+    again = make_phantom(small_phantom.spec)
+    np.testing.assert_array_equal(again.ct, small_phantom.ct)
+    np.testing.assert_array_equal(again.labels, small_phantom.labels)
+    other = make_phantom(PhantomSpec(seed=8, levels=("L1", "L2"), inplane_mm=1.0, slice_mm=2.5))
+    assert not np.array_equal(other.ct, small_phantom.ct) if other.ct.shape == small_phantom.ct.shape else True
+
+
+def test_clinical_ct_like(small_phantom):
+    ph = small_phantom
+    assert ph.ct.dtype == np.int16 and ph.labels.dtype == np.uint8
+    np.testing.assert_allclose(np.abs(np.diag(ph.affine)[:3]), [1.0, 1.0, 2.5])
+    assert "".join(__import__("nibabel").aff2axcodes(ph.affine)) == "LPS"
+    assert set(np.unique(ph.labels)) == {0, LABEL_MAPS["v2"]["L1"], LABEL_MAPS["v2"]["L2"], SPINAL_CORD_V2}
+    corner = ph.ct[:5, :5, :].astype(float)
+    assert abs(np.median(corner) + 1000) < 40  # air outside the body
+
+
+def _local(ph, level):
+    """Mask voxels of ``level`` in its vertebra frame (x right, y anterior, z superior), mm."""
+    lv = ph.truth["levels"][level]
+    idx = np.argwhere(ph.labels == LABEL_MAPS["v2"][level])
+    world = idx @ ph.affine[:3, :3].T + ph.affine[:3, 3]
+    return (world - np.array(lv["centre"])) @ np.array(lv["axes"]), lv
+
+
+def _run_length(values, step):
+    """Length of the run of samples containing 0 (values sorted, spacing ``step``)."""
+    v = np.sort(values)
+    gaps = np.nonzero(np.diff(v) > 1.5 * step)[0]
+    starts, ends = np.r_[v[0], v[gaps + 1]], np.r_[v[gaps], v[-1]]
+    i = int(np.argmin(np.abs((starts + ends) / 2)))
+    return ends[i] - starts[i] + step
+
+
+def test_body_sizes_match_morphometry(fine_phantom):
+    """Body width, depth and height measured on the mask against REFERENCE.md's table
+    (phantoms vary each size by about +-10 % per subject)."""
+    q, lv = _local(fine_phantom, "L2")
+    m = morphometry("L2")
+    mid = np.abs(q[:, 2]) < 1.0
+    width = _run_length(q[mid & (np.abs(q[:, 1]) < 1.0), 0], 0.5)
+    depth = q[mid & (np.abs(q[:, 0]) < 1.0) & (q[:, 1] > -lv["body_mm"][1] / 2 - 1), 1]
+    height = _run_length(q[(np.abs(q[:, 0]) < 1.0) & (np.abs(q[:, 1]) < 1.0), 2], 0.5)
+    assert width == pytest.approx(m.body_width, rel=0.15)
+    assert depth.max() - depth.min() == pytest.approx(m.body_depth, rel=0.15)
+    assert height == pytest.approx(m.body_height, rel=0.15)
+
+
+def test_pedicle_truth_matches_mask_and_table(fine_phantom):
+    """The isthmus width in the mask, measured across the axis, is the recorded one and near the table's."""
+    ph = fine_phantom
+    inv = np.linalg.inv(ph.affine)
+    label = LABEL_MAPS["v2"]["L2"]
+    for side, ped in ph.truth["levels"]["L2"]["pedicles"].items():
+        c, d = np.array(ped["isthmus_centre"]), np.array(ped["direction"])
+        e1 = np.cross(d, [0, 0, 1.0])
+        e1 /= np.linalg.norm(e1)
+        ts = np.arange(-15, 15, 0.1)
+        pts = c + ts[:, None] * e1
+        ijk = np.rint(pts @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+        inside = ph.labels[tuple(ijk.T)] == label
+        width = _run_length(ts[inside], 0.1)
+        assert width == pytest.approx(ped["isthmus_width_mm"], abs=1.0), side
+        assert ped["isthmus_width_mm"] == pytest.approx(morphometry("L2").pedicle_width, rel=0.2)
+        assert ped["transverse_deg"] == pytest.approx(morphometry("L2").transverse_deg, abs=2.5)
+        # the planned path from entry to target stays in bone with room for a 2 mm cannula
+        assert ped["min_clearance_mm"] > 1.0
+        assert ph.labels[tuple(np.rint(np.array(ped["target"]) @ inv[:3, :3].T + inv[:3, 3]).astype(int))] == label
+
+
+def test_wedge_fracture_loses_anterior_height(fine_phantom):
+    q, lv = _local(fine_phantom, "L1")
+    B = lv["body_mm"][1] / 2
+    front = q[(np.abs(q[:, 0]) < 1.0) & (np.abs(q[:, 1] - 0.8 * B) < 0.5), 2]
+    back = q[(np.abs(q[:, 0]) < 1.0) & (np.abs(q[:, 1] + 0.8 * B) < 0.5), 2]
+    ratio = (_run_length(front, 0.5)) / (_run_length(back, 0.5))
+    expected = 1 - FRACTURE_HEIGHT_LOSS[3] * 0.9  # wedge loss grows linearly to the anterior wall
+    assert ratio == pytest.approx(expected, abs=0.08)
+
+
+def test_hounsfield_ranges(fine_phantom):
+    ph = fine_phantom
+    q, lv = _local(ph, "L2")
+    idx = np.argwhere(ph.labels == LABEL_MAPS["v2"]["L2"])
+    core = idx[np.linalg.norm(q, axis=1) < 5.0]
+    hu_core = np.median(ph.ct[tuple(core.T)])
+    assert 130 <= hu_core <= 420  # cancellous
+    assert 800 <= np.percentile(ph.ct[ph.labels == LABEL_MAPS["v2"]["L2"]], 99) <= 1600  # cortical shell
+
+
+@pytest.mark.parametrize("fmt", ["ml", "folder"])
+def test_written_masks_read_back_in_both_formats(tmp_path, fmt):
+    specs = phantom_specs(1, seed=4, levels="L1-L2", fracture_rate=0.0)
+    specs = [PhantomSpec(seed=s.seed, levels=s.levels, inplane_mm=1.5, slice_mm=3.0) for s in specs]
+    manifest = write_phantoms(tmp_path, specs, fmt)
+    ph = make_phantom(specs[0])
+    d = tmp_path / "phantom-000"
+    ct = totalseg.load_volume(d / "ct.nii.gz", "phantom-000")
+    np.testing.assert_array_equal(ct.data, ph.ct)
+    seg = totalseg.read_segmentation(d / ("seg.nii.gz" if fmt == "ml" else "segmentations"), ct, "phantom-000")
+    np.testing.assert_array_equal(seg.labels, ph.labels)
+    assert seg.map_source == ("header" if fmt == "ml" else "folder")
+    truth = json.loads((d / "truth.json").read_text())
+    assert set(truth["levels"]) == {"L1", "L2"}
+    assert manifest.read_text().splitlines()[0] == "subject,ct,seg,dataset,label_map,tags"

@@ -1,0 +1,151 @@
+"""Artifact store: atomic publish, immutability, verify, gc, tables, lock."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from xspine_data.errors import StoreLockedError
+from xspine_data.store import Store
+from xspine_data.store.tables import SCHEMA_VERSION, to_table
+
+KEY = "ab" + "0" * 62
+
+
+def _arrays(seed=0):
+    rng = np.random.default_rng(seed)
+    return {"ct": (rng.integers(-1000, 2000, (20, 16, 12)).astype(np.int16), (8, 8, 8)), "meshes/L1/faces": (np.arange(30, dtype=np.int32).reshape(10, 3), None)}
+
+
+def test_publish_then_read_back(tmp_path):
+    st = Store(tmp_path / "s")
+    arrays = _arrays()
+    digest = st.write_object("import", KEY, arrays, {"subject": "a"}, {"rows": {}})
+    assert st.has("import", KEY)
+    g = st.open_object("import", KEY)
+    np.testing.assert_array_equal(g["ct"][...], arrays["ct"][0])
+    np.testing.assert_array_equal(g["meshes/L1/faces"][...], arrays["meshes/L1/faces"][0])
+    assert g.attrs["xspine"]["digest"] == digest and g.attrs["subject"] == "a"
+    assert st.verify_object(next(st.iter_objects())) is None
+
+
+def test_digest_does_not_depend_on_chunking(tmp_path):
+    a = _arrays()
+    b = {k: (v, None) for k, (v, _) in a.items()}
+    d1 = Store(tmp_path / "one").write_object("import", KEY, a, {}, {})
+    d2 = Store(tmp_path / "two").write_object("import", KEY, b, {}, {})
+    assert d1 == d2
+
+
+def test_existing_key_is_never_rewritten(tmp_path):
+    st = Store(tmp_path / "s")
+    d1 = st.write_object("import", KEY, _arrays(0), {}, {})
+    path = Path(st.object_path("import", KEY)) / "zarr.json"
+    before = path.stat().st_mtime_ns, path.read_bytes()
+    d2 = st.write_object("import", KEY, _arrays(1), {}, {})
+    assert d1 == d2 and (path.stat().st_mtime_ns, path.read_bytes()) == before
+
+
+def test_crash_between_write_and_rename_leaves_no_object(tmp_path):
+    """A process killed at the rename leaves only a temporary, which gc removes."""
+    root = tmp_path / "s"
+    code = textwrap.dedent(
+        f"""
+        import os, numpy as np
+        from xspine_data.store import Store
+        os.replace = lambda *a, **k: os._exit(9)   # die exactly between write and rename
+        Store({str(root)!r}).write_object("import", {KEY!r}, {{"x": (np.ones((4, 4, 4), np.int16), None)}}, {{}}, {{}})
+        """
+    )
+    res = subprocess.run([sys.executable, "-c", code])
+    assert res.returncode == 9
+    st = Store(root)
+    assert not st.has("import", KEY)
+    assert list(st.iter_objects()) == []
+    temps = list(st.iter_temporaries())
+    assert len(temps) == 1 and os.path.basename(temps[0]).startswith(".tmp-")
+    from xspine_data.pipeline import gc
+
+    removed = gc(st)
+    assert removed["temporaries"] == temps and list(st.iter_temporaries()) == []
+
+
+def _chunk_files(obj_dir: Path):
+    return sorted(p for p in (obj_dir / "ct").rglob("*") if p.is_file() and p.name != "zarr.json")
+
+
+def test_verify_catches_one_flipped_byte(tmp_path):
+    st = Store(tmp_path / "s")
+    st.write_object("import", KEY, _arrays(), {}, {})
+    ref = next(st.iter_objects())
+    assert st.verify_object(ref) is None
+    chunk = _chunk_files(Path(st.object_path("import", KEY)))[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    chunk.write_bytes(bytes(data))
+    assert st.verify_object(ref) is not None
+
+
+def test_verify_catches_edited_attrs(tmp_path):
+    st = Store(tmp_path / "s")
+    st.write_object("import", KEY, _arrays(), {"subject": "a"}, {})
+    meta = Path(st.object_path("import", KEY)) / "zarr.json"
+    meta.write_text(meta.read_text().replace('"subject": "a"', '"subject": "b"'))
+    assert "differs" in st.verify_object(next(st.iter_objects()))
+
+
+def test_table_roundtrip_keeps_schema_version_and_categoricals(tmp_path):
+    st = Store(tmp_path / "s")
+    row = dict(subject="a", dataset="d", level="L1", label=31, key=KEY, centroid_mm=[1.0, 2.0, 3.0], bbox_min_mm=[0.0] * 3,
+               bbox_max_mm=[1.0] * 3, volume_ml=1.0, mesh_volume_ml=1.0, mesh_area_mm2=2.0, n_vertices=3, n_faces=4,
+               watertight=True, truncated=False, dropped_fragment_ml=0.0)
+    st.write_table("vertebrae", to_table("vertebrae", [row]))
+    first = Path(st.table_path("vertebrae")).read_bytes()
+    st.write_table("vertebrae", to_table("vertebrae", [row]))
+    assert Path(st.table_path("vertebrae")).read_bytes() == first  # identical bytes on rewrite
+    t = pq.read_table(st.table_path("vertebrae"))
+    assert t.schema.metadata[b"xspine.schema_version"].decode() == SCHEMA_VERSION
+    df = t.to_pandas()
+    assert str(df["level"].dtype) == "category" and df["centroid_mm"][0].tolist() == [1.0, 2.0, 3.0]
+    with pytest.raises(ValueError):
+        to_table("vertebrae", [{**row, "extra": 1}])
+
+
+def test_second_lock_holder_is_refused(tmp_path):
+    st = Store(tmp_path / "s")
+    with st.lock():
+        code = f"from xspine_data.store import Store\nwith Store({str(tmp_path / 's')!r}).lock(0.2): pass"
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert res.returncode != 0 and "is locked by pid" in res.stderr
+    with st.lock():  # released after the first holder
+        pass
+
+
+def test_lock_in_same_process_times_out(tmp_path):
+    a, b = Store(tmp_path / "s"), Store(tmp_path / "s")
+    with a.lock():
+        with pytest.raises(StoreLockedError):
+            with b.lock(0.1):
+                pass
+
+
+def test_fsspec_memory_store_roundtrip():
+    """Non-local roots publish by key + completion marker."""
+    import fsspec
+
+    st = Store("memory://xspine-test-store")
+    arrays = _arrays()
+    st.write_object("import", KEY, arrays, {}, {"rows": {}})
+    assert st.has("import", KEY)
+    assert fsspec.filesystem("memory").exists(st.object_path("import", KEY) + ".complete")
+    np.testing.assert_array_equal(st.open_object("import", KEY)["ct"][...], arrays["ct"][0])
+    assert st.verify_object(next(st.iter_objects())) is None
+    # an object without its marker does not exist for readers
+    fsspec.filesystem("memory").rm(st.object_path("import", KEY) + ".complete")
+    assert not st.has("import", KEY) and list(st.iter_objects()) == []
+    assert list(st.iter_temporaries()) == [st.object_path("import", KEY)]
