@@ -12,7 +12,7 @@ from xspine_data.anatomy.phantom import FRACTURE_HEIGHT_LOSS, Fracture, PhantomS
 from xspine_data.anatomy.phantom_io import phantom_specs, write_phantoms
 from xspine_data.errors import ConfigError
 
-FINE = dict(inplane_mm=0.5, slice_mm=0.5)
+FINE = dict(inplane_mm=0.5, slice_mm=0.5, fov_mm=130.0)
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,7 @@ def fine_phantom():
 
 
 def test_uri_roundtrip():
-    uri = "phantom:seed=3,levels=T11-L2,fracture=L1:wedge:2"
+    uri = "phantom:seed=3,levels=T11-L2,fracture=L1:wedge:2,fov=200"
     spec = PhantomSpec.from_uri(uri)
     assert spec.to_uri() == uri and PhantomSpec.from_uri(spec.to_uri()) == spec
     assert PhantomSpec.from_uri("phantom:seed=3,levels=T11-L2,fracture=L1").fractures == (Fracture("L1", "wedge", 2),)
@@ -144,3 +144,19 @@ def test_written_masks_read_back_in_both_formats(tmp_path, fmt):
     truth = json.loads((d / "truth.json").read_text())
     assert set(truth["levels"]) == {"L1", "L2"}
     assert manifest.read_text().splitlines()[0] == "subject,ct,seg,dataset,label_map,tags"
+
+
+def test_grid_evaluation_equals_pointwise_sdf():
+    """The per-solid sub-box evaluation used for speed gives the pointwise distance near the bone."""
+    from xspine_data.anatomy.phantom import _build_column
+
+    spec = PhantomSpec(seed=9, levels=("T12", "L1"), inplane_mm=1.5, slice_mm=1.5)
+    v = _build_column(spec, np.random.default_rng(9))[1]
+    axes = [np.arange(-120.0, 120.0, 1.5) + v.centre[i] for i in range(3)]
+    box, d_grid = v.sdf_on_grid(axes)
+    pts = np.stack(np.meshgrid(*[axes[i][box[i]] for i in range(3)], indexing="ij"), -1)
+    d_point = v.sdf(v.to_local(pts.astype(np.float64)))
+    near = d_point < 2.5
+    assert near.sum() > 1000
+    np.testing.assert_allclose(d_grid[near], d_point[near], atol=1e-3)
+    assert np.all(d_grid[~near] >= 2.5 - 1e-3)

@@ -43,6 +43,7 @@ HU_LUNG = -850.0
 HU_DISC = 90.0
 HU_CSF = 15.0
 HU_CORD = 35.0
+FAR_MM = 1e3  # "far outside" for voxels no solid's bounds reach
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,8 @@ class PhantomSpec:
     inplane_mm, slice_mm : voxel spacing like a clinical CT.
     orientation : "LPS" (voxel axes run to patient left, posterior, superior,
         as DICOM-derived NIfTI usually do) or "RAS".
+    fov_mm : in-plane field of view (a square, mm) centred on the spine, like
+        a targeted spine reconstruction; 0 covers the whole torso.
     """
 
     seed: int
@@ -82,6 +85,7 @@ class PhantomSpec:
     inplane_mm: float = 0.7
     slice_mm: float = 2.5
     orientation: str = "LPS"
+    fov_mm: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -99,6 +103,8 @@ class PhantomSpec:
                 f"Expected phantom spacing within 0.2-3 mm in-plane and 0.2-5 mm between slices. "
                 f"Got {self.inplane_mm} and {self.slice_mm} instead."
             )
+        if not (self.fov_mm == 0 or 60.0 <= self.fov_mm <= 500.0):
+            raise ConfigError(f"Expected a phantom fov of 0 (whole torso) or 60-500 mm. Got {self.fov_mm} instead.")
         if self.orientation not in ("LPS", "RAS"):
             raise ConfigError(f"Expected phantom orientation LPS or RAS. Got {self.orientation!r} instead.")
 
@@ -112,6 +118,8 @@ class PhantomSpec:
             parts.append(f"slice={self.slice_mm:g}")
         if self.orientation != "LPS":
             parts.append(f"orientation={self.orientation}")
+        if self.fov_mm:
+            parts.append(f"fov={self.fov_mm:g}")
         return "phantom:" + ",".join(parts)
 
     @classmethod
@@ -126,7 +134,7 @@ class PhantomSpec:
                 raise ConfigError(f"Expected key=value in phantom URI {uri!r}. Got {part!r} instead.")
             k, v = part.split("=", 1)
             kv[k.strip()] = v.strip()
-        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation"}
+        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation", "fov"}
         unknown = set(kv) - known
         if unknown:
             raise ConfigError(f"Expected phantom URI keys among {sorted(known)}. Got {sorted(unknown)} in {uri!r} instead.")
@@ -141,8 +149,9 @@ class PhantomSpec:
         try:
             inplane = float(kv.get("inplane", 0.7))
             slice_ = float(kv.get("slice", 2.5))
+            fov = float(kv.get("fov", 0.0))
         except ValueError:
-            raise ConfigError(f"Expected numeric inplane/slice spacing in phantom URI {uri!r}.") from None
+            raise ConfigError(f"Expected numeric inplane, slice and fov in phantom URI {uri!r}.") from None
         return cls(
             seed=int(kv["seed"]),
             levels=parse_levels(kv.get("levels", "T11-L2")),
@@ -150,6 +159,7 @@ class PhantomSpec:
             inplane_mm=inplane,
             slice_mm=slice_,
             orientation=kv.get("orientation", "LPS"),
+            fov_mm=fov,
         )
 
 
@@ -243,39 +253,81 @@ class _Vertebra:
     def canal_sdf(self, q: np.ndarray) -> np.ndarray:
         return sdf.ellipse(q[..., 0], q[..., 1] - self.canal_y, self.cw / 2, self.cd / 2)
 
-    def sdf(self, q: np.ndarray) -> np.ndarray:
-        """Signed distance (mm) of local points q (..., 3) to this vertebra."""
-        x, y, z = q[..., 0], q[..., 1], q[..., 2]
-        parts = [self.body_sdf(q)]
-        lam_t, H, B, yc = self.lamina_t, self.H, self.B, self.canal_y
+    def components(self) -> list[tuple]:
+        """The solids whose union is the vertebra: (sdf of local points, local lo, local hi).
+
+        The bounds hold each solid with a margin, so evaluating it only
+        inside them (``sdf_on_grid``) gives the same values near and inside
+        the surface as evaluating it everywhere (``sdf``)."""
+        lam_t, H, yc, lum = self.lamina_t, self.H, self.canal_y, _lumbar_share(self.level)
+        comps = [(self.body_sdf, [-self.W / 2, -self.B, -H / 2], [self.W / 2, self.B, H / 2])]
         for side in (-1.0, 1.0):
-            parts.append(self._pedicle_sdf(q, side))
+            p0, d = self.pedicle_centre(side), self.pedicle_dir(side)
+            t_front, t_back = self._pedicle_span(side)
+            ends = np.array([p0 + t_back * d, p0 + t_front * d])
+            r = 1.3 * max(self.pw, self.ph)
+            comps.append((lambda q, side=side: self._pedicle_sdf(q, side), ends.min(0) - r, ends.max(0) + r))
             root = np.array([side * (self.cw / 2 + self.pw + 1.0), yc - 2.0, 0.12 * H + 1.0])
-            sweep = np.deg2rad(30.0 * (1 - _lumbar_share(self.level)) + 3.0)
-            tp_len = 16.0 + 8.0 * _lumbar_share(self.level) * (self.level != "L5")
-            tp_dir = np.array([side * np.cos(sweep), -np.sin(sweep), 0.1])
-            parts.append(sdf.capsule(q, root, root + tp_len * tp_dir, 4.0 - 0.6 * _lumbar_share(self.level)))
+            sweep = np.deg2rad(30.0 * (1 - lum) + 3.0)
+            tp_len = 16.0 + 8.0 * lum * (self.level != "L5")
+            tip = root + tp_len * np.array([side * np.cos(sweep), -np.sin(sweep), 0.1])
+            comps.append(_capsule(root, tip, 4.0 - 0.6 * lum))
             sup = np.array([side * (self.cw / 2 + self.pw / 2), yc - self.cd / 2 + 1.0, 0.12 * H])
-            parts.append(sdf.capsule(q, sup, sup + np.array([0, -2.0, 0.45 * H]), 3.5))
+            comps.append(_capsule(sup, sup + np.array([0, -2.0, 0.45 * H]), 3.5))
             inf = np.array([side * (self.cw / 2 + self.pw / 2 - 1.5), yc - self.cd / 2 - lam_t / 2, 0.0])
-            parts.append(sdf.capsule(q, inf, inf + np.array([0, -1.0, -0.45 * H]), 3.5))
-        # laminar arch: posterior half of an elliptic ring round the canal
-        outer = sdf.ellipse(x, y - yc, self.cw / 2 + lam_t, self.cd / 2 + lam_t)
-        ring = np.maximum(outer, -self.canal_sdf(q))
-        # behind the isthmus only, so the pedicle alone makes the isthmus (its truth width is exact)
-        parts.append(np.maximum(np.maximum(ring, y - (yc - 0.3 * self.cd)), np.abs(z) - 0.42 * H))
+            comps.append(_capsule(inf, inf + np.array([0, -1.0, -0.45 * H]), 3.5))
+
+        def lamina(q):
+            # posterior part of an elliptic ring round the canal, behind the isthmus only,
+            # so that the pedicle alone makes the isthmus (its truth width is then exact)
+            x, y, z = q[..., 0], q[..., 1], q[..., 2]
+            ring = np.maximum(sdf.ellipse(x, y - yc, self.cw / 2 + lam_t, self.cd / 2 + lam_t), -self.canal_sdf(q))
+            return np.maximum(np.maximum(ring, y - (yc - 0.3 * self.cd)), np.abs(z) - 0.42 * H)
+
+        a, b = self.cw / 2 + lam_t, self.cd / 2 + lam_t
+        comps.append((lamina, [-a, yc - b, -0.42 * H], [a, yc - 0.3 * self.cd, 0.42 * H]))
         # spinous process: a box pointing posterior and caudal
         gamma = np.deg2rad(_spinous_angle(self.level))
         sp_len = 30.0 - 6.0 * (self.level == "L5")
-        root = np.array([0.0, yc - self.cd / 2 - lam_t + 2.0, 0.0])
+        half = np.array([3.0 + 1.0 * lum, sp_len / 2, 4.5 + 4.0 * lum])
         u = np.array([0.0, -np.cos(gamma), -np.sin(gamma)])  # along the process
         v = np.array([0.0, np.sin(gamma), -np.cos(gamma)])  # its height direction
-        rel = q - (root + u * sp_len / 2)
-        parts.append(
-            sdf.box(rel[..., 0], rel @ u, rel @ v, 3.0 + 1.0 * _lumbar_share(self.level), sp_len / 2, 4.5 + 4.0 * _lumbar_share(self.level))
-        )
-        union = np.minimum.reduce(parts)
+        mid = np.array([0.0, yc - self.cd / 2 - lam_t + 2.0, 0.0]) + u * sp_len / 2
+
+        def spinous(q):
+            rel = q - mid
+            return sdf.box(rel[..., 0], rel @ u, rel @ v, *half)
+
+        ext = np.abs(np.array([[1, 0, 0], u, v])).T @ half
+        comps.append((spinous, mid - ext, mid + ext))
+        return comps
+
+    def sdf(self, q: np.ndarray) -> np.ndarray:
+        """Signed distance (mm) of local points q (..., 3) to this vertebra."""
+        union = np.minimum.reduce([f(q) for f, _, _ in self.components()])
         return np.maximum(union, -self.canal_sdf(q))
+
+    def sdf_on_grid(self, axes_1d, margin: float = 3.0) -> tuple[tuple[slice, ...], np.ndarray]:
+        """The vertebra's box on the world grid and its signed distance there (float32).
+
+        Each solid is evaluated only in its own bounds (+ ``margin``); farther
+        voxels get a large positive distance. Same values as ``sdf`` wherever
+        the distance is below ``margin``."""
+        box, _ = _subgrid(axes_1d, *self.world_box(), points=False)
+        out = np.full(tuple(s.stop - s.start for s in box), FAR_MM, np.float32)
+        for f, lo, hi in self.components():
+            sl, pts = _subgrid(axes_1d, *self.world_box(np.asarray(lo) - margin, np.asarray(hi) + margin))
+            sub = tuple(slice(max(a.start, b.start) - b.start, min(a.stop, b.stop) - b.start) for a, b in zip(sl, box))
+            own = tuple(slice(max(a.start, b.start) - a.start, min(a.stop, b.stop) - a.start) for a, b in zip(sl, box))
+            if any(s.stop <= s.start for s in sub):
+                continue
+            d = f(self.to_local(pts[own])).astype(np.float32)
+            out[sub] = np.minimum(out[sub], d)
+        inside = np.nonzero(out < margin)
+        if len(inside[0]):
+            world = np.stack([axes_1d[i][box[i].start + inside[i]] for i in range(3)], axis=-1).astype(np.float32)
+            out[inside] = np.maximum(out[inside], -self.canal_sdf(self.to_local(world)))
+        return box, out
 
     def _pedicle_sdf(self, q: np.ndarray, side: float) -> np.ndarray:
         p0, d = self.pedicle_centre(side), self.pedicle_dir(side)
@@ -287,9 +339,13 @@ class _Vertebra:
         half = self.cd / 2  # isthmus to either end of the pedicle proper
         flare = 1.0 + 0.35 * np.clip(t / half, -2, 2) ** 2  # hourglass: narrowest at t = 0
         cross = sdf.ellipse(u1, u2, self.pw / 2 * flare, self.ph / 2 * np.sqrt(flare))
-        t_front = (-self.B + 4.0 - p0[1]) / d[1]
-        t_back = -(self.cd / 2 + self.lamina_t + 1.0) / d[1]
+        t_front, t_back = self._pedicle_span(side)
         return np.maximum(cross, np.maximum(t_back - t, t - t_front))
+
+    def _pedicle_span(self, side: float) -> tuple[float, float]:
+        """Axis parameters of the pedicle's front (4 mm into the body) and back ends."""
+        p0, d = self.pedicle_centre(side), self.pedicle_dir(side)
+        return (-self.B + 4.0 - p0[1]) / d[1], -(self.cd / 2 + self.lamina_t + 1.0) / d[1]
 
     def to_world(self, q: np.ndarray) -> np.ndarray:
         return self.centre + q @ self.axes.T
@@ -418,6 +474,11 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     z_hi = max(v.centre[2] for v in verts) + verts[0].H / 2 + 20.0
     lo = np.array([-torso["a"] - 8.0, -torso["b"] - 8.0, z_lo])
     hi = np.array([torso["a"] + 8.0, torso["b"] + 8.0, z_hi])
+    if spec.fov_mm:
+        centre = np.array([v.centre for v in verts]).mean(axis=0)
+        centre[1] -= 25.0  # the posterior elements reach further back than the bodies forward
+        lo[:2] = np.maximum(lo[:2], centre[:2] - spec.fov_mm / 2)
+        hi[:2] = np.minimum(hi[:2], centre[:2] + spec.fov_mm / 2)
     spacing = np.array([sx, sx, sz])
     shape = tuple(int(n) for n in np.ceil((hi - lo) / spacing).astype(int) + 1)
     axes_1d = [lo[i] + spacing[i] * np.arange(shape[i]) for i in range(3)]
@@ -428,8 +489,7 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     v2 = LABEL_MAPS["v2"]
     bone_hu = np.zeros(shape, np.float32)
     for v in verts:
-        sl, pts = _subgrid(axes_1d, *v.world_box())
-        d = v.sdf(v.to_local(pts)).astype(np.float32)
+        sl, d = v.sdf_on_grid(axes_1d)
         win = d < best[sl]
         best[sl] = np.where(win, d, best[sl])
         labels[sl] = np.where(win & (d < 0), np.uint8(v2[v.level]), labels[sl])
@@ -459,7 +519,7 @@ def _flip_xy(shape) -> np.ndarray:
     return f
 
 
-def _subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray):
+def _subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray, points: bool = True):
     """Slices of the voxels inside the world box [lo, hi], and their world points (float32)."""
     sl, coords = [], []
     for i in range(3):
@@ -467,9 +527,16 @@ def _subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray):
         a = int(np.searchsorted(ax, lo[i]))
         b = int(np.searchsorted(ax, hi[i]))
         sl.append(slice(a, max(a, b)))
-        coords.append(ax[a:b])
-    grid = np.stack(np.meshgrid(*coords, indexing="ij"), axis=-1).astype(np.float32)
+        coords.append(ax[a:b].astype(np.float32))
+    if not points:
+        return tuple(sl), None
+    grid = np.stack(np.meshgrid(*coords, indexing="ij"), axis=-1)
     return tuple(sl), grid
+
+
+def _capsule(a: np.ndarray, b: np.ndarray, r: float) -> tuple:
+    """A capsule component: (sdf, local lo, local hi)."""
+    return (lambda q: sdf.capsule(q, a.astype(q.dtype), b.astype(q.dtype), r), np.minimum(a, b) - r, np.maximum(a, b) + r)
 
 
 def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
