@@ -211,3 +211,15 @@ def test_pool_and_serial_builds_are_identical(tmp_path):
     b = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "b"), workers=2)
     assert a.ok and b.ok
     assert _snapshot(tmp_path / "a") == _snapshot(tmp_path / "b")
+
+
+def test_parquet_manifest_and_embedded_demo_plan(tmp_path):
+    import pandas as pd
+
+    m = tmp_path / "m.parquet"
+    pd.DataFrame([{"subject": "p1", "ct": "phantom:seed=1,levels=L1,inplane=1.5", "seg": ""}]).to_parquet(m)
+    assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1).ok
+    # no arguments: the embedded demo manifest with the packaged default pipeline
+    plan = build(None, None, str(tmp_path / "demo"), dry_run=True).plan
+    assert [u.subject for u in plan.units] == ["demo-01", "demo-02", "demo-03"]
+    assert plan.pipeline.import_.spacing_mm == 0.5 and all(u.status == "build" for u in plan.units)

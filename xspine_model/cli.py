@@ -15,6 +15,7 @@ def _root() -> None:
 @app.command()
 def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store root.")):
     """Vertebrae per dataset and level in a store (what the policy can be trained on)."""
+    from xspine_data.anatomy.levels import PROCEDURE_LEVELS
     from xspine_data.store import Store
 
     st = Store(store)
@@ -24,6 +25,7 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
         raise typer.Exit(1)
     df = table.to_pandas()
     counts = df.groupby(["dataset", "level"], observed=True).size().unstack(fill_value=0)
+    counts = counts[[lv for lv in PROCEDURE_LEVELS if lv in counts.columns]]  # cranial to caudal
     typer.echo(counts.to_string())
     typer.echo(f"{df['subject'].nunique()} subjects, {len(df)} vertebrae")
 

@@ -91,6 +91,7 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
         "label_map_source": seg.map_source,
         "labels": "TotalSegmentator v2 ids",
         "materials": list(MATERIALS),
+        "meshes": "meshes/<level>/vertices (N, 3) float64 world RAS+ mm; faces (M, 3) int32, counter-clockwise seen from outside",
         "source": {"shape": list(ct.data.shape), "affine": ct.affine.tolist()},
     }
     arrays = {"ct": (out["ct"], None), "labels": (out["labels"], None), "materials": (out["materials"], None)}
