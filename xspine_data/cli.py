@@ -166,9 +166,8 @@ def phantom(
 
     try:
         specs = phantom_specs(subjects, seed, levels, fracture_rate)
-        with typer.progressbar(length=1, label="writing phantoms", file=sys.stderr) as bar:
-            manifest = write_phantoms(out, specs, fmt)
-            bar.update(1)
+        with typer.progressbar(length=len(specs), label="writing phantoms", file=sys.stderr) as bar:
+            manifest = write_phantoms(out, specs, fmt, on_subject=lambda _: bar.update(1))
     except XspineError as e:
         _fail(str(e))
     for s in specs:

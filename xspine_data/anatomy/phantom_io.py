@@ -39,8 +39,9 @@ def phantom_specs(n: int, seed: int, levels: str = "T1-L5", fracture_rate: float
     return specs
 
 
-def write_phantoms(out: str | Path, specs: list[PhantomSpec], fmt: str = "ml", prefix: str = "phantom") -> Path:
-    """Generate and write each spec; return the manifest path."""
+def write_phantoms(out: str | Path, specs: list[PhantomSpec], fmt: str = "ml", prefix: str = "phantom", on_subject=None) -> Path:
+    """Generate and write each spec; return the manifest path. ``on_subject(id)`` is
+    called after each subject (progress)."""
     if fmt not in FORMATS:
         raise ConfigError(f"Expected --format in {FORMATS}. Got {fmt!r} instead.")
     out = Path(out)
@@ -61,6 +62,8 @@ def write_phantoms(out: str | Path, specs: list[PhantomSpec], fmt: str = "ml", p
         (d / "truth.json").write_text(json.dumps(ph.truth, indent=1))
         tags = "fracture" if spec.fractures else ""
         rows.append({"subject": sid, "ct": f"{sid}/ct.nii.gz", "seg": seg, "dataset": "phantom", "label_map": "v2", "tags": tags})
+        if on_subject:
+            on_subject(sid)
     manifest = out / "manifest.csv"
     with open(manifest, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
