@@ -43,7 +43,7 @@ def test_deterministic(small_phantom):
     np.testing.assert_array_equal(again.ct, small_phantom.ct)
     np.testing.assert_array_equal(again.labels, small_phantom.labels)
     other = make_phantom(PhantomSpec(seed=8, levels=("L1", "L2"), inplane_mm=1.0, slice_mm=2.5))
-    assert not np.array_equal(other.ct, small_phantom.ct) if other.ct.shape == small_phantom.ct.shape else True
+    assert other.ct.shape != small_phantom.ct.shape or not np.array_equal(other.ct, small_phantom.ct)
 
 
 def test_clinical_ct_like(small_phantom):
@@ -87,26 +87,43 @@ def test_body_sizes_match_morphometry(fine_phantom):
     assert height == pytest.approx(m.body_height, rel=0.15)
 
 
-def test_pedicle_truth_matches_mask_and_table(fine_phantom):
-    """The isthmus width in the mask, measured across the axis, is the recorded one and near the table's."""
-    ph = fine_phantom
+def _sample(ph, pts):
+    """Labels at world points (nearest voxel)."""
     inv = np.linalg.inv(ph.affine)
-    label = LABEL_MAPS["v2"]["L2"]
-    for side, ped in ph.truth["levels"]["L2"]["pedicles"].items():
-        c, d = np.array(ped["isthmus_centre"]), np.array(ped["direction"])
-        e1 = np.cross(d, [0, 0, 1.0])
-        e1 /= np.linalg.norm(e1)
-        ts = np.arange(-15, 15, 0.1)
-        pts = c + ts[:, None] * e1
-        ijk = np.rint(pts @ inv[:3, :3].T + inv[:3, 3]).astype(int)
-        inside = ph.labels[tuple(ijk.T)] == label
-        width = _run_length(ts[inside], 0.1)
-        assert width == pytest.approx(ped["isthmus_width_mm"], abs=1.0), side
-        assert ped["isthmus_width_mm"] == pytest.approx(morphometry("L2").pedicle_width, rel=0.2)
-        assert ped["transverse_deg"] == pytest.approx(morphometry("L2").transverse_deg, abs=2.5)
-        # the planned path from entry to target stays in bone with room for a 2 mm cannula
-        assert ped["min_clearance_mm"] > 1.0
-        assert ph.labels[tuple(np.rint(np.array(ped["target"]) @ inv[:3, :3].T + inv[:3, 3]).astype(int))] == label
+    ijk = np.rint(pts @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+    return ph.labels[tuple(ijk.T)]
+
+
+@pytest.mark.parametrize("levels", [("T1", "T2"), ("T4", "T5"), ("T11", "T12"), ("L4", "L5")])
+def test_pedicle_truth_matches_the_mask(levels):
+    """Measured on the voxel mask, independently of how the phantom was built:
+    the recorded isthmus width is the bone's width across the axis there, and
+    the narrowest nearby; the entry lies on the posterior cortex; the target
+    is inside the body; widths and angles are near REFERENCE.md's table."""
+    ph = make_phantom(PhantomSpec(seed=5, levels=levels, inplane_mm=0.5, slice_mm=0.5, fov_mm=100.0))
+    for level in levels:
+        label = LABEL_MAPS["v2"][level]
+        m = morphometry(level)
+        for side, ped in ph.truth["levels"][level]["pedicles"].items():
+            c, d = np.array(ped["isthmus_centre"]), np.array(ped["direction"])
+            e1 = np.cross(d, [0, 0, 1.0])
+            e1 /= np.linalg.norm(e1)
+            ts = np.arange(-15, 15, 0.05)
+
+            def width(centre):
+                return _run_length(ts[_sample(ph, centre + ts[:, None] * e1) == label], 0.05)
+
+            w0 = width(c)
+            assert w0 == pytest.approx(ped["isthmus_width_mm"], abs=1.0), (level, side)  # 2 voxels
+            assert w0 <= min(width(c - 3 * d), width(c + 3 * d)) + 0.6, (level, side)  # one voxel of slack
+            assert ped["isthmus_width_mm"] == pytest.approx(m.pedicle_width, rel=0.25), (level, side)
+            assert ped["transverse_deg"] == pytest.approx(m.transverse_deg, abs=2.5)
+            entry = np.array(ped["entry"])
+            assert _sample(ph, entry + 1.0 * d) == label and _sample(ph, entry - 1.0 * d) != label, (level, side)
+            assert _sample(ph, np.array(ped["target"])) == label
+            path = entry + np.linspace(1.0, np.linalg.norm(np.array(ped["target"]) - entry), 100)[:, None] * d
+            assert np.all(_sample(ph, path) == label), (level, side)  # the planned path stays in bone
+            assert ped["min_clearance_mm"] > 1.0
 
 
 def test_wedge_fracture_loses_anterior_height(fine_phantom):

@@ -267,7 +267,8 @@ class _Vertebra:
             ends = np.array([p0 + t_back * d, p0 + t_front * d])
             r = 1.3 * max(self.pw, self.ph)
             comps.append((lambda q, side=side: self._pedicle_sdf(q, side), ends.min(0) - r, ends.max(0) + r))
-            root = np.array([side * (self.cw / 2 + self.pw + 1.0), yc - 2.0, 0.12 * H + 1.0])
+            # transverse process from the pedicle-lamina junction, behind the isthmus
+            root = np.array([side * (self.cw / 2 + 0.8 + self.pw), yc - self.cd / 2 - 1.0, 0.12 * H + 1.0])
             sweep = np.deg2rad(30.0 * (1 - lum) + 3.0)
             tp_len = 16.0 + 8.0 * lum * (self.level != "L5")
             tip = root + tp_len * np.array([side * np.cos(sweep), -np.sin(sweep), 0.1])
@@ -608,16 +609,17 @@ def _truth(spec: PhantomSpec, verts: list[_Vertebra]) -> dict:
         }
         for name, side in (("left", -1.0), ("right", 1.0)):
             p0, d = v.pedicle_centre(side), v.pedicle_dir(side)
+            isthmus, width, height = _isthmus(v, p0, d)
             entry_t = _exit_distance(v, p0, -d)
             target_t = _target_distance(v, p0, d)
             entry, target = p0 - entry_t * d, p0 + target_t * d
             ts = np.linspace(-v.cd / 2, target_t, 200)  # pedicle proper to target
             clearance = float(-v.sdf(p0 + ts[:, None] * d).max())
             lv["pedicles"][name] = {
-                "isthmus_centre": v.to_world(p0).tolist(),
+                "isthmus_centre": v.to_world(isthmus).tolist(),
                 "direction": (v.axes @ d).tolist(),
-                "isthmus_width_mm": v.pw,
-                "isthmus_height_mm": v.ph,
+                "isthmus_width_mm": width,
+                "isthmus_height_mm": height,
                 "transverse_deg": float(np.rad2deg(v.theta)),
                 "sagittal_deg": float(np.rad2deg(v.beta)),
                 "entry": v.to_world(entry).tolist(),
@@ -626,6 +628,38 @@ def _truth(spec: PhantomSpec, verts: list[_Vertebra]) -> dict:
             }
         out["levels"][v.level] = lv
     return out
+
+
+def _cross_run(v: _Vertebra, centre: np.ndarray, e: np.ndarray, reach: float = 25.0, step: float = 0.05):
+    """Bone run along direction ``e`` through ``centre`` (local mm): (length, offset of its middle)."""
+    s = np.arange(-reach, reach + step / 2, step)
+    inside = v.sdf(centre + s[:, None] * e) < 0
+    i0 = int(np.argmin(np.abs(s)))
+    if not inside[i0]:
+        return np.inf, 0.0
+    lo = i0 - int(np.argmin(inside[i0::-1])) + 1 if not inside[: i0 + 1].all() else 0
+    hi = i0 + int(np.argmin(inside[i0:])) - 1 if not inside[i0:].all() else len(s) - 1
+    return float(s[hi] - s[lo] + step), float((s[hi] + s[lo]) / 2)
+
+
+def _isthmus(v: _Vertebra, p0: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The narrowest cross-section of the pedicle, measured on the solid itself:
+    along the axis from the pedicle's back to the body wall, the width of the
+    bone across the axis (horizontal, perpendicular to it) is smallest at the
+    isthmus. Returns its centre (local mm), width and height (mm)."""
+    e1 = np.cross(d, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(e1, d)
+    t_front, _ = v._pedicle_span(1.0 if p0[0] > 0 else -1.0)
+    best = (np.inf, 0.0, 0.0)
+    for t in np.arange(-v.cd / 2, t_front - 4.0, 0.25):
+        width, off = _cross_run(v, p0 + t * d, e1)
+        if width < best[0]:
+            best = (width, t, off)
+    width, t, off = best
+    centre = p0 + t * d + off * e1
+    height, off2 = _cross_run(v, centre, e2)
+    return centre + off2 * e2, width, height
 
 
 def _target_distance(v: _Vertebra, p0: np.ndarray, d: np.ndarray) -> float:
