@@ -34,7 +34,7 @@ def test_import_real_ct(example_ct, tmp_path):
     assert subj["source_shape"] == [512, 512, 133] and subj["source_orientation"] == "LAS"
     vert = st.read_table("vertebrae").to_pandas()
     expected_levels = [f"T{k}" for k in range(1, 13)] + ["L1", "L2", "L3"]
-    assert list(vert["level"].astype(str)) == sorted(expected_levels)  # table sorted by (subject, level name)
+    assert list(vert["level"].astype(str)) == expected_levels  # cranial to caudal
     assert vert["watertight"].all()
     whole = vert[~vert["truncated"]]
     ratio = whole["volume_ml"] / [expected_vertebra_volume_ml(lv) for lv in whole["level"].astype(str)]

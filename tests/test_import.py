@@ -101,3 +101,29 @@ def test_crop_keeps_only_configured_levels(tmp_path):
     g, rows = _import(st, "p", "phantom:seed=2,levels=L1-L2,inplane=1.0", params=params)
     assert g.attrs["levels"] == ["L2"] and [r["level"] for r in rows["vertebrae"]] == ["L2"]
     assert set(np.unique(g["labels"][...])) == {0, LABEL_MAPS["v2"]["L2"]}
+
+
+def test_stray_voxels_do_not_grow_the_crop(tmp_path, write_subject, small_phantom):
+    """Two stray L1 voxels in opposite corners: same crop, not truncated, fragments counted."""
+    ph = small_phantom
+    st = Store(tmp_path / "s")
+    _, clean = _import(st, "clean", *write_subject("clean", ph.ct, ph.labels, ph.affine))
+    noisy_labels = ph.labels.copy()
+    noisy_labels[1, 1, 1] = noisy_labels[-2, -2, -2] = LABEL_MAPS["v2"]["L1"]
+    _, noisy = _import(st, "noisy", *write_subject("noisy", ph.ct, noisy_labels, ph.affine))
+    assert noisy["subjects"][0]["shape"] == clean["subjects"][0]["shape"]
+    l1 = next(r for r in noisy["vertebrae"] if r["level"] == "L1")
+    assert not l1["truncated"]
+    assert l1["dropped_fragment_ml"] == pytest.approx(2 * 1.0 * 1.0 * 2.5 / 1000)
+
+
+def test_only_a_sliver_is_an_error(tmp_path, write_subject, small_phantom):
+    from xspine_data.errors import InputError
+
+    ph = small_phantom
+    labels = np.zeros_like(ph.labels)
+    labels[50, 50, 10] = LABEL_MAPS["v2"]["L1"]
+    ct, seg = write_subject("sliver", ph.ct, labels, ph.affine)
+    with pytest.raises(InputError, match="large enough to mesh") as e:
+        _import(Store(tmp_path / "s"), "sliver", ct, seg)
+    assert str(seg) in str(e.value)

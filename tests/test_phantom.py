@@ -22,7 +22,7 @@ def fine_phantom():
 
 
 def test_uri_roundtrip():
-    uri = "phantom:seed=3,levels=T11-L2,fracture=L1:wedge:2,fov=200"
+    uri = "phantom:seed=3,levels=T11-L2,fracture=L1:wedge:2,inplane=1.2,fov=200.0"
     spec = PhantomSpec.from_uri(uri)
     assert spec.to_uri() == uri and PhantomSpec.from_uri(spec.to_uri()) == spec
     assert PhantomSpec.from_uri("phantom:seed=3,levels=T11-L2,fracture=L1").fractures == (Fracture("L1", "wedge", 2),)
@@ -177,3 +177,10 @@ def test_grid_evaluation_equals_pointwise_sdf():
     assert near.sum() > 1000
     np.testing.assert_allclose(d_grid[near], d_point[near], atol=1e-3)
     assert np.all(d_grid[~near] >= 2.5 - 1e-3)
+
+
+def test_uri_keeps_float_precision():
+    a = PhantomSpec.from_uri("phantom:seed=1,levels=L1,inplane=1.2")
+    b = PhantomSpec.from_uri("phantom:seed=1,levels=L1,inplane=1.2000001")
+    assert a != b and a.to_uri() != b.to_uri()
+    assert PhantomSpec.from_uri(b.to_uri()) == b

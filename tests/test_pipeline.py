@@ -153,7 +153,8 @@ def test_failed_subject_keeps_its_last_good_rows(files, tmp_path):
     p.write_bytes(p.read_bytes()[:1000])
     res = _build(work, good[:1], store)
     assert not res.ok
-    assert Store(store).read_table("subjects").to_pylist() == before
+    assert before[0]["stale"] is False
+    assert Store(store).read_table("subjects").to_pylist() == [dict(r, stale=True) for r in before]
     assert gc(Store(store))["objects"] == []  # its object is still referenced
 
 

@@ -15,6 +15,7 @@ any work starts. A stage's params (``to_dict``) are what its cache keys hash.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -50,6 +51,7 @@ class ImportParams:
     mesh_smooth_sigma_vox: float = 0.5
 
     def __post_init__(self):
+        _coerce_floats(self)
         _positive(self, "spacing_mm", 0.1, 5.0)
         _positive(self, "margin_mm", 0.0, 200.0)
         _positive(self, "ct_smooth_sigma_mm", 0.0, 5.0)
@@ -118,15 +120,22 @@ def _build(cls, table, where: str):
     for k, v in table.items():
         if k not in fields:
             raise ConfigError(f"{where}: unknown key {k!r}. Expected one of {sorted(fields)}.")
-        want = fields[k].type
-        if want == "float" and isinstance(v, int) and not isinstance(v, bool):
-            table[k] = float(v)
-        elif (want == "float" and not isinstance(table[k], float)) or (want == "str" and not isinstance(v, str)):
-            raise ConfigError(f"{where}: expected a {want} for {k!r}. Got {v!r} instead.")
+        if fields[k].type == "str" and not isinstance(v, str):
+            raise ConfigError(f"{where}: expected a string for {k!r}. Got {v!r} instead.")
     try:
         return cls(**table)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
+
+
+def _coerce_floats(obj) -> None:
+    """Float fields hold finite floats (so 15 and 15.0 hash alike, and inf never reaches a key)."""
+    for f in dataclasses.fields(obj):
+        if f.type == "float":
+            v = getattr(obj, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"Expected a finite number for {f.name}. Got {v!r} instead.")
+            object.__setattr__(obj, f.name, float(v))
 
 
 def _positive(obj, name: str, lo: float, hi: float) -> None:

@@ -38,22 +38,41 @@ def _limit_threads() -> None:
 
 
 class LocalPoolExecutor:
-    """A pool of ``workers`` spawned processes on this machine."""
+    """A pool of ``workers`` spawned processes on this machine.
+
+    When a worker dies (killed, out of memory), the pool breaks and every
+    unfinished task with it; those tasks are then run again one per fresh
+    single-worker pool, so only the task that kills its worker is reported.
+    """
 
     def __init__(self, workers: int):
         self.workers = workers
 
     def map_unordered(self, fn, tasks):
+        done: set[int] = set()
+        for i, out in self._run(fn, tasks, range(len(tasks)), self.workers):
+            done.add(i)
+            yield i, out
+        for i in range(len(tasks)):
+            if i not in done:
+                got = list(self._run(fn, tasks, [i], 1))
+                yield i, got[0][1] if got else {"error": "worker process died (killed or out of memory)"}
+
+    @staticmethod
+    def _run(fn, tasks, indices, workers):
+        """Yield (index, result) until all are done or the pool breaks."""
         # spawn, not fork: the parent may hold threads (zarr's event loop) that fork would copy half-alive
-        ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_limit_threads) as pool:
-            futures = {pool.submit(fn, *args): i for i, args in enumerate(tasks)}
+        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_limit_threads)
+        try:
+            futures = {pool.submit(fn, *tasks[i]): i for i in indices}
             for fut in cf.as_completed(futures):
-                i = futures[fut]
                 try:
-                    yield i, fut.result()
+                    result = fut.result()
                 except cf.process.BrokenProcessPool:
-                    yield i, {"error": "worker process died (killed or out of memory)"}
+                    return
+                yield futures[fut], result
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def make_executor(workers: int | None, n_tasks: int) -> Executor:

@@ -20,6 +20,7 @@ from typing import Callable
 import pyarrow as pa
 
 from . import __version__
+from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, XspineError
 from .executor import make_executor
@@ -142,7 +143,7 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
                 if u.stage == stage and u.rows is not None:
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table])
             rows.extend(_previous_rows(store, table, failed))
-            rows.sort(key=lambda r: (r["subject"], r.get("level", "")))
+            rows.sort(key=lambda r: (r["subject"], ALL_LEVELS.index(r["level"]) if "level" in r else -1))
             store.write_table(table, to_table(table, rows))
             counts[table] = len(rows)
     return counts
@@ -150,8 +151,7 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
 
 def _decorate(row: dict, subject: SubjectInput) -> dict:
     """Manifest-level columns (not part of the key) come from the current manifest."""
-    row = dict(row)
-    row["dataset"] = subject.dataset
+    row = dict(row, dataset=subject.dataset, stale=False)
     if "tags" in row:
         row["tags"] = subject.tags
     return row
@@ -164,7 +164,7 @@ def _previous_rows(store: Store, table: str, subjects: set[str]) -> list[dict]:
     old = store.read_table(table)
     if old is None:
         return []
-    return [r for r in old.to_pylist() if r["subject"] in subjects and store.has("import", r["key"])]
+    return [dict(r, stale=True) for r in old.to_pylist() if r["subject"] in subjects and store.has("import", r["key"])]
 
 
 def build_record(plan: BuildPlan, store: Store, started: float, until: str | None) -> dict:

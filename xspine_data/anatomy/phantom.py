@@ -32,6 +32,10 @@ from . import sdf
 from .levels import LABEL_MAPS, PROCEDURE_LEVELS, SPINAL_CORD_V2, parse_levels
 from .morphometry import morphometry
 
+#: Version of the generator's output: bump it whenever the same spec would give
+#: different arrays, so that cached phantom imports are rebuilt.
+PHANTOM_VERSION = "1"
+
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
 FRACTURE_KINDS = ("wedge", "biconcave", "crush")
@@ -112,14 +116,15 @@ class PhantomSpec:
         parts = [f"seed={self.seed}", f"levels={self.levels[0]}-{self.levels[-1]}"]
         if self.fractures:
             parts.append("fracture=" + "+".join(f.to_str() for f in self.fractures))
+        # floats by repr: two specs share a URI only if they are equal
         if self.inplane_mm != 0.7:
-            parts.append(f"inplane={self.inplane_mm:g}")
+            parts.append(f"inplane={float(self.inplane_mm)!r}")
         if self.slice_mm != 2.5:
-            parts.append(f"slice={self.slice_mm:g}")
+            parts.append(f"slice={float(self.slice_mm)!r}")
         if self.orientation != "LPS":
             parts.append(f"orientation={self.orientation}")
         if self.fov_mm:
-            parts.append(f"fov={self.fov_mm:g}")
+            parts.append(f"fov={float(self.fov_mm)!r}")
         return "phantom:" + ",".join(parts)
 
     @classmethod

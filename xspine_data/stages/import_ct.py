@@ -19,6 +19,7 @@ Subject store (one Zarr group)::
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,10 +28,10 @@ from scipy import ndimage
 
 from ..anatomy import totalseg
 from ..anatomy.levels import LABEL_MAPS, PROCEDURE_LEVELS
-from ..anatomy.phantom import PhantomSpec, make_phantom
+from ..anatomy.phantom import PHANTOM_VERSION, PhantomSpec, make_phantom
 from ..config import ImportParams
 from ..errors import InputError
-from ..geometry.mesh import mask_to_mesh
+from ..geometry.mesh import largest_component, mask_to_mesh
 from ..geometry.resample import Grid, index_box_to_world, resample
 from ..manifest import SubjectInput
 from ..sim.materials import MATERIALS, assign_materials
@@ -50,7 +51,7 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
             spec = PhantomSpec.from_uri(subject.ct)
         except Exception as e:
             raise InputError(str(e), subject=subject.subject, file="ct column") from None
-        return {"subject": subject.subject, "ct": spec.to_uri()}
+        return {"subject": subject.subject, "ct": spec.to_uri(), "phantom_version": PHANTOM_VERSION}
     out = {"subject": subject.subject, "label_map": subject.label_map}
     for role, path in (("ct", subject.ct), ("seg", subject.seg)):
         p = Path(path)
@@ -72,13 +73,13 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
     """Import one subject into ``store`` under ``key``; return its manifest rows."""
     sid = subject.subject
     if subject.is_phantom:
-        ph = make_phantom(PhantomSpec.from_uri(subject.ct))
+        ph = make_phantom(PhantomSpec.from_uri(inputs["ct"]))  # the canonical spec the key names
         ct = totalseg.Volume(ph.ct, ph.affine, subject.ct)
         seg = totalseg.Segmentation(ph.labels, "v2", "phantom")
     else:
         ct = totalseg.load_volume(subject.ct, sid)
         seg = totalseg.read_segmentation(subject.seg, ct, sid, subject.label_map)
-    out = _process(sid, ct, seg, params)
+    out = _process(sid, ct, seg, "phantom" if subject.is_phantom else subject.seg, params)
     rows = _rows(subject, inputs, key, ct, seg, out)
     meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": rows}
     attrs = {
@@ -102,74 +103,123 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
     return rows
 
 
-def _process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, params: ImportParams) -> dict:
-    v2 = LABEL_MAPS["v2"]
-    wanted = {v2[lv]: lv for lv in params.level_list}
-    boxes = ndimage.find_objects(seg.labels)
-    present = {k: lv for k, lv in wanted.items() if k <= len(boxes) and boxes[k - 1] is not None}
-    if not present:
-        found = sorted({int(v) for v in np.unique(seg.labels)} - {0})
-        raise InputError(
-            f"no vertebra of levels {params.levels} in the segmentation (read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
-            subject=sid,
-            file=ct.path,
-        )
-    # crop: world box of the kept vertebrae + margin, within the image
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for k in present:
-        b = boxes[k - 1]
-        wlo, whi = index_box_to_world(ct.affine, [s.start for s in b], [s.stop - 1 for s in b])
-        lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
-    ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
-    lo, hi = np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi)
-    grid = Grid.covering(lo, hi, params.spacing_mm)
+#: Below this a vertebra is a sliver at the scan or crop edge, not one to plan on.
+MIN_VERTEBRA_ML = 0.5
 
+
+@dataclass
+class _Part:
+    """One vertebra on the source grid: its largest connected component.
+
+    box : tight index box (slices) of the component; mask : (bool) within it.
+    """
+
+    level: str
+    label: int
+    box: tuple
+    mask: np.ndarray
+    dropped_voxels: int
+    truncated: bool  # touches the border of the input image
+
+
+def _process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> dict:
+    parts = _source_parts(sid, seg, seg_file, params)
+    grid = _crop_grid(ct, parts, params)
     hu = resample(ct.data, ct.affine, grid, order=1, cval=-1000.0)
     if params.ct_smooth_sigma_mm > 0:
         hu = ndimage.gaussian_filter(hu, params.ct_smooth_sigma_mm / params.spacing_mm)
     hu = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
+    labels = _resample_labels(ct.affine, parts, grid, params)
+    materials = assign_materials(hu, labels > 0, params.air_below_hu, params.bone_above_hu)
 
+    meshes, boxes, notes = {}, {}, []
+    out_boxes = ndimage.find_objects(labels)
+    for p in parts:
+        box = out_boxes[p.label - 1] if p.label <= len(out_boxes) else None
+        mask = labels[box] == p.label if box is not None else None
+        if mask is None or mask.sum() * grid.spacing**3 / 1000.0 < MIN_VERTEBRA_ML:
+            notes.append(f"{p.level} skipped: under {MIN_VERTEBRA_ML} ml on the output grid")
+            continue
+        aff = grid.affine.copy()
+        aff[:3, 3] += grid.spacing * np.array([s.start for s in box])
+        meshes[p.level] = mask_to_mesh(mask, aff, params.mesh_smooth_sigma_vox)
+        boxes[p.level] = aff
+    if not meshes:
+        raise InputError(f"no vertebra of levels {params.levels} large enough to mesh ({'; '.join(notes)})", subject=sid, file=seg_file)
+    return {
+        "grid": grid,
+        "ct": hu,
+        "labels": labels,
+        "materials": materials,
+        "meshes": meshes,
+        "levels": [lv for lv in PROCEDURE_LEVELS if lv in meshes],
+        "box_affines": boxes,
+        "parts": {p.level: p for p in parts},
+        "notes": notes,
+        "src_voxel_ml": abs(np.linalg.det(ct.affine[:3, :3])) / 1000.0,
+    }
+
+
+def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> list[_Part]:
+    """The largest component of each wanted vertebra (stray voxels would blow up the crop)."""
+    v2 = LABEL_MAPS["v2"]
+    boxes = ndimage.find_objects(seg.labels)
+    parts = []
+    for lv in params.level_list:
+        k = v2[lv]
+        if k > len(boxes) or boxes[k - 1] is None:
+            continue
+        b = boxes[k - 1]
+        keep, dropped = largest_component(seg.labels[b] == k)
+        idx = np.argwhere(keep)
+        lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
+        tight = tuple(slice(s.start + a, s.start + z) for s, a, z in zip(b, lo, hi))
+        truncated = any(s.start == 0 or s.stop == n for s, n in zip(tight, seg.labels.shape))
+        parts.append(_Part(lv, k, tight, keep[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dropped, truncated))
+    if not parts:
+        found = sorted({int(v) for v in np.unique(seg.labels)} - {0})
+        raise InputError(
+            f"no vertebra of levels {params.levels} in the segmentation (read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
+            subject=sid,
+            file=seg_file,
+        )
+    return parts
+
+
+def _crop_grid(ct: totalseg.Volume, parts: list[_Part], params: ImportParams) -> Grid:
+    """Output grid: world box of the kept vertebrae + margin, within the image."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for p in parts:
+        wlo, whi = index_box_to_world(ct.affine, [s.start for s in p.box], [s.stop - 1 for s in p.box])
+        lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
+    ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
+    return Grid.covering(np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi), params.spacing_mm)
+
+
+def _resample_labels(src_affine: np.ndarray, parts: list[_Part], grid: Grid, params: ImportParams) -> np.ndarray:
+    """Label-preserving resampling: each vertebra's indicator is interpolated,
+    smoothed and cut at 0.5; where two overlap, the larger value wins."""
     labels = np.zeros(grid.shape, np.uint8)
     best = np.zeros(grid.shape, np.float32)
     inv = np.linalg.inv(grid.affine)
-    truncated = {}
-    for k, lv in sorted(present.items(), key=lambda t: PROCEDURE_LEVELS.index(t[1])):
-        b = boxes[k - 1]
-        truncated[lv] = any(s.start == 0 or s.stop == n for s, n in zip(b, ct.data.shape))
-        pad = [slice(max(s.start - 2, 0), min(s.stop + 2, n)) for s, n in zip(b, ct.data.shape)]
-        indicator = (seg.labels[tuple(pad)] == k).astype(np.float32)
-        sub_aff = ct.affine.copy()
-        sub_aff[:3, 3] = ct.affine[:3, :3] @ [s.start for s in pad] + ct.affine[:3, 3]
+    for p in parts:
+        pad = 2
+        indicator = np.pad(p.mask.astype(np.float32), pad)
+        sub_aff = src_affine.copy()
+        sub_aff[:3, 3] = src_affine[:3, :3] @ (np.array([s.start for s in p.box]) - pad) + src_affine[:3, 3]
         wlo, whi = index_box_to_world(sub_aff, [0, 0, 0], np.array(indicator.shape) - 1)
         olo = np.maximum(np.floor(inv[:3, :3] @ wlo + inv[:3, 3]).astype(int) - 1, 0)
         ohi = np.minimum(np.ceil(inv[:3, :3] @ whi + inv[:3, 3]).astype(int) + 2, grid.shape)
         if np.any(ohi <= olo):
             continue
-        osl = tuple(slice(a, b_) for a, b_ in zip(olo, ohi))
+        osl = tuple(slice(a, b) for a, b in zip(olo, ohi))
         val = resample(indicator, sub_aff, grid, osl, order=1, cval=0.0)
         if params.mask_smooth_sigma_mm > 0:
             val = ndimage.gaussian_filter(val, params.mask_smooth_sigma_mm / params.spacing_mm)
         win = (val > 0.5) & (val > best[osl])
         best[osl] = np.where(win, val, best[osl])
-        labels[osl] = np.where(win, np.uint8(k), labels[osl])
-
-    materials = assign_materials(hu, labels > 0, params.air_below_hu, params.bone_above_hu)
-    meshes, kept, offsets = {}, {}, {}
-    out_boxes = ndimage.find_objects(labels)
-    for k, lv in present.items():
-        box = out_boxes[k - 1] if k <= len(out_boxes) else None
-        if box is None:
-            continue  # lost at the crop edge
-        mask = labels[box] == k
-        if mask.sum() < 8:
-            continue  # a sliver at the crop edge: no vertebra to mesh
-        sub = grid.affine.copy()
-        sub[:3, 3] += grid.spacing * np.array([s.start for s in box])
-        meshes[lv] = mask_to_mesh(mask, sub, params.mesh_smooth_sigma_vox)
-        offsets[lv] = sub
-        kept[lv] = k
-    levels = [lv for lv in PROCEDURE_LEVELS if lv in meshes]
-    return {"grid": grid, "ct": hu, "labels": labels, "materials": materials, "meshes": meshes, "levels": levels, "truncated": truncated, "ids": kept, "box_affines": offsets}
+        labels[osl] = np.where(win, np.uint8(p.label), labels[osl])
+    return labels
 
 
 def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[str, list[dict]]:
@@ -194,10 +244,11 @@ def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[s
         "levels": out["levels"],
         "n_vertebrae": len(out["levels"]),
         "tags": subject.tags,
+        "notes": "; ".join(out["notes"]),
     }
     vrows = []
     for lv in out["levels"]:
-        m = out["meshes"][lv]
+        m, part = out["meshes"][lv], out["parts"][lv]
         idx = np.argwhere(m.kept)
         aff = out["box_affines"][lv]
         world = idx @ aff[:3, :3].T + aff[:3, 3]
@@ -206,7 +257,7 @@ def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[s
                 "subject": subject.subject,
                 "dataset": subject.dataset,
                 "level": lv,
-                "label": int(out["ids"][lv]),
+                "label": part.label,
                 "key": key,
                 "centroid_mm": [float(v) for v in world.mean(axis=0)],
                 "bbox_min_mm": [float(v) for v in world.min(axis=0)],
@@ -217,8 +268,8 @@ def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[s
                 "n_vertices": int(len(m.vertices)),
                 "n_faces": int(len(m.faces)),
                 "watertight": m.watertight,
-                "truncated": bool(out["truncated"][lv]),
-                "dropped_fragment_ml": m.dropped_voxels * vox_ml,
+                "truncated": part.truncated,
+                "dropped_fragment_ml": part.dropped_voxels * out["src_voxel_ml"] + m.dropped_voxels * vox_ml,
             }
         )
     return {"subjects": [srow], "vertebrae": vrows}

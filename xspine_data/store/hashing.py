@@ -87,8 +87,14 @@ class DigestCache:
         return sha256_text(canonical_json(parts))
 
 
+def little_endian(arr) -> np.ndarray:
+    """C-contiguous, little-endian copy or view (the byte order arrays are stored and hashed in)."""
+    a = np.asarray(arr)
+    return np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+
+
 def array_digest_update(h: "hashlib._Hash", name: str, arr: np.ndarray) -> None:
-    a = np.ascontiguousarray(arr)
+    a = little_endian(arr)
     h.update(canonical_json({"name": name, "dtype": a.dtype.str, "shape": list(a.shape)}).encode())
     h.update(memoryview(a).cast("B"))
 

@@ -38,7 +38,7 @@ import zarr
 from filelock import FileLock, Timeout
 
 from ..errors import StoreError, StoreLockedError
-from .hashing import canonical_json, content_digest
+from .hashing import canonical_json, content_digest, little_endian
 
 COMPRESSOR = zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 TMP_PREFIX = ".tmp-"
@@ -99,7 +99,7 @@ class Store:
             root = zarr.open_group(self._url(target), mode="w", zarr_format=3)
             for name in sorted(arrays):
                 arr, chunks = arrays[name]
-                arr = np.ascontiguousarray(arr)
+                arr = little_endian(arr)
                 parent, _, leaf = name.rpartition("/")
                 grp = root.require_group(parent) if parent else root
                 z = grp.create_array(leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), compressors=COMPRESSOR)

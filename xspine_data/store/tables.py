@@ -40,6 +40,8 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("levels", pa.list_(pa.string())),
             ("n_vertebrae", pa.int32()),
             ("tags", pa.string()),
+            ("notes", pa.string()),  # levels skipped and why
+            ("stale", pa.bool_()),  # kept from an earlier build because this one failed for the subject
         ],
         "one row per imported subject (stage import)",
     ),
@@ -62,6 +64,7 @@ SCHEMAS: dict[str, pa.Schema] = {
             ("watertight", pa.bool_()),
             ("truncated", pa.bool_()),  # mask touches the input image's border
             ("dropped_fragment_ml", pa.float64()),  # mask outside its largest component
+            ("stale", pa.bool_()),  # kept from an earlier build because this one failed for the subject
         ],
         "one row per imported vertebra, T1-L5 (stage import)",
     ),

@@ -1,0 +1,37 @@
+"""Pipeline configs: strict keys, validated and normalised values."""
+
+import pytest
+
+from xspine_data.config import ImportParams, load_pipeline, parse_pipeline
+from xspine_data.errors import ConfigError
+
+
+def test_default_pipeline_equals_dataclass_defaults():
+    assert load_pipeline().import_ == ImportParams()
+
+
+def test_ints_and_floats_hash_alike():
+    assert ImportParams(margin_mm=15).to_dict() == ImportParams(margin_mm=15.0).to_dict()
+    assert parse_pipeline("[import]\nmargin_mm = 15\n", "x").import_ == ImportParams()
+
+
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ("[import]\nbone_above_hu = inf\n", "finite"),
+        ("[import]\nspacing_mm = 'fine'\n", "finite"),
+        ("[import]\nlevels = 5\n", "string"),
+        ("[import]\nlevels = 'T1-X9'\n", "level"),
+        ("[import]\nair_below_hu = 400.0\n", "air_below_hu < bone_above_hu"),
+        ("name = 3\n", "string"),
+        ("[import\n", "not valid TOML"),
+    ],
+)
+def test_bad_values_are_refused_with_the_file_named(text, needle):
+    with pytest.raises(ConfigError, match=needle) as e:
+        parse_pipeline(text, "p.toml")
+    assert "p.toml" in str(e.value)
+
+
+def test_levels_are_canonical():
+    assert ImportParams(levels="L1,T12").levels == ImportParams(levels="T12-L1").levels == "T12,L1"
