@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from xspine_data.anatomy import totalseg
-from xspine_data.errors import ConfigError, ManifestError, StoreLockedError
+from xspine_data.errors import ConfigError, ManifestError, StoreError, StoreLockedError
 from xspine_data.pipeline import build, gc, store_status, verify
 from xspine_data.store import Store
 
@@ -224,3 +224,44 @@ def test_parquet_manifest_and_embedded_demo_plan(tmp_path):
     plan = build(None, None, str(tmp_path / "demo"), dry_run=True).plan
     assert [u.subject for u in plan.units] == ["demo-01", "demo-02", "demo-03"]
     assert plan.pipeline.import_.spacing_mm == 0.5 and all(u.status == "build" for u in plan.units)
+
+
+def test_tables_of_one_build_share_a_generation(tmp_path):
+    manifest = REPO / "manifests" / "tiny.csv"
+    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    st = Store(tmp_path / "s")
+    gens = {st.read_table(n).schema.metadata[b"xspine.generation"] for n in ("subjects", "vertebrae")}
+    assert len(gens) == 1
+
+
+def test_gc_refuses_a_store_without_manifests(tmp_path):
+    manifest = REPO / "manifests" / "tiny.csv"
+    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    shutil.rmtree(tmp_path / "s" / "manifests")
+    with pytest.raises(StoreError, match="no manifests"):
+        gc(Store(tmp_path / "s"))
+    # the last build record still protects its objects, even with --force
+    assert gc(Store(tmp_path / "s"), force=True)["objects"] == []
+
+
+def test_damaged_cached_object_fails_its_unit_only(tmp_path):
+    manifest = REPO / "manifests" / "tiny.csv"
+    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    st = Store(tmp_path / "s")
+    ref = next(st.iter_objects())
+    (Path(st.object_path(ref.stage, ref.key)) / "zarr.json").write_text("{not json")
+    res = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    (failed,) = res.record["stages"]["import"]["failed"]
+    assert "damaged" in failed["cause"] and ref.key in failed["file"]
+    assert len(res.record["stages"]["import"]["reused"]) == 1
+
+
+def test_unreadable_input_path_is_a_unit_error(files, tmp_path):
+    root, good, _ = files
+    seg_dir = tmp_path / "odd" / "segmentations"
+    (seg_dir / "vertebrae_L1.nii.gz").mkdir(parents=True)  # a folder where a file should be
+    shutil.copy(root / "good-a" / "ct.nii.gz", tmp_path / "odd" / "ct.nii.gz")
+    rows = [{"subject": "odd", "ct": str(tmp_path / "odd" / "ct.nii.gz"), "seg": str(seg_dir)}]
+    res = _build(tmp_path, rows, tmp_path / "store")
+    (failed,) = res.record["stages"]["import"]["failed"]
+    assert failed["subject"] == "odd" and "vertebrae_L1.nii.gz" in (failed["file"] or "") + failed["cause"]

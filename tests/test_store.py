@@ -158,3 +158,13 @@ def test_big_endian_input_stores_and_verifies(tmp_path):
     g = st.open_object("import", KEY)
     np.testing.assert_array_equal(g["ct"][...], big)
     assert st.verify_object(next(st.iter_objects())) is None
+
+
+def test_store_root_that_is_a_file_is_refused(tmp_path):
+    from xspine_data.errors import StoreError
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(StoreError, match="is a file"):
+        Store(tmp_path / "f")
+    with pytest.raises(StoreError, match="fsspec URL"):
+        Store("nosuchproto://bucket/x")

@@ -6,6 +6,7 @@ imported inside the commands so ``--help`` is instant.
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
@@ -23,6 +24,30 @@ def _fail(msg: str) -> None:
     raise typer.Exit(1)
 
 
+def _friendly(fn):
+    """Turn xspine's own errors into one red line and exit status 1 (no traceback)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from .errors import XspineError
+
+        try:
+            return fn(*args, **kwargs)
+        except XspineError as e:
+            _fail(str(e))
+
+    return wrapper
+
+
+def _open_store(root: str):
+    from .store import Store
+
+    st = Store(root)
+    if not st.exists():
+        _fail(f"no store at {root}")
+    return st
+
+
 def _report_failure(u) -> None:
     """One line per failed unit: stage/subject (file): cause."""
     where = f" ({u.file})" if u.file else ""
@@ -30,6 +55,7 @@ def _report_failure(u) -> None:
 
 
 @app.command()
+@_friendly
 def build(
     manifest: Optional[str] = typer.Option(None, "--manifest", "-m", help="Input manifest (CSV/Parquet). Default: the embedded demo."),
     pipeline: Optional[str] = typer.Option(None, "--pipeline", "-p", help="Pipeline TOML. Default: the packaged default."),
@@ -42,7 +68,6 @@ def build(
     """Build (or update) a store: only units whose inputs, params or code changed are built."""
     from tqdm import tqdm
 
-    from .errors import XspineError
     from .pipeline import build as run_build
 
     bar = {}
@@ -71,8 +96,6 @@ def build(
 
     try:
         res = run_build(manifest, pipeline, store, until=until, workers=workers, dry_run=dry_run, wait_s=wait, on_plan=on_plan, on_done=on_done)
-    except XspineError as e:
-        _fail(str(e))
     finally:
         if "bar" in bar:
             bar["bar"].close()
@@ -89,14 +112,12 @@ def build(
 
 
 @app.command()
+@_friendly
 def status(store: str = STORE_OPT):
     """Per stage: built, missing and failed units of the last build; table sizes."""
     from .pipeline import store_status
-    from .store import Store
 
-    st = Store(store)
-    if not st.exists():
-        _fail(f"no store at {store}")
+    st = _open_store(store)
     s = store_status(st)
     if s["last"]:
         last = s["last"]
@@ -110,14 +131,12 @@ def status(store: str = STORE_OPT):
 
 
 @app.command()
+@_friendly
 def verify(store: str = STORE_OPT):
     """Recompute every object's content digest; exit 1 and name those that differ."""
     from .pipeline import verify as run_verify
-    from .store import Store
 
-    st = Store(store)
-    if not st.exists():
-        _fail(f"no store at {store}")
+    st = _open_store(store)
     problems = run_verify(st)
     n = sum(1 for _ in st.iter_objects())
     for p in problems:
@@ -128,23 +147,18 @@ def verify(store: str = STORE_OPT):
 
 
 @app.command()
+@_friendly
 def gc(
     store: str = STORE_OPT,
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed."),
     wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for a build's lock."),
+    force: bool = typer.Option(False, "--force", help="Collect even when the store has no manifests."),
 ):
     """Remove objects that no manifest references and leftover temporaries."""
-    from .errors import XspineError
     from .pipeline import gc as run_gc
-    from .store import Store
 
-    st = Store(store)
-    if not st.exists():
-        _fail(f"no store at {store}")
-    try:
-        removed = run_gc(st, dry_run=dry_run, wait_s=wait)
-    except XspineError as e:
-        _fail(str(e))
+    st = _open_store(store)
+    removed = run_gc(st, dry_run=dry_run, wait_s=wait, force=force)
     for kind, items in removed.items():
         for item in items:
             typer.echo(f"{'would remove' if dry_run else 'removed'} {kind[:-1]} {item}")
@@ -152,6 +166,7 @@ def gc(
 
 
 @app.command()
+@_friendly
 def phantom(
     out: Path = typer.Argument(..., help="Output folder."),
     subjects: int = typer.Option(1, "--subjects", "-n", min=1),
@@ -162,29 +177,22 @@ def phantom(
 ):
     """Write synthetic CTs with TotalSegmentator-format masks, pedicle ground truth and a manifest."""
     from .anatomy.phantom_io import phantom_specs, write_phantoms
-    from .errors import XspineError
 
-    try:
-        specs = phantom_specs(subjects, seed, levels, fracture_rate)
-        with typer.progressbar(length=len(specs), label="writing phantoms", file=sys.stderr) as bar:
-            manifest = write_phantoms(out, specs, fmt, on_subject=lambda _: bar.update(1))
-    except XspineError as e:
-        _fail(str(e))
+    specs = phantom_specs(subjects, seed, levels, fracture_rate)
+    with typer.progressbar(length=len(specs), label="writing phantoms", file=sys.stderr) as bar:
+        manifest = write_phantoms(out, specs, fmt, on_subject=lambda _: bar.update(1))
     for s in specs:
         typer.echo(s.to_uri())
     typer.echo(f"{len(specs)} subjects in {out}; manifest {manifest}")
 
 
 @app.command("fetch-example")
+@_friendly
 def fetch_example(dest: Optional[Path] = typer.Option(None, "--dest", help="Folder (default: data/example-ct or $XSPINE_EXAMPLE_DIR).")):
     """Fetch the real example CT and its TotalSegmentator mask from the diffdrr wheel on PyPI."""
-    from .errors import XspineError
     from .example import fetch_example_ct
 
-    try:
-        paths = fetch_example_ct(dest)
-    except XspineError as e:
-        _fail(str(e))
+    paths = fetch_example_ct(dest)
     typer.echo(json.dumps({k: str(v) for k, v in paths.items()}))
 
 

@@ -22,7 +22,7 @@ import pyarrow as pa
 from . import __version__
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
-from .errors import ConfigError, InputError, XspineError
+from .errors import ConfigError, InputError, StoreError, XspineError
 from .executor import make_executor
 from .manifest import Manifest, SubjectInput, read_manifest
 from .stages import import_ct
@@ -90,8 +90,12 @@ def plan_build(manifest: Manifest, pipeline: Pipeline, store: Store, stages: tup
             continue
         u.key = import_ct.key_for(params, u.inputs)
         if store.has("import", u.key):
-            u.status = "cached"
-            u.rows = store.read_meta("import", u.key)["rows"]
+            try:
+                u.rows = store.read_meta("import", u.key)["rows"]
+                u.status = "cached"
+            except Exception as e:  # damaged metadata: the object cannot be rewritten, only removed
+                u.status, u.file = "failed", store.object_path("import", u.key)
+                u.error = f"cached object is damaged ({type(e).__name__}); run xspine-data verify, delete it, rebuild"
         units.append(u)
     return BuildPlan(manifest, pipeline, stages, units)
 
@@ -110,7 +114,8 @@ def _run_unit(stage: str, subject: SubjectInput, params, inputs: dict, key: str,
     except MemoryError:
         return {"error": "out of memory"}
     except Exception as e:  # a bug or an unforeseen input: record it, keep building the others
-        return {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+        first_line = str(e).splitlines()[0] if str(e) else ""
+        return {"error": f"unexpected {type(e).__name__}: {first_line}", "file": subject.ct, "traceback": traceback.format_exc()}
 
 
 def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callable[[Unit], None] | None = None) -> None:
@@ -132,8 +137,13 @@ def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callabl
 
 
 def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
-    """Rewrite each stage's manifests from the plan (sorted, deterministic)."""
-    counts = {}
+    """Rewrite each stage's manifests from the plan (sorted, deterministic).
+
+    All tables are assembled before the first is written, and each carries
+    the same ``xspine.generation`` (a digest of all their rows) in its
+    metadata, so a reader can tell tables written together from a mix left
+    by an interrupted write; unchanged content gives unchanged bytes."""
+    tables, all_rows = {}, {}
     for stage in plan.stages:
         mod = STAGES[STAGE_NAMES.index(stage)]
         failed = {u.subject for u in plan.units if u.stage == stage and u.status == "failed"}
@@ -144,9 +154,11 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table])
             rows.extend(_previous_rows(store, table, failed))
             rows.sort(key=lambda r: (r["subject"], ALL_LEVELS.index(r["level"]) if "level" in r else -1))
-            store.write_table(table, to_table(table, rows))
-            counts[table] = len(rows)
-    return counts
+            tables[table], all_rows[table] = to_table(table, rows), rows
+    generation = sha256_text(canonical_json(all_rows)).encode()
+    for name, t in tables.items():
+        store.write_table(name, t.replace_schema_metadata({**t.schema.metadata, b"xspine.generation": generation}))
+    return {name: t.num_rows for name, t in tables.items()}
 
 
 def _decorate(row: dict, subject: SubjectInput) -> dict:
@@ -288,15 +300,25 @@ def verify(store: Store) -> list[str]:
     return problems
 
 
-def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0) -> dict[str, list[str]]:
-    """Remove objects no manifest references, and leftover temporaries."""
+def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = False) -> dict[str, list[str]]:
+    """Remove objects that neither a manifest nor the last build record
+    references, and leftover temporaries. A store with objects but no
+    manifests is refused (a lost manifests/ folder must not empty the store)
+    unless ``force``."""
     with store.lock(wait_s):
         referenced: set[tuple[str, str]] = set()
-        for name in store.table_names():
+        names = store.table_names()
+        for name in names:
             t = store.read_table(name)
             if t is not None and "key" in t.column_names:
                 stage = _table_stage(name)
                 referenced.update((stage, k) for k in t.column("key").to_pylist())
+        records = store.build_records()
+        if records:
+            for stage, s in store.read_json(records[-1])["stages"].items():
+                referenced.update((stage, e["key"]) for e in s["reused"] + s["built"])
+        if not names and not force and any(True for _ in store.iter_objects()):
+            raise StoreError(f"Store {store.root} has objects but no manifests; refusing to collect everything (pass --force).")
         removed = {"objects": [], "temporaries": []}
         for ref in list(store.iter_objects()):
             if (ref.stage, ref.key) not in referenced:

@@ -18,8 +18,13 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
     from xspine_data.anatomy.levels import PROCEDURE_LEVELS
     from xspine_data.store import Store
 
-    st = Store(store)
-    table = st.read_table("vertebrae")
+    from xspine_data.errors import XspineError
+
+    try:
+        table = Store(store).read_table("vertebrae")
+    except XspineError as e:
+        typer.secho(f"error: {e}", fg="red", err=True)
+        raise typer.Exit(1)
     if table is None:
         typer.secho(f"error: store {store} has no vertebrae table; run xspine-data build first", fg="red", err=True)
         raise typer.Exit(1)

@@ -57,11 +57,14 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
         p = Path(path)
         if not p.exists():
             raise InputError("file does not exist", subject=subject.subject, file=path)
-        if p.is_dir():
-            names = [f.name for f in p.iterdir() if f.name.endswith(totalseg.NIFTI_SUFFIXES)]
-            out[role] = "tree:" + cache.tree_digest(p, names)
-        else:
-            out[role] = cache.digest(p)
+        try:
+            if p.is_dir():
+                names = [f.name for f in p.iterdir() if f.name.endswith(totalseg.NIFTI_SUFFIXES)]
+                out[role] = "tree:" + cache.tree_digest(p, names)
+            else:
+                out[role] = cache.digest(p)
+        except OSError as e:
+            raise InputError(f"cannot read ({type(e).__name__}: {e.strerror or e})", subject=subject.subject, file=e.filename or path) from None
     return out
 
 

@@ -55,11 +55,16 @@ class Store:
     """An artifact store rooted at a local path or an fsspec URL."""
 
     def __init__(self, root: str | os.PathLike):
-        self.root = str(root)
-        self.fs, self.base = fsspec.core.url_to_fs(self.root)
+        self.root = str(root).rstrip("/") or "/"
+        try:
+            self.fs, self.base = fsspec.core.url_to_fs(self.root)
+        except (ValueError, ImportError) as e:
+            raise StoreError(f"Expected a local path or an fsspec URL for the store. Got {self.root!r} ({e}).") from None
         self.local = "file" in (self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
         if self.local:
             self.base = os.path.abspath(self.base)
+            if os.path.exists(self.base) and not os.path.isdir(self.base):
+                raise StoreError(f"Expected a folder for the store. Got {self.base}, which is a file.")
 
     # ---------- paths ----------
     def _path(self, *parts: str) -> str:
@@ -157,7 +162,7 @@ class Store:
                         yield path
                     elif not self.local and name.endswith(".zarr") and not self.fs.exists(path + MARKER):
                         yield path
-        for d in ("manifests", "cache"):
+        for d in ("manifests", "cache", "builds"):
             if self.fs.exists(self._path(d)):
                 for name in _names(self.fs, self._path(d)):
                     if name.startswith(TMP_PREFIX):
@@ -214,18 +219,23 @@ class Store:
         return sorted(n[: -len(".parquet")] for n in _names(self.fs, d) if n.endswith(".parquet") and not n.startswith(TMP_PREFIX))
 
     # ---------- build records, caches ----------
-    def write_build_record(self, record: dict) -> str:
+    @staticmethod
+    def new_build_id() -> str:
+        """UTC time to the microsecond: names a build record and sorts by time."""
         now = time.time()
-        stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(now)) + f".{int(now % 1 * 1e6):06d}Z"  # sorts by time
-        path = self._path("builds", f"{stamp}.json")
-        self._write_bytes(path, json.dumps(record, indent=1, sort_keys=True).encode())
+        return time.strftime("%Y%m%dT%H%M%S", time.gmtime(now)) + f".{int(now % 1 * 1e6):06d}Z"
+
+    def write_build_record(self, record: dict, build_id: str | None = None) -> str:
+        build_id = build_id or self.new_build_id()
+        path = self._path("builds", f"{build_id}.json")
+        self._write_bytes(path, json.dumps({**record, "build_id": build_id}, indent=1, sort_keys=True).encode())
         return path
 
     def build_records(self) -> list[str]:
         d = self._path("builds")
         if not self.fs.exists(d):
             return []
-        return sorted(self._path("builds", n) for n in _names(self.fs, d) if n.endswith(".json"))
+        return sorted(self._path("builds", n) for n in _names(self.fs, d) if n.endswith(".json") and not n.startswith(TMP_PREFIX))
 
     def read_json(self, path: str) -> dict:
         with self.fs.open(path, "rb") as f:
