@@ -127,3 +127,22 @@ def test_only_a_sliver_is_an_error(tmp_path, write_subject, small_phantom):
     with pytest.raises(InputError, match="large enough to mesh") as e:
         _import(Store(tmp_path / "s"), "sliver", ct, seg)
     assert str(seg) in str(e.value)
+
+
+@pytest.mark.parametrize("orientation", ["LPS", "RAS"])
+def test_a_bead_lands_at_its_world_position(tmp_path, write_subject, small_phantom, orientation):
+    """A bright bead placed on the patient's left, anterior of L1, is found at the same
+    world point (RAS mm) after import: catches any flipped or shifted axis."""
+    ph = small_phantom
+    ct, labels, affine = ph.ct.copy(), ph.labels, ph.affine
+    if orientation == "RAS":
+        (ct, affine), labels = flip_to_ras(ct, affine), flip_to_ras(labels, affine)[0]
+    target = np.array(ph.truth["levels"]["L1"]["centre"]) + [-20.0, 12.0, 3.0]  # left, anterior, superior
+    ijk = np.rint(np.linalg.inv(affine)[:3] @ np.r_[target, 1.0]).astype(int)
+    ct[tuple(ijk)] = 3000
+    bead = affine[:3] @ np.r_[ijk, 1.0]  # the voxel centre actually set
+    g, _ = _import(Store(tmp_path / "s"), f"bead-{orientation}", *write_subject(orientation, ct, labels, affine))
+    hu = g["ct"][...]
+    peak = np.array(np.unravel_index(np.argmax(hu), hu.shape))
+    found = np.array(g.attrs["affine"])[:3] @ np.r_[peak, 1.0]
+    assert np.linalg.norm(found - bead) <= 1.0 + 1e-6  # within one output voxel

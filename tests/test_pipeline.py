@@ -130,10 +130,15 @@ def test_bad_inputs_fail_alone_with_one_line_errors(files, tmp_path):
         "missing": "does not exist", "truncated": "truncated or corrupt", "four-d": "3-D", "affine": "affine",
         "grid": "grid", "no-levels": "no vertebra of levels", "nan": "NaN", "dup": "duplicate", "../x": "unsafe",
     }
+    files_named = {  # which input each error must blame
+        "missing": "missing/ct.nii.gz", "truncated": "truncated/ct.nii.gz", "four-d": "four-d/ct.nii.gz",
+        "affine": "affine/seg.nii.gz", "grid": "grid/seg.nii.gz", "no-levels": "no-levels/seg.nii.gz",
+        "nan": "nan/ct.nii.gz", "dup": "m.csv line", "../x": "m.csv line",
+    }
     for sid, needle in causes.items():
         f = failed[sid]
         assert needle in f["cause"], (sid, f)
-        assert "\n" not in f["cause"] and f["file"], (sid, f)
+        assert "\n" not in f["cause"] and files_named[sid] in f["file"], (sid, f)
         assert "traceback" not in f, (sid, f)  # expected failures are not crashes
     assert sorted(res.record["stages"]["import"]["reused"], key=lambda r: r["subject"])[0]["subject"] == "good-a"
     # nothing already built changed

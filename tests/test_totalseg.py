@@ -110,3 +110,30 @@ def test_empty_folder_refused(tmp_path, small_phantom):
     (tmp_path / "segmentations").mkdir()
     with pytest.raises(InputError, match="vertebrae_"):
         totalseg.read_segmentation(tmp_path / "segmentations", totalseg.load_volume(ct_p, "s"), "s")
+
+
+def test_v1_label_table_is_recognised_and_overrides_the_manifest(tmp_path, small_phantom):
+    ph = small_phantom
+    v1 = _to_v1(ph.labels)
+    p = tmp_path / "seg.nii.gz"
+    img = nib.Nifti1Image(v1, ph.affine)
+    img.header.extensions.append(totalseg.label_table_extension({22: "vertebrae_L1", 21: "vertebrae_L2"}))
+    nib.save(img, str(p))
+    ct_p = tmp_path / "ct.nii.gz"
+    totalseg.write_ct(ct_p, ph.ct, ph.affine)
+    seg = totalseg.read_segmentation(p, totalseg.load_volume(ct_p, "s"), "s", label_map="v2")
+    assert seg.label_map == "v1" and "overrides the manifest's v2" in seg.map_source
+    np.testing.assert_array_equal(seg.labels, np.where(ph.labels == 79, 0, ph.labels))
+
+
+def test_label_table_key_out_of_range_is_refused(tmp_path, small_phantom):
+    ph = small_phantom
+    p = tmp_path / "seg.nii.gz"
+    img = nib.Nifti1Image(ph.labels, ph.affine)
+    img.header.extensions.append(totalseg.label_table_extension({300: "vertebrae_L1"}))
+    nib.save(img, str(p))
+    ct_p = tmp_path / "ct.nii.gz"
+    totalseg.write_ct(ct_p, ph.ct, ph.affine)
+    with pytest.raises(InputError, match="0-255") as e:
+        totalseg.read_segmentation(p, totalseg.load_volume(ct_p, "s"), "s")
+    assert str(p) in str(e.value)

@@ -55,15 +55,19 @@ def load_volume(path: str | Path, subject: str, *, integer: bool = False) -> Vol
     path = Path(path)
     if not path.exists():
         raise InputError("file does not exist", subject=subject, file=str(path))
+    readable = (EOFError, zlib.error, gzip.BadGzipFile, OSError, ValueError, nib.filebasedimages.ImageFileError)
     try:
         img = nib.load(str(path))
-        data = np.asanyarray(img.dataobj)
-    except (EOFError, zlib.error, gzip.BadGzipFile, OSError, ValueError, nib.filebasedimages.ImageFileError) as e:
+        shape = tuple(img.shape)
+        while len(shape) > 3 and shape[-1] == 1:
+            shape = shape[:-1]
+        if len(shape) != 3:  # checked on the header, before reading any voxel
+            raise InputError(f"expected a 3-D image. Got shape {tuple(img.shape)} instead", subject=subject, file=str(path))
+        scaled = getattr(img.dataobj, "slope", 1.0) != 1.0 or getattr(img.dataobj, "inter", 0.0) != 0.0
+        data = img.get_fdata(dtype=np.float32) if scaled else np.asanyarray(img.dataobj)
+        data = data.reshape(shape)
+    except readable as e:
         raise InputError(f"cannot read NIfTI (truncated or corrupt?): {type(e).__name__}: {e}", subject=subject, file=str(path)) from None
-    while data.ndim > 3 and data.shape[-1] == 1:
-        data = data[..., 0]
-    if data.ndim != 3:
-        raise InputError(f"expected a 3-D image. Got shape {data.shape} instead", subject=subject, file=str(path))
     if np.issubdtype(data.dtype, np.floating):
         bad = int(np.count_nonzero(~np.isfinite(data)))
         if bad:
@@ -71,7 +75,7 @@ def load_volume(path: str | Path, subject: str, *, integer: bool = False) -> Vol
         if integer:
             if not np.array_equal(data, np.rint(data)):
                 raise InputError("expected integer labels. Got fractional values instead", subject=subject, file=str(path))
-            data = data.astype(np.int32)
+            data = data.astype(np.uint8) if data.min() >= 0 and data.max() <= 255 else data.astype(np.int32)
     affine = np.asarray(img.affine, dtype=np.float64)
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
         raise InputError("expected an invertible affine", subject=subject, file=str(path))
@@ -150,6 +154,9 @@ def read_segmentation(seg_path: str | Path, ct: Volume, subject: str, label_map:
         raise InputError(f"expected label ids in 0-255. Got {raw.min()}..{raw.max()} instead", subject=subject, file=str(seg_path))
     table = parse_label_table(nib.load(str(seg_path)))
     if table:
+        bad = sorted(k for k in table if not 0 <= k <= 255)
+        if bad:
+            raise InputError(f"expected label-table keys in 0-255. Got {bad} instead", subject=subject, file=str(seg_path))
         ids = {}
         for key, name in table.items():
             lv = level_from_structure(name)
@@ -157,7 +164,8 @@ def read_segmentation(seg_path: str | Path, ct: Volume, subject: str, label_map:
                 ids[lv] = key
             elif name == "spinal_cord":
                 ids["spinal_cord"] = key
-        source, used = "header", ("v1" if ids.get("L1") == LABEL_MAPS["v1"]["L1"] else "v2")
+        used = _map_of_table(ids)
+        source = "header" if label_map in ("auto", used) else f"header (overrides the manifest's {label_map})"
     elif label_map in ("v1", "v2"):
         ids, source, used = dict(LABEL_MAPS[label_map]), "manifest", label_map
     else:
@@ -169,7 +177,16 @@ def read_segmentation(seg_path: str | Path, ct: Volume, subject: str, label_map:
     v2 = LABEL_MAPS["v2"]
     for name, key in ids.items():
         lut[key] = SPINAL_CORD_V2 if name == "spinal_cord" else v2[name]
-    return Segmentation(labels=lut[raw.astype(np.intp)], label_map=used, map_source=source)
+    return Segmentation(labels=np.take(lut, raw), label_map=used, map_source=source)
+
+
+def _map_of_table(ids: dict[str, int]) -> str:
+    """Which map a label table's vertebra ids follow: v1, v2, or custom (neither)."""
+    vert = {lv: k for lv, k in ids.items() if lv != "spinal_cord"}
+    for name, ref in LABEL_MAPS.items():
+        if vert and all(ref.get(lv) == k for lv, k in vert.items()):
+            return name
+    return "custom"
 
 
 def _read_folder(folder: Path, ct: Volume, subject: str) -> Segmentation:
@@ -202,7 +219,9 @@ def infer_label_map(raw: np.ndarray, affine: np.ndarray) -> tuple[str, str]:
     calls vertebrae; reading v2 organs as v1 vertebrae gives bowel-sized
     "vertebrae" and vice versa). Returns (map, explanation).
     """
-    counts = np.bincount(raw.ravel().astype(np.intp), minlength=256)
+    counts = np.zeros(256, np.int64)
+    for z in range(0, raw.shape[2], 16):  # in slabs: no full-size int64 copy of a large mask
+        counts += np.bincount(raw[:, :, z : z + 16].ravel(), minlength=256)[:256]
     voxel_ml = abs(np.linalg.det(affine[:3, :3])) / 1000.0
     scores = {}
     for name, ids in LABEL_MAPS.items():

@@ -1,0 +1,46 @@
+"""Pinned values: a change here means every existing store rebuilds (keys) or that
+cached phantom imports are stale (phantom output). Both need a deliberate version bump.
+
+- Keys: if `test_tiny_keys_are_pinned` fails, a default, the key recipe or a stage
+  VERSION changed. If that was meant, update the pinned keys below.
+- Phantom output: if `test_phantom_output_is_pinned` fails, the generator's output
+  changed: bump PHANTOM_VERSION in xspine_data/anatomy/phantom.py and regenerate the
+  numbers with the snippet in that test's docstring.
+"""
+
+import numpy as np
+import pytest
+
+from xspine_data.anatomy.phantom import PHANTOM_VERSION, PhantomSpec, make_phantom
+from xspine_data.config import load_pipeline
+from xspine_data.manifest import read_manifest
+from xspine_data.stages import import_ct
+from xspine_data.store.hashing import DigestCache
+
+from conftest import TINY_MANIFEST, TINY_PIPELINE
+
+PINNED_KEYS = {
+    "tiny-01": "ba1f5fee60263fb0d4f38a2ab889bbd1af9875fd4abe1c446a3bfafade7b8a5c",
+    "tiny-02": "84d5b4dc551b9917d37af13f9e594e145adf30520eaf000da6763956550d0d58",
+}
+
+
+def test_tiny_keys_are_pinned():
+    params = load_pipeline(TINY_PIPELINE).import_
+    keys = {s.subject: import_ct.key_for(params, import_ct.unit_inputs(s, DigestCache())) for s in read_manifest(TINY_MANIFEST).subjects}
+    assert keys == PINNED_KEYS
+
+
+def test_phantom_output_is_pinned():
+    """Regenerate with:
+    ph = make_phantom(PhantomSpec.from_uri("phantom:seed=11,levels=L1-L2,inplane=1.2"))
+    print(ph.ct.shape, dict(zip(*np.unique(ph.labels, return_counts=True))), ph.ct.mean())
+    Voxel counts get 0.5 % slack so that last-bit float differences between CPUs do not fail it.
+    """
+    assert PHANTOM_VERSION == "1"
+    ph = make_phantom(PhantomSpec.from_uri("phantom:seed=11,levels=L1-L2,inplane=1.2"))
+    assert ph.ct.shape == (292, 179, 40)
+    counts = dict(zip(*np.unique(ph.labels, return_counts=True)))
+    for label, n in {30: 11957, 31: 10957, 79: 2091}.items():
+        assert counts[label] == pytest.approx(n, rel=0.005), label
+    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-314.477, abs=0.5)
