@@ -57,6 +57,9 @@ def mask_to_mesh(mask: np.ndarray, affine: np.ndarray, smooth_sigma_vox: float =
     ijk = verts.astype(np.float64) + (lo - pad)
     world = ijk @ affine[:3, :3].T + affine[:3, 3]
     mesh = trimesh.Trimesh(world, faces, process=True)
+    if not mesh.is_watertight:  # marching cubes on a padded mask closes; repair the rare ambiguous case
+        trimesh.repair.fill_holes(mesh)
+        trimesh.repair.fix_normals(mesh)
     if mesh.volume < 0:
         mesh.invert()
     return MaskMesh(
