@@ -3,7 +3,6 @@
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from xspine_data.anatomy.levels import LABEL_MAPS
 from xspine_data.anatomy.morphometry import expected_vertebra_volume_ml

@@ -5,7 +5,6 @@ import pytest
 import trimesh
 
 from xspine_data.anatomy.levels import LABEL_MAPS
-from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
 from xspine_data.config import ImportParams
 from xspine_data.geometry.mesh import mask_to_mesh
 from xspine_data.geometry.resample import Grid, resample

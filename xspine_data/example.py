@@ -7,7 +7,6 @@ installed) and unzips the two NIfTI members; nothing else is kept.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -46,7 +45,3 @@ def fetch_example_ct(dest: str | Path | None = None) -> dict[str, Path]:
                 part.write_bytes(z.read(member))
                 os.replace(part, dest / name)
     return out
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -91,7 +91,7 @@ def read_manifest(path: str | Path | None = None) -> Manifest:
 def _row(sid: str, row: dict, line: int, base: Path, path: Path, count: int) -> SubjectInput:
     where = f"{path} line {line}"
     if not SAFE_ID.fullmatch(sid) or sid in (".", ".."):
-        raise InputError(f"unsafe subject id: expected letters, digits, '.', '_', '-'", subject=sid, file=where)
+        raise InputError("unsafe subject id: expected letters, digits, '.', '_', '-'", subject=sid, file=where)
     if count > 1:
         raise InputError(f"duplicate subject id ({count} rows)", subject=sid, file=where)
     ct, seg = row["ct"].strip(), row.get("seg", "").strip()
