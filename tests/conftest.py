@@ -10,9 +10,6 @@ import pytest
 from xspine_data.anatomy import totalseg
 from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
 
-REPO = Path(__file__).resolve().parents[1]
-TINY_MANIFEST = REPO / "manifests" / "tiny.csv"
-TINY_PIPELINE = REPO / "pipelines" / "tiny.toml"
 
 
 @pytest.fixture(scope="session")

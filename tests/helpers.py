@@ -6,6 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+TINY_MANIFEST = REPO / "manifests" / "tiny.csv"
+TINY_PIPELINE = REPO / "pipelines" / "tiny.toml"
+
 
 def write_manifest(path: Path, rows: list[dict]) -> Path:
     import csv

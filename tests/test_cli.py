@@ -7,8 +7,9 @@ from typer.testing import CliRunner
 from xspine_data.cli import app
 from xspine_model.cli import app as model_app
 
-REPO = Path(__file__).resolve().parents[1]
-TINY = ["--manifest", str(REPO / "manifests" / "tiny.csv"), "--pipeline", str(REPO / "pipelines" / "tiny.toml")]
+from helpers import TINY_MANIFEST, TINY_PIPELINE
+
+TINY = ["--manifest", str(TINY_MANIFEST), "--pipeline", str(TINY_PIPELINE)]
 runner = CliRunner()
 
 

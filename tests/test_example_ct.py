@@ -1,6 +1,5 @@
 """The real CT (diffdrr's chest-abdomen CT with its TotalSegmentator v2 mask)."""
 
-from pathlib import Path
 
 import numpy as np
 
@@ -10,9 +9,7 @@ from xspine_data.manifest import read_manifest
 from xspine_data.pipeline import build
 from xspine_data.store import Store
 
-from helpers import write_manifest
-
-REPO = Path(__file__).resolve().parents[1]
+from helpers import REPO, write_manifest
 
 
 def test_example_manifest_resolves_beside_the_repo():

@@ -17,7 +17,7 @@ from xspine_data.manifest import read_manifest
 from xspine_data.stages import import_ct
 from xspine_data.store.hashing import DigestCache
 
-from conftest import TINY_MANIFEST, TINY_PIPELINE
+from helpers import TINY_MANIFEST, TINY_PIPELINE
 
 PINNED_KEYS = {
     "tiny-01": "ba1f5fee60263fb0d4f38a2ab889bbd1af9875fd4abe1c446a3bfafade7b8a5c",

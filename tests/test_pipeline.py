@@ -12,10 +12,7 @@ from xspine_data.errors import ConfigError, ManifestError, StoreError, StoreLock
 from xspine_data.pipeline import build, gc, store_status, verify
 from xspine_data.store import Store
 
-from helpers import write_manifest
-
-REPO = Path(__file__).resolve().parents[1]
-TINY_PIPELINE = REPO / "pipelines" / "tiny.toml"
+from helpers import REPO, TINY_PIPELINE, write_manifest
 
 
 @pytest.fixture(scope="module")

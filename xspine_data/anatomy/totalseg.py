@@ -194,14 +194,14 @@ def _read_folder(folder: Path, ct: Volume, subject: str) -> Segmentation:
     found = 0
     v2 = LABEL_MAPS["v2"]
     for lv in ALL_LEVELS:
-        f = next((folder / (structure_name(lv) + s) for s in NIFTI_SUFFIXES if (folder / (structure_name(lv) + s)).exists()), None)
+        f = _class_file(folder, structure_name(lv))
         if f is None:
             continue
         vol = load_volume(f, subject, integer=True)
         check_same_grid(ct, vol, subject)
         labels[vol.data > 0] = v2[lv]
         found += 1
-    cord = next((folder / ("spinal_cord" + s) for s in NIFTI_SUFFIXES if (folder / ("spinal_cord" + s)).exists()), None)
+    cord = _class_file(folder, "spinal_cord")
     if cord is not None:
         vol = load_volume(cord, subject, integer=True)
         check_same_grid(ct, vol, subject)
@@ -209,6 +209,11 @@ def _read_folder(folder: Path, ct: Volume, subject: str) -> Segmentation:
     if not found:
         raise InputError("expected vertebrae_*.nii.gz files in the segmentation folder. Found none", subject=subject, file=str(folder))
     return Segmentation(labels=labels, label_map="v2", map_source="folder")
+
+
+def _class_file(folder: Path, name: str) -> Path | None:
+    """``folder/name.nii.gz`` or ``folder/name.nii``, whichever exists."""
+    return next((folder / (name + s) for s in NIFTI_SUFFIXES if (folder / (name + s)).exists()), None)
 
 
 def infer_label_map(raw: np.ndarray, affine: np.ndarray) -> tuple[str, str]:

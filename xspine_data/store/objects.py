@@ -136,32 +136,29 @@ class Store:
     def read_meta(self, stage: str, key: str) -> dict:
         return dict(self.open_object(stage, key).attrs["xspine"])
 
-    def iter_objects(self) -> Iterator[ObjectRef]:
-        """Every published object (sorted by stage and key)."""
+    def _object_entries(self) -> Iterator[tuple[str, str, str]]:
+        """(stage, name, path) of every entry under objects/<stage>/<prefix>/, sorted."""
         top = self._path("objects")
         if not self.fs.exists(top):
             return
         for stage in sorted(_names(self.fs, top)):
             for prefix in sorted(_names(self.fs, f"{top}/{stage}")):
                 for name in sorted(_names(self.fs, f"{top}/{stage}/{prefix}")):
-                    if name.endswith(".zarr") and not name.startswith(TMP_PREFIX):
-                        key = name[: -len(".zarr")]
-                        if self.has(stage, key):
-                            yield ObjectRef(stage, key)
+                    yield stage, name, f"{top}/{stage}/{prefix}/{name}"
+
+    def iter_objects(self) -> Iterator[ObjectRef]:
+        """Every published object (sorted by stage and key)."""
+        for stage, name, _ in self._object_entries():
+            if name.endswith(".zarr") and not name.startswith(TMP_PREFIX) and self.has(stage, name[: -len(".zarr")]):
+                yield ObjectRef(stage, name[: -len(".zarr")])
 
     def iter_temporaries(self) -> Iterator[str]:
         """Leftovers of interrupted writes: temporaries, and remote objects without a marker."""
-        top = self._path("objects")
-        if not self.fs.exists(top):
-            return
-        for stage in _names(self.fs, top):
-            for prefix in _names(self.fs, f"{top}/{stage}"):
-                for name in _names(self.fs, f"{top}/{stage}/{prefix}"):
-                    path = f"{top}/{stage}/{prefix}/{name}"
-                    if name.startswith(TMP_PREFIX):
-                        yield path
-                    elif not self.local and name.endswith(".zarr") and not self.fs.exists(path + MARKER):
-                        yield path
+        for _, name, path in self._object_entries():
+            if name.startswith(TMP_PREFIX):
+                yield path
+            elif not self.local and name.endswith(".zarr") and not self.fs.exists(path + MARKER):
+                yield path
         for d in ("manifests", "cache", "builds"):
             if self.fs.exists(self._path(d)):
                 for name in _names(self.fs, self._path(d)):
