@@ -39,3 +39,16 @@ def example_ct(tmp_path_factory):
 
     dest = Path(os.environ.get("XSPINE_EXAMPLE_DIR", Path.home() / ".cache" / "xspine" / "example-ct"))
     return fetch_example_ct(dest)
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory):
+    """The tiny manifest built through every stage once (read-only for tests: copy to modify)."""
+    from xspine_data.pipeline import build
+
+    from helpers import TINY_MANIFEST, TINY_PIPELINE
+
+    root = tmp_path_factory.mktemp("tiny") / "store"
+    res = build(str(TINY_MANIFEST), str(TINY_PIPELINE), str(root), workers=1)
+    assert res.ok, res.record
+    return root

@@ -18,16 +18,23 @@ def test_build_status_verify_gc(tmp_path):
     r = runner.invoke(app, ["build", *TINY, "--store", store, "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "import: 2 built, 0 reused, 0 failed" in r.output
+    assert "ssm: 3 built" in r.output and "plan: 4 built" in r.output and "trajectories 8 rows" in r.output
     r = runner.invoke(app, ["build", *TINY, "--store", store, "--dry-run"])
     assert r.exit_code == 0 and "2 cached, 0 to build" in r.output
+    assert "plan: 4 units: 4 cached, 0 to build" in r.output
     r = runner.invoke(app, ["status", "--store", store])
     assert r.exit_code == 0 and "import: 2 planned, 2 built, 0 missing, 0 failed" in r.output
     r = runner.invoke(app, ["verify", "--store", store])
-    assert r.exit_code == 0 and "verified 2 objects: 0 problem(s)" in r.output
+    assert r.exit_code == 0 and "verified 9 objects: 0 problem(s)" in r.output
     r = runner.invoke(app, ["gc", "--store", store])
     assert r.exit_code == 0 and "gc: 0 objects, 0 temporaries" in r.output
     r = runner.invoke(model_app, ["info", "--store", store])
     assert r.exit_code == 0 and "2 subjects, 4 vertebrae" in r.output
+    png = tmp_path / "plan.png"
+    r = runner.invoke(app, ["show", "tiny-01/L1", "--out", str(png), "--store", store])
+    assert r.exit_code == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    r = runner.invoke(app, ["show", "tiny-01/T4", "--out", str(png), "--store", store])
+    assert r.exit_code == 1 and "not in the trajectories table" in r.output
     # damage one chunk: verify names the object and exits 1
     chunk = next(p for p in sorted(Path(store, "objects").rglob("*")) if p.is_file() and "c" in p.parts and "ct" in p.parts)
     data = bytearray(chunk.read_bytes())
@@ -40,7 +47,7 @@ def test_build_status_verify_gc(tmp_path):
 def test_build_with_a_bad_row_exits_1_and_names_it(tmp_path):
     m = tmp_path / "m.csv"
     m.write_text("subject,ct,seg\nok,\"phantom:seed=1,levels=L1,inplane=1.5\",\nbad,nothere.nii.gz,nothere-seg.nii.gz\n")
-    r = runner.invoke(app, ["build", "--manifest", str(m), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1"])
+    r = runner.invoke(app, ["build", "--manifest", str(m), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1", "--until", "import"])
     assert r.exit_code == 1
     assert "FAILED import/bad" in r.output and "nothere.nii.gz" in r.output and "does not exist" in r.output
     assert "import: 1 built, 0 reused, 1 failed" in r.output
@@ -61,7 +68,7 @@ def test_phantom_command_writes_a_buildable_manifest(tmp_path):
     assert r.exit_code == 0, r.output
     assert (out / "phantom-000" / "segmentations" / "vertebrae_L1.nii.gz").exists()
     assert (out / "phantom-001" / "truth.json").exists()
-    r = runner.invoke(app, ["build", "--manifest", str(out / "manifest.csv"), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1"])
+    r = runner.invoke(app, ["build", "--manifest", str(out / "manifest.csv"), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1", "--until", "import"])
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["phantom", str(out), "--format", "nifti"])
     assert r.exit_code == 1 and "--format" in r.output

@@ -22,7 +22,7 @@ def test_import_real_ct(example_ct, tmp_path):
     manifest = write_manifest(tmp_path / "m.csv", [{"subject": "cxr", "ct": str(example_ct["cxr.nii.gz"]), "seg": str(example_ct["mask.nii.gz"]), "dataset": "diffdrr"}])
     pipe = tmp_path / "p.toml"
     pipe.write_text("[import]\nspacing_mm = 1.5\nlevels = \"T1-L5\"\n")
-    res = build(str(manifest), str(pipe), str(tmp_path / "store"), workers=1)
+    res = build(str(manifest), str(pipe), str(tmp_path / "store"), workers=1, until="import")
     assert res.ok, res.record
     st = Store(tmp_path / "store")
     subj = st.read_table("subjects").to_pylist()[0]
@@ -42,3 +42,22 @@ def test_import_real_ct(example_ct, tmp_path):
     assert c["T1"][2] > c["T12"][2] > c["L3"][2]
     g = st.open_object("import", subj["key"])
     assert set(np.unique(g["labels"][...])) - {0} == {LABEL_MAPS["v2"][lv] for lv in expected_levels}
+
+
+def test_plan_a_real_vertebra(example_ct, tmp_path):
+    """T8 of the real CT, planned with a small phantom atlas at the CI resolution:
+    both pedicles accepted, angles in the range of adult morphometry
+    (REFERENCE.md: T8 transverse 9 deg, sagittal 12 deg), isthmus width of a
+    mid-thoracic pedicle (4-9 mm)."""
+    manifest = write_manifest(tmp_path / "m.csv", [{"subject": "cxr", "ct": str(example_ct["cxr.nii.gz"]), "seg": str(example_ct["mask.nii.gz"])}])
+    pipe = tmp_path / "p.toml"
+    pipe.write_text('[import]\nspacing_mm = 1.0\nlevels = "T8"\n[ssm]\natlas_subjects = 4\ntemplate_spacing_mm = 2.5\n')
+    res = build(str(manifest), str(pipe), str(tmp_path / "store"), workers=1)
+    assert res.ok, res.record
+    t = Store(tmp_path / "store").read_table("trajectories").to_pandas()
+    assert len(t) == 2 and t.accepted.all(), t.reason.tolist()
+    assert t.transverse_deg.between(3, 17).all() and t.sagittal_deg.between(5, 25).all()
+    assert t.isthmus_width_mm.between(4, 9).all() and (t.mean_wall_mm > 2).all()
+    # the two sides mirror each other about the vertebra's midline
+    d = np.stack(t.direction.to_numpy())
+    assert abs(t.transverse_deg.iloc[0] - t.transverse_deg.iloc[1]) < 4 and d[0, 0] * d[1, 0] < 0

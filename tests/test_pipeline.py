@@ -63,6 +63,8 @@ def _snapshot(store_root):
 
 
 def _build(root, rows, store, **kw):
+    """The runner's mechanics on the import stage (the later stages are tested in test_plan)."""
+    kw.setdefault("until", "import")
     return build(_manifest(root, rows), str(TINY_PIPELINE), str(store), workers=1, **kw)
 
 
@@ -221,7 +223,7 @@ def test_parquet_manifest_and_embedded_demo_plan(tmp_path):
 
     m = tmp_path / "m.parquet"
     pd.DataFrame([{"subject": "p1", "ct": "phantom:seed=1,levels=L1,inplane=1.5", "seg": ""}]).to_parquet(m)
-    assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1).ok
+    assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1, until="import").ok
     # no arguments: the embedded demo manifest with the packaged default pipeline
     plan = build(None, None, str(tmp_path / "demo"), dry_run=True).plan
     assert [u.subject for u in plan.units] == ["demo-01", "demo-02", "demo-03"]
@@ -230,7 +232,7 @@ def test_parquet_manifest_and_embedded_demo_plan(tmp_path):
 
 def test_tables_of_one_build_share_a_generation(tmp_path):
     manifest = REPO / "manifests" / "tiny.csv"
-    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1, until="import")
     st = Store(tmp_path / "s")
     gens = {st.read_table(n).schema.metadata[b"xspine.generation"] for n in ("subjects", "vertebrae")}
     assert len(gens) == 1
@@ -238,7 +240,7 @@ def test_tables_of_one_build_share_a_generation(tmp_path):
 
 def test_gc_refuses_a_store_without_manifests(tmp_path):
     manifest = REPO / "manifests" / "tiny.csv"
-    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1, until="import")
     shutil.rmtree(tmp_path / "s" / "manifests")
     with pytest.raises(StoreError, match="no manifests"):
         gc(Store(tmp_path / "s"))
@@ -248,11 +250,11 @@ def test_gc_refuses_a_store_without_manifests(tmp_path):
 
 def test_damaged_cached_object_fails_its_unit_only(tmp_path):
     manifest = REPO / "manifests" / "tiny.csv"
-    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1, until="import")
     st = Store(tmp_path / "s")
     ref = next(st.iter_objects())
     (Path(st.object_path(ref.stage, ref.key)) / "zarr.json").write_text("{not json")
-    res = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    res = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1, until="import")
     (failed,) = res.record["stages"]["import"]["failed"]
     assert "damaged" in failed["cause"] and ref.key in failed["file"]
     assert len(res.record["stages"]["import"]["reused"]) == 1

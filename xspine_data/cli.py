@@ -51,7 +51,7 @@ def _open_store(root: str):
 def _report_failure(u) -> None:
     """One line per failed unit: stage/subject (file): cause."""
     where = f" ({u.file})" if u.file else ""
-    typer.secho(f"FAILED {u.stage}/{u.subject}{where}: {u.error}", fg="red", err=True)
+    typer.secho(f"FAILED {u.stage}/{u.name}{where}: {u.error}", fg="red", err=True)
 
 
 @app.command()
@@ -72,21 +72,24 @@ def build(
 
     bar = {}
 
-    def on_plan(plan):
-        for stage in plan.stages:
-            n = len([u for u in plan.units if u.stage == stage])
-            typer.echo(
-                f"{stage}: {n} units: {plan.count(stage, 'cached')} cached, {plan.count(stage, 'build')} to build, "
-                f"{plan.count(stage, 'failed')} failing"
-            )
-        for u in plan.units:
+    def on_plan(plan, stage):
+        units = plan.of(stage)
+        skipped = plan.count(stage, "skipped")
+        typer.echo(
+            f"{stage}: {len(units)} units: {plan.count(stage, 'cached')} cached, {plan.count(stage, 'build')} to build, "
+            f"{plan.count(stage, 'failed')} failing" + (f", {skipped} skipped" if skipped else "")
+            + (f" (+ those of {plan.pending[stage]} subject(s) not imported yet)" if plan.pending.get(stage) else "")
+        )
+        for u in units:
             if u.status == "failed":
                 _report_failure(u)
             elif dry_run:
-                typer.echo(f"  {u.status:7s} {u.stage}/{u.subject} {u.key[:12]}")
-        todo = sum(1 for u in plan.units if u.status == "build")
+                typer.echo(f"  {u.status:7s} {u.stage}/{u.name} {u.key[:12]}")
+        if "bar" in bar:
+            bar.pop("bar").close()
+        todo = plan.count(stage, "build")
         if todo and not dry_run:
-            bar["bar"] = tqdm(total=todo, desc="building", unit="unit", file=sys.stderr, disable=None)
+            bar["bar"] = tqdm(total=todo, desc=f"building {stage}", unit="unit", file=sys.stderr, disable=None)
 
     def on_done(u):
         if "bar" in bar:
@@ -104,7 +107,8 @@ def build(
         return
     rec = res.record
     for stage, s in rec["stages"].items():
-        typer.echo(f"{stage}: {len(s['built'])} built, {len(s['reused'])} reused, {len(s['failed'])} failed")
+        skipped = f", {len(s['skipped'])} skipped" if s.get("skipped") else ""
+        typer.echo(f"{stage}: {len(s['built'])} built, {len(s['reused'])} reused, {len(s['failed'])} failed{skipped}")
     typer.echo("tables: " + ", ".join(f"{k} {v} rows" for k, v in res.tables.items()) + f"; store {store}; {rec['seconds']:.1f} s")
     if not res.ok:
         typer.secho("build finished with failures (see above and the build record)", fg="red", err=True)
@@ -125,7 +129,7 @@ def status(store: str = STORE_OPT):
     for stage, v in s["stages"].items():
         typer.echo(f"{stage}: {v['planned']} planned, {v['built']} built, {v['missing']} missing, {v['failed']} failed")
         for f in v["failures"]:
-            typer.echo(f"  failed {f['subject']}{' (' + f['file'] + ')' if f.get('file') else ''}: {f['cause']}")
+            typer.echo(f"  failed {f.get('unit', f['subject'])}{' (' + f['file'] + ')' if f.get('file') else ''}: {f['cause']}")
     typer.echo("objects: " + (", ".join(f"{k} {n}" for k, n in s["objects"].items()) or "none"))
     typer.echo("tables: " + (", ".join(f"{k} {n} rows" for k, n in s["tables"].items()) or "none"))
 
@@ -184,6 +188,25 @@ def phantom(
     for s in specs:
         typer.echo(s.to_uri())
     typer.echo(f"{len(specs)} subjects in {out}; manifest {manifest}")
+
+
+@app.command()
+@_friendly
+def show(
+    item: str = typer.Argument(..., help="What to draw: SUBJECT/LEVEL (a planned vertebra), e.g. demo-01/L1."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output picture (.png)."),
+    store: str = STORE_OPT,
+):
+    """Draw a planned vertebra: axial, sagittal and en-face CT slices with its trajectories."""
+    from .show import plan_figure
+
+    st = _open_store(store)
+    parts = item.strip("/").split("/")
+    if len(parts) not in (2, 3):
+        _fail(f"expected SUBJECT/LEVEL (e.g. demo-01/L1). Got {item!r} instead")
+    if out.suffix.lower() != ".png":
+        _fail(f"expected a .png output for a plan picture. Got {out} instead")
+    typer.echo(f"wrote {plan_figure(st, parts[0], parts[1], str(out))}")
 
 
 @app.command("fetch-example")

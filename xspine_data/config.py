@@ -70,16 +70,121 @@ class ImportParams:
 
 
 @dataclass(frozen=True)
+class SsmParams:
+    """Stage ``ssm`` (per level): the atlas and the shape model built from it.
+
+    atlas : "phantom" (the default: phantom subjects whose pedicle axes are
+        known by construction) or the path of an atlas CSV (columns subject,
+        level, mesh, annotations; optional frame RAS|LPS for the mesh), paths
+        relative to the CSV; annotations are 3D Slicer markups (.mrk.json).
+    atlas_subjects, atlas_first_seed : the phantom atlas: seeds first..first+n-1
+        (kept away from the seeds of dataset phantoms).
+    template_spacing_mm : edge length of the decimated template (correspondence density).
+    variance_kept : share of the shape variance the PCA modes keep.
+    min_members : fewer usable atlas members than this fail the level.
+    """
+
+    atlas: str = "phantom"
+    atlas_subjects: int = 8
+    atlas_first_seed: int = 9001
+    template_spacing_mm: float = 1.5
+    variance_kept: float = 0.95
+    min_members: int = 3
+
+    def __post_init__(self):
+        _coerce_floats(self)
+        _positive(self, "atlas_subjects", 2, 200)
+        _positive(self, "atlas_first_seed", 0, 2**31 - 1)
+        _positive(self, "template_spacing_mm", 0.5, 5.0)
+        _positive(self, "variance_kept", 0.5, 1.0)
+        _positive(self, "min_members", 2, 200)
+        if not self.atlas:
+            raise ConfigError("Expected atlas = \"phantom\" or the path of an atlas CSV. Got an empty string instead.")
+
+    @property
+    def is_phantom(self) -> bool:
+        return self.atlas == "phantom"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class PlanParams:
+    """Stage ``plan`` (per vertebra): propagation, candidates and filtering.
+
+    cannula_radius_mm : the graded cylinder's radius (2 mm diameter).
+    min_mean_wall_mm : candidates with a lower mean wall distance are rejected.
+    offset_mm, offset_step_mm : entry offsets across the axis (a disc).
+    offset_max_mm : if no candidate within ``offset_mm`` passes, the disc
+        widens by ``offset_mm`` at a time up to this radius.
+    tilt_deg, tilt_step_deg : axis tilts about the entry (a cone).
+    max_dock_mm : the cannula must be fully in the bone this close to the entry.
+    max_entry_shift_mm : how far along the line the entry may move from the
+        propagated one (more: the line leaves the bone on the way).
+    step_mm : sampling step of the clearance profile.
+    exact_checks : best-ranked candidates re-checked exactly before giving up.
+    rank_cap_mm : when ranking candidates, clearance beyond this counts as
+        this (0: off, the study's plain mean). See ``planning`` for why.
+    max_fit_rmse_mm : an SSM fit worse than this rejects the vertebra.
+    min_length_share : a trajectory shorter than this share of the level's
+        atlas mean length is rejected (a fit gone wrong puts the target short).
+    fit_regularisation, residual_sigma_mm : see geometry.ssm.fit_ssm.
+    """
+
+    cannula_radius_mm: float = 1.0
+    min_mean_wall_mm: float = 1.0
+    offset_mm: float = 1.0
+    offset_step_mm: float = 0.5
+    offset_max_mm: float = 3.0
+    tilt_deg: float = 0.0
+    tilt_step_deg: float = 1.0
+    max_dock_mm: float = 6.0
+    max_entry_shift_mm: float = 6.0
+    step_mm: float = 0.5
+    exact_checks: int = 5
+    rank_cap_mm: float = 0.0
+    max_fit_rmse_mm: float = 3.0
+    min_length_share: float = 0.5
+    fit_regularisation: float = 1.0
+    residual_sigma_mm: float = 4.0
+
+    def __post_init__(self):
+        _coerce_floats(self)
+        _positive(self, "cannula_radius_mm", 0.1, 5.0)
+        _positive(self, "min_mean_wall_mm", 0.0, 10.0)
+        _positive(self, "offset_mm", 0.0, 10.0)
+        _positive(self, "offset_step_mm", 0.05, 5.0)
+        _positive(self, "offset_max_mm", 0.0, 10.0)
+        _positive(self, "tilt_deg", 0.0, 20.0)
+        _positive(self, "tilt_step_deg", 0.1, 10.0)
+        _positive(self, "max_dock_mm", 0.5, 30.0)
+        _positive(self, "max_entry_shift_mm", 0.5, 30.0)
+        _positive(self, "step_mm", 0.05, 2.0)
+        _positive(self, "exact_checks", 1, 100)
+        _positive(self, "rank_cap_mm", 0.0, 50.0)
+        _positive(self, "max_fit_rmse_mm", 0.1, 20.0)
+        _positive(self, "min_length_share", 0.0, 1.0)
+        _positive(self, "fit_regularisation", 0.0, 1e6)
+        _positive(self, "residual_sigma_mm", 0.0, 50.0)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
 class Pipeline:
     """A whole recipe. ``source`` says where it was read from (not hashed)."""
 
     name: str = "default"
     description: str = ""
     import_: ImportParams = field(default_factory=ImportParams)
+    ssm: SsmParams = field(default_factory=SsmParams)
+    plan: PlanParams = field(default_factory=PlanParams)
     source: str = "<defaults>"
 
 
-_STAGES = {"import": ("import_", ImportParams)}
+_STAGES = {"import": ("import_", ImportParams), "ssm": ("ssm", SsmParams), "plan": ("plan", PlanParams)}
 
 
 def load_pipeline(path: str | Path | None = None) -> Pipeline:
@@ -110,6 +215,10 @@ def parse_pipeline(text: str, source: str) -> Pipeline:
         else:
             known = ["name", "description", *_STAGES]
             raise ConfigError(f"{source}: unknown pipeline key {key!r}. Expected one of {known}.")
+    ssm = kwargs.get("ssm")
+    if ssm is not None and not ssm.is_phantom and not Path(ssm.atlas).expanduser().is_absolute():
+        base = Path(source).parent if source not in ("default", "<defaults>") else Path.cwd()
+        kwargs["ssm"] = dataclasses.replace(ssm, atlas=str((base / Path(ssm.atlas).expanduser()).resolve()))
     return Pipeline(**kwargs)
 
 
@@ -129,13 +238,17 @@ def _build(cls, table, where: str):
 
 
 def _coerce_floats(obj) -> None:
-    """Float fields hold finite floats (so 15 and 15.0 hash alike, and inf never reaches a key)."""
+    """Float fields hold finite floats (so 15 and 15.0 hash alike, and inf never reaches a key); int fields hold ints."""
     for f in dataclasses.fields(obj):
         if f.type == "float":
             v = getattr(obj, f.name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"Expected a finite number for {f.name}. Got {v!r} instead.")
             object.__setattr__(obj, f.name, float(v))
+        elif f.type == "int":
+            v = getattr(obj, f.name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"Expected a whole number for {f.name}. Got {v!r} instead.")
 
 
 def _positive(obj, name: str, lo: float, hi: float) -> None:

@@ -19,36 +19,44 @@ from typing import Callable
 
 import pyarrow as pa
 
-from . import __version__
+from . import __version__, atlas
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
-from .errors import ConfigError, InputError, StoreError, XspineError
+from .errors import InputError, StoreError, XspineError, ConfigError
 from .executor import make_executor
 from .manifest import Manifest, SubjectInput, read_manifest
-from .stages import import_ct
+from .stages import import_ct, plan as plan_stage, ssm as ssm_stage
 from .store import Store
 from .store.hashing import DigestCache, canonical_json, sha256_text
 from .store.tables import to_table
 
-#: Stages in dependency order. Each module has NAME, VERSION, TABLES, unit_inputs, key_for, run.
-STAGES = (import_ct,)
+#: Stages in dependency order. Each module has NAME, VERSION, TABLES, key_for and run(payload, params, inputs, key, store).
+STAGES = (import_ct, ssm_stage, plan_stage)
 STAGE_NAMES = tuple(s.NAME for s in STAGES)
 
 
 @dataclass
 class Unit:
-    """One unit of work: a stage applied to one subject (more kinds with later stages)."""
+    """One unit of work: a stage applied to a subject (import), a level (ssm) or a vertebra (plan).
+
+    status: cached | build | built | failed | skipped (nothing to build: rows written as they are)."""
 
     stage: str
-    subject: str
+    subject: str = ""
+    level: str = ""
     key: str = ""
-    status: str = "build"  # cached | build | built | failed
+    status: str = "build"
     inputs: dict = field(default_factory=dict)
-    payload: SubjectInput | None = None
+    payload: SubjectInput | str | None = None
     rows: dict | None = None
     error: str | None = None
     file: str | None = None
     traceback: str | None = None
+    seconds: float = 0.0  # wall time of the build (built and failed units)
+
+    @property
+    def name(self) -> str:
+        return "/".join(p for p in (self.subject, self.level) if p)
 
 
 @dataclass
@@ -57,13 +65,18 @@ class BuildPlan:
     pipeline: Pipeline
     stages: tuple[str, ...]
     units: list[Unit]
+    #: stage -> subjects whose units of that stage wait on an earlier stage still to build (dry runs)
+    pending: dict[str, int] = field(default_factory=dict)
 
     def count(self, stage: str, status: str) -> int:
         return sum(1 for u in self.units if u.stage == stage and u.status == status)
 
+    def of(self, stage: str) -> list[Unit]:
+        return [u for u in self.units if u.stage == stage]
+
 
 def stage_params(pipeline: Pipeline, stage: str):
-    return {"import": pipeline.import_}[stage]
+    return {"import": pipeline.import_, "ssm": pipeline.ssm, "plan": pipeline.plan}[stage]
 
 
 def stages_until(until: str | None) -> tuple[str, ...]:
@@ -74,39 +87,109 @@ def stages_until(until: str | None) -> tuple[str, ...]:
     return STAGE_NAMES[: STAGE_NAMES.index(until) + 1]
 
 
-def plan_build(manifest: Manifest, pipeline: Pipeline, store: Store, stages: tuple[str, ...], cache: DigestCache) -> BuildPlan:
-    """Keys and cache status of every unit; input problems become failed units."""
-    units: list[Unit] = []
-    for err in manifest.errors:
-        units.append(Unit("import", err.subject or "?", status="failed", error=err.cause, file=err.file))
-    params = pipeline.import_
-    for s in sorted(manifest.subjects, key=lambda s: s.subject):
+def _cached(u: Unit, store: Store) -> None:
+    """Mark ``u`` cached if its object exists (reading its rows), else leave it to build."""
+    if not store.has(u.stage, u.key):
+        return
+    try:
+        u.rows = store.read_meta(u.stage, u.key)["rows"]
+        u.status = "cached"
+    except Exception as e:  # damaged metadata: the object cannot be rewritten, only removed
+        u.status, u.file = "failed", store.object_path(u.stage, u.key)
+        u.error = f"cached object is damaged ({type(e).__name__}); run xspine-data verify, delete it, rebuild"
+
+
+def _plan_import(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
+    for err in plan.manifest.errors:
+        plan.units.append(Unit("import", err.subject or "?", status="failed", error=err.cause, file=err.file))
+    params = plan.pipeline.import_
+    for s in sorted(plan.manifest.subjects, key=lambda s: s.subject):
         u = Unit("import", s.subject, payload=s)
+        plan.units.append(u)
         try:
             u.inputs = import_ct.unit_inputs(s, cache)
         except InputError as e:
             u.status, u.error, u.file = "failed", e.cause, e.file
-            units.append(u)
             continue
         u.key = import_ct.key_for(params, u.inputs)
-        if store.has("import", u.key):
-            try:
-                u.rows = store.read_meta("import", u.key)["rows"]
-                u.status = "cached"
-            except Exception as e:  # damaged metadata: the object cannot be rewritten, only removed
-                u.status, u.file = "failed", store.object_path("import", u.key)
-                u.error = f"cached object is damaged ({type(e).__name__}); run xspine-data verify, delete it, rebuild"
-        units.append(u)
-    return BuildPlan(manifest, pipeline, stages, units)
+        _cached(u, store)
 
 
-def _run_unit(stage: str, subject: SubjectInput, params, inputs: dict, key: str, store_root: str) -> dict:
+def _imported_levels(plan: BuildPlan) -> list[tuple[Unit, list[str]]]:
+    """Import units with known outputs and the vertebra levels they hold; counts the others as pending."""
+    out, waiting = [], 0
+    for u in plan.of("import"):
+        if u.rows is not None:
+            out.append((u, [r["level"] for r in u.rows["vertebrae"]]))
+        elif u.status == "build":
+            waiting += 1
+    for stage in ("ssm", "plan"):
+        if waiting and stage in plan.stages:
+            plan.pending[stage] = waiting
+    return out
+
+
+def _plan_ssm(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
+    params = plan.pipeline.ssm
+    covered = atlas.atlas_levels(params)
+    wanted = {lv for _, lvs in _imported_levels(plan) for lv in lvs if lv in covered}
+    for lv in sorted(wanted, key=ALL_LEVELS.index):
+        u = Unit("ssm", level=lv, payload=lv, inputs=atlas.inputs_for(params, plan.pipeline.import_, lv, cache))
+        u.key = ssm_stage.key_for(params, u.inputs)
+        _cached(u, store)
+        plan.units.append(u)
+
+
+def _plan_plan(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
+    params = plan.pipeline.plan
+    models = {u.level: u for u in plan.of("ssm")}
+    for imp, levels in _imported_levels(plan):
+        for lv in levels:
+            u = Unit("plan", imp.subject, lv, payload=imp.payload)
+            plan.units.append(u)
+            model = models.get(lv)
+            u.inputs = {"subject": imp.subject, "level": lv, "import": imp.key, "ssm": model.key if model else ""}
+            if model is None:
+                u.status = "skipped"
+                u.rows = {"trajectories": plan_stage.rejected_rows(imp.payload, lv, u.inputs, "", f"no atlas members for level {lv}")}
+                continue
+            if model.status == "failed":
+                u.status, u.error = "failed", f"the shape model of {lv} failed to build: {model.error}"
+                continue
+            u.key = plan_stage.key_for(params, u.inputs)
+            _cached(u, store)
+
+
+_PLANNERS = {"import": _plan_import, "ssm": _plan_ssm, "plan": _plan_plan}
+
+
+def plan_stage_units(plan: BuildPlan, stage: str, store: Store, cache: DigestCache) -> None:
+    """Add the units of ``stage`` (with keys and cache status) to ``plan``."""
+    _PLANNERS[stage](plan, store, cache)
+
+
+def plan_build(manifest: Manifest, pipeline: Pipeline, store: Store, stages: tuple[str, ...], cache: DigestCache) -> BuildPlan:
+    """Keys and cache status of every unit that can be known without building
+    (a dry run): later stages see only the outputs of units already cached."""
+    plan = BuildPlan(manifest, pipeline, stages, [])
+    for stage in stages:
+        plan_stage_units(plan, stage, store, cache)
+    return plan
+
+
+def _run_unit(stage: str, payload, params, inputs: dict, key: str, store_root: str) -> dict:
     """Executor task: build one unit, return {"rows": ...} or {"error": ...} (never raises)."""
+    started = time.perf_counter()
+    out = _run_stage(stage, payload, params, inputs, key, store_root)
+    out["seconds"] = round(time.perf_counter() - started, 3)
+    return out
+
+
+def _run_stage(stage: str, payload, params, inputs: dict, key: str, store_root: str) -> dict:
     try:
         store = Store(store_root)
-        if stage == "import":
-            return {"rows": import_ct.run(subject, params, inputs, key, store)}
-        return {"error": f"unknown stage {stage!r}"}
+        mod = STAGES[STAGE_NAMES.index(stage)]
+        return {"rows": mod.run(payload, params, inputs, key, store)}
     except InputError as e:
         return {"error": e.cause, "file": e.file}
     except XspineError as e:
@@ -115,25 +198,30 @@ def _run_unit(stage: str, subject: SubjectInput, params, inputs: dict, key: str,
         return {"error": "out of memory"}
     except Exception as e:  # a bug or an unforeseen input: record it, keep building the others
         first_line = str(e).splitlines()[0] if str(e) else ""
-        return {"error": f"unexpected {type(e).__name__}: {first_line}", "file": subject.ct, "traceback": traceback.format_exc()}
+        file = payload.ct if isinstance(payload, SubjectInput) and stage == "import" else None
+        return {"error": f"unexpected {type(e).__name__}: {first_line}", "file": file, "traceback": traceback.format_exc()}
 
 
-def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callable[[Unit], None] | None = None) -> None:
-    """Build the units of ``plan`` that need it, in place."""
-    todo = [u for u in plan.units if u.status == "build"]
+def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callable[[Unit], None] | None = None, stage: str | None = None) -> None:
+    """Build the units of ``plan`` (of ``stage``, or all) that need it, in place."""
+    todo = [u for u in plan.units if u.status == "build" and (stage is None or u.stage == stage)]
     if not todo:
         return
-    params = stage_params(plan.pipeline, "import")
-    tasks = [(u.stage, u.payload, params, u.inputs, u.key, store.root) for u in todo]
+    tasks = [(u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, store.root) for u in todo]
     executor = make_executor(workers, len(tasks))
     for i, out in executor.map_unordered(_run_unit, tasks):
         u = todo[i]
+        u.seconds = out.get("seconds", 0.0)
         if "rows" in out:
             u.status, u.rows = "built", out["rows"]
         else:
             u.status, u.error, u.file, u.traceback = "failed", out["error"], out.get("file"), out.get("traceback")
         if on_done:
             on_done(u)
+
+
+def _sort_key(r: dict):
+    return (str(r.get("subject", "")), ALL_LEVELS.index(r["level"]) if "level" in r else -1, str(r.get("side", "")))
 
 
 def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
@@ -143,17 +231,17 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
     the same ``xspine.generation`` (a digest of all their rows) in its
     metadata, so a reader can tell tables written together from a mix left
     by an interrupted write; unchanged content gives unchanged bytes."""
+    failed = [(u.subject or None, u.level or None) for u in plan.units if u.status == "failed"]
     tables, all_rows = {}, {}
     for stage in plan.stages:
         mod = STAGES[STAGE_NAMES.index(stage)]
-        failed = {u.subject for u in plan.units if u.stage == stage and u.status == "failed"}
         for table in mod.TABLES:
             rows = []
-            for u in plan.units:
-                if u.stage == stage and u.rows is not None:
+            for u in plan.of(stage):
+                if u.rows is not None:
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table])
-            rows.extend(_previous_rows(store, table, failed))
-            rows.sort(key=lambda r: (r["subject"], ALL_LEVELS.index(r["level"]) if "level" in r else -1))
+            rows.extend(_previous_rows(store, stage, table, failed))
+            rows.sort(key=_sort_key)
             tables[table], all_rows[table] = to_table(table, rows), rows
     generation = sha256_text(canonical_json(all_rows)).encode()
     for name, t in tables.items():
@@ -161,34 +249,41 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
     return {name: t.num_rows for name, t in tables.items()}
 
 
-def _decorate(row: dict, subject: SubjectInput) -> dict:
+def _decorate(row: dict, payload) -> dict:
     """Manifest-level columns (not part of the key) come from the current manifest."""
-    row = dict(row, dataset=subject.dataset, stale=False)
-    if "tags" in row:
-        row["tags"] = subject.tags
+    row = dict(row, stale=False)
+    if isinstance(payload, SubjectInput):
+        row["dataset"] = payload.dataset
+        if "tags" in row:
+            row["tags"] = payload.tags
     return row
 
 
-def _previous_rows(store: Store, table: str, subjects: set[str]) -> list[dict]:
-    """Last good rows of subjects whose unit failed this time."""
-    if not subjects:
+def _previous_rows(store: Store, stage: str, table: str, failed: list[tuple[str | None, str | None]]) -> list[dict]:
+    """Last good rows of the subjects / levels / vertebrae whose unit failed this time."""
+    if not failed:
         return []
     old = store.read_table(table)
     if old is None:
         return []
-    return [dict(r, stale=True) for r in old.to_pylist() if r["subject"] in subjects and store.has("import", r["key"])]
+
+    def hit(r: dict) -> bool:
+        return any((s is None or s == r.get("subject")) and (lv is None or lv == r.get("level")) for s, lv in failed)
+
+    return [dict(r, stale=True) for r in old.to_pylist() if hit(r) and r["key"] and store.has(stage, r["key"])]
 
 
 def build_record(plan: BuildPlan, store: Store, started: float, until: str | None) -> dict:
     stages = {}
     for stage in plan.stages:
-        us = [u for u in plan.units if u.stage == stage]
+        us = plan.of(stage)
         stages[stage] = {
             "planned": len(us),
-            "reused": [{"subject": u.subject, "key": u.key} for u in us if u.status == "cached"],
-            "built": [{"subject": u.subject, "key": u.key} for u in us if u.status == "built"],
+            "reused": [_entry(u) for u in us if u.status == "cached"],
+            "built": [{**_entry(u), "seconds": u.seconds} for u in us if u.status == "built"],
+            "skipped": [{**_entry(u), "why": u.rows and next(iter(u.rows.values()))[0].get("reason", "")} for u in us if u.status == "skipped"],
             "failed": [
-                {"subject": u.subject, "file": u.file, "cause": u.error, **({"traceback": u.traceback} if u.traceback else {})}
+                {**_entry(u), "file": u.file, "cause": u.error, "seconds": u.seconds, **({"traceback": u.traceback} if u.traceback else {})}
                 for u in us
                 if u.status == "failed"
             ],
@@ -206,6 +301,10 @@ def build_record(plan: BuildPlan, store: Store, started: float, until: str | Non
         "stages": stages,
         "ok": not any(u.status == "failed" for u in plan.units),
     }
+
+
+def _entry(u: Unit) -> dict:
+    return {"unit": u.name, "subject": u.subject, "level": u.level, "key": u.key}
 
 
 @dataclass
@@ -228,28 +327,38 @@ def build(
     workers: int | None = None,
     dry_run: bool = False,
     wait_s: float = 0.0,
-    on_plan: Callable[[BuildPlan], None] | None = None,
+    on_plan: Callable[[BuildPlan, str], None] | None = None,
     on_done: Callable[[Unit], None] | None = None,
 ) -> BuildResult:
-    """Plan and (unless ``dry_run``) run a build; config errors raise before any work."""
+    """Plan and (unless ``dry_run``) run a build, stage by stage (a stage's
+    units are known once the stage before it has run); config errors raise
+    before any work. ``on_plan(plan, stage)`` is called once a stage is planned."""
     started = time.time()
     stages = stages_until(until)
     pipe = load_pipeline(pipeline)
     man = read_manifest(manifest)
+    if "ssm" in stages and not pipe.ssm.is_phantom:
+        atlas.read_atlas_csv(pipe.ssm.atlas)  # a broken atlas stops the build before any work
     store = Store(store_root)
     if dry_run:
-        plan = plan_build(man, pipe, store, stages, DigestCache(store.read_cache("file-digests")))
-        if on_plan:
-            on_plan(plan)
+        plan = BuildPlan(man, pipe, stages, [])
+        cache = DigestCache(store.read_cache("file-digests"))
+        for stage in stages:
+            plan_stage_units(plan, stage, store, cache)
+            if on_plan:
+                on_plan(plan, stage)
         return BuildResult(plan, None, {})
     with store.lock(wait_s):
         cache = DigestCache(store.read_cache("file-digests"))
-        plan = plan_build(man, pipe, store, stages, cache)
-        if cache.dirty:
-            store.write_cache("file-digests", cache.entries)
-        if on_plan:
-            on_plan(plan)
-        execute(plan, store, workers, on_done)
+        plan = BuildPlan(man, pipe, stages, [])
+        for stage in stages:
+            plan_stage_units(plan, stage, store, cache)
+            if cache.dirty:
+                store.write_cache("file-digests", cache.entries)
+                cache.dirty = False
+            if on_plan:
+                on_plan(plan, stage)
+            execute(plan, store, workers, on_done, stage)
         tables = write_tables(plan, store)
         record = build_record(plan, store, started, until)
         store.write_build_record(record)
@@ -295,7 +404,7 @@ def verify(store: Store) -> list[str]:
             continue
         stage = _table_stage(name)
         for k in sorted(set(t.column("key").to_pylist())):
-            if not store.has(stage, k):
+            if k and not store.has(stage, k):  # "" = a row with no object (e.g. a level without atlas)
                 problems.append(f"table {name}: rows point at missing object {stage}/{k}")
     return problems
 

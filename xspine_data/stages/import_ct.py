@@ -82,7 +82,7 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
     else:
         ct = totalseg.load_volume(subject.ct, sid)
         seg = totalseg.read_segmentation(subject.seg, ct, sid, subject.label_map)
-    out = _process(sid, ct, seg, "phantom" if subject.is_phantom else subject.seg, params)
+    out = process(sid, ct, seg, "phantom" if subject.is_phantom else subject.seg, params)
     rows = _rows(subject, inputs, key, ct, seg, out)
     meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": rows}
     attrs = {
@@ -125,7 +125,7 @@ class _Part:
     truncated: bool  # touches the border of the input image
 
 
-def _process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> dict:
+def process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> dict:
     parts = _source_parts(sid, seg, seg_file, params)
     grid = _crop_grid(ct, parts, params)
     hu = resample(ct.data, ct.affine, grid, order=1, cval=-1000.0)

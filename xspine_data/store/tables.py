@@ -68,6 +68,64 @@ SCHEMAS: dict[str, pa.Schema] = {
         ],
         "one row per imported vertebra, T1-L5 (stage import)",
     ),
+    "ssm": _schema(
+        "ssm",
+        [
+            ("level", _cat),
+            ("key", pa.string()),
+            ("atlas", pa.string()),  # "phantom" or the atlas CSV
+            ("n_members", pa.int32()),
+            ("members", pa.list_(pa.string())),
+            ("n_modes", pa.int32()),
+            ("mode_stdev_mm", pa.list_(pa.float64())),  # RMS vertex displacement at 1 sd, per mode
+            ("template_vertices", pa.int32()),
+            ("registration_rmse_mm", pa.float64()),  # template -> member, mean over members
+            ("registration_rmse_max_mm", pa.float64()),
+            ("notes", pa.string()),  # atlas members left out and why
+            ("stale", pa.bool_()),
+        ],
+        "one row per level's statistical shape model (stage ssm)",
+    ),
+    "trajectories": _schema(
+        "trajectories",
+        [
+            ("subject", _cat),
+            ("dataset", _cat),
+            ("level", _cat),
+            ("side", _cat),  # left | right (patient)
+            ("trajectory", pa.string()),  # id: subject/level/side
+            ("key", pa.string()),  # the plan object
+            ("import_key", pa.string()),
+            ("ssm_key", pa.string()),
+            ("accepted", pa.bool_()),
+            ("reason", pa.string()),  # why not accepted ("" when accepted)
+            ("entry_mm", _xyz),  # on the bone surface
+            ("target_mm", _xyz),
+            ("direction", _xyz),  # unit, entry -> target
+            ("length_mm", pa.float64()),
+            ("mean_wall_mm", pa.float64()),  # clearance of the axis, from full docking to the target
+            ("min_wall_mm", pa.float64()),
+            ("dock_depth_mm", pa.float64()),  # entry -> where the 2 mm cylinder is fully in the bone
+            ("breach", pa.bool_()),  # the cylinder touches the surface after docking (python-fcl)
+            ("ssm_rmse_mm", pa.float64()),  # surface fit error of the level's SSM
+            ("n_candidates", pa.int32()),
+            ("n_valid", pa.int32()),  # candidates that passed the screen
+            ("offset_mm", pa.float64()),  # chosen entry offset from the propagated one
+            ("tilt_deg", pa.float64()),
+            ("transverse_deg", pa.float64()),  # medial angle in the vertebra frame
+            ("sagittal_deg", pa.float64()),  # caudal angle in the vertebra frame
+            ("reference_entry_mm", _xyz),  # propagated from the atlas, before the search
+            ("reference_target_mm", _xyz),
+            ("isthmus_found", pa.bool_()),
+            ("isthmus_centre_mm", _xyz),
+            ("isthmus_normal", _xyz),  # plane normal (the trajectory direction)
+            ("isthmus_width_mm", pa.float64()),  # mediolateral
+            ("isthmus_height_mm", pa.float64()),
+            ("isthmus_area_mm2", pa.float64()),
+            ("stale", pa.bool_()),
+        ],
+        "one row per pedicle, accepted or not (stage plan)",
+    ),
 }
 
 

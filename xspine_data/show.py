@@ -1,0 +1,130 @@
+"""Pictures a person can judge a plan by (the study's Fig. 6 style).
+
+``plan_figure``: three oblique CT slices through one vertebra, in its own
+frame (from the SSM pose), with the vertebra's outline and the planned
+trajectories drawn in (green accepted, red rejected; dots: entry and
+target; dashed: the propagated reference before the candidate search):
+
+- *axial*: the plane through both trajectories (spanned by the vertebra's
+  left-right axis and their mean direction);
+- *sagittal*: the plane through the right trajectory and the vertebra's
+  superior axis (the left one if only it was planned);
+- *en face*: across the mean direction through the isthmus centres, the view
+  down the pedicles (the AP "pedicle oval"), with the isthmus outlines.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import XspineError
+
+PIXEL_MM = 0.25
+HALF_MM = 40.0
+_COLOURS = {True: "#2ca02c", False: "#d62728"}
+
+
+def _plane_sample(volume: np.ndarray, affine: np.ndarray, centre, u, v, order: int) -> np.ndarray:
+    """Sample ``volume`` on a plane (centre + a u + b v, |a|, |b| <= HALF_MM); rows run along -v."""
+    g = np.arange(-HALF_MM, HALF_MM + 1e-9, PIXEL_MM)
+    a, b = np.meshgrid(g, -g)  # image rows top (+v) to bottom
+    world = centre + a[..., None] * u + b[..., None] * v
+    ijk = (world - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
+    return ndimage.map_coordinates(volume, np.moveaxis(ijk, -1, 0), order=order, mode="constant", cval=volume.min() if order else 0)
+
+
+def _project(p, centre, u, v):
+    d = np.asarray(p) - centre
+    return d @ u, d @ v
+
+
+def plan_figure(store, subject: str, level: str, out: str) -> str:
+    """Draw the plan of ``subject``'s ``level`` into ``out`` (PNG); returns ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    traj = store.read_table("trajectories")
+    if traj is None:
+        raise XspineError(f"Expected a trajectories table in store {store.root}. Got none (build the plan stage first).")
+    rows = [r for r in traj.to_pylist() if r["subject"] == subject and r["level"] == level]
+    if not rows:
+        known = sorted({f"{r['subject']}/{r['level']}" for r in traj.to_pylist()})
+        raise XspineError(f"Expected a planned vertebra. Got {subject}/{level}, which is not in the trajectories table (e.g. {', '.join(known[:5])}).")
+    sub = store.open_object("import", rows[0]["import_key"])
+    ct, labels = np.asarray(sub["ct"][...], np.float32), np.asarray(sub["labels"][...])
+    affine = np.asarray(sub.attrs["affine"])
+    label = next(r["label"] for r in store.read_table("vertebrae").to_pylist() if r["subject"] == subject and r["level"] == level)
+    mask = (labels == label).astype(np.float32)
+    pose = np.eye(4)
+    if rows[0]["key"] and store.has("plan", rows[0]["key"]):
+        g = store.open_object("plan", rows[0]["key"])
+        if "pose" in g:
+            pose = np.asarray(g["pose"][...])
+    right, sup = pose[:3, 0], pose[:3, 2]
+    planned = [r for r in rows if r["length_mm"] > 0]
+    if not planned:
+        raise XspineError(f"{subject}/{level}: nothing to draw ({rows[0]['reason']}).")
+    dirs = np.array([r["direction"] for r in planned])
+    mean_dir = dirs.mean(axis=0) / np.linalg.norm(dirs.mean(axis=0))
+    mids = np.array([(np.array(r["entry_mm"]) + np.array(r["target_mm"])) / 2 for r in planned])
+    ist = [np.array(r["isthmus_centre_mm"]) for r in planned if r["isthmus_found"]]
+    fwd = mean_dir - (mean_dir @ right) * right
+    fwd /= np.linalg.norm(fwd)
+    side_row = next((r for r in planned if r["side"] == "right"), planned[0])
+    d_side = np.array(side_row["direction"])
+    s_u = d_side - (d_side @ sup) * sup
+    s_u /= np.linalg.norm(s_u)
+    s_v = sup - (sup @ s_u) * s_u
+    s_v /= np.linalg.norm(s_v)
+    e_u = right
+    e_v = np.cross(mean_dir, right)
+    e_v = e_v * np.sign(e_v @ sup)
+    views = [
+        ("axial (through both trajectories)", mids.mean(axis=0), right, fwd, False),
+        (f"sagittal ({side_row['side']} trajectory)", (np.array(side_row["entry_mm"]) + np.array(side_row["target_mm"])) / 2, s_u, s_v, False),
+        ("en face (down the pedicles, at the isthmus)", np.mean(ist, axis=0) if ist else mids.mean(axis=0), e_u, e_v, True),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), dpi=110)
+    ext = [-HALF_MM, HALF_MM, -HALF_MM, HALF_MM]
+    for ax, (title, c, u, v, en_face) in zip(axes, views):
+        img = _plane_sample(ct, affine, c, u, v, order=1)
+        ax.imshow(img, cmap="gray", vmin=-300, vmax=1300, extent=ext)
+        ax.contour(np.flipud(_plane_sample(mask, affine, c, u, v, order=1)), levels=[0.5], colors="#1f77b4", linewidths=0.8, extent=ext)
+        for r in rows:
+            if r["length_mm"] <= 0:
+                continue
+            col = _COLOURS[bool(r["accepted"])]
+            if en_face:
+                if r["isthmus_found"] and r["key"] and store.has("plan", r["key"]) and f"isthmus/{r['side']}" in store.open_object("plan", r["key"]):
+                    poly = np.asarray(store.open_object("plan", r["key"])[f"isthmus/{r['side']}"][...])
+                    pu, pv = _project(poly, c, u, v)
+                    ax.plot(pu, pv, color="#ff7f0e", lw=1.2)
+                # where the axis crosses this plane
+                e, d = np.array(r["entry_mm"]), np.array(r["direction"])
+                t = ((c - e) @ mean_dir) / (d @ mean_dir)
+                ax.plot(*_project(e + t * d, c, u, v), "+", color=col, ms=12, mew=2)
+                continue
+            (eu, ev), (tu, tv) = _project(r["entry_mm"], c, u, v), _project(r["target_mm"], c, u, v)
+            ax.plot([eu, tu], [ev, tv], color=col, lw=2)
+            ax.plot([eu], [ev], "o", color=col, ms=5)
+            ax.plot([tu], [tv], "s", color=col, ms=5)
+            (ru, rv), (qu, qv) = _project(r["reference_entry_mm"], c, u, v), _project(r["reference_target_mm"], c, u, v)
+            ax.plot([ru, qu], [rv, qv], "--", color="#ffdd57", lw=1)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("mm")
+        ax.set_xlim(-HALF_MM, HALF_MM)
+        ax.set_ylim(-HALF_MM, HALF_MM)
+    lines = [
+        f"{r['side']}: {'accepted' if r['accepted'] else 'rejected'}, mean wall {r['mean_wall_mm']:.2f} mm, "
+        f"transverse {r['transverse_deg']:.1f} deg, sagittal {r['sagittal_deg']:.1f} deg, isthmus {r['isthmus_width_mm']:.1f} x {r['isthmus_height_mm']:.1f} mm"
+        + ("" if r["accepted"] else f" ({r['reason'][:70]})")
+        for r in rows
+    ]
+    fig.suptitle(f"{subject} {level}: planned trajectories (SSM fit RMSE {rows[0]['ssm_rmse_mm']:.2f} mm)\n" + "\n".join(lines), fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out

@@ -1,0 +1,181 @@
+"""Stage ``plan`` (per vertebra): propagated, filtered transpedicular trajectories.
+
+Inputs: the vertebra's mesh (from the subject's import store) and its
+level's shape model (from the ``ssm`` stage); see ``xspine_data.planning``.
+
+Plan store (one Zarr group)::
+
+    pose              (4, 4) float64  SSM model frame -> world RAS+ mm
+    coeffs            (K,) float64    shape coefficients (stdev units)
+    fit_vertices      (N, 3) float32  the fitted model surface, world mm (faces: the SSM's)
+    trajectories      (2, 2, 3) float64  [left, right] x [entry, target], world mm
+    reference         (2, 2, 3) float64  the propagated (entry, target) before the search
+    isthmus/<side>    (P, 3) float64  outline of the isthmus cross-section, world mm
+    attrs: subject, level, sides (the table rows), frame
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import PlanParams
+from ..errors import InputError
+from ..manifest import SubjectInput
+from ..planning import SIDES, SidePlan, plan_vertebra
+from ..store.hashing import artifact_key
+from . import ssm as ssm_stage
+
+NAME = "plan"
+VERSION = "1"
+TABLES = ("trajectories",)
+#: a mesh smaller than this is a fragment, not a vertebra to plan on
+MIN_MESH_FACES = 500
+
+
+def key_for(params: PlanParams, inputs: dict) -> str:
+    return artifact_key(NAME, VERSION, params.to_dict(), inputs)
+
+
+def run(subject: SubjectInput, params: PlanParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
+    sid, level = subject.subject, inputs["level"]
+    g = store.open_object("import", inputs["import"])
+    where = f"{store.object_path('import', inputs['import'])} meshes/{level}"
+    if f"meshes/{level}/vertices" not in g:
+        raise InputError(f"no mesh of {level} in the subject store", subject=sid, file=where)
+    vertices = np.asarray(g[f"meshes/{level}/vertices"][...])
+    faces = np.asarray(g[f"meshes/{level}/faces"][...])
+    problem = mesh_problem(vertices, faces)
+    if problem:
+        rows = rejected_rows(subject, level, inputs, key, f"mesh unusable: {problem}")
+        store.write_object(NAME, key, {}, {"subject": sid, "level": level}, _meta(params, inputs, rows))
+        return {"trajectories": rows}
+    model = ssm_stage.load(store, inputs["ssm"])
+    seed = int(key[:8], 16)  # the subsampling of the fit is seeded from the key
+    fit, sides = plan_vertebra(model, vertices, faces, params, seed=seed)
+    rows = [_row(subject, level, inputs, key, fit.rmse_mm, sp) for sp in sides]
+    arrays = {
+        "pose": (fit.pose, None),
+        "coeffs": (fit.coeffs, None),
+        "fit_vertices": (fit.vertices.astype(np.float32), None),
+        "trajectories": (np.array([[sp.corridor.entry, sp.corridor.target] for sp in sides]), None),
+        "reference": (np.array([[sp.reference_entry, sp.reference_target] for sp in sides]), None),
+    }
+    for sp in sides:
+        if sp.isthmus is not None:
+            arrays[f"isthmus/{sp.side}"] = (sp.isthmus.polygon, None)
+    attrs = {"subject": sid, "level": level, "frame": "world RAS+ mm", "sides": list(SIDES)}
+    store.write_object(NAME, key, arrays, attrs, _meta(params, inputs, rows))
+    return {"trajectories": rows}
+
+
+def mesh_problem(vertices: np.ndarray, faces: np.ndarray) -> str:
+    """Why a vertebra mesh cannot be planned on ('' if it can)."""
+    import trimesh
+
+    if len(faces) < MIN_MESH_FACES:
+        return f"{len(faces)} triangles (under {MIN_MESH_FACES}: a fragment)"
+    if not np.all(np.isfinite(vertices)):
+        return "non-finite vertex coordinates"
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if not mesh.is_watertight:
+        return "not closed (watertight)"
+    if mesh.volume < 1000.0:
+        return f"encloses {mesh.volume / 1000:.2f} ml (under 1 ml)"
+    return ""
+
+
+def _meta(params: PlanParams, inputs: dict, rows: list[dict]) -> dict:
+    return {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": {"trajectories": rows}}
+
+
+_ZERO3 = [0.0, 0.0, 0.0]
+
+
+def rejected_rows(subject: SubjectInput, level: str, inputs: dict, key: str, reason: str) -> list[dict]:
+    """Rows for a vertebra that could not be planned at all (no numbers to report)."""
+    return [
+        {
+            **_ids(subject, level, side, inputs, key),
+            "accepted": False,
+            "reason": reason,
+            "entry_mm": _ZERO3,
+            "target_mm": _ZERO3,
+            "direction": _ZERO3,
+            "length_mm": 0.0,
+            "mean_wall_mm": 0.0,
+            "min_wall_mm": 0.0,
+            "dock_depth_mm": 0.0,
+            "breach": False,
+            "ssm_rmse_mm": 0.0,
+            "n_candidates": 0,
+            "n_valid": 0,
+            "offset_mm": 0.0,
+            "tilt_deg": 0.0,
+            "transverse_deg": 0.0,
+            "sagittal_deg": 0.0,
+            "reference_entry_mm": _ZERO3,
+            "reference_target_mm": _ZERO3,
+            **_no_isthmus(),
+        }
+        for side in SIDES
+    ]
+
+
+def _ids(subject: SubjectInput, level: str, side: str, inputs: dict, key: str) -> dict:
+    return {
+        "subject": subject.subject,
+        "dataset": subject.dataset,
+        "level": level,
+        "side": side,
+        "trajectory": f"{subject.subject}/{level}/{side}",
+        "key": key,
+        "import_key": inputs.get("import", ""),
+        "ssm_key": inputs.get("ssm", ""),
+    }
+
+
+def _no_isthmus() -> dict:
+    return {
+        "isthmus_found": False,
+        "isthmus_centre_mm": _ZERO3,
+        "isthmus_normal": _ZERO3,
+        "isthmus_width_mm": 0.0,
+        "isthmus_height_mm": 0.0,
+        "isthmus_area_mm2": 0.0,
+    }
+
+
+def _row(subject: SubjectInput, level: str, inputs: dict, key: str, rmse: float, sp: SidePlan) -> dict:
+    c = sp.corridor
+    ist = sp.isthmus
+    isthmus = _no_isthmus() if ist is None else {
+        "isthmus_found": True,
+        "isthmus_centre_mm": [float(v) for v in ist.centre],
+        "isthmus_normal": [float(v) for v in ist.normal],
+        "isthmus_width_mm": ist.width_mm,
+        "isthmus_height_mm": ist.height_mm,
+        "isthmus_area_mm2": ist.area_mm2,
+    }
+    return {
+        **_ids(subject, level, sp.side, inputs, key),
+        "accepted": sp.accepted,
+        "reason": sp.reason,
+        "entry_mm": [float(v) for v in c.entry],
+        "target_mm": [float(v) for v in c.target],
+        "direction": [float(v) for v in c.direction],
+        "length_mm": c.length_mm,
+        "mean_wall_mm": c.mean_wall_mm,
+        "min_wall_mm": c.min_wall_mm,
+        "dock_depth_mm": c.depth_in_mm,
+        "breach": c.breach,
+        "ssm_rmse_mm": float(rmse),
+        "n_candidates": sp.n_candidates,
+        "n_valid": sp.n_valid,
+        "offset_mm": sp.offset_mm,
+        "tilt_deg": sp.tilt_deg,
+        "transverse_deg": sp.transverse_deg,
+        "sagittal_deg": sp.sagittal_deg,
+        "reference_entry_mm": [float(v) for v in sp.reference_entry],
+        "reference_target_mm": [float(v) for v in sp.reference_target],
+        **isthmus,
+    }

@@ -1,0 +1,72 @@
+"""Stage ``ssm`` (per level): the level's shape model from the configured atlas.
+
+Keyed by the atlas (phantom seeds and the import params that mesh them, or
+the digests of a user atlas's files) and the SSM params, never by the
+dataset's subjects, so adding subjects re-plans no one.
+
+SSM store (one Zarr group)::
+
+    mean              (N, 3) float64  mean vertices, model frame mm
+    faces             (F, 3) int32    template topology, outward
+    mean_landmarks    (4, 3) float64  left entry, left target, right entry, right target
+    modes             (K, N + 4, 3) float64  orthonormal PCA modes (vertices, then landmarks)
+    stdev             (K,) float64    mm along each mode
+    registration_rmse (n,) float64    template -> member surface RMSE, mm
+    attrs: level, members, landmarks, frame, notes
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import atlas
+from ..config import SsmParams
+from ..errors import InputError
+from ..geometry.ssm import LANDMARKS, ShapeModel, build_ssm
+from ..store.hashing import artifact_key
+
+NAME = "ssm"
+VERSION = "1"
+TABLES = ("ssm",)
+
+
+def key_for(params: SsmParams, inputs: dict) -> str:
+    # the atlas's path is not content: its files' digests are in ``inputs``
+    p = dict(params.to_dict(), atlas="phantom" if params.is_phantom else "csv")
+    return artifact_key(NAME, VERSION, p, inputs)
+
+
+def run(level: str, params: SsmParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
+    members, notes = atlas.members_for(params, inputs)
+    if len(members) < params.min_members:
+        why = f"{len(members)} usable atlas member(s) for {level}, need {params.min_members}"
+        raise InputError(why + (f" ({'; '.join(notes)})" if notes else ""), subject=f"atlas {level}", file=None if params.is_phantom else params.atlas)
+    model = build_ssm(level, members, params.template_spacing_mm, params.variance_kept)
+    frame = "vertebra frame: x right, y anterior, z superior, mm" if params.is_phantom else "frame of the first atlas member, world RAS+ mm"
+    attrs = {"level": level, "members": model.members, "landmarks": list(LANDMARKS), "frame": frame, "notes": notes}
+    rows = [_row(level, key, params, model, notes)]
+    store.write_object(NAME, key, {k: (v, None) for k, v in model.to_arrays().items()}, attrs, {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": {"ssm": rows}})
+    return {"ssm": rows}
+
+
+def load(store, key: str) -> ShapeModel:
+    g = store.open_object(NAME, key)
+    arrays = {k: np.asarray(g[k][...]) for k in ("mean", "faces", "mean_landmarks", "modes", "stdev", "registration_rmse")}
+    return ShapeModel.from_arrays(g.attrs["level"], list(g.attrs["members"]), arrays)
+
+
+def _row(level: str, key: str, params: SsmParams, model: ShapeModel, notes: list[str]) -> dict:
+    var = model.stdev**2
+    return {
+        "level": level,
+        "key": key,
+        "atlas": params.atlas,
+        "n_members": len(model.members),
+        "members": model.members,
+        "n_modes": int(len(var)),
+        "mode_stdev_mm": [float(s / np.sqrt(model.n_vertices)) for s in model.stdev],
+        "template_vertices": model.n_vertices,
+        "registration_rmse_mm": float(np.mean(model.registration_rmse)),
+        "registration_rmse_max_mm": float(np.max(model.registration_rmse)),
+        "notes": "; ".join(notes),
+    }
