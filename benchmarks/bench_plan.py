@@ -92,7 +92,7 @@ def stage_seconds(store: Store, stage: str, last_only: bool = False) -> pd.DataF
     for rec in records[-1:] if last_only else records:
         for e in store.read_json(rec)["stages"].get(stage, {}).get("built", []):
             rows.append({"unit": e["unit"], "level": e["level"], "seconds": e["seconds"]})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=["unit", "level", "seconds"])
 
 
 def main() -> None:

@@ -69,10 +69,10 @@ def test_corridor_through_a_rod_along_its_axis():
     entry_s, dock_s, mean, mn, score, reason = evaluate_fast(rod, pts, dirs, 0.0, 40.0, rules)
     assert np.array_equal(score, mean)  # uncapped: the plain mean
     assert reason[0] == 0 and abs(entry_s[0]) <= 0.25 and dock_s[0] == pytest.approx(1.0, abs=0.3)
-    c = evaluate_exact(rod, pts[0], dirs[0], 0.0, dock_s[0], 40.0, rules)
-    assert not c.breach and c.reason == ""
+    c = evaluate_exact(rod, pts[0], dirs[0], 0.0, 40.0, rules)
+    assert not c.breach and c.reason == "" and c.depth_in_mm == pytest.approx(1.0, abs=0.26)
     # along the axis, clearance = the distance to the nearer of mantle (4 mm) and cap
-    depth = np.arange(dock_s[0], 40.0 + 1e-9, 0.25)
+    depth = np.arange(c.depth_in_mm, 40.0 + 1e-9, 0.25)
     assert c.mean_wall_mm == pytest.approx(np.minimum(4.0, depth).mean(), abs=0.02)  # chord sag of the mesh
     # the best-ranked candidate is the centred one: every offset loses wall distance
     assert np.all(reason == 0) and int(np.argmax(mean)) == 0
@@ -87,6 +87,49 @@ def test_offsets_that_bring_the_cannula_within_its_radius_of_the_wall_are_reject
     *_, reason = evaluate_fast(rod, pts, dirs, 0.0, 40.0, CorridorRules(step_mm=0.25))
     r = np.hypot(offs[:, 0], offs[:, 1])
     assert np.all(reason[r < 1.1] == 0) and np.all(reason[r > 1.3] != 0)
+
+
+def _slabs_mesh(gap_mm, spacing=0.5):
+    """Two bars along z: a 2 mm plate (z 36..38) and, ``gap_mm`` below it, a long body."""
+    g = np.arange(-8, 8 + 1e-9, spacing)
+    gz = np.arange(-2, 42 + 1e-9, spacing)
+    x, y, z = np.meshgrid(g, g, gz, indexing="ij")
+    side = np.maximum(np.abs(x), np.abs(y)) - 5.0
+    plate = np.maximum(side, np.abs(z - 37.0) - 1.0)
+    body = np.maximum(side, np.abs(z - (18.0 - gap_mm / 2)) - (18.0 - gap_mm / 2))
+    v, f, _, _ = measure.marching_cubes(np.minimum(plate, body), 0.0, spacing=(spacing,) * 3)
+    mesh = trimesh.Trimesh(v + [g[0], g[0], gz[0]], f)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def test_a_line_that_crosses_bone_leaves_and_reenters_is_rejected():
+    m = _slabs_mesh(gap_mm=3.0)
+    s = BoneSurface(m.vertices, m.faces)
+    rules = CorridorRules(step_mm=0.25)
+    p, d = np.array([[0.0, 0.0, 38.0]]), np.array([[0.0, 0.0, -1.0]])  # propagated entry on the plate
+    *_, reason = evaluate_fast(s, p, d, 0.0, 30.0, rules)
+    assert reason[0] == 6
+    # entering the body directly (the plate far behind, outside the search window) is fine
+    *_, reason = evaluate_fast(s, p - [0, 0, 5.0], d, 0.0, 25.0, CorridorRules(step_mm=0.25, max_entry_shift_mm=2.0))
+    assert reason[0] == 0
+
+
+def test_each_rejection_reason_is_reported():
+    m = _rod(radius=4.0, height=60.0)
+    s = BoneSurface(m.vertices, m.faces)
+    down = np.array([[0.0, 0.0, -1.0]])
+    # target beyond the far cap
+    assert evaluate_fast(s, np.array([[0.0, 0.0, 30.0]]), down, 0.0, 70.0, CorridorRules())[-1][0] == 1
+    # reference entry 10 mm deep inside: the surface is 10 mm from where it should be
+    assert evaluate_fast(s, np.array([[0.0, 0.0, 20.0]]), down, 0.0, 30.0, CorridorRules())[-1][0] == 2
+    # grazing along the mantle, 3.5 mm off the axis: never 1 mm inside
+    assert evaluate_fast(s, np.array([[3.5, 0.0, 30.0]]), down, 0.0, 30.0, CorridorRules())[-1][0] == 3
+    # a wall requirement above what the rod offers
+    assert evaluate_fast(s, np.array([[0.0, 0.0, 30.0]]), down, 0.0, 30.0, CorridorRules(min_mean_wall_mm=4.5))[-1][0] == 4
+    c = evaluate_exact(s, np.array([3.5, 0.0, 30.0]), down[0], 0.0, 30.0, CorridorRules())
+    assert c.reason.startswith("cannula not fully in the bone")
 
 
 def _hourglass_mesh(spacing=0.25):

@@ -1,7 +1,7 @@
 """Pinned values: a change here means every existing store rebuilds (keys) or that
 cached phantom imports are stale (phantom output). Both need a deliberate version bump.
 
-- Keys: if `test_tiny_keys_are_pinned` fails, a default, the key recipe or a stage
+- Keys: if `test_tiny_keys_are_pinned` (or the ssm/plan one) fails, a default, the key recipe or a stage
   VERSION changed. If that was meant, update the pinned keys below.
 - Phantom output: if `test_phantom_output_is_pinned` fails, the generator's output
   changed: bump PHANTOM_VERSION in xspine_data/anatomy/phantom.py and regenerate the
@@ -29,6 +29,19 @@ def test_tiny_keys_are_pinned():
     params = load_pipeline(TINY_PIPELINE).import_
     keys = {s.subject: import_ct.key_for(params, import_ct.unit_inputs(s, DigestCache())) for s in read_manifest(TINY_MANIFEST).subjects}
     assert keys == PINNED_KEYS
+
+
+def test_tiny_ssm_and_plan_keys_are_pinned():
+    """The L1 shape model of the tiny pipeline and tiny-01's L1 plan (keys only:
+    the SSM holds the atlas seeds, PHANTOM_VERSION and the import params)."""
+    from xspine_data import atlas
+    from xspine_data.stages import plan, ssm
+
+    p = load_pipeline(TINY_PIPELINE)
+    key = ssm.key_for(p.ssm, atlas.inputs_for(p.ssm, p.import_, "L1", DigestCache()))
+    assert key == "186ef3218161cdf939ab2fedaa2ed6b056ef28edfb450df8b575ce5ee9f067f2"
+    inputs = {"subject": "tiny-01", "level": "L1", "import": PINNED_KEYS["tiny-01"], "ssm": key}
+    assert plan.key_for(p.plan, inputs) == "7a854857e37b965c39eb5b5880c1ba0c20fb005a985b259df2c22ec9dc9ea702"
 
 
 def test_phantom_output_is_pinned():

@@ -193,3 +193,17 @@ def test_a_broken_vertebra_mesh_gives_rejected_rows_with_the_reason(tmp_path):
     assert [r["side"] for r in rows] == ["left", "right"]
     assert all(not r["accepted"] and r["reason"] == "mesh unusable: 12 triangles (under 500: a fragment)" for r in rows)
     assert st.has("plan", "p" * 64)  # cached: the same broken mesh is not re-planned
+
+
+def test_a_failed_level_keeps_its_last_good_rows_only_for_current_subjects(user_atlas, tmp_path):
+    """Stale rows come back for the subjects still in the manifest, never for one removed."""
+    atlas = tmp_path / "atlas"
+    shutil.copytree(user_atlas, atlas)
+    pipe = _pipeline_with_atlas(tmp_path, atlas / "atlas.csv")
+    two = [{"subject": "a", "ct": "phantom:seed=11,levels=L1,inplane=1.2,slice=2.5"}, {"subject": "b", "ct": "phantom:seed=12,levels=L1,inplane=1.2,slice=2.5"}]
+    assert build(str(write_manifest(tmp_path / "m2.csv", two)), str(pipe), str(tmp_path / "s"), workers=1).ok
+    (atlas / "case9002.mrk.json").unlink()  # the L1 model can no longer be built
+    res = build(str(write_manifest(tmp_path / "m1.csv", two[:1])), str(pipe), str(tmp_path / "s"), workers=1)
+    assert not res.ok
+    t = Store(tmp_path / "s").read_table("trajectories").to_pandas()
+    assert set(t.subject.astype(str)) == {"a"} and t.stale.all() and len(t) == 2

@@ -69,9 +69,12 @@ def read_atlas_csv(path: str | Path) -> list[AtlasRow]:
     extra = [c for c in df.columns if c not in ATLAS_COLUMNS + ("frame",)]
     if missing or extra:
         raise ConfigError(f"{path}: expected columns {list(ATLAS_COLUMNS)} (+ optional frame). Got missing {missing}, unknown {extra} instead.")
-    rows = []
+    rows, seen = [], set()
     for i, r in enumerate(df.to_dict("records")):
         level, frame = r["level"].strip(), (r.get("frame", "") or "RAS").strip().upper()
+        if (r["subject"].strip(), level) in seen:
+            raise ConfigError(f"{path} line {i + 2}: subject {r['subject'].strip()!r} has {level} twice.")
+        seen.add((r["subject"].strip(), level))
         if level not in PROCEDURE_LEVELS:
             raise ConfigError(f"{path} line {i + 2}: expected a level in T1-L5. Got {level!r} instead.")
         if frame not in ("RAS", "LPS"):
@@ -90,11 +93,21 @@ def atlas_levels(params: SsmParams) -> set[str]:
 def inputs_for(params: SsmParams, import_params: ImportParams, level: str, cache: DigestCache) -> dict:
     """What identifies a level's atlas besides the SSM params (no paths: digests and seeds)."""
     if params.is_phantom:
-        return {"level": level, "atlas": "phantom", "seeds": [s.seed for s in phantom_specs(params, level)], "phantom_version": PHANTOM_VERSION, "import": import_params.to_dict()}
-    members = {}
-    for r in read_atlas_csv(params.atlas):
-        if r.level == level:
-            members[r.subject] = {"mesh": _digest(cache, r.mesh), "annotations": _digest(cache, r.annotations), "frame": r.frame}
+        from .stages.import_ct import VERSION as import_version  # the atlas meshes are made by the import code
+
+        return {
+            "level": level,
+            "atlas": "phantom",
+            "seeds": [s.seed for s in phantom_specs(params, level)],
+            "phantom_version": PHANTOM_VERSION,
+            "import_version": import_version,
+            "import": import_params.to_dict(),
+        }
+    members = [  # a list in CSV order: the first member is the template
+        {"subject": r.subject, "mesh": _digest(cache, r.mesh), "annotations": _digest(cache, r.annotations), "frame": r.frame}
+        for r in read_atlas_csv(params.atlas)
+        if r.level == level
+    ]
     return {"level": level, "atlas": "csv", "members": members}
 
 

@@ -193,7 +193,7 @@ def phantom(
 @app.command()
 @_friendly
 def show(
-    item: str = typer.Argument(..., help="What to draw: SUBJECT/LEVEL (a planned vertebra), e.g. demo-01/L1."),
+    item: str = typer.Argument(..., help="What to draw: SUBJECT/LEVEL (a planned vertebra, both sides), e.g. demo-01/L1."),
     out: Path = typer.Option(..., "--out", "-o", help="Output picture (.png)."),
     store: str = STORE_OPT,
 ):
@@ -202,7 +202,7 @@ def show(
 
     st = _open_store(store)
     parts = item.strip("/").split("/")
-    if len(parts) not in (2, 3):
+    if len(parts) != 2:
         _fail(f"expected SUBJECT/LEVEL (e.g. demo-01/L1). Got {item!r} instead")
     if out.suffix.lower() != ".png":
         _fail(f"expected a .png output for a plan picture. Got {out} instead")

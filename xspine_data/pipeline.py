@@ -22,7 +22,7 @@ import pyarrow as pa
 from . import __version__, atlas
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
-from .errors import InputError, StoreError, XspineError, ConfigError
+from .errors import ConfigError, InputError, StoreError, XspineError
 from .executor import make_executor
 from .manifest import Manifest, SubjectInput, read_manifest
 from .stages import import_ct, plan as plan_stage, ssm as ssm_stage
@@ -155,6 +155,8 @@ def _plan_plan(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
                 continue
             if model.status == "failed":
                 u.status, u.error = "failed", f"the shape model of {lv} failed to build: {model.error}"
+                # rejected rows stand in for the pedicles unless an earlier build's rows are kept
+                u.rows = {"trajectories": plan_stage.rejected_rows(imp.payload, lv, u.inputs, "", u.error)}
                 continue
             u.key = plan_stage.key_for(params, u.inputs)
             _cached(u, store)
@@ -232,21 +234,33 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
     metadata, so a reader can tell tables written together from a mix left
     by an interrupted write; unchanged content gives unchanged bytes."""
     failed = [(u.subject or None, u.level or None) for u in plan.units if u.status == "failed"]
+    # stale rows only for what this build still covers: manifest subjects (or ones that failed) and levels
+    keep = {s.subject for s in plan.manifest.subjects} | {u.subject for u in plan.units if u.status == "failed"} | {""}
     tables, all_rows = {}, {}
     for stage in plan.stages:
         mod = STAGES[STAGE_NAMES.index(stage)]
         for table in mod.TABLES:
             rows = []
             for u in plan.of(stage):
-                if u.rows is not None:
+                if u.rows is not None and u.status != "failed":
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table])
-            rows.extend(_previous_rows(store, stage, table, failed))
+            fresh = {_identity(r) for r in rows}
+            rows.extend(r for r in _previous_rows(store, stage, table, failed) if _identity(r) not in fresh and r.get("subject", "") in keep)
+            fresh = {_identity(r) for r in rows}
+            for u in plan.of(stage):  # stand-in rows of failed units, where no earlier row survives
+                if u.rows is not None and u.status == "failed":
+                    rows.extend(_decorate(r, u.payload) for r in u.rows[table] if _identity(r) not in fresh)
             rows.sort(key=_sort_key)
             tables[table], all_rows[table] = to_table(table, rows), rows
     generation = sha256_text(canonical_json(all_rows)).encode()
     for name, t in tables.items():
         store.write_table(name, t.replace_schema_metadata({**t.schema.metadata, b"xspine.generation": generation}))
     return {name: t.num_rows for name, t in tables.items()}
+
+
+def _identity(r: dict) -> tuple:
+    """What a row describes: (subject, level, side), any of them absent."""
+    return (r.get("subject", ""), r.get("level", ""), r.get("side", ""))
 
 
 def _decorate(row: dict, payload) -> dict:

@@ -111,12 +111,9 @@ def _plan_side(surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, pa
         if found[1] or radius >= params.offset_max_mm - 1e-9 or params.offset_mm <= 0:
             break
         radius = min(radius + params.offset_mm, params.offset_max_mm)
-    (pts, dirs, offs, tilts, entry_s, dock_s, reason), accepted, chosen, n_valid, why = found
-    j = chosen
-    j = chosen
-    e = refine_entry(surface, pts[j], dirs[j], entry_s[j], rules.step_mm) if reason[j] != 2 else entry_s[j]
-    dock = min(max(dock_s[j], e), length) if np.isfinite(dock_s[j]) else e  # never docked: profile from the entry
-    corridor = evaluate_exact(surface, pts[j], dirs[j], e, dock, length, rules)
+    (pts, dirs, offs, tilts, entry_s, reason), accepted, j, n_valid, why = found
+    e = refine_entry(surface, pts[j], dirs[j], entry_s[j], rules.step_mm) if reason[j] not in (1, 2) else entry_s[j]
+    corridor = evaluate_exact(surface, pts[j], dirs[j], min(e, length - rules.step_mm), length, rules)
     transverse, sagittal = vertebra_angles(corridor.direction, fit.pose, side)
     isthmus = find_isthmus(surface.mesh, corridor.entry, corridor.direction, corridor.length_mm, fit.pose[:3, 2])
     return SidePlan(
@@ -147,7 +144,7 @@ def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, para
     chosen, accepted, why = None, False, ""
     for j in valid[np.argsort(-score[valid], kind="stable")][: params.exact_checks]:
         e = refine_entry(surface, pts[j], dirs[j], entry_s[j], rules.step_mm)
-        c = evaluate_exact(surface, pts[j], dirs[j], e, max(dock_s[j], e), length, rules)
+        c = evaluate_exact(surface, pts[j], dirs[j], e, length, rules)
         if not c.reason:
             chosen, accepted = j, True
             break
@@ -158,4 +155,4 @@ def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, para
         why = REASONS[int(reason[chosen])]
     if not accepted:
         why = f"none of {len(pts)} candidates within {radius:g} mm acceptable ({len(valid)} passed the screen); best: {why}"
-    return (pts, dirs, offs, tilts, entry_s, dock_s, reason), accepted, int(chosen), int(len(valid)), why
+    return (pts, dirs, offs, tilts, entry_s, reason), accepted, int(chosen), int(len(valid)), why

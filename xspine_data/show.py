@@ -56,7 +56,10 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
     sub = store.open_object("import", rows[0]["import_key"])
     ct, labels = np.asarray(sub["ct"][...], np.float32), np.asarray(sub["labels"][...])
     affine = np.asarray(sub.attrs["affine"])
-    label = next(r["label"] for r in store.read_table("vertebrae").to_pylist() if r["subject"] == subject and r["level"] == level)
+    labels_of = {(r["subject"], r["level"]): r["label"] for r in store.read_table("vertebrae").to_pylist()}
+    if (subject, level) not in labels_of:
+        raise XspineError(f"Expected {subject}/{level} in the vertebrae table of {store.root}. It is missing (rebuild the store).")
+    label = labels_of[(subject, level)]
     mask = (labels == label).astype(np.float32)
     pose = np.eye(4)
     if rows[0]["key"] and store.has("plan", rows[0]["key"]):
@@ -102,9 +105,10 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
                     poly = np.asarray(store.open_object("plan", r["key"])[f"isthmus/{r['side']}"][...])
                     pu, pv = _project(poly, c, u, v)
                     ax.plot(pu, pv, color="#ff7f0e", lw=1.2)
-                # where the axis crosses this plane
+                # where the axis crosses this view's plane
                 e, d = np.array(r["entry_mm"]), np.array(r["direction"])
-                t = ((c - e) @ mean_dir) / (d @ mean_dir)
+                n = np.cross(u, v)
+                t = ((c - e) @ n) / (d @ n)
                 ax.plot(*_project(e + t * d, c, u, v), "+", color=col, ms=12, mew=2)
                 continue
             (eu, ev), (tu, tv) = _project(r["entry_mm"], c, u, v), _project(r["target_mm"], c, u, v)

@@ -9,7 +9,7 @@ Slicer (>= 4.11) writes one JSON file per markups node::
 
 Two ways of annotating a vertebra's trajectories are read:
 
-- **Lines** named ``left`` / ``right`` (case-insensitive; "L"/"R" too), two
+- **Lines** named ``left`` / ``right`` (case-insensitive), two
   control points each: the first is the entry, the second the target.
 - **Point lists** (``Fiducial``) whose control points are labelled
   ``left_entry``, ``left_target``, ``right_entry``, ``right_target``
@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import InputError
 
 SIDES = ("left", "right")
-_SIDE_ALIASES = {"left": "left", "l": "left", "right": "right", "r": "right"}
+_SIDE_ALIASES = {"left": "left", "right": "right"}  # not "L": Slicer names new lines L, L_1, ...
 
 
 def read_trajectories(path: str | Path, subject: str | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -61,7 +61,7 @@ def read_trajectories(path: str | Path, subject: str | None = None) -> dict[str,
             _put(points, side, "target", ras[1][1], fail)
         elif kind == "Fiducial":
             for label, p in ras:
-                m_ = re.fullmatch(r"(left|right|l|r)[ _-]+(entry|target)", label.strip().lower())
+                m_ = re.fullmatch(r"(left|right)[ _-]+(entry|target)", label.strip().lower())
                 if m_ is None:
                     raise fail(f"expected point labels like left_entry or right_target. Got {label!r} instead")
                 _put(points, _SIDE_ALIASES[m_.group(1)], m_.group(2), p, fail)

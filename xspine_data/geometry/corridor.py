@@ -11,8 +11,10 @@ surface anywhere.
 Two kinds of query, used for what each is good at:
 
 - ranking many candidates: clearance from a k-d tree over the mesh vertices
-  with the sign from the nearest vertex normal (upper bound of the true
-  distance by at most ~ edge^2 / (2 d): < 0.05 mm at 1 mm from a 0.5 mm mesh);
+  with the sign from the nearest vertex normal (an upper bound of the true
+  distance, by about edge^2 / (8 d): ~0.03 mm at 1 mm from a 0.5 mm mesh,
+  ~0.3 mm from a 1.5 mm one), so the screen can pass lines the exact check
+  then refuses, never the reverse;
 - deciding: the exact point-to-triangle distance (trimesh) for the reported
   wall distances, and a python-fcl collision of the solid cylinder against
   the triangle BVH for the breach (exact, no sampling between points).
@@ -78,10 +80,17 @@ class BoneSurface:
         return np.where(outward > 0, -d, d)
 
     def clearance_exact(self, points: np.ndarray) -> np.ndarray:
-        """(n, 3) -> (n,) exact distance to the triangles, signed by the closest triangle's normal."""
+        """(n, 3) -> (n,) exact distance to the triangles, signed (positive inside).
+
+        The sign comes from the closest triangle's normal; where the closest
+        point is on an edge or corner that normal can mislead, so where it
+        disagrees with the nearest vertex's normal a ray test decides."""
         closest, dist, tri = trimesh.proximity.closest_point(self.mesh, points)
-        outward = np.einsum("ij,ij->i", points - closest, self.mesh.face_normals[tri])
-        return np.where(outward > 0, -dist, dist)
+        inside = np.einsum("ij,ij->i", points - closest, self.mesh.face_normals[tri]) <= 0
+        unsure = inside != (self.clearance_fast(points) > 0)
+        if unsure.any():
+            inside[unsure] = self.mesh.contains(points[unsure])
+        return np.where(inside, dist, -dist)
 
     def cylinder_hits(self, start: np.ndarray, end: np.ndarray, radius: float) -> bool:
         """Does the solid cylinder of ``radius`` from ``start`` to ``end`` touch the surface?"""
@@ -129,7 +138,7 @@ def evaluate_fast(surface: BoneSurface, points: np.ndarray, directions: np.ndarr
     Returns per line: entry depth, dock depth, mean and min clearance, a
     ranking score (the mean of the clearance capped at ``cap_mm``; the plain
     mean when 0) and a reason code (0 ok, 1 target outside, 2 entry shifted,
-    3 no dock, 4 wall, 5 touches).
+    3 no dock, 4 wall, 5 touches, 6 re-enters).
     """
     s = profile_depths(rules, entry_depth - rules.max_entry_shift_mm, target_depth)
     pts = points[:, None, :] + s[None, :, None] * directions[:, None, :]
@@ -145,6 +154,8 @@ def evaluate_fast(surface: BoneSurface, points: np.ndarray, directions: np.ndarr
     entry_s = s[np.minimum(i_entry, n - 1)]
     reason[(reason == 0) & (np.abs(entry_s - entry_depth) > rules.max_entry_shift_mm - 1e-9) & (last_out >= 0)] = 2
     reason[(reason == 0) & (last_out < 0)] = 2  # inside all the way back: no posterior cortex found
+    before = np.arange(n)[None, :] < last_out[:, None]
+    reason[(reason == 0) & (inside & before).any(axis=1)] = 6  # bone before the entry: the line leaves and re-enters
     dock_ok = (c >= rules.radius_mm) & (np.arange(n)[None, :] >= i_entry[:, None])
     i_dock = np.where(dock_ok.any(axis=1), np.argmax(dock_ok, axis=1), n)
     dock_s = np.where(i_dock < n, s[np.minimum(i_dock, n - 1)], np.inf)
@@ -154,32 +165,41 @@ def evaluate_fast(surface: BoneSurface, points: np.ndarray, directions: np.ndarr
     mean = np.where(span, c, 0).sum(axis=1) / cnt
     mn = np.where(span, c, np.inf).min(axis=1)
     score = np.where(span, np.minimum(c, cap_mm) if cap_mm > 0 else c, 0).sum(axis=1) / cnt
-    reason[(reason == 0) & (mn < rules.radius_mm)] = 5
     reason[(reason == 0) & (mean < rules.min_mean_wall_mm)] = 4
+    reason[(reason == 0) & (mn < rules.radius_mm)] = 5
     return entry_s, dock_s, mean, mn, score, reason
 
 
 REASONS = {
     1: "target outside the bone",
-    2: "line leaves the bone before the target or misses the posterior cortex",
+    2: "entry too far from the propagated one along the line (no posterior cortex there)",
     3: "cannula not fully in the bone within the docking depth",
     4: "mean wall distance below the minimum",
     5: "cylinder leaves the bone between entry and target",
+    6: "line crosses bone, leaves it and re-enters on the way to the target",
 }
 
 
-def evaluate_exact(surface: BoneSurface, point: np.ndarray, direction: np.ndarray, entry_s: float, dock_s: float, target_s: float, rules: CorridorRules) -> Corridor:
-    """Exact wall distances and fcl breach of one line (depths from ``point``)."""
-    s = profile_depths(rules, dock_s, target_s)
+def evaluate_exact(surface: BoneSurface, point: np.ndarray, direction: np.ndarray, entry_s: float, target_s: float, rules: CorridorRules) -> Corridor:
+    """Exact clearance profile, docking depth and fcl breach of one line (depths from ``point``).
+
+    The cannula docks at the first exact sample from the entry whose
+    clearance reaches its radius; wall distances run from there to the target."""
+    s = profile_depths(rules, entry_s, target_s)
     c = surface.clearance_exact(point + s[:, None] * direction)
-    entry, start, target = point + entry_s * direction, point + dock_s * direction, point + target_s * direction
-    breach = surface.cylinder_hits(start, target, rules.radius_mm)
+    entry, target = point + entry_s * direction, point + target_s * direction
+    docked = np.nonzero((c >= rules.radius_mm) & (s - entry_s <= rules.max_dock_mm))[0]
+    if len(docked) == 0:
+        return Corridor(point, direction, entry, target, float(rules.max_dock_mm), float(c.mean()), float(c.min()), True, REASONS[3])
+    i = docked[0]
+    dock_s, c = s[i], c[i:]
+    breach = surface.cylinder_hits(point + dock_s * direction, target, rules.radius_mm)
     mean, mn = float(c.mean()), float(c.min())
     reason = ""
-    if breach or mn < rules.radius_mm:
-        reason = REASONS[5]
-    elif mean < rules.min_mean_wall_mm:
+    if mean < rules.min_mean_wall_mm:
         reason = REASONS[4]
+    elif breach or mn < rules.radius_mm:
+        reason = REASONS[5]
     return Corridor(point, direction, entry, target, float(dock_s - entry_s), mean, mn, bool(breach), reason)
 
 

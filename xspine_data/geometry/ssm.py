@@ -93,7 +93,7 @@ class ShapeModel:
         }
 
     @classmethod
-    def from_arrays(cls, level: str, members: list[str], a: dict) -> "ShapeModel":
+    def from_arrays(cls, level: str, members: list[str], a: dict) -> ShapeModel:
         return cls(level, a["mean"], a["faces"], a["mean_landmarks"], a["modes"], a["stdev"], members, a["registration_rmse"])
 
 
@@ -292,8 +292,9 @@ def fit_ssm(
 ) -> SsmFit:
     """Fit ``model`` to a subject vertebra (vertices (V, 3) world mm, faces (F, 3)).
 
-    regularisation : weight of the Gaussian prior on the coefficients (1 =
-        the MAP estimate for unit-variance point noise of 1 mm).
+    regularisation : weight of the Gaussian prior on the coefficients, per
+        correspondence pair and model vertex (a ridge penalty; larger keeps
+        shapes nearer the mean).
     residual_sigma_mm : width of the local residual transfer onto landmarks
         (0 turns it off).
     max_sd : coefficients are kept within +-max_sd standard deviations (the
@@ -338,6 +339,7 @@ def fit_ssm(
         resid = closest - world
         for i, p in enumerate(marks_w):
             w = np.exp(-0.5 * (np.linalg.norm(world - p, axis=1) / residual_sigma_mm) ** 2)
-            if w.sum() > 1e-9:
-                marks_w[i] = p + (w @ resid) / w.sum()
+            # a landmark far from the surface (a target deep in the body) gets a
+            # damped share, not the full residual of the nearest patch
+            marks_w[i] = p + (w @ resid) / max(w.sum(), 1.0)
     return SsmFit(pose, coeffs, world, marks_w, surface_rmse(fitted, subject, seed=seed))

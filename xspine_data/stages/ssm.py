@@ -64,7 +64,7 @@ def _row(level: str, key: str, params: SsmParams, model: ShapeModel, notes: list
         "n_members": len(model.members),
         "members": model.members,
         "n_modes": int(len(var)),
-        "mode_stdev_mm": [float(s / np.sqrt(model.n_vertices)) for s in model.stdev],
+        "mode_stdev_mm": [float(s / np.sqrt(model.n_vertices + len(LANDMARKS))) for s in model.stdev],
         "template_vertices": model.n_vertices,
         "registration_rmse_mm": float(np.mean(model.registration_rmse)),
         "registration_rmse_max_mm": float(np.max(model.registration_rmse)),
