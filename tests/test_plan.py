@@ -207,3 +207,19 @@ def test_a_failed_level_keeps_its_last_good_rows_only_for_current_subjects(user_
     assert not res.ok
     t = Store(tmp_path / "s").read_table("trajectories").to_pandas()
     assert set(t.subject.astype(str)) == {"a"} and t.stale.all() and len(t) == 2
+
+
+def test_a_plan_that_crashes_fails_alone_and_leaves_stand_in_rows(tmp_path, monkeypatch):
+    from xspine_data.stages import plan as plan_stage
+
+    def boom(*a, **k):
+        raise RuntimeError("simulated bug")
+
+    monkeypatch.setattr(plan_stage, "plan_vertebra", boom)
+    m = write_manifest(tmp_path / "m.csv", [{"subject": "a", "ct": "phantom:seed=11,levels=L1,inplane=1.2,slice=2.5"}])
+    res = build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
+    assert not res.ok
+    (f,) = res.record["stages"]["plan"]["failed"]
+    assert f["unit"] == "a/L1" and "unexpected RuntimeError: simulated bug" in f["cause"] and "Traceback" in f["traceback"]
+    t = Store(tmp_path / "s").read_table("trajectories").to_pandas()
+    assert len(t) == 2 and (~t.accepted).all() and t.reason.str.startswith("planning failed: unexpected RuntimeError").all()

@@ -218,6 +218,8 @@ def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callabl
             u.status, u.rows = "built", out["rows"]
         else:
             u.status, u.error, u.file, u.traceback = "failed", out["error"], out.get("file"), out.get("traceback")
+            if u.stage == "plan":  # every pedicle gets a row: a stand-in naming the failure, unless older rows survive
+                u.rows = {"trajectories": plan_stage.rejected_rows(u.payload, u.level, u.inputs, "", f"planning failed: {u.error}")}
         if on_done:
             on_done(u)
 
