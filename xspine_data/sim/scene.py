@@ -1,0 +1,72 @@
+"""Scene compositing: anatomy projected once per view, the cannula added per frame.
+
+For a fixed view, the anatomy's per-material density line integrals L_m
+(g/cm^2) are computed once, and from them the per-energy transmission
+A_E = exp(-sum_m mu_m(E) L_m) per pixel is cached. A frame then only needs
+the cannula's chord per ray (closed form): for the few pixels it covers,
+I = sum_E w_E A_E exp(-mu_steel(E) rho_steel chord), elsewhere the cached
+anatomy image. So a frame costs O(pixels) plus O(cannula pixels x energies),
+never a re-projection. The same object serves episode synthesis and rollout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .cannula import CannulaSpec, chord_lengths
+from .materials import MATERIALS
+from .physics import Spectrum, density_from_hu, mass_attenuation, nist_density
+from .projector import Camera, line_integrals
+
+
+def material_densities(hu: np.ndarray, materials: np.ndarray) -> np.ndarray:
+    """(M, X, Y, Z) float32 g/cm^3: each voxel's density in its material's channel (``MATERIALS`` order)."""
+    rho = density_from_hu(hu)
+    return np.stack([np.where(materials == k, rho, 0.0).astype(np.float32) for k in range(len(MATERIALS))])
+
+
+class Scene:
+    """Views of one volume with a cannula.
+
+    densities : (M, X, Y, Z) g/cm^3 per material (``MATERIALS`` order);
+    affine : voxel -> world RAS+ mm; cameras : name -> Camera;
+    spectrum : tube spectrum; cannula : its geometry; step_mm : ray step.
+    """
+
+    def __init__(self, densities: np.ndarray, affine: np.ndarray, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5):
+        self.cameras = dict(cameras)
+        self.cannula = cannula
+        self.spectrum = spectrum
+        w = spectrum.fluence * spectrum.energies_kev
+        self._w = (w / w.sum()).astype(np.float64)
+        mu = np.stack([mass_attenuation(m, spectrum.energies_kev) for m in MATERIALS])  # (M, E)
+        self._mu_steel = mass_attenuation("steel", spectrum.energies_kev) * nist_density("steel")  # (E,) 1/cm
+        self._dirs, self._trans, self._base = {}, {}, {}
+        for name, cam in self.cameras.items():
+            L = line_integrals(densities, affine, cam, step_mm)  # (M, H, W)
+            trans = np.exp(-np.tensordot(mu.T, L, axes=1))  # (E, H, W)
+            self._trans[name] = trans.astype(np.float32)
+            self._base[name] = (-np.log(np.tensordot(self._w, trans, axes=1))).astype(np.float32)
+            self._dirs[name] = cam.ray_directions()
+
+    def anatomy(self, name: str) -> np.ndarray:
+        """(H, W) log image of the anatomy alone."""
+        return self._base[name].copy()
+
+    def render(self, pose: np.ndarray | None) -> dict[str, np.ndarray]:
+        """name -> (H, W) float32 log image (-ln I/I0) with the cannula at ``pose`` (4, 4; None: no cannula)."""
+        out = {}
+        for name, cam in self.cameras.items():
+            img = self._base[name].copy()
+            if pose is not None:
+                chord = chord_lengths(pose, cam.source, self._dirs[name], self.cannula)  # mm
+                hit = chord > 0
+                if hit.any():
+                    steel = np.exp(-np.outer(self._mu_steel, chord[hit] / 10.0))  # (E, n)
+                    img[hit] = -np.log(self._w @ (self._trans[name][:, hit] * steel))
+            out[name] = img
+        return out
+
+    def project(self, points: np.ndarray) -> dict[str, np.ndarray]:
+        """name -> (n, 2) pixel coordinates (u, v) of world points (n, 3)."""
+        return {name: cam.project(points) for name, cam in self.cameras.items()}
