@@ -8,9 +8,9 @@ u along image columns, v along rows; pixel (i, j) is centred at u = j,
 v = i. The X-ray source sits at the camera centre.
 
 Line integrals: for every pixel, the integral of each channel of a volume
-along the ray from the source through that pixel, by trilinear sampling
-(torch ``grid_sample``) at a fixed step in mm, over the stretch of the ray
-inside the volume's box. Channels are typically per-material densities, so
+along the ray from the source through that pixel, by trilinear sampling at
+a fixed step in mm over the stretch of the ray inside the volume's box
+(``raycast.integrate``, a numba kernel). Channels are typically per-material densities, so
 the result is per-material density line integrals (g/cm^2 when densities
 are g/cm^3: the step is converted to cm).
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 
 @dataclass(frozen=True)
@@ -78,50 +77,51 @@ def intrinsics(sdd_mm: float, pixel_mm: float, height: int, width: int, cu: floa
     return np.array([[f, 0.0, cu], [0.0, f, cv], [0.0, 0.0, 1.0]])
 
 
-def _box_range(source: np.ndarray, dirs: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
-    """Smallest t-range [t0, t1] (mm) that covers every ray's stretch inside the box (slab method)."""
+def _seen_box(shape, affine: np.ndarray, camera: Camera, every: int = 8, margin: int = 3):
+    """Index box [lo, hi) of the voxels the camera's rays cross, from a grid of rays
+    (every ``every``-th pixel and the image border), padded by ``margin`` voxels."""
+    h, w = camera.height, camera.width
+    rows = np.unique(np.r_[np.arange(0, h, every), h - 1])
+    cols = np.unique(np.r_[np.arange(0, w, every), w - 1])
+    dirs = camera.ray_directions()[np.ix_(rows, cols)].reshape(-1, 3)
+    inv = np.linalg.inv(affine)
+    src = inv[:3, :3] @ camera.source + inv[:3, 3]
+    d = dirs @ inv[:3, :3].T  # index space
+    box_lo, box_hi = np.full(3, -0.5), np.asarray(shape, float) - 0.5
     with np.errstate(divide="ignore", invalid="ignore"):
-        a = (lo - source) / dirs
-        b = (hi - source) / dirs
-    t_near = np.nanmax(np.minimum(a, b), axis=-1)
-    t_far = np.nanmin(np.maximum(a, b), axis=-1)
-    hit = t_far > np.maximum(t_near, 0)
+        a, b = (box_lo - src) / d, (box_hi - src) / d
+    t0 = np.maximum(np.nanmax(np.minimum(a, b), axis=1), 0.0)
+    t1 = np.nanmin(np.maximum(a, b), axis=1)
+    hit = t1 > t0
     if not hit.any():
-        return 0.0, 0.0
-    return float(max(t_near[hit].min(), 0.0)), float(t_far[hit].max())
+        return None, None
+    pts = np.concatenate([src + t0[hit, None] * d[hit], src + t1[hit, None] * d[hit]])
+    lo = np.clip(np.floor(pts.min(axis=0)).astype(int) - margin, 0, shape)
+    hi = np.clip(np.ceil(pts.max(axis=0)).astype(int) + margin + 1, 0, shape)
+    return lo, hi
 
 
-def line_integrals(volume: np.ndarray, affine: np.ndarray, camera: Camera, step_mm: float = 0.5, rows_per_chunk: int = 32) -> np.ndarray:
+def line_integrals(volume: np.ndarray, affine: np.ndarray, camera: Camera, step_mm: float = 0.5) -> np.ndarray:
     """(C, H, W) integrals along each pixel's ray of a (C, X, Y, Z) volume (or (X, Y, Z) -> (H, W)).
 
     ``affine`` maps voxel index to world mm (any rotation, as in a subject
     store). The value at a point is the trilinear interpolation of the voxel
-    values (zero outside the volume); integrals are in value x cm."""
+    values (falling to zero one voxel outside the volume); samples sit at
+    the midpoints of ``step_mm`` along each ray from the source; integrals
+    are in value x cm."""
+    from .raycast import integrate, prepare
+
     single = volume.ndim == 3
-    vol = torch.from_numpy(np.ascontiguousarray(volume[None] if single else volume, dtype=np.float32))[None]  # (1, C, X, Y, Z)
-    shape = np.array(vol.shape[2:], dtype=np.float64)
-    inv = np.linalg.inv(affine)
-    corners = np.array([[i, j, k] for i in (-0.5, shape[0] - 0.5) for j in (-0.5, shape[1] - 0.5) for k in (-0.5, shape[2] - 0.5)])
-    world_corners = corners @ affine[:3, :3].T + affine[:3, 3]
-    dirs = camera.ray_directions()
-    src = camera.source
-    t0, t1 = _box_range(src, dirs, world_corners.min(axis=0), world_corners.max(axis=0))
-    c = vol.shape[1]
-    out = np.zeros((c, camera.height, camera.width), np.float32)
-    if t1 <= t0:
+    vol4 = volume[None] if single else volume
+    c = vol4.shape[0]
+    lo, hi = _seen_box(vol4.shape[1:], affine, camera)
+    if lo is None:
+        out = np.zeros((c, camera.height, camera.width), np.float32)
         return out[0] if single else out
-    ts = np.arange(t0 + step_mm / 2, t1, step_mm)  # midpoint rule
-    # world -> normalised grid coordinates of grid_sample (align_corners=True: -1 and 1 are the end voxel centres)
-    to_idx = inv[:3, :3]
-    scale = 2.0 / np.maximum(shape - 1, 1)
-    for r0 in range(0, camera.height, rows_per_chunk):
-        d = dirs[r0 : r0 + rows_per_chunk]  # (h, W, 3)
-        idx0 = (src - affine[:3, 3]) @ to_idx.T  # source in index space
-        didx = d @ to_idx.T  # (h, W, 3) index units per mm
-        pts = idx0 + ts[None, None, :, None] * didx[:, :, None, :]  # (h, W, S, 3) voxel indices
-        g = pts * scale - 1.0
-        grid = torch.from_numpy(g[..., ::-1].astype(np.float32).copy())[None]  # (1, h, W, S, 3): (z, y, x) order
-        with torch.no_grad():
-            s = torch.nn.functional.grid_sample(vol, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        out[:, r0 : r0 + len(d)] = s[0].sum(dim=-1).numpy() * (step_mm / 10.0)
+    sub = prepare(vol4[:, lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])  # the voxels rays reach
+    inv = np.linalg.inv(affine)
+    src = inv[:3, :3] @ camera.source + inv[:3, 3] - lo  # source in the sub-volume's index space
+    dirs = (camera.ray_directions().reshape(-1, 3) @ inv[:3, :3].T).astype(np.float64)  # index units per mm
+    out = integrate(sub, src.astype(np.float64), dirs, float(step_mm)).astype(np.float32) / 10.0
+    out = out.reshape(c, camera.height, camera.width)
     return out[0] if single else out
