@@ -111,9 +111,10 @@ def _plan_side(surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, pa
         if found[1] or radius >= params.offset_max_mm - 1e-9 or params.offset_mm <= 0:
             break
         radius = min(radius + params.offset_mm, params.offset_max_mm)
-    (pts, dirs, offs, tilts, entry_s, reason), accepted, j, n_valid, why = found
-    e = refine_entry(surface, pts[j], dirs[j], entry_s[j], rules.step_mm) if reason[j] not in (1, 2) else entry_s[j]
-    corridor = evaluate_exact(surface, pts[j], dirs[j], min(e, length - rules.step_mm), length, rules)
+    (pts, dirs, offs, tilts, entry_s, reason), accepted, j, n_valid, why, corridor = found
+    if corridor is None:  # the reported (best, failing) line, measured exactly for the table
+        e = refine_entry(surface, pts[j], dirs[j], entry_s[j], rules.step_mm) if reason[j] not in (1, 2) else entry_s[j]
+        corridor = evaluate_exact(surface, pts[j], dirs[j], min(e, length - rules.step_mm), length, rules)
     transverse, sagittal = vertebra_angles(corridor.direction, fit.pose, side)
     isthmus = find_isthmus(surface.mesh, corridor.entry, corridor.direction, corridor.length_mm, fit.pose[:3, 2])
     return SidePlan(
@@ -137,16 +138,17 @@ def _plan_side(surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, pa
 def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, params: PlanParams, rules: CorridorRules):
     """Screen a bundle of offset radius ``radius``; exactly re-check the best.
 
-    Returns (bundle arrays), accepted, chosen index, number passing the screen, why not."""
+    Returns (bundle arrays), accepted, chosen index, number passing the screen,
+    why not, and the kept line's exact Corridor (None when none passed)."""
     pts, dirs, offs, tilts = candidate_bundle(entry0, d0, radius, params.offset_step_mm, params.tilt_deg, params.tilt_step_deg)
     entry_s, dock_s, mean, mn, score, reason = evaluate_fast(surface, pts, dirs, 0.0, length, rules, params.rank_cap_mm)
     valid = np.nonzero(reason == 0)[0]
-    chosen, accepted, why = None, False, ""
+    chosen, accepted, why, kept = None, False, "", None
     for j in valid[np.argsort(-score[valid], kind="stable")][: params.exact_checks]:
         e = refine_entry(surface, pts[j], dirs[j], entry_s[j], rules.step_mm)
         c = evaluate_exact(surface, pts[j], dirs[j], e, length, rules)
         if not c.reason:
-            chosen, accepted = j, True
+            chosen, accepted, kept = j, True, c
             break
         if chosen is None:
             chosen, why = j, c.reason
@@ -155,4 +157,4 @@ def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, para
         why = REASONS[int(reason[chosen])]
     if not accepted:
         why = f"none of {len(pts)} candidates within {radius:g} mm acceptable ({len(valid)} passed the screen); best: {why}"
-    return (pts, dirs, offs, tilts, entry_s, reason), accepted, int(chosen), int(len(valid)), why
+    return (pts, dirs, offs, tilts, entry_s, reason), accepted, int(chosen), int(len(valid)), why, kept
