@@ -62,10 +62,9 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
     label = labels_of[(subject, level)]
     mask = (labels == label).astype(np.float32)
     pose = np.eye(4)
-    if rows[0]["key"] and store.has("plan", rows[0]["key"]):
-        g = store.open_object("plan", rows[0]["key"])
-        if "pose" in g:
-            pose = np.asarray(g["pose"][...])
+    plan = store.open_object("plan", rows[0]["key"]) if rows[0]["key"] and store.has("plan", rows[0]["key"]) else None  # both sides share it
+    if plan is not None and "pose" in plan:
+        pose = np.asarray(plan["pose"][...])
     right, sup = pose[:3, 0], pose[:3, 2]
     planned = [r for r in rows if r["length_mm"] > 0]
     if not planned:
@@ -101,8 +100,8 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
                 continue
             col = _COLOURS[bool(r["accepted"])]
             if en_face:
-                if r["isthmus_found"] and r["key"] and store.has("plan", r["key"]) and f"isthmus/{r['side']}" in store.open_object("plan", r["key"]):
-                    poly = np.asarray(store.open_object("plan", r["key"])[f"isthmus/{r['side']}"][...])
+                if r["isthmus_found"] and plan is not None and f"isthmus/{r['side']}" in plan:
+                    poly = np.asarray(plan[f"isthmus/{r['side']}"][...])
                     pu, pv = _project(poly, c, u, v)
                     ax.plot(pu, pv, color="#ff7f0e", lw=1.2)
                 # where the axis crosses this view's plane
