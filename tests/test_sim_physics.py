@@ -172,3 +172,50 @@ def test_rotated_volume_affine_gives_the_same_image():
     aff = _affine() @ np.array([[-1, 0, 0, N - 1], [0, -1, 0, N - 1], [0, 0, 1, 0], [0, 0, 0, 1.0]])
     b = line_integrals(flipped, aff, cam)
     assert np.allclose(a, b, atol=1e-4)
+
+
+def test_a_sub_window_camera_renders_the_same_pixels():
+    """Shifting the principal point crops the image: a 37 x 29 camera (not a
+    multiple of the kernel's 8 x 8 ray tiles) equals the matching window of a
+    64 x 64 one, pixel for pixel."""
+    x, y, z = _grid()
+    vol = _ramp(np.sqrt((x - 4.0) ** 2 + (y + 2.0) ** 2 + z**2) - 20.0)
+    full = _camera([0.3, 1.0, 0.2], size=64, pixel_mm=1.2)
+    r0, c0, h, w = 11, 17, 37, 29
+    K = full.K.copy()
+    K[0, 2] -= c0
+    K[1, 2] -= r0
+    sub = Camera(K, full.world_to_camera, h, w)
+    a = line_integrals(vol, _affine(), full)[r0 : r0 + h, c0 : c0 + w]
+    b = line_integrals(vol, _affine(), sub)
+    assert np.allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_volume_from_ct_equals_the_per_material_numpy_densities():
+    """``Volume.from_ct`` (densities straight into the kernel's bricks) projects
+    the same as ``material_densities`` (numpy, one array per material) within
+    the uint16 quantisation, and its views agree with a float64 ``log_image``."""
+    from xspine_data.sim.materials import MATERIALS
+    from xspine_data.sim.projector import Volume
+    from xspine_data.sim.scene import Scene, material_densities
+
+    rng = np.random.default_rng(3)
+    x, y, z = _grid(n=40)
+    hu = np.where(x**2 + y**2 < 15**2, 40.0, -1000.0) + rng.normal(0, 30, x.shape)
+    hu = np.where((np.abs(x) < 5) & (np.abs(y - 3) < 6), 1100.0, hu).astype(np.int16)
+    mat = np.where(hu < -800, 0, np.where(hu > 350, 2, 1)).astype(np.uint8)
+    aff = _affine(n=40)
+    cam = _camera([1.0, 0.4, 0.1], size=32)
+    a = Volume.from_ct(hu, mat, aff).line_integrals(cam, 0.5)
+    b = line_integrals(material_densities(hu, mat), aff, cam, 0.5)
+    assert a.shape == (3, 32, 32) and b[2].max() > 1.0
+    assert np.abs(a - b).max() <= 2e-4 * b.max()
+    spec = tube_spectrum(100.0, 3.0)
+    mu = np.stack([mass_attenuation(m, spec.energies_kev) for m in MATERIALS])
+    scene = Scene(Volume.from_ct(hu, mat, aff), {"v": cam}, spec, step_mm=0.5)
+    ref = log_image(a.astype(np.float64), mu, spec)
+    assert np.allclose(scene.anatomy("v"), ref, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="one grid"):
+        Volume.from_ct(hu, mat[:-1], aff)
+    with pytest.raises(ValueError, match="non-negative"):
+        Volume.from_array(-np.ones((4, 4, 4), np.float32), aff)

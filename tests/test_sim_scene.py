@@ -5,7 +5,7 @@ import numpy as np
 from xspine_data.sim.cannula import CannulaSpec, chord_lengths, voxelise
 from xspine_data.sim.materials import MATERIALS
 from xspine_data.sim.physics import log_image, mass_attenuation, nist_density, tube_spectrum
-from xspine_data.sim.projector import Camera, intrinsics, line_integrals, look_at
+from xspine_data.sim.projector import Camera, Volume, intrinsics, line_integrals, look_at
 from xspine_data.sim.scene import Scene, material_densities
 
 SPEC = CannulaSpec(outer_diameter_mm=3.0, length_mm=60.0)
@@ -82,7 +82,7 @@ def test_composited_cannula_matches_a_voxelised_one():
     spec = tube_spectrum(100.0, 3.0)
     short = CannulaSpec(outer_diameter_mm=3.0, length_mm=25.0)  # wholly inside the 48 mm volume
     pose = _pose([2.0, 3.0, 4.0], [0.2, 1.0, 0.5])
-    scene = Scene(material_densities(hu, mat), aff, cams, spec, short, step_mm=0.25)
+    scene = Scene(Volume.from_ct(hu, mat, aff), cams, spec, short, step_mm=0.25)
     comp = scene.render(pose)
     steel = voxelise(pose, short, aff, hu.shape, supersample=4) * nist_density("steel")
     vol = np.concatenate([material_densities(hu, mat), steel[None]])
@@ -102,7 +102,7 @@ def test_composited_cannula_matches_a_voxelised_one():
 
 def test_render_without_cannula_is_the_anatomy_and_points_project():
     hu, mat, aff, cams = _scene_inputs()
-    scene = Scene(material_densities(hu, mat), aff, cams, tube_spectrum(100.0, 3.0), SPEC)
+    scene = Scene(Volume.from_ct(hu, mat, aff), cams, tube_spectrum(100.0, 3.0), SPEC)
     imgs = scene.render(None)
     assert set(imgs) == {"ap", "lat"} and np.array_equal(imgs["ap"], scene.anatomy("ap"))
     uv = scene.project(np.zeros((1, 3)))

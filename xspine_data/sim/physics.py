@@ -20,6 +20,7 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 
 #: Material name -> NIST compound (xraylib) or None for an element mixture below.
 NIST = {
@@ -82,6 +83,9 @@ def nist_density(material: str) -> float:
     return float(xraylib.GetCompoundDataNISTByName(NIST[material])["density"])
 
 
+AIR_DENSITY = 0.001205  # g/cm^3, dry air at sea level (NIST), the floor of density_from_hu
+
+
 def density_from_hu(hu: np.ndarray) -> np.ndarray:
     """Mass density (g/cm^3) from HU: rho = 1 + HU / 1000, floored at air's.
 
@@ -90,7 +94,7 @@ def density_from_hu(hu: np.ndarray) -> np.ndarray:
     attenuation fixed (each voxel's material class supplies it), density
     scales the same way. This is DeepDRR's conversion; it puts cortical bone
     (~1200 HU) at 2.2 g/cm^3 and cancellous bone (~250 HU) at 1.25."""
-    return np.maximum(1.0 + np.asarray(hu, dtype=np.float32) / 1000.0, np.float32(0.001205))
+    return np.maximum(1.0 + np.asarray(hu, dtype=np.float32) / 1000.0, np.float32(AIR_DENSITY))
 
 
 def intensity(line_integrals: np.ndarray, mu: np.ndarray, spectrum: Spectrum) -> np.ndarray:
@@ -98,8 +102,7 @@ def intensity(line_integrals: np.ndarray, mu: np.ndarray, spectrum: Spectrum) ->
 
     line_integrals : (M, ...) g/cm^2 per material; mu : (M, E) cm^2/g.
     Returns (...) in (0, 1]: sum_E phi E exp(-sum_m mu_mE L_m) / sum_E phi E."""
-    w = spectrum.fluence * spectrum.energies_kev
-    w = w / w.sum()
+    w = detector_weights(spectrum)
     flat = line_integrals.reshape(len(mu), -1)  # (M, P)
     att = np.exp(-(mu.T @ flat))  # (E, P)
     return (w @ att).reshape(line_integrals.shape[1:])
@@ -108,3 +111,33 @@ def intensity(line_integrals: np.ndarray, mu: np.ndarray, spectrum: Spectrum) ->
 def log_image(line_integrals: np.ndarray, mu: np.ndarray, spectrum: Spectrum) -> np.ndarray:
     """-ln(I / I0): 0 where nothing attenuates, larger through more (denser) matter."""
     return -np.log(intensity(line_integrals, mu, spectrum))
+
+
+def detector_weights(spectrum: Spectrum) -> np.ndarray:
+    """(E,) energy-integrating detector weights phi(E) E, normalised to sum to 1."""
+    w = spectrum.fluence * spectrum.energies_kev
+    return w / w.sum()
+
+
+@njit(parallel=True, cache=True)
+def log_signal(L, mu, w, extra_mu, extra):
+    """Fused, float32 ``log_image`` for the scene: L (M, P) g/cm^2, mu (E, M) cm^2/g,
+    w (E,) ``detector_weights``, plus one more material given directly as
+    extra_mu (E,) 1/cm times extra (P,) cm (the cannula's steel; zeros for none)
+    -> (P,) -ln(sum_E w_E exp(-sum_m mu_Em L_m - extra_mu_E extra)).
+
+    One pass per pixel with nothing stored per energy; numba, not numpy,
+    because numpy's matmul would go through BLAS, whose spinning threads
+    slow the next ray kernel (see ``projector.Camera.ray_directions``)."""
+    n_m, n_p = L.shape
+    n_e = w.shape[0]
+    out = np.empty(n_p, np.float32)
+    for p in prange(n_p):
+        acc = np.float32(0.0)
+        for e in range(n_e):
+            a = extra_mu[e] * extra[p]
+            for m in range(n_m):
+                a += mu[e, m] * L[m, p]
+            acc += w[e] * np.exp(-a)
+        out[p] = -np.log(max(acc, np.float32(1e-30)))
+    return out

@@ -10,7 +10,8 @@ v = i. The X-ray source sits at the camera centre.
 Line integrals: for every pixel, the integral of each channel of a volume
 along the ray from the source through that pixel, by trilinear sampling at
 a fixed step in mm over the stretch of the ray inside the volume's box
-(``raycast.integrate``, a numba kernel). Channels are typically per-material densities, so
+(``raycast.integrate``, a numba kernel; ``Volume`` holds a volume laid out for
+it). Channels are typically per-material densities, so
 the result is per-material density line integrals (g/cm^2 when densities
 are g/cm^3: the step is converted to cm).
 """
@@ -49,11 +50,15 @@ class Camera:
 
     def ray_directions(self) -> np.ndarray:
         """(H, W, 3) unit world directions from the source through each pixel centre."""
-        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
-        pix = np.stack([u, v, np.ones_like(u)], axis=-1)
-        cam = pix @ np.linalg.inv(self.K).T
-        world = cam @ self.world_to_camera[:3, :3]  # R^T applied to row vectors
-        return world / np.linalg.norm(world, axis=-1, keepdims=True)
+        # d = R^T K^-1 (u, v, 1), written as broadcasts: a BLAS matmul here would
+        # leave OpenBLAS threads spinning, which slows the next numba kernel by 40 %
+        m = self.world_to_camera[:3, :3].T @ np.linalg.inv(self.K)  # (3, 3) pixel -> world direction
+        u = np.arange(self.width, dtype=np.float64)
+        v = np.arange(self.height, dtype=np.float64)[:, None]
+        world = np.empty((self.height, self.width, 3))
+        for a in range(3):
+            world[..., a] = m[a, 0] * u + m[a, 1] * v + m[a, 2]
+        return world / np.sqrt((world * world).sum(axis=-1, keepdims=True))
 
 
 def look_at(source: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -101,6 +106,93 @@ def _seen_box(shape, affine: np.ndarray, camera: Camera, every: int = 8, margin:
     return lo, hi
 
 
+class Volume:
+    """Up to three channels of a voxel volume, laid out once for the ray kernel
+    (uint16 bricks, see ``raycast``), with its voxel -> world affine; shared by
+    every view.
+
+    ``Volume.from_ct`` fills the per-material densities straight from HU and
+    material codes: 0.47 GB for the 265 x 317 x 666 example at 0.5 mm, and
+    no intermediate copy. ``scale`` is the quantisation (uint16 units per
+    unit value, a power of two)."""
+
+    def __init__(self, bricks: np.ndarray, shape, affine: np.ndarray, channels: int, scale: float, origin=None):
+        self.bricks = bricks
+        self.shape = tuple(int(n) for n in shape)
+        self.affine = np.asarray(affine, np.float64)
+        self.channels = channels
+        self.scale = float(scale)
+        self.origin = np.zeros(3) if origin is None else np.asarray(origin, float)  # index of voxel 0 in the affine's grid
+        self._inv = np.linalg.inv(self.affine)
+
+    @classmethod
+    def from_array(cls, volume: np.ndarray, affine: np.ndarray, box: tuple | None = None) -> "Volume":
+        """(C <= 3, X, Y, Z) non-negative channels (or (X, Y, Z)); ``box`` (lo, hi) keeps only that index range.
+
+        The scale is the largest power of two that keeps the maximum within uint16."""
+        from .raycast import CHANNELS, brick_grid, fill_from_channels
+
+        vol4 = volume[None] if volume.ndim == 3 else volume
+        if vol4.shape[0] > CHANNELS:
+            raise ValueError(f"Expected at most {CHANNELS} channels. Got {vol4.shape[0]} instead.")
+        lo = np.zeros(3, int) if box is None else np.asarray(box[0])
+        hi = np.asarray(vol4.shape[1:]) if box is None else np.asarray(box[1])
+        sub = np.ascontiguousarray(vol4[:, lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], np.float32)
+        top = float(sub.max()) if sub.size else 0.0
+        if sub.size and (float(sub.min()) < 0 or not np.isfinite(top)):
+            raise ValueError("Expected finite, non-negative voxel values.")
+        scale = 2.0 ** np.floor(np.log2(65535.0 / top)) if top > 0 else 1.0
+        bricks = np.empty(brick_grid(sub.shape[1:]) + (9, 9, 9, CHANNELS), np.uint16)
+        fill_from_channels(bricks, sub, np.float32(scale))
+        return cls(bricks, sub.shape[1:], affine, vol4.shape[0], scale, lo)
+
+    @classmethod
+    def from_ct(cls, hu: np.ndarray, materials: np.ndarray, affine: np.ndarray) -> "Volume":
+        """Per-material densities (g/cm^3, ``MATERIALS`` order) from HU and material codes."""
+        from .physics import AIR_DENSITY
+        from .raycast import CHANNELS, DENSITY_SCALE, brick_grid, fill_from_ct
+
+        if hu.shape != materials.shape:
+            raise ValueError(f"Expected HU and materials on one grid. Got {hu.shape} and {materials.shape} instead.")
+        if materials.size and int(materials.max()) >= CHANNELS:
+            raise ValueError(f"Expected material codes 0-{CHANNELS - 1}. Got {int(materials.max())} instead.")
+        bricks = np.empty(brick_grid(hu.shape) + (9, 9, 9, CHANNELS), np.uint16)
+        fill_from_ct(bricks, np.ascontiguousarray(hu), np.ascontiguousarray(materials, np.uint8), np.float32(AIR_DENSITY), np.float32(DENSITY_SCALE))
+        return cls(bricks, hu.shape, affine, CHANNELS, DENSITY_SCALE)
+
+    @property
+    def nbytes(self) -> int:
+        return self.bricks.nbytes
+
+    def line_integrals(self, camera: Camera, step_mm: float = 0.5) -> np.ndarray:
+        """(C, H, W) float32 integrals, value x cm, along each pixel's ray (see ``line_integrals``)."""
+        from .raycast import integrate, tile_order
+
+        src = self._inv[:3, :3] @ camera.source + self._inv[:3, 3] - self.origin
+        order = tile_order(camera.height, camera.width)
+        world = camera.ray_directions().reshape(-1, 3)[order]
+        m = self._inv[:3, :3]
+        dirs = np.empty_like(world)  # index units per mm; broadcasts, not BLAS (see Camera.ray_directions)
+        for a in range(3):
+            dirs[:, a] = world[:, 0] * m[a, 0] + world[:, 1] * m[a, 1] + world[:, 2] * m[a, 2]
+        flat = np.empty((3, camera.height * camera.width), np.float32)
+        shape = np.array(self.shape, np.int64)
+        flat[:, order] = integrate(self.bricks, shape, src.astype(np.float64), dirs, float(step_mm), self.scale)
+        return (flat[: self.channels] / np.float32(10.0)).reshape(self.channels, camera.height, camera.width)
+
+
+def line_integrals(self, camera: Camera, step_mm: float = 0.5) -> np.ndarray:
+        """(C, H, W) float32 integrals, value x cm, along each pixel's ray (see ``line_integrals``)."""
+        from .raycast import integrate, tile_order
+
+        src = self._inv[:3, :3] @ camera.source + self._inv[:3, 3] - self.origin
+        order = tile_order(camera.height, camera.width)
+        dirs = camera.ray_directions().reshape(-1, 3)[order] @ self._inv[:3, :3].T  # index units per mm
+        flat = np.empty((self.data.shape[3], camera.height * camera.width), np.float32)
+        flat[:, order] = integrate(self.data, src.astype(np.float64), np.ascontiguousarray(dirs, np.float64), float(step_mm))
+        return (flat[: self.channels] / np.float32(10.0)).reshape(self.channels, camera.height, camera.width)
+
+
 def line_integrals(volume: np.ndarray, affine: np.ndarray, camera: Camera, step_mm: float = 0.5) -> np.ndarray:
     """(C, H, W) integrals along each pixel's ray of a (C, X, Y, Z) volume (or (X, Y, Z) -> (H, W)).
 
@@ -108,20 +200,15 @@ def line_integrals(volume: np.ndarray, affine: np.ndarray, camera: Camera, step_
     store). The value at a point is the trilinear interpolation of the voxel
     values (falling to zero one voxel outside the volume); samples sit at
     the midpoints of ``step_mm`` along each ray from the source; integrals
-    are in value x cm."""
-    from .raycast import integrate, prepare
-
+    are in value x cm. Channels go three at a time through the kernel, over
+    only the voxels this view's rays reach; to project one volume in many
+    views, build a ``Volume`` once instead."""
     single = volume.ndim == 3
     vol4 = volume[None] if single else volume
     c = vol4.shape[0]
     lo, hi = _seen_box(vol4.shape[1:], affine, camera)
     if lo is None:
         out = np.zeros((c, camera.height, camera.width), np.float32)
-        return out[0] if single else out
-    sub = prepare(vol4[:, lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])  # the voxels rays reach
-    inv = np.linalg.inv(affine)
-    src = inv[:3, :3] @ camera.source + inv[:3, 3] - lo  # source in the sub-volume's index space
-    dirs = (camera.ray_directions().reshape(-1, 3) @ inv[:3, :3].T).astype(np.float64)  # index units per mm
-    out = integrate(sub, src.astype(np.float64), dirs, float(step_mm)).astype(np.float32) / 10.0
-    out = out.reshape(c, camera.height, camera.width)
+    else:
+        out = np.concatenate([Volume.from_array(vol4[k : k + 3], affine, (lo, hi)).line_integrals(camera, step_mm) for k in range(0, c, 3)])
     return out[0] if single else out

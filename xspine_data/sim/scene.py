@@ -1,12 +1,11 @@
 """Scene compositing: anatomy projected once per view, the cannula added per frame.
 
 For a fixed view, the anatomy's per-material density line integrals L_m
-(g/cm^2) are computed once, and from them the per-energy transmission
-A_E = exp(-sum_m mu_m(E) L_m) per pixel is cached. A frame then only needs
-the cannula's chord per ray (closed form): for the few pixels it covers,
-I = sum_E w_E A_E exp(-mu_steel(E) rho_steel chord), elsewhere the cached
-anatomy image. So a frame costs O(pixels) plus O(cannula pixels x energies),
-never a re-projection. The same object serves episode synthesis and rollout.
+(g/cm^2) and its log image are computed once and cached. A frame then only
+needs the cannula's chord per ray (closed form): for the few pixels it
+covers, I = sum_E w_E exp(-sum_m mu_m(E) L_m - mu_steel(E) rho_steel chord),
+elsewhere the cached anatomy image. So a frame costs O(pixels) plus
+O(cannula pixels x energies), never a re-projection. The same object serves episode synthesis and rollout.
 """
 
 from __future__ import annotations
@@ -15,12 +14,14 @@ import numpy as np
 
 from .cannula import CannulaSpec, chord_lengths
 from .materials import MATERIALS
-from .physics import Spectrum, density_from_hu, mass_attenuation, nist_density
-from .projector import Camera, line_integrals
+from .physics import Spectrum, density_from_hu, detector_weights, log_signal, mass_attenuation, nist_density
+from .projector import Camera, Volume
 
 
 def material_densities(hu: np.ndarray, materials: np.ndarray) -> np.ndarray:
-    """(M, X, Y, Z) float32 g/cm^3: each voxel's density in its material's channel (``MATERIALS`` order)."""
+    """(M, X, Y, Z) float32 g/cm^3: each voxel's density in its material's channel (``MATERIALS`` order).
+
+    The plain-numpy formulation of ``Volume.from_ct`` (which the scene uses: no copy per material)."""
     rho = density_from_hu(hu)
     return np.stack([np.where(materials == k, rho, 0.0).astype(np.float32) for k in range(len(MATERIALS))])
 
@@ -28,30 +29,39 @@ def material_densities(hu: np.ndarray, materials: np.ndarray) -> np.ndarray:
 class Scene:
     """Views of one volume with a cannula.
 
-    densities : (M, X, Y, Z) g/cm^3 per material (``MATERIALS`` order);
-    affine : voxel -> world RAS+ mm; cameras : name -> Camera;
+    volume : per-material densities, g/cm^3 (``Volume.from_ct``; ``MATERIALS``
+    order), with its voxel -> world RAS+ mm affine; cameras : name -> Camera;
     spectrum : tube spectrum; cannula : its geometry; step_mm : ray step.
     """
 
-    def __init__(self, densities: np.ndarray, affine: np.ndarray, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5):
+    def __init__(self, volume: Volume, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5):
         self.cameras = dict(cameras)
         self.cannula = cannula
         self.spectrum = spectrum
-        w = spectrum.fluence * spectrum.energies_kev
-        self._w = (w / w.sum()).astype(np.float64)
-        mu = np.stack([mass_attenuation(m, spectrum.energies_kev) for m in MATERIALS])  # (M, E)
-        self._mu_steel = mass_attenuation("steel", spectrum.energies_kev) * nist_density("steel")  # (E,) 1/cm
-        self._dirs, self._trans, self._base = {}, {}, {}
+        # float32 throughout (physics.log_signal): the image's relative error
+        # stays ~1e-6 against the float64 physics.log_image (tested)
+        self._w = detector_weights(spectrum).astype(np.float32)
+        self._mu = np.ascontiguousarray(np.stack([mass_attenuation(m, spectrum.energies_kev) for m in MATERIALS]).T, np.float32)  # (E, M) cm^2/g
+        self._mu_steel = (mass_attenuation("steel", spectrum.energies_kev) * nist_density("steel")).astype(np.float32)  # (E,) 1/cm
+        self._dirs, self._L, self._base = {}, {}, {}
         for name, cam in self.cameras.items():
-            L = line_integrals(densities, affine, cam, step_mm)  # (M, H, W)
-            trans = np.exp(-np.tensordot(mu.T, L, axes=1))  # (E, H, W)
-            self._trans[name] = trans.astype(np.float32)
-            self._base[name] = (-np.log(np.tensordot(self._w, trans, axes=1))).astype(np.float32)
+            L = volume.line_integrals(cam, step_mm)  # (M, H, W) g/cm^2
+            self._L[name] = L
+            self._base[name] = self._log(L.reshape(len(MATERIALS), -1)).reshape(cam.height, cam.width)
             self._dirs[name] = cam.ray_directions()
+
+    def _log(self, L: np.ndarray, steel_cm: np.ndarray | None = None) -> np.ndarray:
+        """(M, P) g/cm^2 (+ (P,) cm of steel) -> (P,) -ln(I / I0), energy-integrating."""
+        steel = np.zeros(L.shape[1], np.float32) if steel_cm is None else steel_cm.astype(np.float32)
+        return log_signal(np.ascontiguousarray(L, np.float32), self._mu, self._w, self._mu_steel, steel)
 
     def anatomy(self, name: str) -> np.ndarray:
         """(H, W) log image of the anatomy alone."""
         return self._base[name].copy()
+
+    def line_integrals(self, name: str) -> np.ndarray:
+        """(M, H, W) g/cm^2: the cached per-material line integrals of view ``name``."""
+        return self._L[name].copy()
 
     def render(self, pose: np.ndarray | None) -> dict[str, np.ndarray]:
         """name -> (H, W) float32 log image (-ln I/I0) with the cannula at ``pose`` (4, 4; None: no cannula)."""
@@ -64,9 +74,8 @@ class Scene:
                     chord = chord_lengths(pose, cam.source, self._dirs[name][win], self.cannula)  # mm
                     hit = chord > 0
                     if hit.any():
-                        steel = np.exp(-np.outer(self._mu_steel, chord[hit] / 10.0))  # (E, n)
                         sub = img[win]
-                        sub[hit] = -np.log(self._w @ (self._trans[name][:, win[0], win[1]][:, hit] * steel))
+                        sub[hit] = self._log(self._L[name][:, win[0], win[1]][:, hit], chord[hit] / 10.0)
                         img[win] = sub
             out[name] = img
         return out
