@@ -181,18 +181,6 @@ class Volume:
         return (flat[: self.channels] / np.float32(10.0)).reshape(self.channels, camera.height, camera.width)
 
 
-def line_integrals(self, camera: Camera, step_mm: float = 0.5) -> np.ndarray:
-        """(C, H, W) float32 integrals, value x cm, along each pixel's ray (see ``line_integrals``)."""
-        from .raycast import integrate, tile_order
-
-        src = self._inv[:3, :3] @ camera.source + self._inv[:3, 3] - self.origin
-        order = tile_order(camera.height, camera.width)
-        dirs = camera.ray_directions().reshape(-1, 3)[order] @ self._inv[:3, :3].T  # index units per mm
-        flat = np.empty((self.data.shape[3], camera.height * camera.width), np.float32)
-        flat[:, order] = integrate(self.data, src.astype(np.float64), np.ascontiguousarray(dirs, np.float64), float(step_mm))
-        return (flat[: self.channels] / np.float32(10.0)).reshape(self.channels, camera.height, camera.width)
-
-
 def line_integrals(volume: np.ndarray, affine: np.ndarray, camera: Camera, step_mm: float = 0.5) -> np.ndarray:
     """(C, H, W) integrals along each pixel's ray of a (C, X, Y, Z) volume (or (X, Y, Z) -> (H, W)).
 
