@@ -35,3 +35,14 @@ def test_bad_values_are_refused_with_the_file_named(text, needle):
 
 def test_levels_are_canonical():
     assert ImportParams(levels="L1,T12").levels == ImportParams(levels="T12-L1").levels == "T12,L1"
+
+
+def test_sim_table_is_validated_and_builds_the_simulator_parts():
+    from xspine_data.config import parse_pipeline
+
+    p = parse_pipeline("[sim]\nimage_px = 64\ncannula_length_mm = 100\n", "x.toml")
+    assert p.sim.carm.image_px == 64 and p.sim.cannula.length_mm == 100.0
+    assert p.sim.spectrum().energies_kev.max() < p.sim.kvp
+    for text, needle in (("[sim]\nimage_px = 0\n", "image_px"), ("[sim]\nsid_mm = 1100.0\n", "sid_mm < sdd_mm"), ("[sim]\nzoom = 2\n", "unknown key 'zoom'")):
+        with pytest.raises(ConfigError, match=needle):
+            parse_pipeline(text, "x.toml")

@@ -107,3 +107,17 @@ def test_render_without_cannula_is_the_anatomy_and_points_project():
     assert set(imgs) == {"ap", "lat"} and np.array_equal(imgs["ap"], scene.anatomy("ap"))
     uv = scene.project(np.zeros((1, 3)))
     assert np.allclose(uv["ap"], [[31.5, 31.5]]) and np.allclose(uv["lat"], [[31.5, 31.5]])
+
+
+def test_render_adds_seeded_quantum_noise_only_when_asked():
+    hu, mat, aff, cams = _scene_inputs()
+    scene = Scene(Volume.from_ct(hu, mat, aff), cams, tube_spectrum(100.0, 3.0), SPEC, photons=1e4)
+    clean = scene.render(None)
+    assert np.array_equal(clean["ap"], scene.anatomy("ap"))  # no rng: no noise
+    a = scene.render(None, np.random.default_rng(5))
+    b = scene.render(None, np.random.default_rng(5))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    # Poisson counts N ~ photons * I: the log's error is ~ (N - E N) / E N, so the
+    # residual scaled by sqrt(photons * I) has unit spread (delta method)
+    z = (a["ap"] - clean["ap"]) * np.sqrt(1e4 * np.exp(-clean["ap"]))
+    assert abs(z.mean()) < 0.1 and abs(z.std() - 1.0) < 0.05

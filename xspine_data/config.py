@@ -23,6 +23,8 @@ from pathlib import Path
 
 from .anatomy.levels import parse_levels
 from .errors import ConfigError
+from .sim.cannula import CannulaSpec
+from .sim.carm import CarmParams
 
 
 @dataclass(frozen=True)
@@ -173,6 +175,74 @@ class PlanParams:
 
 
 @dataclass(frozen=True)
+class SimParams:
+    """The X-ray simulator (``[sim]``), shared by episode synthesis and rollout.
+
+    kvp, al_mm, anode_deg : tube voltage, added aluminium filtration and anode
+        angle of the spekpy spectrum (REFERENCE: 90-120 kVp with Al).
+    bin_kev : spectrum bin width (1 keV: within 0.02 % of 0.5 keV bins on the
+        real CT, ``benchmarks/bench_drr.py``).
+    step_mm : ray sampling step (1 mm at 0.5 mm voxels changes the images by
+        < 0.1 % of their range against 0.5 mm, at half the cost).
+    sdd_mm, sid_mm, detector_mm, image_px : C-arm geometry of the full views
+        (``sim.carm``); crop_px, crop_margin_mm : the crops.
+    max_rotation_deg, max_shift_mm : per-episode random view offsets (the
+        study: +-5 deg, +-25 mm).
+    cannula_diameter_mm, cannula_length_mm : the rendered steel cannula (11G,
+        the study's 14 cm).
+    photons : quantum noise, photons per pixel of the open beam (0: off).
+    """
+
+    kvp: float = 100.0
+    al_mm: float = 3.0
+    anode_deg: float = 12.0
+    bin_kev: float = 1.0
+    step_mm: float = 1.0
+    sdd_mm: float = CarmParams.sdd_mm
+    sid_mm: float = CarmParams.sid_mm
+    detector_mm: float = CarmParams.detector_mm
+    image_px: int = CarmParams.image_px
+    crop_px: int = CarmParams.crop_px
+    crop_margin_mm: float = CarmParams.crop_margin_mm
+    max_rotation_deg: float = CarmParams.max_rotation_deg
+    max_shift_mm: float = CarmParams.max_shift_mm
+    cannula_diameter_mm: float = CannulaSpec.outer_diameter_mm
+    cannula_length_mm: float = CannulaSpec.length_mm
+    photons: float = 0.0
+
+    _BOUNDS = {
+        "kvp": (40.0, 150.0), "al_mm": (0.0, 20.0), "anode_deg": (5.0, 30.0), "bin_kev": (0.5, 10.0),
+        "step_mm": (0.05, 5.0), "sdd_mm": (300.0, 2000.0), "sid_mm": (100.0, 2000.0),
+        "detector_mm": (10.0, 500.0), "image_px": (8, 2048), "crop_px": (8, 2048), "crop_margin_mm": (0.0, 100.0),
+        "max_rotation_deg": (0.0, 45.0), "max_shift_mm": (0.0, 200.0),
+        "cannula_diameter_mm": (0.5, 10.0), "cannula_length_mm": (10.0, 500.0), "photons": (0.0, 1e9),
+    }  # fmt: skip
+
+    def __post_init__(self):
+        _coerce_floats(self)
+        for name, (lo, hi) in self._BOUNDS.items():
+            _positive(self, name, lo, hi)
+        if not self.sid_mm < self.sdd_mm:
+            raise ConfigError(f"Expected sid_mm < sdd_mm (the isocentre between source and detector). Got {self.sid_mm} and {self.sdd_mm} instead.")
+
+    @property
+    def carm(self) -> CarmParams:
+        return CarmParams(**{f.name: getattr(self, f.name) for f in dataclasses.fields(CarmParams)})
+
+    @property
+    def cannula(self) -> CannulaSpec:
+        return CannulaSpec(self.cannula_diameter_mm, self.cannula_length_mm)
+
+    def spectrum(self):
+        from .sim.physics import tube_spectrum
+
+        return tube_spectrum(self.kvp, self.al_mm, self.anode_deg, self.bin_kev)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
 class Pipeline:
     """A whole recipe. ``source`` says where it was read from (not hashed)."""
 
@@ -181,10 +251,12 @@ class Pipeline:
     import_: ImportParams = field(default_factory=ImportParams)
     ssm: SsmParams = field(default_factory=SsmParams)
     plan: PlanParams = field(default_factory=PlanParams)
+    sim: SimParams = field(default_factory=SimParams)
     source: str = "<defaults>"
 
 
-_STAGES = {"import": ("import_", ImportParams), "ssm": ("ssm", SsmParams), "plan": ("plan", PlanParams)}
+#: pipeline tables: the stages' parameters, and ``sim`` (used by episodes and rollout)
+_STAGES = {"import": ("import_", ImportParams), "ssm": ("ssm", SsmParams), "plan": ("plan", PlanParams), "sim": ("sim", SimParams)}
 
 
 def load_pipeline(path: str | Path | None = None) -> Pipeline:

@@ -15,6 +15,7 @@ import numpy as np
 from .cannula import CannulaSpec, chord_lengths
 from .materials import MATERIALS
 from .physics import Spectrum, density_from_hu, detector_weights, log_signal, mass_attenuation, nist_density
+from .postprocess import quantum_noise
 from .projector import Camera, Volume
 
 
@@ -31,13 +32,16 @@ class Scene:
 
     volume : per-material densities, g/cm^3 (``Volume.from_ct``; ``MATERIALS``
     order), with its voxel -> world RAS+ mm affine; cameras : name -> Camera;
-    spectrum : tube spectrum; cannula : its geometry; step_mm : ray step.
+    spectrum : tube spectrum; cannula : its geometry; step_mm : ray step;
+    photons : open-beam photons per pixel for quantum noise (0: none; see
+    ``postprocess.quantum_noise``), applied by ``render`` when given an rng.
     """
 
-    def __init__(self, volume: Volume, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5):
+    def __init__(self, volume: Volume, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5, photons: float = 0.0):
         self.cameras = dict(cameras)
         self.cannula = cannula
         self.spectrum = spectrum
+        self.photons = float(photons)
         # float32 throughout (physics.log_signal): the image's relative error
         # stays ~1e-6 against the float64 physics.log_image (tested)
         self._w = detector_weights(spectrum).astype(np.float32)
@@ -63,8 +67,11 @@ class Scene:
         """(M, H, W) g/cm^2: the cached per-material line integrals of view ``name``."""
         return self._L[name].copy()
 
-    def render(self, pose: np.ndarray | None) -> dict[str, np.ndarray]:
-        """name -> (H, W) float32 log image (-ln I/I0) with the cannula at ``pose`` (4, 4; None: no cannula)."""
+    def render(self, pose: np.ndarray | None, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+        """name -> (H, W) float32 log image (-ln I/I0) with the cannula at ``pose`` (4, 4; None: no cannula).
+
+        With ``photons`` > 0 and an ``rng``, each image gets Poisson quantum noise
+        (drawn view by view in camera order, so a seeded rng repeats exactly)."""
         out = {}
         for name, cam in self.cameras.items():
             img = self._base[name].copy()
@@ -77,6 +84,8 @@ class Scene:
                         sub = img[win]
                         sub[hit] = self._log(self._L[name][:, win[0], win[1]][:, hit], chord[hit] / 10.0)
                         img[win] = sub
+            if self.photons > 0 and rng is not None:
+                img = quantum_noise(img, self.photons, rng)
             out[name] = img
         return out
 
