@@ -40,9 +40,25 @@ def test_levels_are_canonical():
 def test_sim_table_is_validated_and_builds_the_simulator_parts():
     from xspine_data.config import parse_pipeline
 
-    p = parse_pipeline("[sim]\nimage_px = 64\ncannula_length_mm = 100\n", "x.toml")
+    p = parse_pipeline("[sim]\nimage_px = 64\ncrop_px = 64\ncannula_length_mm = 100\n", "x.toml")
     assert p.sim.carm.image_px == 64 and p.sim.cannula.length_mm == 100.0
     assert p.sim.spectrum().energies_kev.max() < p.sim.kvp
     for text, needle in (("[sim]\nimage_px = 0\n", "image_px"), ("[sim]\nsid_mm = 1100.0\n", "sid_mm < sdd_mm"), ("[sim]\nzoom = 2\n", "unknown key 'zoom'")):
         with pytest.raises(ConfigError, match=needle):
             parse_pipeline(text, "x.toml")
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("[episodes]\nsteps = 20\n", "steps >= 3 x min_phase_steps"),
+        ("[sim]\nimage_px = 0\n", "image_px within"),
+        ("[episodes]\nviews = [\"ap\", \"top\"]\n", "Expected views from"),
+        ("[episodes]\ninit = \"middle\"\n", "init ="),
+        ("[sim]\ncrop_px = 64\n", "image_px = crop_px"),
+        ("[splits]\ntrain = 0.9\n", "train \\+ val \\+ test = 1"),
+    ],
+)
+def test_bad_episode_configs_are_refused_before_any_work(text, needle):
+    with pytest.raises(ConfigError, match=needle):
+        parse_pipeline(text, "x.toml")

@@ -242,6 +242,117 @@ class SimParams:
         return dataclasses.asdict(self)
 
 
+VIEW_NAMES: tuple[str, ...] = ("ap", "lat", "ap-crop", "lat-crop")
+
+
+@dataclass(frozen=True)
+class EpisodeParams:
+    """Stage ``episodes`` (per accepted trajectory x repeat), see ``xspine_data.motion``.
+
+    repeats : episodes per accepted trajectory (each its own views and start).
+    steps : T, poses (and images) per episode (the study: 200).
+    min_phase_steps, mm_per_rad : the step budget (a phase gets at least
+        this many moves; a pivot of 1 rad weighs like this many mm of path).
+    init : "random" (a start near the entry) or "center" (the study's
+        ablation: a fixed start ``center_distance_mm`` behind the vertebra's
+        centre along the AP beam).
+    init_distance_min_mm, init_distance_max_mm : random start's tip distance
+        from the entry; init_angle_min_deg, init_angle_max_deg : its shaft's
+        angle off the planned axis; init_cone_deg : how far off the approach
+        line (back along the axis) the start may lie.
+    views : the rendered views, a subset of ap, lat, ap-crop, lat-crop (kept
+        in that order; all four by default, as DESIGN's images (T, 4, H, W)).
+    """
+
+    repeats: int = 1
+    steps: int = 200
+    min_phase_steps: int = 10
+    mm_per_rad: float = 50.0
+    init: str = "random"
+    init_distance_min_mm: float = 20.0
+    init_distance_max_mm: float = 60.0
+    init_angle_min_deg: float = 5.0
+    init_angle_max_deg: float = 25.0
+    init_cone_deg: float = 45.0
+    center_distance_mm: float = 60.0
+    views: tuple = VIEW_NAMES
+
+    def __post_init__(self):
+        _coerce_floats(self)
+        _positive(self, "repeats", 1, 1000)
+        _positive(self, "steps", 4, 10000)
+        _positive(self, "min_phase_steps", 1, 1000)
+        _positive(self, "mm_per_rad", 0.0, 1000.0)
+        for name in ("init_distance_min_mm", "init_distance_max_mm", "center_distance_mm"):
+            _positive(self, name, 0.0, 500.0)
+        for name in ("init_angle_min_deg", "init_angle_max_deg", "init_cone_deg"):
+            _positive(self, name, 0.0, 90.0)
+        if self.init not in ("random", "center"):
+            raise ConfigError(f"Expected init = \"random\" or \"center\". Got {self.init!r} instead.")
+        if self.steps < 3 * self.min_phase_steps + 1:
+            raise ConfigError(
+                f"Expected steps >= 3 x min_phase_steps + 1 = {3 * self.min_phase_steps + 1} (three phases, then the stop). Got steps = {self.steps} instead."
+            )
+        if self.init_distance_min_mm > self.init_distance_max_mm or self.init_angle_min_deg > self.init_angle_max_deg:
+            raise ConfigError("Expected each init_*_min no larger than its init_*_max.")
+        views = list(self.views) if isinstance(self.views, (list, tuple)) else [self.views]
+        unknown = [v for v in views if v not in VIEW_NAMES]
+        if unknown or not views or len(set(views)) != len(views):
+            raise ConfigError(f"Expected views from {list(VIEW_NAMES)}, each once. Got {views} instead.")
+        object.__setattr__(self, "views", tuple(v for v in VIEW_NAMES if v in views))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["views"] = list(self.views)
+        return d
+
+
+@dataclass(frozen=True)
+class SplitParams:
+    """Stage ``splits``: train/val/test shares and the salt of the hash that assigns them.
+
+    by : "subject" (the default: a subject's episodes share one split, which
+        never changes when subjects are added) or "episode" (the study's
+        random split over episodes, which lets one patient be in train and test).
+    """
+
+    train: float = 0.7
+    val: float = 0.2
+    test: float = 0.1
+    salt: str = "xspine"
+    by: str = "subject"
+
+    def __post_init__(self):
+        _coerce_floats(self)
+        for name in ("train", "val", "test"):
+            _positive(self, name, 0.0, 1.0)
+        if abs(self.train + self.val + self.test - 1.0) > 1e-9:
+            raise ConfigError(f"Expected train + val + test = 1. Got {self.train + self.val + self.test:g} instead.")
+        if self.by not in ("subject", "episode"):
+            raise ConfigError(f"Expected by = \"subject\" or \"episode\". Got {self.by!r} instead.")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class EpisodeStageParams:
+    """What the ``episodes`` stage's keys hash: its own table and the simulator's."""
+
+    episodes: EpisodeParams
+    sim: SimParams
+
+    def __post_init__(self):
+        crops = [v.endswith("-crop") for v in self.episodes.views]
+        if self.sim.image_px != self.sim.crop_px and any(crops) and not all(crops):
+            raise ConfigError(
+                f"Expected [sim] image_px = crop_px for episodes (images are one (T, V, H, W) array). Got {self.sim.image_px} and {self.sim.crop_px} instead."
+            )
+
+    def to_dict(self) -> dict:
+        return {"episodes": self.episodes.to_dict(), "sim": self.sim.to_dict()}
+
+
 @dataclass(frozen=True)
 class Pipeline:
     """A whole recipe. ``source`` says where it was read from (not hashed)."""
@@ -252,11 +363,27 @@ class Pipeline:
     ssm: SsmParams = field(default_factory=SsmParams)
     plan: PlanParams = field(default_factory=PlanParams)
     sim: SimParams = field(default_factory=SimParams)
+    episodes: EpisodeParams = field(default_factory=EpisodeParams)
+    splits: SplitParams = field(default_factory=SplitParams)
     source: str = "<defaults>"
+
+    def __post_init__(self):
+        EpisodeStageParams(self.episodes, self.sim)  # cross-table checks, before any work
+
+    @property
+    def episode_stage(self) -> EpisodeStageParams:
+        return EpisodeStageParams(self.episodes, self.sim)
 
 
 #: pipeline tables: the stages' parameters, and ``sim`` (used by episodes and rollout)
-_STAGES = {"import": ("import_", ImportParams), "ssm": ("ssm", SsmParams), "plan": ("plan", PlanParams), "sim": ("sim", SimParams)}
+_STAGES = {
+    "import": ("import_", ImportParams),
+    "ssm": ("ssm", SsmParams),
+    "plan": ("plan", PlanParams),
+    "sim": ("sim", SimParams),
+    "episodes": ("episodes", EpisodeParams),
+    "splits": ("splits", SplitParams),
+}
 
 
 def load_pipeline(path: str | Path | None = None) -> Pipeline:
@@ -288,6 +415,10 @@ def parse_pipeline(text: str, source: str) -> Pipeline:
             known = ["name", "description", *_STAGES]
             raise ConfigError(f"{source}: unknown pipeline key {key!r}. Expected one of {known}.")
     ssm = kwargs.get("ssm")
+    try:
+        Pipeline(**{**kwargs, "ssm": ssm or SsmParams()})
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
     if ssm is not None and not ssm.is_phantom and not Path(ssm.atlas).expanduser().is_absolute():
         base = Path(source).parent if source not in ("default", "<defaults>") else Path.cwd()
         kwargs["ssm"] = dataclasses.replace(ssm, atlas=str((base / Path(ssm.atlas).expanduser()).resolve()))

@@ -33,7 +33,7 @@ class SerialExecutor:
 
 def _limit_threads() -> None:
     # Each worker is one unit of parallelism; BLAS/OpenMP threads on top would oversubscribe the cores.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[var] = "1"
 
 

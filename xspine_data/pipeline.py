@@ -25,25 +25,27 @@ from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, StoreError, XspineError
 from .executor import make_executor
 from .manifest import Manifest, SubjectInput, read_manifest
-from .stages import import_ct, plan as plan_stage, ssm as ssm_stage
+from .stages import episodes as episodes_stage, import_ct, plan as plan_stage, splits as splits_stage, ssm as ssm_stage
 from .store import Store
 from .store.hashing import DigestCache, canonical_json, sha256_text
-from .store.tables import to_table
+from .store.tables import SCHEMAS, to_table
 
 #: Stages in dependency order. Each module has NAME, VERSION, TABLES, key_for and run(payload, params, inputs, key, store).
-STAGES = (import_ct, ssm_stage, plan_stage)
+STAGES = (import_ct, ssm_stage, plan_stage, episodes_stage, splits_stage)
 STAGE_NAMES = tuple(s.NAME for s in STAGES)
 
 
 @dataclass
 class Unit:
-    """One unit of work: a stage applied to a subject (import), a level (ssm) or a vertebra (plan).
+    """One unit of work: a stage applied to a subject (import), a level (ssm), a vertebra (plan)
+    or a trajectory and repeat (episodes: ``part`` = side/repeat).
 
     status: cached | build | built | failed | skipped (nothing to build: rows written as they are)."""
 
     stage: str
     subject: str = ""
     level: str = ""
+    part: str = ""
     key: str = ""
     status: str = "build"
     inputs: dict = field(default_factory=dict)
@@ -56,7 +58,7 @@ class Unit:
 
     @property
     def name(self) -> str:
-        return "/".join(p for p in (self.subject, self.level) if p)
+        return "/".join(p for p in (self.subject, self.level, self.part) if p)
 
 
 @dataclass
@@ -76,7 +78,7 @@ class BuildPlan:
 
 
 def stage_params(pipeline: Pipeline, stage: str):
-    return {"import": pipeline.import_, "ssm": pipeline.ssm, "plan": pipeline.plan}[stage]
+    return {"import": pipeline.import_, "ssm": pipeline.ssm, "plan": pipeline.plan, "episodes": pipeline.episode_stage, "splits": pipeline.splits}[stage]
 
 
 def stages_until(until: str | None) -> tuple[str, ...]:
@@ -123,7 +125,7 @@ def _imported_levels(plan: BuildPlan) -> list[tuple[Unit, list[str]]]:
             out.append((u, [r["level"] for r in u.rows["vertebrae"]]))
         elif u.status == "build":
             waiting += 1
-    for stage in ("ssm", "plan"):
+    for stage in ("ssm", "plan", "episodes"):
         if waiting and stage in plan.stages:
             plan.pending[stage] = waiting
     return out
@@ -162,7 +164,35 @@ def _plan_plan(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
             _cached(u, store)
 
 
-_PLANNERS = {"import": _plan_import, "ssm": _plan_ssm, "plan": _plan_plan}
+def _plan_episodes(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
+    params = plan.pipeline.episode_stage
+    waiting = 0
+    for pu in plan.of("plan"):
+        if pu.rows is None or pu.status == "failed":
+            waiting += pu.status == "build"
+            continue
+        sides = {r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in pu.rows["trajectories"]}
+        for row in pu.rows["trajectories"]:
+            if not row["accepted"]:
+                continue
+            payload = {k: row[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction")}
+            payload["dataset"] = pu.payload.dataset if isinstance(pu.payload, SubjectInput) else row["dataset"]
+            payload["sides"] = sides  # both pedicles' axes aim the views
+            for r in range(params.episodes.repeats):
+                u = Unit("episodes", pu.subject, pu.level, f"{row['side']}/{r}", payload=payload)
+                u.inputs = {"trajectory": row["trajectory"], "plan": pu.key, "import": row["import_key"], "repeat": r}
+                u.key = episodes_stage.key_for(params, u.inputs)
+                _cached(u, store)
+                plan.units.append(u)
+    if waiting:
+        plan.pending["episodes"] = plan.pending.get("episodes", 0) + waiting
+
+
+def _plan_splits(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
+    """No units: splits are assigned to the rows when the tables are written."""
+
+
+_PLANNERS = {"import": _plan_import, "ssm": _plan_ssm, "plan": _plan_plan, "episodes": _plan_episodes, "splits": _plan_splits}
 
 
 def plan_stage_units(plan: BuildPlan, stage: str, store: Store, cache: DigestCache) -> None:
@@ -225,7 +255,7 @@ def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callabl
 
 
 def _sort_key(r: dict):
-    return (str(r.get("subject", "")), ALL_LEVELS.index(r["level"]) if "level" in r else -1, str(r.get("side", "")))
+    return (str(r.get("subject", "")), ALL_LEVELS.index(r["level"]) if "level" in r else -1, str(r.get("side", "")), r.get("repeat", -1))
 
 
 def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
@@ -241,6 +271,8 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
     tables, all_rows = {}, {}
     for stage in plan.stages:
         mod = STAGES[STAGE_NAMES.index(stage)]
+        if mod is splits_stage:
+            continue
         for table in mod.TABLES:
             rows = []
             for u in plan.of(stage):
@@ -253,7 +285,16 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
                 if u.rows is not None and u.status == "failed":
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table] if _identity(r) not in fresh)
             rows.sort(key=_sort_key)
-            tables[table], all_rows[table] = to_table(table, rows), rows
+            all_rows[table] = rows
+    for table, rows in all_rows.items():
+        if "split" in SCHEMAS[table].names:
+            for r in rows:
+                r["split"] = ""  # unassigned unless the splits stage runs
+    if "splits" in plan.stages:
+        subjects = [(s.subject, s.dataset) for s in plan.manifest.subjects]
+        all_rows["splits"] = splits_stage.assign(all_rows, subjects, plan.pipeline.splits)
+    for table, rows in all_rows.items():
+        tables[table] = to_table(table, rows)
     generation = sha256_text(canonical_json(all_rows)).encode()
     for name, t in tables.items():
         store.write_table(name, t.replace_schema_metadata({**t.schema.metadata, b"xspine.generation": generation}))
@@ -261,13 +302,15 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
 
 
 def _identity(r: dict) -> tuple:
-    """What a row describes: (subject, level, side), any of them absent."""
-    return (r.get("subject", ""), r.get("level", ""), r.get("side", ""))
+    """What a row describes: (subject, level, side, repeat), any of them absent."""
+    return (r.get("subject", ""), r.get("level", ""), r.get("side", ""), r.get("repeat", -1))
 
 
 def _decorate(row: dict, payload) -> dict:
     """Manifest-level columns (not part of the key) come from the current manifest."""
     row = dict(row, stale=False)
+    if isinstance(payload, dict) and "dataset" in payload:  # episodes: the trajectory with the current manifest's dataset
+        row["dataset"] = payload["dataset"]
     if isinstance(payload, SubjectInput):
         row["dataset"] = payload.dataset
         if "tags" in row:

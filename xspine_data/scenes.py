@@ -24,13 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import SimParams
+from .config import VIEW_NAMES, SimParams
 from .errors import InputError
 from .sim.carm import carm_views, crop_camera, view_axes
 from .sim.projector import Camera, Volume
 from .sim.scene import Scene
 
-VIEWS: tuple[str, ...] = ("ap", "lat", "ap-crop", "lat-crop")
+VIEWS: tuple[str, ...] = VIEW_NAMES  # ap, lat, ap-crop, lat-crop
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,7 @@ class VertebraFrame:
     ap_beam: np.ndarray
     lat_beam: np.ndarray
     superior: np.ndarray
+    right: np.ndarray
     axes: dict
     points: np.ndarray
 
@@ -63,9 +64,13 @@ def _rows(store, subject: str, level: str) -> dict[str, dict]:
     return rows
 
 
-def vertebra_frame(store, subject: str, level: str) -> VertebraFrame:
-    """The view geometry of one vertebra from its plan and mesh."""
-    rows = _rows(store, subject, level)
+def vertebra_frame(store, subject: str, level: str, rows: dict[str, dict] | None = None) -> VertebraFrame:
+    """The view geometry of one vertebra from its plan and mesh.
+
+    rows : side -> its trajectories row (needs key, import_key, reason,
+    direction); read from the store's table if not given (the episodes
+    stage passes them: tables are written at the end of a build)."""
+    rows = rows or _rows(store, subject, level)
     row = next(iter(rows.values()))
     where = store.object_path("plan", row["key"])
     plan = store.open_object("plan", row["key"])
@@ -79,7 +84,7 @@ def vertebra_frame(store, subject: str, level: str) -> VertebraFrame:
     if axes is None:
         raise InputError(f"{level} has no planned pedicle axis to aim the views along", subject=subject, file=where)
     ap, lat = view_axes(axes["left"], axes["right"], right)
-    return VertebraFrame(subject, level, points.mean(axis=0), ap, lat, superior, axes, points)
+    return VertebraFrame(subject, level, points.mean(axis=0), ap, lat, superior, right, axes, points)
 
 
 def pedicle_axes(directions: dict[str, np.ndarray], right: np.ndarray) -> dict[str, np.ndarray] | None:
@@ -92,14 +97,14 @@ def pedicle_axes(directions: dict[str, np.ndarray], right: np.ndarray) -> dict[s
     return axes if len(axes) == 2 else None
 
 
-def cameras(frame: VertebraFrame, sim: SimParams, offsets: dict | None = None) -> dict[str, Camera]:
-    """The four cameras (``VIEWS`` order) of a vertebra, with per-episode ``offsets`` if given."""
+def cameras(frame: VertebraFrame, sim: SimParams, offsets: dict | None = None, views: tuple[str, ...] = VIEWS) -> dict[str, Camera]:
+    """The cameras (``VIEWS`` order, those in ``views``) of a vertebra, with per-episode ``offsets`` if given."""
     p = sim.carm
     full = carm_views(frame.isocentre, frame.ap_beam, frame.lat_beam, frame.superior, p, offsets)
     out = dict(full)
     for name, cam in full.items():
         out[f"{name}-crop"] = crop_camera(cam, frame.points, p.crop_px, p.crop_margin_mm, p.sid_mm)
-    return {k: out[k] for k in VIEWS}
+    return {k: out[k] for k in VIEWS if k in views}
 
 
 def load_volume(store, subject: str, import_key: str) -> Volume:

@@ -87,7 +87,8 @@ class Store:
         return self.fs.exists(p + MARKER)
 
     def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
-        """Publish an object holding ``arrays`` (name -> (array, chunks)),
+        """Publish an object holding ``arrays`` (name -> (array, chunks) or
+        (array, chunks, shards): zarr v3 sharding, many small chunks in few files),
         user ``attrs`` and xspine ``meta``; returns its content digest.
 
         A key that already exists is never rewritten (its content is the
@@ -103,15 +104,16 @@ class Store:
         try:
             root = zarr.open_group(self._url(target), mode="w", zarr_format=3)
             for name in sorted(arrays):
-                arr, chunks = arrays[name]
+                arr, chunks, *shards = arrays[name]
                 arr = little_endian(arr)
                 parent, _, leaf = name.rpartition("/")
                 grp = root.require_group(parent) if parent else root
-                z = grp.create_array(leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), compressors=COMPRESSOR)
+                shard = shards[0] if shards else None
+                z = grp.create_array(leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), shards=shard, compressors=COMPRESSOR)
                 if arr.size:
                     z[...] = arr
             meta = {**meta, "stage": stage, "key": key}
-            digest = content_digest(((n, a) for n, (a, _) in arrays.items()), {"attrs": attrs, "xspine": meta})
+            digest = content_digest(((n, v[0]) for n, v in arrays.items()), {"attrs": attrs, "xspine": meta})
             root.attrs.update({**attrs, "xspine": {**meta, "digest": digest}})
         except BaseException:
             if self.local:

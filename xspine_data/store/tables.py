@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"  # 2: split columns, episodes and splits tables
 
 _cat = pa.dictionary(pa.int32(), pa.string())
 _xyz = pa.list_(pa.float64(), 3)
@@ -126,7 +126,57 @@ SCHEMAS: dict[str, pa.Schema] = {
         ],
         "one row per pedicle, accepted or not (stage plan)",
     ),
+    "episodes": _schema(
+        "episodes",
+        [
+            ("episode", pa.string()),  # id: subject/level/side/repeat
+            ("subject", _cat),
+            ("dataset", _cat),
+            ("level", _cat),
+            ("side", _cat),
+            ("trajectory", pa.string()),
+            ("repeat", pa.int32()),
+            ("seed", pa.uint64()),  # of the episode's generator (from its key)
+            ("steps", pa.int32()),  # T
+            ("image_px", pa.int32()),
+            ("views", pa.string()),  # comma-separated, the order of images' second axis
+            ("key", pa.string()),  # the episode object
+            ("plan_key", pa.string()),
+            ("import_key", pa.string()),
+            ("split", _cat),
+            ("init", _cat),  # random | center
+            ("init_distance_mm", pa.float64()),  # start tip -> planned entry
+            ("init_angle_deg", pa.float64()),  # start shaft vs planned axis
+            ("n_navigation", pa.int32()),  # moves per phase
+            ("n_orientation", pa.int32()),
+            ("n_insertion", pa.int32()),
+            ("ap_axis", _xyz),  # view offsets: rotation axis (unit), angle, isocentre shift (mm)
+            ("ap_angle_deg", pa.float64()),
+            ("ap_shift_mm", _xyz),
+            ("lat_axis", _xyz),
+            ("lat_angle_deg", pa.float64()),
+            ("lat_shift_mm", _xyz),
+            ("stale", pa.bool_()),
+        ],
+        "one row per episode (stage episodes)",
+    ),
+    "splits": _schema(
+        "splits",
+        [
+            ("unit", pa.string()),  # what is split: a subject, or an episode id
+            ("subject", _cat),
+            ("dataset", _cat),
+            ("split", _cat),  # train | val | test
+            ("draw", pa.float64()),  # u in [0, 1) from sha256(salt/unit)
+            ("by", _cat),  # subject | episode
+            ("salt", pa.string()),
+            ("stale", pa.bool_()),
+        ],
+        "one row per subject (or episode): its split (stage splits)",
+    ),
 }
+for _name in ("subjects", "vertebrae", "trajectories"):  # every per-subject table carries the split
+    SCHEMAS[_name] = _schema(_name, [*zip(SCHEMAS[_name].names, SCHEMAS[_name].types)][:-1] + [("split", _cat), ("stale", pa.bool_())], SCHEMAS[_name].metadata[b"xspine.doc"].decode())
 
 
 def to_table(name: str, rows: list[dict]) -> pa.Table:
