@@ -18,9 +18,10 @@ def _entries(st, subject, level):
 
 
 def test_views_follow_the_plan_and_the_radiological_convention(tiny_store):
-    """AP: the patient's left pedicle on the image's right (viewed from the
-    front), both entries at one height; LAT (true lateral): the two entries
-    nearly superimposed; every mesh vertex inside its crop."""
+    """Seen from the source with the head up: on AP the patient's left pedicle
+    on the image's left (a prone patient's back seen from above), both entries
+    at one height; on LAT anterior on the left and the two entries nearly
+    superimposed; every mesh vertex inside its crop."""
     st = Store(tiny_store)
     frame = vertebra_frame(st, "tiny-01", "L1")
     assert abs(frame.ap_beam @ frame.lat_beam) < 1e-9
@@ -28,7 +29,11 @@ def test_views_follow_the_plan_and_the_radiological_convention(tiny_store):
     assert list(cams) == list(VIEWS)
     e = _entries(st, "tiny-01", "L1")
     ap = {s: cams["ap"].project(e[s][None])[0] for s in e}
-    assert ap["left"][0] > 31.5 > ap["right"][0]
+    assert ap["left"][0] < 31.5 < ap["right"][0]
+    up = frame.isocentre + 20.0 * frame.superior
+    assert cams["ap"].project(up[None])[0, 1] < 31.5 and cams["lat"].project(up[None])[0, 1] < 31.5
+    front = frame.isocentre + 20.0 * np.cross(frame.superior, frame.right)  # anterior
+    assert cams["lat"].project(front[None])[0, 0] < 31.5
     assert abs(ap["left"][1] - ap["right"][1]) < 3.0
     lat = {s: cams["lat"].project(e[s][None])[0] for s in e}
     gap_px = np.linalg.norm(lat["left"] - lat["right"])

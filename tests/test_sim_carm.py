@@ -63,12 +63,18 @@ def test_crop_window_is_rendered_finer_and_projects_consistently():
     uv = crop.project(box)
     assert uv.min() > -0.5 and uv.max() < 127.5  # the vertebra fills the crop
     assert crop.K[0, 0] > 1.5 * cams["ap"].K[0, 0]  # a finer pitch, not an upscale
-    # a world point lands at the same place on the detector in both cameras
+    # with no margin the extreme points touch the crop's edges (pixel edges at -0.5 and crop_px - 0.5)
+    tight = crop_camera(cams["ap"], box, 64, 0.0, 530.0)
+    uv = tight.project(box)
+    span = np.ptp(uv, axis=0)
+    wide = int(np.argmax(span))
+    assert abs(uv[:, wide].min() + 0.5) < 1e-6 and abs(uv[:, wide].max() - 63.5) < 1e-6
+    # and a world point lands on the same detector spot in both cameras: u_full = u0 + (u_crop + 0.5) s
     p = centre + np.array([3.0, -4.0, 5.0])
-    u_full = cams["ap"].project(p[None])[0]
-    u_crop = crop.project(p[None])[0]
+    u_full, u_crop = cams["ap"].project(p[None])[0], crop.project(p[None])[0]
     s = cams["ap"].K[0, 0] / crop.K[0, 0]
-    assert np.allclose(u_full, (u_crop + 0.5) * s - 0.5 + (cams["ap"].K[:2, 2] - (crop.K[:2, 2] + 0.5) * s + 0.5), atol=1e-6)
+    q = p + np.array([-6.0, 2.0, -7.0])
+    assert np.allclose(cams["ap"].project(q[None])[0] - u_full, (crop.project(q[None])[0] - u_crop) * s, atol=1e-6)
 
 
 def test_random_offsets_are_within_limits_and_seeded():

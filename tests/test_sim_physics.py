@@ -219,3 +219,24 @@ def test_volume_from_ct_equals_the_per_material_numpy_densities():
         Volume.from_ct(hu, mat[:-1], aff)
     with pytest.raises(ValueError, match="non-negative"):
         Volume.from_array(-np.ones((4, 4, 4), np.float32), aff)
+
+
+def test_cropping_to_the_seen_voxels_never_changes_a_pixel():
+    """``line_integrals`` projects only the voxels a view's rays reach: against the
+    whole volume, identical pixels for coarse, odd-sized, oblique cameras through
+    rotated anisotropic grids (where the field's edge cuts the box between rays)."""
+    from xspine_data.sim.carm import rotation
+    from xspine_data.sim.projector import Volume
+
+    rng = np.random.default_rng(3)
+    vol = np.ones((60, 60, 60), np.float32)
+    for _ in range(12):
+        aff = np.eye(4)
+        aff[:3, :3] = rotation(rng.normal(size=3), rng.uniform(0, np.pi)) @ np.diag(rng.uniform(0.3, 0.8, 3))
+        iso = aff[:3, :3] @ (np.array(vol.shape) - 1) / 2 + rng.normal(size=3) * 3
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        src = iso - rng.uniform(150, 500) * d
+        cam = Camera(intrinsics(1020.0, rng.uniform(0.5, 6.0), 17, 20), look_at(src, iso, rng.normal(size=3)), 17, 20)
+        whole = Volume.from_array(vol, aff).line_integrals(cam, 0.5)
+        assert np.allclose(line_integrals(vol, aff, cam, 0.5), whole, atol=1e-5)

@@ -125,4 +125,12 @@ def open_scene(store, subject: str, level: str, sim: SimParams, offsets: dict | 
     frame = vertebra_frame(store, subject, level)
     if volume is None:
         volume = load_volume(store, subject, next(iter(_rows(store, subject, level).values()))["import_key"])
-    return Scene(volume, cameras(frame, sim, offsets), sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=sim.photons)
+    cams = cameras(frame, sim, offsets)
+    return Scene(volume, cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
+
+
+def photons_per_view(cams: dict[str, Camera], sim: SimParams) -> dict[str, float]:
+    """``sim.photons`` is per pixel of the full views; a crop's pixels are smaller
+    on the detector by (f_full / f_crop)^2 in area, and catch that many fewer."""
+    f_full = sim.sdd_mm / (sim.detector_mm / sim.image_px)
+    return {n: sim.photons * (f_full / c.K[0, 0]) ** 2 for n, c in cams.items()}

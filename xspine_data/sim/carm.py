@@ -4,7 +4,10 @@ AP: the beam along the mean of the vertebra's left and right planned
 pedicle axes (posterior source, anterior detector), so the pedicles show as
 ovals and the spinous process centred ("bull's eye"), as surgeons align
 it. LAT: the beam along the patient's right (source on the left). Both
-have the isocentre at the vertebra and the image rows running caudally.
+have the isocentre at the vertebra, the head at the top (rows run
+caudally) and show the scene as seen from the source: on AP the patient's
+right on the image's right (the view of a prone patient's back, as the
+C-arm monitor shows it), on LAT anterior on the left.
 Geometry follows a clinical C-arm (REFERENCE.md): 1020 mm source to
 detector, 530 mm source to isocentre. Per-episode offsets rotate each view
 about a random axis by up to ``max_rotation_deg`` and move its isocentre by
@@ -104,8 +107,8 @@ def crop_camera(camera: Camera, points: np.ndarray, crop_px: int, margin_mm: flo
     s = side / crop_px  # original pixels per crop pixel
     K = np.array(
         [
-            [camera.K[0, 0] / s, 0.0, (camera.K[0, 2] - u0 + 0.5) / s - 0.5],
-            [0.0, camera.K[1, 1] / s, (camera.K[1, 2] - v0 + 0.5) / s - 0.5],
+            [camera.K[0, 0] / s, 0.0, (camera.K[0, 2] - u0) / s - 0.5],  # the window's edge u0 is crop pixel -0.5
+            [0.0, camera.K[1, 1] / s, (camera.K[1, 2] - v0) / s - 0.5],
             [0.0, 0.0, 1.0],
         ]
     )

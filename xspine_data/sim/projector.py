@@ -62,12 +62,14 @@ class Camera:
 
 
 def look_at(source: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """(4, 4) world -> camera extrinsics for a source looking at ``target``; image rows run along -up."""
+    """(4, 4) world -> camera extrinsics for a source looking at ``target``: image rows
+    run along -up (``up`` at the top), columns along z x up (right-handed: the image is
+    the scene as seen from the source)."""
     z = target - source
     z = z / np.linalg.norm(z)
-    x = np.cross(z, -up)  # image u axis (columns)
+    x = np.cross(z, up)  # image u axis (columns)
     x /= np.linalg.norm(x)
-    y = np.cross(z, x)  # image v axis (rows), ~ -up
+    y = np.cross(z, x)  # image v axis (rows), -up
     r = np.stack([x, y, z])
     m = np.eye(4)
     m[:3, :3], m[:3, 3] = r, -r @ source
@@ -82,27 +84,43 @@ def intrinsics(sdd_mm: float, pixel_mm: float, height: int, width: int, cu: floa
     return np.array([[f, 0.0, cu], [0.0, f, cv], [0.0, 0.0, 1.0]])
 
 
-def _seen_box(shape, affine: np.ndarray, camera: Camera, every: int = 8, margin: int = 3):
-    """Index box [lo, hi) of the voxels the camera's rays cross, from a grid of rays
-    (every ``every``-th pixel and the image border), padded by ``margin`` voxels."""
+def _seen_box(shape, affine: np.ndarray, camera: Camera, margin: int = 2):
+    """Index box [lo, hi) of the voxels the camera's rays cross.
+
+    The region is the view's frustum cut by the volume's box; its extremes lie
+    on the border rays (entry and exit points, all border pixels) or at box
+    corners inside the frustum. The margin adds the spacing of neighbouring
+    border rays at their farthest point, so nothing between two of them is lost."""
     h, w = camera.height, camera.width
-    rows = np.unique(np.r_[np.arange(0, h, every), h - 1])
-    cols = np.unique(np.r_[np.arange(0, w, every), w - 1])
-    dirs = camera.ray_directions()[np.ix_(rows, cols)].reshape(-1, 3)
+    dirs_all = camera.ray_directions()
+    border = np.concatenate([dirs_all[0], dirs_all[-1], dirs_all[:, 0], dirs_all[:, -1]])
     inv = np.linalg.inv(affine)
     src = inv[:3, :3] @ camera.source + inv[:3, 3]
-    d = dirs @ inv[:3, :3].T  # index space
+    d = border @ inv[:3, :3].T  # index units per mm
     box_lo, box_hi = np.full(3, -0.5), np.asarray(shape, float) - 0.5
     with np.errstate(divide="ignore", invalid="ignore"):
         a, b = (box_lo - src) / d, (box_hi - src) / d
     t0 = np.maximum(np.nanmax(np.minimum(a, b), axis=1), 0.0)
     t1 = np.nanmin(np.maximum(a, b), axis=1)
     hit = t1 > t0
-    if not hit.any():
+    pts = [src + t0[hit, None] * d[hit], src + t1[hit, None] * d[hit]]
+    corners = np.array([[i, j, k] for i in box_lo[:1].tolist() + box_hi[:1].tolist() for j in (box_lo[1], box_hi[1]) for k in (box_lo[2], box_hi[2])])
+    world = corners @ affine[:3, :3].T + affine[:3, 3]
+    cam = world @ camera.world_to_camera[:3, :3].T + camera.world_to_camera[:3, 3]
+    front = cam[:, 2] > 0
+    uv = camera.project(world)
+    inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+    pts.append(corners[inside])
+    if src_inside := bool(np.all(src >= box_lo) & np.all(src <= box_hi)):
+        pts.append(src[None])
+    pts = np.concatenate(pts)
+    if not len(pts) or not (hit.any() or inside.any() or src_inside):
         return None, None
-    pts = np.concatenate([src + t0[hit, None] * d[hit], src + t1[hit, None] * d[hit]])
-    lo = np.clip(np.floor(pts.min(axis=0)).astype(int) - margin, 0, shape)
-    hi = np.clip(np.ceil(pts.max(axis=0)).astype(int) + margin + 1, 0, shape)
+    reach = float(np.nanmax(np.where(hit, t1, 0.0))) if hit.any() else 0.0
+    spacing = reach / abs(camera.K[0, 0]) * float(np.abs(inv[:3, :3]).sum(axis=1).max())  # border ray gap, voxels
+    pad = margin + int(np.ceil(spacing))
+    lo = np.clip(np.floor(pts.min(axis=0)).astype(int) - pad, 0, shape)
+    hi = np.clip(np.ceil(pts.max(axis=0)).astype(int) + pad + 1, 0, shape)
     return lo, hi
 
 
@@ -135,8 +153,8 @@ class Volume:
         vol4 = volume[None] if volume.ndim == 3 else volume
         if vol4.shape[0] > CHANNELS:
             raise ValueError(f"Expected at most {CHANNELS} channels. Got {vol4.shape[0]} instead.")
-        lo = np.zeros(3, int) if box is None else np.asarray(box[0])
-        hi = np.asarray(vol4.shape[1:]) if box is None else np.asarray(box[1])
+        lo = np.zeros(3, int) if box is None else np.clip(np.asarray(box[0], int), 0, vol4.shape[1:])
+        hi = np.asarray(vol4.shape[1:]) if box is None else np.clip(np.asarray(box[1], int), lo, vol4.shape[1:])
         sub = np.ascontiguousarray(vol4[:, lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], np.float32)
         top = float(sub.max()) if sub.size else 0.0
         if sub.size and (float(sub.min()) < 0 or not np.isfinite(top)):
@@ -148,14 +166,17 @@ class Volume:
 
     @classmethod
     def from_ct(cls, hu: np.ndarray, materials: np.ndarray, affine: np.ndarray) -> "Volume":
-        """Per-material densities (g/cm^3, ``MATERIALS`` order) from HU and material codes."""
+        """Per-material densities (g/cm^3, ``MATERIALS`` order) from HU and material codes.
+
+        Densities above 4 g/cm^3 (HU > 3000: metal, extended-range scans) are
+        clipped to 4 by the uint16 layout."""
         from .physics import AIR_DENSITY
         from .raycast import CHANNELS, DENSITY_SCALE, brick_grid, fill_from_ct
 
         if hu.shape != materials.shape:
             raise ValueError(f"Expected HU and materials on one grid. Got {hu.shape} and {materials.shape} instead.")
-        if materials.size and int(materials.max()) >= CHANNELS:
-            raise ValueError(f"Expected material codes 0-{CHANNELS - 1}. Got {int(materials.max())} instead.")
+        if materials.size and (int(materials.max()) >= CHANNELS or int(materials.min()) < 0):
+            raise ValueError(f"Expected material codes 0-{CHANNELS - 1}. Got {int(materials.min())}-{int(materials.max())} instead.")
         bricks = np.empty(brick_grid(hu.shape) + (9, 9, 9, CHANNELS), np.uint16)
         fill_from_ct(bricks, np.ascontiguousarray(hu), np.ascontiguousarray(materials, np.uint8), np.float32(AIR_DENSITY), np.float32(DENSITY_SCALE))
         return cls(bricks, hu.shape, affine, CHANNELS, DENSITY_SCALE)

@@ -34,14 +34,15 @@ class Scene:
     order), with its voxel -> world RAS+ mm affine; cameras : name -> Camera;
     spectrum : tube spectrum; cannula : its geometry; step_mm : ray step;
     photons : open-beam photons per pixel for quantum noise (0: none; see
-    ``postprocess.quantum_noise``), applied by ``render`` when given an rng.
+    ``postprocess.quantum_noise``), one number or one per view (a crop's
+    finer pixels catch fewer photons), applied by ``render`` given an rng.
     """
 
-    def __init__(self, volume: Volume, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5, photons: float = 0.0):
+    def __init__(self, volume: Volume, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5, photons: float | dict[str, float] = 0.0):
         self.cameras = dict(cameras)
         self.cannula = cannula
         self.spectrum = spectrum
-        self.photons = float(photons)
+        self.photons = {n: float(photons[n] if isinstance(photons, dict) else photons) for n in self.cameras}
         # float32 throughout (physics.log_signal): the image's relative error
         # stays ~1e-6 against the float64 physics.log_image (tested)
         self._w = detector_weights(spectrum).astype(np.float32)
@@ -84,8 +85,8 @@ class Scene:
                         sub = img[win]
                         sub[hit] = self._log(self._L[name][:, win[0], win[1]][:, hit], chord[hit] / 10.0)
                         img[win] = sub
-            if self.photons > 0 and rng is not None:
-                img = quantum_noise(img, self.photons, rng)
+            if self.photons[name] > 0 and rng is not None:
+                img = quantum_noise(img, self.photons[name], rng)
             out[name] = img
         return out
 

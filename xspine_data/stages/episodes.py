@@ -64,7 +64,7 @@ def _volume(store, subject: str, import_key: str):
 def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
     """payload: the trajectory's row (subject, dataset, level, side, trajectory, entry_mm,
     target_mm, direction) and ``sides``: side -> key, import_key, reason, direction of both pedicles."""
-    from ..scenes import cameras, vertebra_frame
+    from ..scenes import cameras, photons_per_view, vertebra_frame
     from ..sim.scene import Scene
 
     ep, sim = params.episodes, params.sim
@@ -92,7 +92,7 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
     actions = encode_actions(poses, phase, side)
 
     cams = cameras(vf, sim, offsets, ep.views)
-    scene = Scene(_volume(store, subject, inputs["import"]), cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=sim.photons)
+    scene = Scene(_volume(store, subject, inputs["import"]), cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
     noise = np.random.default_rng([seed, 1])  # its own stream: noise on or off leaves the motion unchanged
     h = w = sim.image_px if ep.views[0] in ("ap", "lat") else sim.crop_px
     images = np.empty((ep.steps, len(ep.views), h, w), np.uint16)
