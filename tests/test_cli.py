@@ -19,13 +19,14 @@ def test_build_status_verify_gc(tmp_path):
     assert r.exit_code == 0, r.output
     assert "import: 2 built, 0 reused, 0 failed" in r.output
     assert "ssm: 3 built" in r.output and "plan: 4 built" in r.output and "trajectories 8 rows" in r.output
+    assert "episodes: 8 built" in r.output and "episodes 8 rows, splits 2 rows" in r.output
     r = runner.invoke(app, ["build", *TINY, "--store", store, "--dry-run"])
     assert r.exit_code == 0 and "2 cached, 0 to build" in r.output
     assert "plan: 4 units: 4 cached, 0 to build" in r.output
     r = runner.invoke(app, ["status", "--store", store])
     assert r.exit_code == 0 and "import: 2 planned, 2 built, 0 missing, 0 failed" in r.output
     r = runner.invoke(app, ["verify", "--store", store])
-    assert r.exit_code == 0 and "verified 9 objects: 0 problem(s)" in r.output
+    assert r.exit_code == 0 and "verified 17 objects: 0 problem(s)" in r.output
     r = runner.invoke(app, ["gc", "--store", store])
     assert r.exit_code == 0 and "gc: 0 objects, 0 temporaries" in r.output
     r = runner.invoke(model_app, ["info", "--store", store])
@@ -35,6 +36,12 @@ def test_build_status_verify_gc(tmp_path):
     assert r.exit_code == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     r = runner.invoke(app, ["show", "tiny-01/T4", "--out", str(png), "--store", store])
     assert r.exit_code == 1 and "not in the trajectories table" in r.output
+    for name in ("ep.png", "ep.gif"):
+        r = runner.invoke(app, ["show", "tiny-01/L1/left/0", "--out", str(tmp_path / name), "--store", store, "--every", "4"])
+        assert r.exit_code == 0, r.output
+    assert (tmp_path / "ep.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "ep.gif").read_bytes()[:6] == b"GIF89a"
+    r = runner.invoke(app, ["show", "tiny-01/L1/left/7", "--out", str(tmp_path / "x.png"), "--store", store])
+    assert r.exit_code == 1 and "episode id" in r.output
     # damage one chunk: verify names the object and exits 1
     chunk = next(p for p in sorted(Path(store, "objects").rglob("*")) if p.is_file() and "c" in p.parts and "ct" in p.parts)
     data = bytearray(chunk.read_bytes())

@@ -62,3 +62,14 @@ def test_sim_table_is_validated_and_builds_the_simulator_parts():
 def test_bad_episode_configs_are_refused_before_any_work(text, needle):
     with pytest.raises(ConfigError, match=needle):
         parse_pipeline(text, "x.toml")
+
+
+def test_recipes_parse_and_the_demo_manifest_matches_the_embedded_one():
+    from importlib import resources
+
+    from helpers import REPO
+
+    assert load_pipeline(REPO / "pipelines" / "paper.toml").splits.by == "episode"
+    assert load_pipeline(REPO / "pipelines" / "paper.toml").episodes.steps == 200
+    embedded = resources.files("xspine_data").joinpath("recipes/demo.csv").read_text()
+    assert (REPO / "manifests" / "demo.csv").read_text() == embedded  # keep the two in step

@@ -33,7 +33,7 @@ def test_every_accepted_trajectory_has_an_episode_that_replays(tiny_store):
         T = p.episodes.steps
         assert ep.steps == T and ep.actions.shape == (T, 11) and ep.poses.shape == (T, 4, 4)
         assert ep._images.shape == (T, 4, p.sim.image_px, p.sim.image_px) and ep._images.dtype == np.uint16
-        assert ep._images.chunks == (1, 4, p.sim.image_px, p.sim.image_px)
+        assert ep._images.chunks == (16, 4, p.sim.image_px, p.sim.image_px)
         assert np.abs(replay(ep.poses[0], ep.actions)[:, :3, 3] - ep.poses[:, :3, 3]).max() <= 1e-6
         entry, target = np.array(ep.attrs["entry_mm"]), np.array(ep.attrs["target_mm"])
         axis = (target - entry) / np.linalg.norm(target - entry)

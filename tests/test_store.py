@@ -103,7 +103,7 @@ def test_table_roundtrip_keeps_schema_version_and_categoricals(tmp_path):
     st = Store(tmp_path / "s")
     row = dict(subject="a", dataset="d", level="L1", label=31, key=KEY, centroid_mm=[1.0, 2.0, 3.0], bbox_min_mm=[0.0] * 3,
                bbox_max_mm=[1.0] * 3, volume_ml=1.0, mesh_volume_ml=1.0, mesh_area_mm2=2.0, n_vertices=3, n_faces=4,
-               watertight=True, truncated=False, dropped_fragment_ml=0.0, stale=False)
+               watertight=True, truncated=False, dropped_fragment_ml=0.0, split="train", stale=False)
     st.write_table("vertebrae", to_table("vertebrae", [row]))
     first = Path(st.table_path("vertebrae")).read_bytes()
     st.write_table("vertebrae", to_table("vertebrae", [row]))

@@ -193,20 +193,31 @@ def phantom(
 @app.command()
 @_friendly
 def show(
-    item: str = typer.Argument(..., help="What to draw: SUBJECT/LEVEL (a planned vertebra, both sides), e.g. demo-01/L1."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output picture (.png)."),
+    item: str = typer.Argument(..., help="What to draw: SUBJECT/LEVEL (a planned vertebra, e.g. demo-01/L1) or an episode id SUBJECT/LEVEL/SIDE/REPEAT (e.g. demo-01/L1/left/0)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output picture: .png (plan or episode) or .gif (episode, animated)."),
     store: str = STORE_OPT,
+    every: int = typer.Option(1, "--every", min=1, help="GIF: draw every N-th step."),
 ):
-    """Draw a planned vertebra: axial, sagittal and en-face CT slices with its trajectories."""
-    from .show import plan_figure
+    """Draw a planned vertebra (CT slices with its trajectories) or an episode (views over time, the path ahead as dots)."""
+    from .show import episode_figure, episode_gif, plan_figure
 
     st = _open_store(store)
     parts = item.strip("/").split("/")
-    if len(parts) != 2:
-        _fail(f"expected SUBJECT/LEVEL (e.g. demo-01/L1). Got {item!r} instead")
-    if out.suffix.lower() != ".png":
-        _fail(f"expected a .png output for a plan picture. Got {out} instead")
-    typer.echo(f"wrote {plan_figure(st, parts[0], parts[1], str(out))}")
+    suffix = out.suffix.lower()
+    if len(parts) == 2:
+        if suffix != ".png":
+            _fail(f"expected a .png output for a plan picture. Got {out} instead")
+        typer.echo(f"wrote {plan_figure(st, parts[0], parts[1], str(out))}")
+    elif len(parts) == 4:
+        if suffix not in (".png", ".gif"):
+            _fail(f"expected a .png or .gif output for an episode. Got {out} instead")
+        try:
+            path = episode_figure(st, item.strip("/"), str(out)) if suffix == ".png" else episode_gif(st, item.strip("/"), str(out), every=every)
+        except KeyError as e:
+            _fail(str(e).strip("'\""))
+        typer.echo(f"wrote {path}")
+    else:
+        _fail(f"expected SUBJECT/LEVEL (e.g. demo-01/L1) or an episode id SUBJECT/LEVEL/SIDE/REPEAT (e.g. demo-01/L1/left/0). Got {item!r} instead")
 
 
 @app.command("fetch-example")

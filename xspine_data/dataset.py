@@ -8,8 +8,8 @@
     sample = eps.sample(rng, horizon=20) # a random (episode, t) window
 
 Images are stored as uint16 (``stages.episodes.IMAGE_SCALE`` units per unit
-of -ln(I/I0)), one time step per chunk in shards along time, so a window
-reads one chunk per view set, never a whole episode. Actions, poses and
+of -ln(I/I0)) in chunks of 16 steps, so a window decodes one chunk (2 ms at
+256 px), never a whole episode. Actions, poses and
 phases are small and read once per opened episode.
 """
 

@@ -1,4 +1,11 @@
-"""Pictures a person can judge a plan by (the study's Fig. 6 style).
+"""Pictures a person can judge a plan or an episode by.
+
+``episode_figure`` (the study's Fig. 3 style): each view (rows) at a few
+steps (columns: start, end of navigation, end of orientation, mid and end of
+insertion) with the tip's remaining path projected as coloured dots
+(navigation blue, orientation orange, insertion red); ``episode_gif``
+animates every step of all views side by side.
+
 
 ``plan_figure``: three oblique CT slices through one vertebra, in its own
 frame (from the SSM pose), with the vertebra's outline and the planned
@@ -130,4 +137,93 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
+    return out
+
+
+PHASE_COLOURS = ("#1f77b4", "#ff7f0e", "#d62728")  # navigation, orientation, insertion
+
+
+def _episode(store, episode_id: str):
+    from .dataset import open_episode
+
+    return open_episode(store, episode_id)
+
+
+def _windows(ep) -> list[tuple[float, float]]:
+    """A display window per view from the first frame (the anatomy with the cannula off to the side)."""
+    first = ep.images_at(0)
+    return [tuple(np.percentile(first[v], [0.5, 99.5])) for v in range(len(ep.views))]
+
+
+def _key_steps(ep) -> list[int]:
+    n_nav, n_or = int(ep.attrs["phase_steps"]["navigation"]), int(ep.attrs["phase_steps"]["orientation"])
+    last = ep.steps - 1
+    return sorted({0, n_nav, n_nav + n_or, (n_nav + n_or + last) // 2, last})
+
+
+def episode_figure(store, episode_id: str, out: str) -> str:
+    """PNG: views x key steps with the remaining tip path as dots, coloured by phase."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = _episode(store, episode_id)
+    steps, wins = _key_steps(ep), _windows(ep)
+    tips = ep.poses[:, :3, 3]
+    uv = ep.project(tips)  # (V, T, 2)
+    nv = len(ep.views)
+    fig, axs = plt.subplots(nv, len(steps), figsize=(2.6 * len(steps), 2.6 * nv + 0.4), dpi=110, squeeze=False)
+    for j, t in enumerate(steps):
+        img = ep.images_at(t)
+        for v, name in enumerate(ep.views):
+            a = axs[v, j]
+            a.imshow(img[v], cmap="gray", vmin=wins[v][0], vmax=wins[v][1])
+            ahead = np.arange(t, ep.steps, max(1, ep.steps // 40))
+            a.scatter(uv[v, ahead, 0], uv[v, ahead, 1], s=5, c=[PHASE_COLOURS[k] for k in ep.phase[ahead]])
+            h, w = img[v].shape
+            a.set_xlim(-0.5, w - 0.5)
+            a.set_ylim(h - 0.5, -0.5)
+            a.set_xticks([])
+            a.set_yticks([])
+            if v == 0:
+                from .motion import PHASES
+
+                a.set_title(f"t = {t} ({PHASES[int(ep.phase[t])]})", fontsize=8)
+            if j == 0:
+                a.set_ylabel(name, fontsize=8)
+    fig.suptitle(f"{episode_id}  (blue navigation, orange orientation, red insertion: the path ahead)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def episode_gif(store, episode_id: str, out: str, every: int = 1, fps: int = 20) -> str:
+    """GIF: every ``every``-th step, the views side by side with the remaining tip path."""
+    from PIL import Image, ImageDraw
+
+    ep = _episode(store, episode_id)
+    wins = _windows(ep)
+    uv = ep.project(ep.poses[:, :3, 3])
+    frames = []
+    for t in range(0, ep.steps, every):
+        img = ep.images_at(t)
+        tiles = []
+        for v in range(len(ep.views)):
+            lo, hi = wins[v]
+            g = (np.clip((img[v] - lo) / max(hi - lo, 1e-6), 0, 1) * 255).astype(np.uint8)
+            tile = Image.fromarray(g).convert("RGB")
+            draw = ImageDraw.Draw(tile)
+            for k in range(t, ep.steps, max(1, ep.steps // 40)):
+                u, w_ = uv[v, k]
+                draw.ellipse([u - 1.5, w_ - 1.5, u + 1.5, w_ + 1.5], fill=PHASE_COLOURS[int(ep.phase[k])])
+            tiles.append(tile)
+        strip = Image.new("RGB", (sum(t_.width for t_ in tiles), max(t_.height for t_ in tiles)))
+        x = 0
+        for tile in tiles:
+            strip.paste(tile, (x, 0))
+            x += tile.width
+        frames.append(strip)
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return out

@@ -88,7 +88,8 @@ class Store:
 
     def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
         """Publish an object holding ``arrays`` (name -> (array, chunks) or
-        (array, chunks, shards): zarr v3 sharding, many small chunks in few files),
+        (array, chunks, options) with options ``shards`` (zarr v3 sharding) and
+        ``compressor`` (instead of the default Blosc zstd)),
         user ``attrs`` and xspine ``meta``; returns its content digest.
 
         A key that already exists is never rewritten (its content is the
@@ -108,8 +109,10 @@ class Store:
                 arr = little_endian(arr)
                 parent, _, leaf = name.rpartition("/")
                 grp = root.require_group(parent) if parent else root
-                shard = shards[0] if shards else None
-                z = grp.create_array(leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), shards=shard, compressors=COMPRESSOR)
+                opts = shards[0] if shards else {}
+                z = grp.create_array(
+                    leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), shards=opts.get("shards"), compressors=opts.get("compressor", COMPRESSOR)
+                )
                 if arr.size:
                     z[...] = arr
             meta = {**meta, "stage": stage, "key": key}
