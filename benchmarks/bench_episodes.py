@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--levels", default="T8,L1")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--out", default="benchmarks/out/episodes.json")
+    ap.add_argument("--out-png", default="benchmarks/out/episode.png", help="picture of the first episode")
     args = ap.parse_args()
     src = Store(args.store)
     scratch = Path(args.scratch)
@@ -54,7 +55,7 @@ def main() -> None:
     by_vertebra: dict = {}
     for r in rows:
         by_vertebra.setdefault(r["level"], {})[r["side"]] = {k: r[k] for k in ("key", "import_key", "reason", "direction")}
-    times, sizes = [], []
+    times, sizes, keys = [], [], []
     for r in rows:
         if not r["accepted"]:
             continue
@@ -66,6 +67,7 @@ def main() -> None:
             t = time.perf_counter()
             stage.run(payload, params, inputs, key, st)
             times.append(time.perf_counter() - t)
+            keys.append((key, f"{r['trajectory']}/{rep}"))
             sizes.append(_size(Path(st.object_path("episodes", key))))
             print(f"{r['trajectory']}/{rep}: {times[-1]:.2f} s, {sizes[-1] / 2**20:.1f} MiB", flush=True)
     out = {
@@ -82,6 +84,11 @@ def main() -> None:
     }
     print(json.dumps(out, indent=1))
     Path(args.out).write_text(json.dumps(out, indent=1))
+    if args.out_png:
+        from xspine_data.dataset import Episode
+        from xspine_data.show import draw_episode
+
+        draw_episode(Episode(st, keys[0][0], keys[0][1]), args.out_png)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Pinned values: a change here means every existing store rebuilds (keys) or that
 cached phantom imports are stale (phantom output). Both need a deliberate version bump.
 
-- Keys: if `test_tiny_keys_are_pinned` (or the ssm/plan one) fails, a default, the key recipe or a stage
+- Keys: if `test_tiny_keys_are_pinned` (or the ssm/plan or episode one) fails, a default, the key recipe or a stage
   VERSION changed. If that was meant, update the pinned keys below.
 - Phantom output: if `test_phantom_output_is_pinned` fails, the generator's output
   changed: bump PHANTOM_VERSION in xspine_data/anatomy/phantom.py and regenerate the
@@ -57,3 +57,12 @@ def test_phantom_output_is_pinned():
     for label, n in {30: 11957, 31: 10957, 79: 2091}.items():
         assert counts[label] == pytest.approx(n, rel=0.005), label
     assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-314.477, abs=0.5)
+
+
+def test_tiny_episode_key_is_pinned():
+    """tiny-01's left L1 episode: the [episodes] and [sim] params, the plan and import keys, the repeat."""
+    from xspine_data.stages import episodes
+
+    p = load_pipeline(TINY_PIPELINE)
+    inputs = {"trajectory": "tiny-01/L1/left", "plan": "7a854857e37b965c39eb5b5880c1ba0c20fb005a985b259df2c22ec9dc9ea702", "import": PINNED_KEYS["tiny-01"], "repeat": 0}
+    assert episodes.key_for(p.episode_stage, inputs) == "d6e00f79b42bfdcbbda2c66a30f11ca2dc426b3b524a37f66208a4621b95e85a"

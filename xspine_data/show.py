@@ -163,12 +163,17 @@ def _key_steps(ep) -> list[int]:
 
 def episode_figure(store, episode_id: str, out: str) -> str:
     """PNG: views x key steps with the remaining tip path as dots, coloured by phase."""
+    return draw_episode(_episode(store, episode_id), out)
+
+
+def draw_episode(ep, out: str) -> str:
+    """``episode_figure`` for an opened ``dataset.Episode``."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ep = _episode(store, episode_id)
+    episode_id = ep.id
     steps, wins = _key_steps(ep), _windows(ep)
     tips = ep.poses[:, :3, 3]
     uv = ep.project(tips)  # (V, T, 2)
