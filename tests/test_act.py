@@ -1,0 +1,185 @@
+"""ACT: shapes, loss, checkpoints (never unpickled), training on the tiny store.
+
+Regression artifact: tests/data/act_tiny_outputs.json pins a seeded tiny
+model's outputs on a seeded input. If a deliberate model change moves them,
+regenerate with ``python tests/test_act.py --regenerate`` and say why in the
+commit.
+"""
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from xspine_model import checkpoint
+from xspine_model.act import ACT, act_loss, parameter_count, sine_2d
+from xspine_model.config import ActConfig, ModelConfig, load_config
+from xspine_model.data import Stats
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = load_config(REPO / "pipelines" / "act-tiny.toml")
+PAPER = load_config(REPO / "pipelines" / "act-paper.toml")
+PINNED = Path(__file__).parent / "data" / "act_tiny_outputs.json"
+STATS = Stats(tuple([0.0] * 11), tuple([1.0] * 11), 2.0, 1.0)
+
+
+def _tiny_model(seed=0):
+    torch.manual_seed(seed)
+    return ACT(TINY.model).eval()
+
+
+def _input(seed=1, px=64, views=4):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(2, views, px, px, generator=g), torch.tensor([0, 1])
+
+
+def test_shapes_through_the_model_and_parameter_counts(capsys):
+    m = ACT(TINY.model)
+    x, side = _input()
+    feats = m.backbone(x.reshape(8, 1, 64, 64))
+    assert feats.shape == (8, 8 * TINY.model.backbone_width, 2, 2)  # stride 32
+    acts = torch.randn(2, TINY.model.chunk, 11)
+    mask = torch.ones(2, TINY.model.chunk, dtype=torch.bool)
+    mask[1, 4:] = False
+    pred, mu, logvar = m(x, side, acts, mask)
+    assert pred.shape == (2, TINY.model.chunk, 11) and mu.shape == logvar.shape == (2, TINY.model.latent)
+    m.eval()
+    pred0, none_mu, _ = m(x, side)  # inference: z = 0, no CVAE
+    assert pred0.shape == pred.shape and none_mu is None
+    with pytest.raises(ValueError, match="Expected 4 views"):
+        m(x[:, :2], side)
+    counts = {"act-tiny": parameter_count(ACT(TINY.model)), "act-paper": parameter_count(ACT(PAPER.model))}
+    print(f"parameters: {counts}")
+    assert counts["act-tiny"] < 1e6 < 4e7 < counts["act-paper"] < 8e7
+    # decoder depth is what the config says, and every layer's output is used
+    assert len(ACT(dataclasses.replace(TINY.model, decoder_layers=3)).decoder.layers) == 3
+
+
+def test_the_masked_l1_ignores_padding_and_kl_is_zero_at_the_prior():
+    pred, target = torch.zeros(1, 4, 11), torch.ones(1, 4, 11)
+    target[0, 2:] = 100.0  # padded steps: must not count
+    mask = torch.tensor([[True, True, False, False]])
+    zeros = torch.zeros(1, 3)
+    loss, parts = act_loss(pred, target, mask, zeros, zeros, 5.0)
+    assert parts["l1"] == pytest.approx(1.0) and parts["kl"] == pytest.approx(0.0)
+    _, parts = act_loss(pred, target, mask, torch.ones(1, 3), zeros, 5.0)  # KL of N(1, 1) vs N(0, 1): 0.5 per dim
+    assert parts["kl"] == pytest.approx(1.5) and parts["loss"] == pytest.approx(1.0 + 5.0 * 1.5)
+
+
+def test_sine_position_codes_are_distinct_and_bounded():
+    pe = sine_2d(3, 5, 16)
+    assert pe.shape == (15, 16) and pe.abs().max() <= 1.0
+    assert torch.cdist(pe, pe).add(torch.eye(15) * 10).min() > 0.1
+
+
+def test_checkpoint_round_trip_and_pinned_outputs(tmp_path):
+    m = _tiny_model()
+    x, side = _input()
+    with torch.no_grad():
+        out = m(x, side)[0]
+    checkpoint.save(tmp_path / "c.safetensors", m, STATS, "digest")
+    back, stats, meta = checkpoint.load(tmp_path / "c.safetensors", views=TINY.model.views, action_dim=11)
+    with torch.no_grad():
+        assert torch.equal(back(x, side)[0], out)
+    assert stats == STATS and meta["dataset_digest"] == "digest"
+    pinned = json.loads(PINNED.read_text())
+    assert np.allclose(out.numpy().ravel()[:24], pinned["first"], atol=1e-4)
+    assert float(out.sum()) == pytest.approx(pinned["sum"], abs=1e-3)
+
+
+def test_bad_checkpoints_are_refused_and_never_unpickled(tmp_path):
+    m = _tiny_model()
+    good = tmp_path / "c.safetensors"
+    checkpoint.save(good, m, STATS, "d")
+    with pytest.raises(checkpoint.CheckpointError, match="trained on views"):
+        checkpoint.load(good, views=("ap", "lat"))
+    with pytest.raises(checkpoint.CheckpointError, match="11-D actions"):
+        checkpoint.load(good, action_dim=7)
+    cut = tmp_path / "cut.safetensors"
+    cut.write_bytes(good.read_bytes()[:-100])
+    with pytest.raises(checkpoint.CheckpointError, match="not a readable safetensors"):
+        checkpoint.load(cut)
+    pickled = tmp_path / "p.safetensors"
+    torch.save({"x": torch.zeros(1)}, pickled)  # a pickle: refused, not loaded
+    with pytest.raises(checkpoint.CheckpointError):
+        checkpoint.load(pickled)
+    from safetensors.torch import save_file
+
+    foreign = tmp_path / "f.safetensors"
+    save_file({"x": torch.zeros(1)}, str(foreign))
+    with pytest.raises(checkpoint.CheckpointError, match="not an xspine ACT checkpoint"):
+        checkpoint.load(foreign)
+    with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
+        checkpoint.load(tmp_path / "none.safetensors")
+
+
+def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
+    from xspine_data.errors import ConfigError
+
+    for text, needle in (("[model]\nwidth = 3\n", "unknown key"), ("[model]\nviews = [\"top\"]\n", "model views"), ("[train]\nschedule = \"step\"\n", "schedule"), ("[model]\nhidden = 30\nheads = 4\n", "divisible")):
+        p = tmp_path / "c.toml"
+        p.write_text(text)
+        with pytest.raises(ConfigError, match=needle):
+            load_config(p)
+    assert ActConfig().model == ModelConfig()
+
+
+def test_training_overfits_one_episode(tiny_store, tmp_path):
+    """The tiny config on one episode (constant lr 1e-3, 320 steps of 8): the L1 of
+    normalised actions falls from ~0.85 to below 0.25 (measured 0.18-0.20)."""
+    from xspine_model.train import train
+
+    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, epochs=10, samples_per_epoch=256, val_samples=64, schedule="constant"))
+    s = train(str(tiny_store), str(tmp_path / "run"), cfg, episodes=["tiny-01/L1/left/0"], progress=False)
+    assert s["train_l1"] < 0.25 and s["val_l1"] < 0.25
+    run = tmp_path / "run"
+    for f in ("config.json", "stats.json", "log.csv", "loss.png", "summary.json", "checkpoints/last.safetensors", "checkpoints/best.safetensors", "checkpoints/state.pt"):
+        assert (run / f).exists(), f
+    log = (run / "log.csv").read_text().splitlines()
+    assert len(log) == 11 and float(log[1].split(",")[3]) > 0.5  # it started far off
+
+
+def test_train_cli_and_resume(tiny_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_model.cli import app
+
+    r = CliRunner().invoke(app, ["train", "--store", str(tiny_store), "--out", str(tmp_path / "run"), "--config", str(REPO / "pipelines" / "act-tiny.toml"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "trained" in r.output and "2 epochs" in r.output
+    first = (tmp_path / "run" / "checkpoints" / "last.safetensors").read_bytes()
+    r = CliRunner().invoke(app, ["train", "--store", str(tiny_store), "--out", str(tmp_path / "run"), "--config", str(REPO / "pipelines" / "act-tiny.toml"), "--no-progress", "--resume"])
+    assert r.exit_code == 0 and (tmp_path / "run" / "checkpoints" / "last.safetensors").read_bytes() == first  # nothing left to do
+    r = CliRunner().invoke(app, ["train", "--store", str(tmp_path / "empty"), "--out", str(tmp_path / "r2"), "--config", str(REPO / "pipelines" / "act-tiny.toml")])
+    assert r.exit_code == 1 and "no episodes table" in r.output
+
+
+if __name__ == "__main__" and "--regenerate" in sys.argv:
+    m = _tiny_model()
+    x, side = _input()
+    with torch.no_grad():
+        out = m(x, side)[0]
+    PINNED.write_text(json.dumps({"first": out.numpy().ravel()[:24].tolist(), "sum": float(out.sum())}, indent=1))
+    print(f"wrote {PINNED}")
+
+
+def test_two_process_ddp_on_gloo(tiny_store, tmp_path):
+    """torchrun with 2 CPU processes (gloo): each rank takes half of every epoch's
+    samples, so an epoch is half the steps; rank 0 writes the run folder."""
+    import os
+    import subprocess
+
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "xspine_model.cli", "train",
+           "--store", str(tiny_store), "--out", str(run), "--config", str(REPO / "pipelines" / "act-tiny.toml"), "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.count("trained") == 1  # rank 0 only
+    assert json.loads((run / "config.json").read_text())["world_size"] == 2
+    steps = [int(line.split(",")[1]) for line in (run / "log.csv").read_text().splitlines()[1:]]
+    assert steps == [4, 8]  # 64 samples / (batch 8 x 2 ranks) per epoch
+    checkpoint.load(run / "checkpoints" / "last.safetensors")

@@ -1,0 +1,138 @@
+"""ACT (Zhao et al. 2023) for bi-plane X-ray cannula guidance, as the study uses it.
+
+Inputs per query: V single-channel images (the configured views) and the
+target side (0 left, 1 right) as a conditioning input: the crops already
+show the level, but both pedicles of it, so the side tells the policy which
+one to go for. Output: a chunk of H actions (H, 11), normalised.
+
+- Backbone: one ResNet18 (``resnet.py``, GroupNorm) shared by all views;
+  each view's (h, w) feature map is projected to ``hidden``, given the same
+  2-D sine position code and a learned view embedding (ACT had none, so its
+  cameras were told apart by content alone).
+- Encoder: the image tokens plus a latent token and a side token, a
+  transformer encoder (pre-norm).
+- Decoder: H learned queries attending to the encoder's memory, exactly
+  ``decoder_layers`` layers, each one's output feeding the next and the
+  last one's feeding the action head (ACT's original ran 7 and kept the
+  first; nothing here is computed and then ignored).
+- CVAE (training only): a transformer encoder over [CLS, side, a_1..a_H]
+  (padded steps masked out) gives mu, log var of the latent z; z = mu +
+  sigma eps is projected into the latent token. At inference z = 0.
+- Loss: L1 over the valid steps only (divided by their count, not by H:
+  ACT's mean over padding dilutes the loss) + kl_weight x KL(q(z) || N(0, I)),
+  the KL summed over latent dimensions and averaged over the batch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .config import ModelConfig
+from .resnet import ResNet18
+
+
+def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
+    """(h * w, dim) sine / cosine position code over rows and columns (DETR's, normalised to [0, 2 pi])."""
+    quarter = dim // 4
+    freqs = 10000.0 ** (-torch.arange(quarter, dtype=torch.float32) / max(quarter, 1))
+    ys = (torch.arange(h, dtype=torch.float32) + 0.5) / h * 2 * math.pi
+    xs = (torch.arange(w, dtype=torch.float32) + 0.5) / w * 2 * math.pi
+    py = ys[:, None] * freqs[None]  # (h, q)
+    px = xs[:, None] * freqs[None]  # (w, q)
+    code = torch.cat(
+        [py.sin()[:, None].expand(h, w, quarter), py.cos()[:, None].expand(h, w, quarter), px.sin()[None].expand(h, w, quarter), px.cos()[None].expand(h, w, quarter)],
+        dim=-1,
+    )
+    out = torch.zeros(h, w, dim)
+    out[..., : 4 * quarter] = code
+    return out.reshape(h * w, dim)
+
+
+def sine_1d(n: int, dim: int) -> torch.Tensor:
+    pos = torch.arange(n, dtype=torch.float32)[:, None]
+    half = dim // 2
+    freqs = 10000.0 ** (-torch.arange(half, dtype=torch.float32) / max(half, 1))
+    out = torch.zeros(n, dim)
+    out[:, 0 : 2 * half : 2] = torch.sin(pos * freqs)
+    out[:, 1 : 2 * half : 2] = torch.cos(pos * freqs)
+    return out
+
+
+def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
+    layer = nn.TransformerEncoderLayer(cfg.hidden, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True)
+    return nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(cfg.hidden), enable_nested_tensor=False)
+
+
+class ACT(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.hidden
+        self.backbone = ResNet18(cfg.backbone_width)
+        self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
+        self.view_embed = nn.Embedding(len(cfg.views), d)
+        self.side_embed = nn.Embedding(2, d)
+        self.latent_proj = nn.Linear(cfg.latent, d)
+        self.extra_pos = nn.Embedding(2, d)  # positions of the latent and side tokens
+        self.encoder = _encoder(cfg, cfg.encoder_layers)
+        dec = nn.TransformerDecoderLayer(d, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(dec, cfg.decoder_layers, norm=nn.LayerNorm(d))
+        self.queries = nn.Embedding(cfg.chunk, d)
+        self.head = nn.Linear(d, cfg.action_dim)
+        # CVAE encoder
+        self.vae_cls = nn.Embedding(1, d)
+        self.vae_side = nn.Embedding(2, d)
+        self.vae_action = nn.Linear(cfg.action_dim, d)
+        self.vae = _encoder(cfg, cfg.vae_layers)
+        self.vae_out = nn.Linear(d, 2 * cfg.latent)
+        self.register_buffer("vae_pos", sine_1d(cfg.chunk + 2, d), persistent=False)
+
+    def encode_latent(self, actions: torch.Tensor, mask: torch.Tensor, side: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """actions (B, H, A) normalised, mask (B, H) True = real step, side (B,) -> mu, logvar (B, latent)."""
+        b = actions.shape[0]
+        tokens = torch.cat([self.vae_cls.weight.expand(b, 1, -1), self.vae_side(side)[:, None], self.vae_action(actions)], dim=1)
+        tokens = tokens + self.vae_pos[None]
+        pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=mask.device), ~mask], dim=1)
+        out = self.vae(tokens, src_key_padding_mask=pad)
+        mu, logvar = self.vae_out(out[:, 0]).chunk(2, dim=-1)
+        return mu, logvar
+
+    def forward(self, images: torch.Tensor, side: torch.Tensor, actions: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+        """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk).
+
+        Returns (predicted actions (B, chunk, A), mu, logvar); mu, logvar are None at inference (z = 0)."""
+        b, v, h, w = images.shape
+        if v != len(self.cfg.views):
+            raise ValueError(f"Expected {len(self.cfg.views)} views ({', '.join(self.cfg.views)}). Got {v} instead.")
+        feats = self.input_proj(self.backbone(images.reshape(b * v, 1, h, w)))  # (B V, d, h', w')
+        _, d, fh, fw = feats.shape
+        tokens = feats.flatten(2).transpose(1, 2).reshape(b, v, fh * fw, d)
+        pos = sine_2d(fh, fw, d).to(tokens)
+        tokens = tokens + pos[None, None] + self.view_embed.weight[None, :, None]
+        tokens = tokens.reshape(b, v * fh * fw, d)
+        if actions is not None:
+            mu, logvar = self.encode_latent(actions, mask, side)
+            z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+        else:
+            mu = logvar = None
+            z = torch.zeros(b, self.cfg.latent, device=images.device, dtype=tokens.dtype)
+        extra = torch.stack([self.latent_proj(z), self.side_embed(side)], dim=1) + self.extra_pos.weight[None]
+        memory = self.encoder(torch.cat([extra, tokens], dim=1))
+        out = self.decoder(self.queries.weight[None].expand(b, -1, -1), memory)
+        return self.head(out), mu, logvar
+
+
+def act_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, dict]:
+    """Masked L1 (mean over valid steps and action dims) + kl_weight x KL; returns (loss, parts)."""
+    m = mask.to(pred.dtype)[..., None]
+    l1 = (torch.abs(pred - target) * m).sum() / (m.sum() * pred.shape[-1]).clamp_min(1.0)
+    kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=-1).mean()
+    loss = l1 + kl_weight * kl
+    return loss, {"l1": float(l1.detach()), "kl": float(kl.detach()), "loss": float(loss.detach())}
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,75 @@
+"""Checkpoints: safetensors weights with their config, statistics and dataset digest.
+
+Nothing is ever unpickled: weights are safetensors, whose metadata (strings)
+carries the model config, the normalisation statistics, the digest of the
+train split and a format tag; optimizer state for resuming is a torch file
+read with ``weights_only=True``. A checkpoint is refused, with the reason,
+when it is not a safetensors file, lacks xspine metadata, or does not match
+what the caller asks for (action size, views).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from xspine_data.errors import ConfigError
+
+from .act import ACT
+from .config import ModelConfig
+from .data import Stats
+
+FORMAT = "xspine-act-1"
+
+
+class CheckpointError(ConfigError):
+    """A checkpoint that cannot be used, and why."""
+
+
+def save(path: str | Path, model: ACT, stats: Stats, digest: str, extra: dict | None = None) -> None:
+    from safetensors.torch import save_file
+
+    meta = {
+        "format": FORMAT,
+        "model": json.dumps({**model.cfg.__dict__, "views": list(model.cfg.views)}),
+        "stats": json.dumps(stats.to_dict()),
+        "dataset_digest": digest,
+        **{k: json.dumps(v) for k, v in (extra or {}).items()},
+    }
+    tmp = Path(str(path) + ".tmp")
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp), metadata=meta)
+    tmp.replace(path)
+
+
+def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int | None = None) -> tuple[ACT, Stats, dict]:
+    """(model in eval mode, stats, metadata) from a checkpoint, refusing mismatches."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file, safe_open
+
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"Expected a checkpoint file. Got {p}, which does not exist.")
+    try:
+        with safe_open(str(p), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(p))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{p}: not a readable safetensors checkpoint ({str(e).splitlines()[0]}).") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{p}: not an xspine ACT checkpoint (format {meta.get('format')!r}, expected {FORMAT!r}).")
+    try:
+        cfg = ModelConfig(**{**json.loads(meta["model"]), "views": tuple(json.loads(meta["model"])["views"])})
+        stats = Stats.from_dict(json.loads(meta["stats"]))
+    except (KeyError, TypeError, ValueError, ConfigError) as e:
+        raise CheckpointError(f"{p}: damaged metadata ({e}).") from None
+    if views is not None and tuple(views) != cfg.views:
+        raise CheckpointError(f"{p}: trained on views {list(cfg.views)}; asked for {list(views)}.")
+    if action_dim is not None and action_dim != cfg.action_dim:
+        raise CheckpointError(f"{p}: predicts {cfg.action_dim}-D actions; asked for {action_dim}-D.")
+    model = ACT(cfg)
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"{p}: weights do not fit the recorded model ({str(e).splitlines()[0]}).") from None
+    model.eval()
+    return model, stats, meta

@@ -1,0 +1,147 @@
+"""ACT configs (TOML): ``[model]`` and ``[train]``, frozen and validated.
+
+Unknown keys are errors naming the file and the key. Defaults are the
+study's / ACT's (REFERENCE.md "ACT facts"); ``pipelines/act-paper.toml``
+spells them out and ``pipelines/act-tiny.toml`` is the CI size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from xspine_data.config import VIEW_NAMES
+from xspine_data.errors import ConfigError
+from xspine_data.motion import ACTION_DIM
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """views : input views (subset of ap, lat, ap-crop, lat-crop; the ablations).
+    backbone_width : ResNet18 base width (64: the standard network).
+    hidden, feedforward, heads : transformer sizes; encoder_layers,
+    decoder_layers, vae_layers : depths (one decoder layer: ACT's original
+    computed 7 and used only the first's output; here every layer computed is used).
+    latent : CVAE latent size; chunk : actions predicted per query (H).
+    dropout : transformer dropout."""
+
+    views: tuple = VIEW_NAMES
+    backbone_width: int = 64
+    hidden: int = 512
+    feedforward: int = 3200
+    heads: int = 8
+    encoder_layers: int = 4
+    decoder_layers: int = 1
+    vae_layers: int = 4
+    latent: int = 32
+    chunk: int = 20
+    dropout: float = 0.1
+    action_dim: int = ACTION_DIM
+
+    def __post_init__(self):
+        views = list(self.views)
+        if not views or any(v not in VIEW_NAMES for v in views) or len(set(views)) != len(views):
+            raise ConfigError(f"Expected model views from {list(VIEW_NAMES)}, each once. Got {views} instead.")
+        object.__setattr__(self, "views", tuple(v for v in VIEW_NAMES if v in views))
+        for name, lo in (("backbone_width", 4), ("hidden", 8), ("feedforward", 8), ("heads", 1), ("encoder_layers", 1), ("decoder_layers", 1), ("vae_layers", 1), ("latent", 1), ("chunk", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"Expected a whole number >= {lo} for model {name}. Got {v!r} instead.")
+        if self.hidden % self.heads:
+            raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
+        if not 0.0 <= float(self.dropout) < 1.0:
+            raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
+        if self.action_dim != ACTION_DIM:
+            raise ConfigError(f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead.")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """batch, epochs, samples_per_epoch (random (episode, t) windows per
+    epoch), val_samples; lr and backbone_lr (AdamW), weight_decay,
+    kl_weight (beta; the study: 5), grad_clip (max gradient norm),
+    schedule (cosine | constant) with warmup_steps; std_floor of the action
+    normalisation; workers (data-loading processes), seed, device (auto:
+    CUDA when present, else CPU)."""
+
+    batch: int = 8
+    epochs: int = 2000
+    samples_per_epoch: int = 2048
+    val_samples: int = 256
+    lr: float = 1e-5
+    backbone_lr: float = 1e-5
+    weight_decay: float = 1e-4
+    kl_weight: float = 5.0
+    grad_clip: float = 10.0
+    schedule: str = "cosine"
+    warmup_steps: int = 0
+    std_floor: float = 1e-2
+    workers: int = 2
+    seed: int = 0
+    device: str = "auto"
+
+    def __post_init__(self):
+        for name in ("batch", "epochs", "samples_per_epoch", "val_samples"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"Expected a whole number >= 1 for train {name}. Got {v!r} instead.")
+        for name in ("lr", "backbone_lr", "weight_decay", "kl_weight", "grad_clip", "std_floor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise ConfigError(f"Expected a non-negative number for train {name}. Got {v!r} instead.")
+            object.__setattr__(self, name, float(v))
+        if self.schedule not in ("cosine", "constant"):
+            raise ConfigError(f"Expected schedule = \"cosine\" or \"constant\". Got {self.schedule!r} instead.")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"Expected device = auto, cpu or cuda. Got {self.device!r} instead.")
+
+
+@dataclass(frozen=True)
+class ActConfig:
+    name: str = "act"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["model"]["views"] = list(self.model.views)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<dict>") -> "ActConfig":
+        known = {"name", "model", "train"}
+        extra = set(d) - known
+        if extra:
+            raise ConfigError(f"{source}: unknown key(s) {sorted(extra)}. Expected {sorted(known)}.")
+        parts = {}
+        for key, kind in (("model", ModelConfig), ("train", TrainConfig)):
+            table = d.get(key, {})
+            names = {f.name for f in dataclasses.fields(kind)}
+            bad = set(table) - names
+            if bad:
+                raise ConfigError(f"{source}: [{key}] unknown key(s) {sorted(bad)}. Expected some of {sorted(names)}.")
+            try:
+                parts[key] = kind(**table)
+            except (ConfigError, TypeError) as e:
+                raise ConfigError(f"{source}: [{key}] {e}") from None
+        return cls(name=str(d.get("name", "act")), **parts)
+
+
+def load_config(path: str | Path | None) -> ActConfig:
+    """A TOML config (None: the defaults, i.e. the study's sizes)."""
+    if path is None:
+        return ActConfig()
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"Expected a config file. Got {p}, which does not exist.")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML ({e}).") from None
+    return ActConfig.from_dict(data, str(p))

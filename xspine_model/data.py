@@ -1,0 +1,120 @@
+"""Training data from episode stores: random (episode, t) windows, normalised.
+
+A sample is the images of the model's views at step t, the action chunk
+a[t : t + H] (zero past the episode's end) with its mask of real steps, and
+the target side. Statistics come from the train split only and travel with
+the checkpoint:
+
+- actions: mean and std per dimension over every step of every train
+  episode, the std floored (``std_floor``) so that the one-hot phase and the
+  side flag, constant over long stretches, stay finite;
+- images: one mean and std of -ln(I/I0) over a sample of train frames.
+
+Workers open episodes lazily (zarr handles are not shared across
+processes) and read one 16-step chunk per sample, never a whole episode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from xspine_data.dataset import Episodes
+from xspine_data.errors import InputError
+from xspine_data.store import Store
+
+
+@dataclass(frozen=True)
+class Stats:
+    action_mean: tuple
+    action_std: tuple
+    image_mean: float
+    image_std: float
+
+    def to_dict(self) -> dict:
+        return {"action_mean": list(self.action_mean), "action_std": list(self.action_std), "image_mean": self.image_mean, "image_std": self.image_std}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Stats":
+        return cls(tuple(d["action_mean"]), tuple(d["action_std"]), float(d["image_mean"]), float(d["image_std"]))
+
+    def normalise_actions(self, a: np.ndarray) -> np.ndarray:
+        return ((a - np.asarray(self.action_mean)) / np.asarray(self.action_std)).astype(np.float32)
+
+    def denormalise_actions(self, a: np.ndarray) -> np.ndarray:
+        return np.asarray(a, np.float64) * np.asarray(self.action_std) + np.asarray(self.action_mean)
+
+    def normalise_images(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.image_mean) / self.image_std).astype(np.float32)
+
+
+def compute_stats(eps: Episodes, std_floor: float, frames: int = 64, seed: int = 0) -> Stats:
+    """Action and image statistics of ``eps`` (the train split)."""
+    if not len(eps):
+        raise InputError("the train split has no episodes (build episodes and splits first, or change [splits])", file=eps.store.table_path("episodes"))
+    acts = np.concatenate([eps.open(i).actions for i in eps.ids])
+    std = np.maximum(acts.std(axis=0), std_floor)
+    rng = np.random.default_rng(seed)
+    px = []
+    for _ in range(frames):
+        ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
+        px.append(ep.images_at(int(rng.integers(ep.steps))).ravel()[:: 7])
+    px = np.concatenate(px)
+    return Stats(tuple(acts.mean(axis=0).tolist()), tuple(std.tolist()), float(px.mean()), float(max(px.std(), 1e-3)))
+
+
+def dataset_digest(store: Store, split: str) -> str:
+    """sha256 of the episodes (id, key) of a split: what a checkpoint was trained on."""
+    eps = Episodes(store, split=split)
+    text = json.dumps([[i, eps.rows[i]["key"]] for i in eps.ids])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+class ChunkDataset(torch.utils.data.Dataset):
+    """``samples`` random windows of one split; sample i of epoch e is drawn from a
+    generator seeded by (seed, e, i), so any worker layout gives the same data."""
+
+    def __init__(self, store_root: str, split: str, views: tuple[str, ...], chunk: int, stats: Stats, samples: int, seed: int = 0, episodes: list[str] | None = None):
+        self.store_root, self.split, self.views, self.chunk = store_root, split, tuple(views), chunk
+        self.stats, self.samples, self.seed, self.epoch = stats, samples, seed, 0
+        eps = Episodes(store_root, split=split)
+        self.ids = list(episodes) if episodes is not None else eps.ids
+        if not self.ids:
+            raise InputError(f"no episodes in split {split!r}", file=eps.store.table_path("episodes"))
+        first = eps.open(self.ids[0])
+        missing = [v for v in self.views if v not in first.views]
+        if missing:
+            raise InputError(f"the episodes have views {first.views}; the model wants {list(self.views)} (missing {missing})", file=eps.store.table_path("episodes"))
+        self.view_index = [first.views.index(v) for v in self.views]
+        self.steps = {i: int(eps.rows[i]["steps"]) for i in self.ids}
+        self._eps: Episodes | None = None  # opened in each worker
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.samples
+
+    def __getitem__(self, i: int) -> dict:
+        if self._eps is None:
+            self._eps = Episodes(self.store_root, split=self.split)
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        eid = self.ids[int(rng.integers(len(self.ids)))]
+        t = int(rng.integers(self.steps[eid]))
+        return self.item(eid, t)
+
+    def item(self, eid: str, t: int) -> dict:
+        if self._eps is None:
+            self._eps = Episodes(self.store_root, split=self.split)
+        ep = self._eps.open(eid)
+        acts, mask = ep.window(t, self.chunk)
+        return {
+            "images": torch.from_numpy(self.stats.normalise_images(ep.images_at(t)[self.view_index])),
+            "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
+            "mask": torch.from_numpy(mask),
+            "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
+        }

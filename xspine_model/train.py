@@ -1,0 +1,249 @@
+"""Training ACT on an episode store: a run folder a person can read.
+
+    RUN/config.json          the ActConfig (and the store it trained on)
+    RUN/stats.json           normalisation statistics (train split only)
+    RUN/log.csv              per epoch: step, train loss / L1 / KL, val loss / L1, lr, seconds
+    RUN/loss.png             the curves
+    RUN/checkpoints/last.safetensors, best.safetensors (lowest val loss)
+    RUN/checkpoints/state.pt optimizer, scheduler, epoch, rng (read with weights_only=True)
+
+AdamW with its own backbone learning rate, gradient clipping, a cosine (or
+constant) schedule with warmup, validation each epoch, seeded. Data come
+from ``data.ChunkDataset`` through a DataLoader (workers, prefetch).
+Several processes (``torchrun --nproc_per_node N``) train data-parallel
+through DistributedDataParallel (gloo on CPU, NCCL on CUDA); each rank
+takes every N-th sample and rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xspine_data.store import Store
+
+from xspine_data.dataset import Episodes
+
+from . import checkpoint
+from .act import ACT, act_loss, parameter_count
+from .config import ActConfig
+from .data import ChunkDataset, Stats, compute_stats, dataset_digest
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class _Shard(torch.utils.data.Sampler):
+    """Every world-th index starting at rank (the DDP share of one epoch)."""
+
+    def __init__(self, n: int, rank: int, world: int):
+        self.idx = list(range(rank, n, world))
+
+    def __iter__(self):
+        return iter(self.idx)
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+
+def _loader(ds: ChunkDataset, cfg: ActConfig, rank: int, world: int) -> torch.utils.data.DataLoader:
+    workers = cfg.train.workers
+    return torch.utils.data.DataLoader(
+        ds,
+        batch_size=cfg.train.batch,
+        sampler=_Shard(len(ds), rank, world),
+        num_workers=workers,
+        persistent_workers=workers > 0,
+        prefetch_factor=4 if workers > 0 else None,
+        drop_last=False,
+    )
+
+
+def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episodes: list[str] | None = None, progress: bool = True) -> dict:
+    """Train; returns the final summary (also in RUN/summary.json). ``episodes``
+    restricts the train split to those ids (and validates on them too: overfitting tests)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    device = _device(cfg.train.device)
+    if world > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    run = Path(out)
+    ckpt_dir = run / "checkpoints"
+    if rank == 0:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.train.seed)
+    store = Store(store_root)
+    train_eps = Episodes(store, split="train" if episodes is None else None)
+    if episodes is not None:
+        unknown = sorted(set(episodes) - set(train_eps.ids))
+        if unknown:
+            raise KeyError(f"Expected episode ids of this store. Got {unknown} instead.")
+        train_eps.ids = sorted(episodes)
+    stats = compute_stats(train_eps, cfg.train.std_floor, seed=cfg.train.seed)
+    digest = dataset_digest(store, "train") if episodes is None else "episodes:" + ",".join(sorted(episodes))
+    m = cfg.model
+    train_ds = ChunkDataset(store_root, "train" if episodes is None else None, m.views, m.chunk, stats, cfg.train.samples_per_epoch, cfg.train.seed, train_eps.ids)
+    val_ids = Episodes(store, split="val").ids if episodes is None else train_eps.ids
+    val_ds = ChunkDataset(store_root, "val" if episodes is None else None, m.views, m.chunk, stats, cfg.train.val_samples, cfg.train.seed + 1, val_ids) if val_ids else None
+
+    model = ACT(m).to(device)
+    backbone = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
+    others = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+    opt = torch.optim.AdamW([{"params": others, "lr": cfg.train.lr}, {"params": backbone, "lr": cfg.train.backbone_lr}], weight_decay=cfg.train.weight_decay)
+    steps_per_epoch = math.ceil(cfg.train.samples_per_epoch / (cfg.train.batch * world))
+    total = steps_per_epoch * cfg.train.epochs
+
+    def factor(step: int) -> float:
+        if step < cfg.train.warmup_steps:
+            return (step + 1) / cfg.train.warmup_steps
+        if cfg.train.schedule == "constant":
+            return 1.0
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, step / max(total, 1))))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    start_epoch, best, step = 0, float("inf"), 0
+    if resume and (ckpt_dir / "state.pt").exists():
+        loaded, _, _ = checkpoint.load(ckpt_dir / "last.safetensors", views=m.views)
+        model.load_state_dict(loaded.state_dict())
+        state = torch.load(ckpt_dir / "state.pt", weights_only=True)
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start_epoch, best, step = int(state["epoch"]) + 1, float(state["best"]), int(state["step"])
+        torch.set_rng_state(state["rng"])
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    if rank == 0:
+        (run / "config.json").write_text(json.dumps({**cfg.to_dict(), "store": str(store_root), "dataset_digest": digest, "parameters": parameter_count(model), "world_size": world}, indent=1))
+        (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
+    log_path = run / "log.csv"
+    fields = ["epoch", "step", "train_loss", "train_l1", "train_kl", "val_loss", "val_l1", "lr", "seconds"]
+    if rank == 0 and not (resume and log_path.exists()):
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+    train_loader = _loader(train_ds, cfg, rank, world)
+    bar = None
+    if progress and rank == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=(cfg.train.epochs - start_epoch) * steps_per_epoch, desc="train", unit="step")
+    last = _last_logged(log_path) if start_epoch else {}
+    for epoch in range(start_epoch, cfg.train.epochs):
+        started = time.perf_counter()
+        train_ds.set_epoch(epoch)
+        net.train()
+        sums = {"loss": 0.0, "l1": 0.0, "kl": 0.0}
+        n = 0
+        for batch in train_loader:
+            batch = {k: v.to(device) for k, v in batch.items()}
+            pred, mu, logvar = net(batch["images"], batch["side"], batch["actions"], batch["mask"])
+            loss, parts = act_loss(pred, batch["actions"], batch["mask"], mu, logvar, cfg.train.kl_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            n += 1
+            for k in sums:
+                sums[k] += parts[k]
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{parts['loss']:.3f}", l1=f"{parts['l1']:.3f}")
+        val = evaluate(model, val_ds, cfg, device) if val_ds is not None else {"loss": float("nan"), "l1": float("nan")}
+        last = {
+            "epoch": epoch,
+            "step": step,
+            "train_loss": sums["loss"] / max(n, 1),
+            "train_l1": sums["l1"] / max(n, 1),
+            "train_kl": sums["kl"] / max(n, 1),
+            "val_loss": val["loss"],
+            "val_l1": val["l1"],
+            "lr": sched.get_last_lr()[0],
+            "seconds": time.perf_counter() - started,
+        }
+        if rank == 0:
+            with open(log_path, "a", newline="") as f:
+                csv.writer(f).writerow([last[k] for k in fields])
+            score = val["loss"] if math.isfinite(val["loss"]) else last["train_loss"]
+            checkpoint.save(ckpt_dir / "last.safetensors", model, stats, digest, {"epoch": epoch, "step": step})
+            if score < best:
+                best = score
+                checkpoint.save(ckpt_dir / "best.safetensors", model, stats, digest, {"epoch": epoch, "step": step, "val_loss": score})
+            state = {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch, "best": best, "step": step, "rng": torch.get_rng_state()}
+            torch.save(state, ckpt_dir / "state.pt.tmp")
+            os.replace(ckpt_dir / "state.pt.tmp", ckpt_dir / "state.pt")
+    if bar is not None:
+        bar.close()
+    summary = {**last, "best_val_loss": best, "parameters": parameter_count(model), "dataset_digest": digest}
+    if rank == 0:
+        (run / "summary.json").write_text(json.dumps(summary, indent=1))
+        plot_losses(log_path, run / "loss.png")
+    if world > 1:
+        torch.distributed.barrier()
+    return summary
+
+
+def _last_logged(log_csv: Path) -> dict:
+    """The last epoch's row of a run's log (a resumed run with nothing left to do reports it)."""
+    with open(log_csv) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+    return {k: (int(v) if k in ("epoch", "step") else float(v)) for k, v in rows[-1].items()}
+
+
+@torch.no_grad()
+def evaluate(model: ACT, ds: ChunkDataset, cfg: ActConfig, device: torch.device) -> dict:
+    """Mean loss and L1 over the val windows (dropout off; z from the CVAE posterior, seeded)."""
+    model.eval()
+    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch, num_workers=0)
+    total, l1s, n = 0.0, 0.0, 0
+    with torch.random.fork_rng(devices=[]):  # the posterior's noise is seeded and leaves training's rng alone
+        torch.manual_seed(cfg.train.seed)
+        for batch in loader:
+            batch = {k: v.to(device) for k, v in batch.items()}
+            pred, mu, logvar = model(batch["images"], batch["side"], batch["actions"], batch["mask"])
+            loss, parts = act_loss(pred, batch["actions"], batch["mask"], mu, logvar, cfg.train.kl_weight)
+            k = len(batch["side"])
+            total, l1s, n = total + parts["loss"] * k, l1s + parts["l1"] * k, n + k
+    model.train()
+    return {"loss": total / max(n, 1), "l1": l1s / max(n, 1)}
+
+
+def plot_losses(log_csv: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    df = pd.read_csv(log_csv)
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    ax.plot(df["step"], df["train_l1"], label="train L1")
+    if df["val_l1"].notna().any():
+        ax.plot(df["step"], df["val_l1"], label="val L1")
+    ax.plot(df["step"], df["train_kl"], label="train KL", alpha=0.6)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def predict(model: ACT, stats: Stats, images: np.ndarray, side: int) -> np.ndarray:
+    """One query at inference (z = 0): images (V, H, W) -ln(I/I0) -> (chunk, 11) actions in physical units."""
+    model.eval()
+    with torch.no_grad():
+        x = torch.from_numpy(stats.normalise_images(images))[None]
+        pred, _, _ = model(x.to(next(model.parameters()).device), torch.tensor([side]))
+    return stats.denormalise_actions(pred[0].cpu().numpy())
