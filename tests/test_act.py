@@ -183,3 +183,17 @@ def test_two_process_ddp_on_gloo(tiny_store, tmp_path):
     steps = [int(line.split(",")[1]) for line in (run / "log.csv").read_text().splitlines()[1:]]
     assert steps == [4, 8]  # 64 samples / (batch 8 x 2 ranks) per epoch
     checkpoint.load(run / "checkpoints" / "last.safetensors")
+
+
+def test_training_is_seeded_whatever_the_worker_layout(tiny_store, tmp_path):
+    """Same config and seed: identical weights with 0 or 2 (spawned, persistent) loader workers."""
+    from safetensors.torch import load_file
+
+    from xspine_model.train import train
+
+    outs = []
+    for workers in (0, 2):
+        cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, workers=workers))
+        train(str(tiny_store), str(tmp_path / f"w{workers}"), cfg, progress=False)
+        outs.append(load_file(str(tmp_path / f"w{workers}" / "checkpoints" / "last.safetensors")))
+    assert outs[0].keys() == outs[1].keys() and all(torch.equal(outs[0][k], outs[1][k]) for k in outs[0])

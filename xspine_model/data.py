@@ -75,12 +75,13 @@ def dataset_digest(store: Store, split: str) -> str:
 
 
 class ChunkDataset(torch.utils.data.Dataset):
-    """``samples`` random windows of one split; sample i of epoch e is drawn from a
-    generator seeded by (seed, e, i), so any worker layout gives the same data."""
+    """``samples`` random windows of one split per epoch. Index k stands for window
+    i = k mod samples of epoch e = k // samples, drawn from a generator seeded by
+    (seed, e, i): any worker layout gives the same data."""
 
     def __init__(self, store_root: str, split: str, views: tuple[str, ...], chunk: int, stats: Stats, samples: int, seed: int = 0, episodes: list[str] | None = None):
         self.store_root, self.split, self.views, self.chunk = store_root, split, tuple(views), chunk
-        self.stats, self.samples, self.seed, self.epoch = stats, samples, seed, 0
+        self.stats, self.samples, self.seed = stats, samples, seed
         eps = Episodes(store_root, split=split)
         self.ids = list(episodes) if episodes is not None else eps.ids
         if not self.ids:
@@ -93,16 +94,14 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.steps = {i: int(eps.rows[i]["steps"]) for i in self.ids}
         self._eps: Episodes | None = None  # opened in each worker
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
     def __len__(self) -> int:
         return self.samples
 
     def __getitem__(self, i: int) -> dict:
         if self._eps is None:
             self._eps = Episodes(self.store_root, split=self.split)
-        rng = np.random.default_rng([self.seed, self.epoch, i])
+        epoch, i = divmod(int(i), self.samples)
+        rng = np.random.default_rng([self.seed, epoch, i])
         eid = self.ids[int(rng.integers(len(self.ids)))]
         t = int(rng.integers(self.steps[eid]))
         return self.item(eid, t)

@@ -3,6 +3,7 @@
     RUN/config.json          the ActConfig (and the store it trained on)
     RUN/stats.json           normalisation statistics (train split only)
     RUN/log.csv              per epoch: step, train loss / L1 / KL, val loss / L1, lr, seconds
+    RUN/tensorboard/        the same scalars, when tensorboard is installed
     RUN/loss.png             the curves
     RUN/checkpoints/last.safetensors, best.safetensors (lowest val loss)
     RUN/checkpoints/state.pt optimizer, scheduler, epoch, rng (read with weights_only=True)
@@ -44,13 +45,18 @@ def _device(name: str) -> torch.device:
 
 
 class _Shard(torch.utils.data.Sampler):
-    """Every world-th index starting at rank (the DDP share of one epoch)."""
+    """Every world-th window of the epoch starting at rank (the DDP share), as
+    ``ChunkDataset`` indices that carry the epoch: persistent workers hold
+    their own copy of the dataset, so the epoch must travel with the index."""
 
     def __init__(self, n: int, rank: int, world: int):
-        self.idx = list(range(rank, n, world))
+        self.n, self.idx, self.epoch = n, list(range(rank, n, world)), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
 
     def __iter__(self):
-        return iter(self.idx)
+        return iter(self.epoch * self.n + i for i in self.idx)
 
     def __len__(self) -> int:
         return len(self.idx)
@@ -65,6 +71,10 @@ def _loader(ds: ChunkDataset, cfg: ActConfig, rank: int, world: int) -> torch.ut
         num_workers=workers,
         persistent_workers=workers > 0,
         prefetch_factor=4 if workers > 0 else None,
+        # spawn, not fork: this process already runs zarr's event-loop thread, which fork would copy half-alive
+        multiprocessing_context="spawn" if workers > 0 else None,
+        generator=torch.Generator().manual_seed(cfg.train.seed),  # its seed draws leave the global rng (the CVAE's noise) alone
+
         drop_last=False,
     )
 
@@ -130,6 +140,14 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
     train_loader = _loader(train_ds, cfg, rank, world)
+    board = None
+    if rank == 0:
+        try:  # TensorBoard when installed (optional): the same numbers as log.csv
+            from torch.utils.tensorboard import SummaryWriter
+
+            board = SummaryWriter(str(run / "tensorboard"))
+        except ImportError:
+            board = None
     bar = None
     if progress and rank == 0:
         from tqdm import tqdm
@@ -138,7 +156,7 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
     last = _last_logged(log_path) if start_epoch else {}
     for epoch in range(start_epoch, cfg.train.epochs):
         started = time.perf_counter()
-        train_ds.set_epoch(epoch)
+        train_loader.sampler.set_epoch(epoch)
         net.train()
         sums = {"loss": 0.0, "l1": 0.0, "kl": 0.0}
         n = 0
@@ -173,6 +191,9 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
         if rank == 0:
             with open(log_path, "a", newline="") as f:
                 csv.writer(f).writerow([last[k] for k in fields])
+            if board is not None:
+                for k in fields[2:]:
+                    board.add_scalar(k, last[k], step)
             score = val["loss"] if math.isfinite(val["loss"]) else last["train_loss"]
             checkpoint.save(ckpt_dir / "last.safetensors", model, stats, digest, {"epoch": epoch, "step": step})
             if score < best:
@@ -183,6 +204,8 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
             os.replace(ckpt_dir / "state.pt.tmp", ckpt_dir / "state.pt")
     if bar is not None:
         bar.close()
+    if board is not None:
+        board.close()
     summary = {**last, "best_val_loss": best, "parameters": parameter_count(model), "dataset_digest": digest}
     if rank == 0:
         (run / "summary.json").write_text(json.dumps(summary, indent=1))
