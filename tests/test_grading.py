@@ -1,0 +1,83 @@
+"""Gertzbein-Robbins grading against hand-built meshes with known breaches, and on planned phantoms."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from xspine_data.geometry.corridor import BoneSurface
+from xspine_data.motion import frame
+from xspine_model.grading import grade, grade_of
+
+BOX = BoneSurface(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box(extents=[20.0, 40.0, 20.0])))
+EYE = np.eye(4)
+
+
+def _pose(x0, tip_y=5.0, z0=0.0, axis=(0.0, 1.0, 0.0)):
+    return frame(np.array([x0, tip_y, z0]), np.array(axis), np.array([1.0, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("b, expected", [(0.0, "A"), (0.5, "B"), (1.5, "B"), (3.0, "C"), (5.0, "D"), (7.0, "E")])
+def test_a_cylinder_leaving_a_box_breaches_by_the_known_depth(b, expected):
+    """The 2 mm cylinder enters the box's -y face at its centre and runs, tilted, towards
+    the +x wall; its tip axis point sits 1 - b mm inside (b > 1: b - 1 outside) that wall,
+    so the cylinder reaches exactly b mm through it (b = 0: a straight, central path)."""
+    entry = np.array([0.0, -20.0, 0.0])
+    tip = np.array([10.0 - 1.0 + b if b > 0 else 0.0, 5.0, 0.0])
+    r = grade(BOX, frame(tip, tip - entry, np.array([1.0, 0.0, 0.0])), "left", EYE, entry, tip)
+    assert r.inserted and r.grade == expected
+    assert r.breach_mm == pytest.approx(b, abs=0.01)
+    assert r.direction == ("" if b == 0 else "medial")  # +x is medial for a left pedicle
+    assert r.acceptable == (expected in "AB")
+    assert r.entry_mm == pytest.approx(0.0, abs=0.01) and r.angle_deg == pytest.approx(0.0, abs=1e-6)
+    assert r.depth_mm == pytest.approx(np.linalg.norm(tip - entry), abs=0.01)
+
+
+def test_directions_sides_and_reference_offsets():
+    entry = np.array([0.0, -20.0, 0.0])
+    tip = np.array([10.0 - 1.0 + 3.0, 5.0, 0.0])
+    r = grade(BOX, frame(tip, tip - entry, np.array([1.0, 0.0, 0.0])), "right", EYE, entry + [0.0, 0.0, 4.0], tip)
+    assert r.direction == "lateral" and r.entry_mm == pytest.approx(4.0, abs=0.01)  # +x is lateral for a right pedicle
+    low = np.array([0.0, 5.0, -(10.0 - 1.0 + 2.5)])
+    r = grade(BOX, frame(low, low - entry, np.array([1.0, 0.0, 0.0])), "left", EYE, entry, low)
+    assert r.direction == "inferior" and r.grade == "C"
+    through = grade(BOX, _pose(0.0, tip_y=26.0), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert through.direction == "anterior" and through.grade == "E" and through.breach_mm == pytest.approx(7.0, abs=0.01)  # 6 mm out of the far wall
+    tilted = grade(BOX, _pose(0.0, axis=(np.sin(0.1), np.cos(0.1), 0.0)), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert tilted.angle_deg == pytest.approx(np.rad2deg(0.1), abs=1e-6)
+
+
+def test_boundaries_are_half_open_and_a_cannula_outside_is_not_inserted():
+    assert [grade_of(v) for v in (0.0, 0.0999, 0.1, 1.999, 2.0, 3.999, 4.0, 5.999, 6.0, 50.0)] == list("AABBCCDDEE")
+    outside = grade(BOX, _pose(0.0, tip_y=-25.0), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert not outside.inserted and outside.grade == "E" and not outside.acceptable
+    shallow = grade(BOX, _pose(0.0, tip_y=-18.0), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert not shallow.inserted and shallow.depth_mm == pytest.approx(2.0, abs=0.01)  # docked not yet reached
+
+
+def test_a_path_outside_the_isthmus_is_extra_pedicular():
+    square = np.array([[-3.0, -10.0, -3.0], [3.0, -10.0, -3.0], [3.0, -10.0, 3.0], [-3.0, -10.0, 3.0]])
+    isthmus = (square, np.array([0.0, -10.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    ref = (np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert grade(BOX, _pose(1.0), "left", EYE, *ref, isthmus=isthmus).grade == "A"
+    r = grade(BOX, _pose(4.0), "left", EYE, *ref, isthmus=isthmus)
+    assert r.breach_mm == 0.0 and r.extra_pedicular and r.grade == "E"
+
+
+def test_planned_phantom_trajectories_grade_a(tiny_store):
+    """Every accepted plan of the tiny phantoms, cannula at its target along its axis: grade A, on the plan."""
+    from xspine_data.store import Store
+
+    st = Store(tiny_store)
+    rows = [r for r in st.read_table("trajectories").to_pylist() if r["accepted"]]
+    assert len(rows) >= 6
+    for r in rows:
+        g = st.open_object("import", r["import_key"])
+        surface = BoneSurface(np.asarray(g[f"meshes/{r['level']}/vertices"][...]), np.asarray(g[f"meshes/{r['level']}/faces"][...]))
+        plan = st.open_object("plan", r["key"])
+        vpose = np.asarray(plan["pose"][...])
+        entry, target = np.array(r["entry_mm"]), np.array(r["target_mm"])
+        outline = np.asarray(plan[f"isthmus/{r['side']}"][...]) if r["isthmus_found"] else None
+        isthmus = (outline, np.array(r["isthmus_centre_mm"]), np.array(r["isthmus_normal"])) if outline is not None else None
+        res = grade(surface, frame(target, target - entry, vpose[:3, 0]), r["side"], vpose, entry, target, isthmus=isthmus)
+        assert res.grade == "A", (r["trajectory"], res)
+        assert res.entry_mm < 0.3 and res.angle_deg < 1e-4 and not res.extra_pedicular
