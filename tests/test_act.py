@@ -197,3 +197,30 @@ def test_training_is_seeded_whatever_the_worker_layout(tiny_store, tmp_path):
         train(str(tiny_store), str(tmp_path / f"w{workers}"), cfg, progress=False)
         outs.append(load_file(str(tmp_path / f"w{workers}" / "checkpoints" / "last.safetensors")))
     assert outs[0].keys() == outs[1].keys() and all(torch.equal(outs[0][k], outs[1][k]) for k in outs[0])
+
+
+def test_ddp_shards_are_even_and_cover_the_epoch():
+    from xspine_model.train import _Shard
+
+    shards = [list(_Shard(65, r, 2)) for r in (0, 1)]
+    assert len(shards[0]) == len(shards[1]) == 33  # equal step counts: DDP's all-reduces pair up
+    assert set(shards[0]) | set(shards[1]) == set(range(65))
+
+
+def test_resume_continues_exactly_and_refuses_other_data(tiny_store, tmp_path):
+    """1 epoch, then --resume to 2, gives the weights of a straight 2-epoch run; a resume
+    onto a train split that changed since is refused."""
+    from safetensors.torch import load_file
+
+    from xspine_model.train import train
+
+    one = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, epochs=1, schedule="constant"))
+    two = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, epochs=2, schedule="constant"))
+    train(str(tiny_store), str(tmp_path / "a"), two, progress=False)
+    train(str(tiny_store), str(tmp_path / "b"), one, progress=False)
+    train(str(tiny_store), str(tmp_path / "b"), two, resume=True, progress=False)
+    a, b = (load_file(str(tmp_path / x / "checkpoints" / "last.safetensors")) for x in "ab")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert len((tmp_path / "b" / "log.csv").read_text().splitlines()) == 3
+    with pytest.raises(checkpoint.CheckpointError, match="trained on dataset"):
+        train(str(tiny_store), str(tmp_path / "b"), two, resume=True, episodes=["tiny-01/L1/left/0"], progress=False)

@@ -78,7 +78,7 @@ class TrainConfig:
     grad_clip: float = 10.0
     schedule: str = "cosine"
     warmup_steps: int = 0
-    std_floor: float = 1e-2
+    std_floor: float = 1e-4
     workers: int = 2
     seed: int = 0
     device: str = "auto"
@@ -93,6 +93,10 @@ class TrainConfig:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"Expected a non-negative number for train {name}. Got {v!r} instead.")
             object.__setattr__(self, name, float(v))
+        for name in ("seed", "warmup_steps", "workers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"Expected a whole number >= 0 for train {name}. Got {v!r} instead.")
         if self.schedule not in ("cosine", "constant"):
             raise ConfigError(f"Expected schedule = \"cosine\" or \"constant\". Got {self.schedule!r} instead.")
         if self.device not in ("auto", "cpu", "cuda"):

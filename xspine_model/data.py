@@ -6,8 +6,9 @@ the target side. Statistics come from the train split only and travel with
 the checkpoint:
 
 - actions: mean and std per dimension over every step of every train
-  episode, the std floored (``std_floor``) so that the one-hot phase and the
-  side flag, constant over long stretches, stay finite;
+  episode; a constant dimension (the side flag of a one-sided split) keeps
+  std 1, the others are floored at ``std_floor`` (1e-4: rotation increments
+  have std ~1e-3 rad, which ACT's 1e-2 floor would shrink 3-7x in the loss);
 - images: one mean and std of -ln(I/I0) over a sample of train frames.
 
 Workers open episodes lazily (zarr handles are not shared across
@@ -52,17 +53,19 @@ class Stats:
         return ((x - self.image_mean) / self.image_std).astype(np.float32)
 
 
-def compute_stats(eps: Episodes, std_floor: float, frames: int = 64, seed: int = 0) -> Stats:
-    """Action and image statistics of ``eps`` (the train split)."""
+def compute_stats(eps: Episodes, std_floor: float, frames: int = 64, seed: int = 0, views: tuple[str, ...] | None = None) -> Stats:
+    """Action and image statistics of ``eps`` (the train split; images of ``views`` only)."""
     if not len(eps):
         raise InputError("the train split has no episodes (build episodes and splits first, or change [splits])", file=eps.store.table_path("episodes"))
     acts = np.concatenate([eps.open(i).actions for i in eps.ids])
-    std = np.maximum(acts.std(axis=0), std_floor)
+    std = acts.std(axis=0)
+    std = np.where(std < 1e-8, 1.0, np.maximum(std, std_floor))  # a constant dimension (one side only) keeps its scale
     rng = np.random.default_rng(seed)
     px = []
     for _ in range(frames):
         ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
-        px.append(ep.images_at(int(rng.integers(ep.steps))).ravel()[:: 7])
+        sel = [ep.views.index(v) for v in views] if views else slice(None)
+        px.append(ep.images_at(int(rng.integers(ep.steps)))[sel].ravel()[::7])
     px = np.concatenate(px)
     return Stats(tuple(acts.mean(axis=0).tolist()), tuple(std.tolist()), float(px.mean()), float(max(px.std(), 1e-3)))
 

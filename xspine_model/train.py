@@ -6,7 +6,8 @@
     RUN/tensorboard/        the same scalars, when tensorboard is installed
     RUN/loss.png             the curves
     RUN/checkpoints/last.safetensors, best.safetensors (lowest val loss)
-    RUN/checkpoints/state.pt optimizer, scheduler, epoch, rng (read with weights_only=True)
+    RUN/checkpoints/state.pt weights, optimizer, scheduler, epoch, rngs in one file (read with
+                             weights_only=True): a crash between writes cannot mix epochs
 
 AdamW with its own backbone learning rate, gradient clipping, a cosine (or
 constant) schedule with warmup, validation each epoch, seeded. Data come
@@ -50,7 +51,8 @@ class _Shard(torch.utils.data.Sampler):
     their own copy of the dataset, so the epoch must travel with the index."""
 
     def __init__(self, n: int, rank: int, world: int):
-        self.n, self.idx, self.epoch = n, list(range(rank, n, world)), 0
+        per = -(-n // world)  # every rank the same count (wrapping round, as DistributedSampler pads): DDP steps pair up
+        self.n, self.idx, self.epoch = n, [(rank + world * k) % n for k in range(per)], 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -85,6 +87,10 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     device = _device(cfg.train.device)
+    if device.type == "cuda" and world > 1:  # one GPU per local process
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device = torch.device("cuda", local)
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     run = Path(out)
@@ -99,8 +105,16 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
         if unknown:
             raise KeyError(f"Expected episode ids of this store. Got {unknown} instead.")
         train_eps.ids = sorted(episodes)
-    stats = compute_stats(train_eps, cfg.train.std_floor, seed=cfg.train.seed)
     digest = dataset_digest(store, "train") if episodes is None else "episodes:" + ",".join(sorted(episodes))
+    resuming = resume and (ckpt_dir / "state.pt").exists()
+    if resuming:  # the run's own statistics, and only on the data it started on
+        _, stats, meta = checkpoint.load(ckpt_dir / "last.safetensors", views=cfg.model.views)
+        if meta.get("dataset_digest") != digest:
+            raise checkpoint.CheckpointError(
+                f"{ckpt_dir / 'last.safetensors'}: trained on dataset {meta.get('dataset_digest', '?')[:12]}, the store's train split is now {digest[:12]}; start a new run"
+            )
+    else:
+        stats = compute_stats(train_eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
     m = cfg.model
     train_ds = ChunkDataset(store_root, "train" if episodes is None else None, m.views, m.chunk, stats, cfg.train.samples_per_epoch, cfg.train.seed, train_eps.ids)
     val_ids = Episodes(store, split="val").ids if episodes is None else train_eps.ids
@@ -122,21 +136,22 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     start_epoch, best, step = 0, float("inf"), 0
-    if resume and (ckpt_dir / "state.pt").exists():
-        loaded, _, _ = checkpoint.load(ckpt_dir / "last.safetensors", views=m.views)
-        model.load_state_dict(loaded.state_dict())
-        state = torch.load(ckpt_dir / "state.pt", weights_only=True)
+    if resuming:  # everything from state.pt, written in one piece after each epoch
+        state = torch.load(ckpt_dir / "state.pt", weights_only=True, map_location=device)
+        model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         start_epoch, best, step = int(state["epoch"]) + 1, float(state["best"]), int(state["step"])
-        torch.set_rng_state(state["rng"])
+        torch.set_rng_state(state["rng"].cpu())
+        if device.type == "cuda" and "cuda_rng" in state:
+            torch.cuda.set_rng_state(state["cuda_rng"].cpu(), device)
     net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     if rank == 0:
         (run / "config.json").write_text(json.dumps({**cfg.to_dict(), "store": str(store_root), "dataset_digest": digest, "parameters": parameter_count(model), "world_size": world}, indent=1))
         (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
     log_path = run / "log.csv"
     fields = ["epoch", "step", "train_loss", "train_l1", "train_kl", "val_loss", "val_l1", "lr", "seconds"]
-    if rank == 0 and not (resume and log_path.exists()):
+    if rank == 0 and not (resuming and log_path.exists()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
     train_loader = _loader(train_ds, cfg, rank, world)
@@ -153,7 +168,7 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
         from tqdm import tqdm
 
         bar = tqdm(total=(cfg.train.epochs - start_epoch) * steps_per_epoch, desc="train", unit="step")
-    last = _last_logged(log_path) if start_epoch else {}
+    last = _last_logged(log_path) if resuming else {}
     for epoch in range(start_epoch, cfg.train.epochs):
         started = time.perf_counter()
         train_loader.sampler.set_epoch(epoch)
@@ -199,7 +214,9 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
             if score < best:
                 best = score
                 checkpoint.save(ckpt_dir / "best.safetensors", model, stats, digest, {"epoch": epoch, "step": step, "val_loss": score})
-            state = {"optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch, "best": best, "step": step, "rng": torch.get_rng_state()}
+            state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch, "best": best, "step": step, "rng": torch.get_rng_state()}
+            if device.type == "cuda":
+                state["cuda_rng"] = torch.cuda.get_rng_state(device)
             torch.save(state, ckpt_dir / "state.pt.tmp")
             os.replace(ckpt_dir / "state.pt.tmp", ckpt_dir / "state.pt")
     if bar is not None:
@@ -230,7 +247,8 @@ def evaluate(model: ACT, ds: ChunkDataset, cfg: ActConfig, device: torch.device)
     model.eval()
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch, num_workers=0)
     total, l1s, n = 0.0, 0.0, 0
-    with torch.random.fork_rng(devices=[]):  # the posterior's noise is seeded and leaves training's rng alone
+    devices = [device] if device.type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):  # the posterior's noise is seeded and leaves training's rngs (CPU and GPU) alone
         torch.manual_seed(cfg.train.seed)
         for batch in loader:
             batch = {k: v.to(device) for k, v in batch.items()}
@@ -267,6 +285,7 @@ def predict(model: ACT, stats: Stats, images: np.ndarray, side: int) -> np.ndarr
     """One query at inference (z = 0): images (V, H, W) -ln(I/I0) -> (chunk, 11) actions in physical units."""
     model.eval()
     with torch.no_grad():
+        device = next(model.parameters()).device
         x = torch.from_numpy(stats.normalise_images(images))[None]
-        pred, _, _ = model(x.to(next(model.parameters()).device), torch.tensor([side]))
+        pred, _, _ = model(x.to(device), torch.tensor([side], device=device))
     return stats.denormalise_actions(pred[0].cpu().numpy())

@@ -1,0 +1,161 @@
+"""Closed-loop rollouts in the simulator, and the reference policies.
+
+One rollout of a planned trajectory: seeded view offsets and start (as
+episode synthesis draws them), then per step: render the views at the
+current pose (the anatomy is cached; only the cannula is composited),
+query the policy every ``query_every`` steps for a chunk, combine the
+chunks' predictions for this step (``ensemble.TemporalEnsembler``), apply
+the first aggregated action (``motion.apply_action``). It stops after T
+steps or once the insertion reaches the planned depth. Options: lock
+translation and rotation once insertion starts (the study's proposed
+safeguard); pose updates after insertion started are counted either way.
+
+Policies map (step, images (V, H, W), side, pose) to a chunk (H, 11) in
+physical units:
+
+- ``ExpertPolicy``: replays the expert motion from the rollout's start
+  (what episode synthesis records), so simulator and grader can be checked
+  without learning;
+- ``NoisyExpert(k)``: the expert aiming at a plan shifted sideways by k mm
+  (a parallel path), so acceptance must fall as k grows;
+- ``ActPolicy``: a trained checkpoint (z = 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from xspine_data.config import EpisodeParams
+from xspine_data.motion import INSERTION, apply_action, center_initial_pose, encode_actions, expert_poses, frame, phase_steps, random_initial_pose
+
+from .ensemble import TemporalEnsembler, harden
+
+
+@dataclass
+class Target:
+    """A planned trajectory to roll out: world RAS+ mm."""
+
+    trajectory: str
+    side: str
+    entry: np.ndarray
+    target: np.ndarray
+    right: np.ndarray  # vertebra frame x axis
+    isocentre: np.ndarray
+    ap_beam: np.ndarray
+
+    @property
+    def axis(self) -> np.ndarray:
+        d = self.target - self.entry
+        return d / np.linalg.norm(d)
+
+
+def initial_pose(rng: np.random.Generator, tgt: Target, ep: EpisodeParams, init: str) -> np.ndarray:
+    if init == "center":
+        return center_initial_pose(tgt.isocentre, tgt.ap_beam, tgt.right, ep.center_distance_mm)
+    pose, _, _ = random_initial_pose(
+        rng, tgt.entry, tgt.axis, tgt.right, (ep.init_distance_min_mm, ep.init_distance_max_mm), (ep.init_angle_min_deg, ep.init_angle_max_deg), ep.init_cone_deg
+    )
+    return pose
+
+
+def expert_actions(start: np.ndarray, entry: np.ndarray, target: np.ndarray, right: np.ndarray, side: str, ep: EpisodeParams) -> np.ndarray:
+    """(T, 11) the expert's actions from ``start`` to the plan (entry, target)."""
+    axis = (target - entry) / np.linalg.norm(target - entry)
+    final = frame(target, axis, right)
+    pivot = float(np.arccos(np.clip(start[:3, 2] @ axis, -1.0, 1.0)))
+    counts = phase_steps(float(np.linalg.norm(entry - start[:3, 3])), pivot, float(np.linalg.norm(target - entry)), ep.steps, ep.min_phase_steps, ep.mm_per_rad)
+    poses, phase = expert_poses(start, entry, final, counts)
+    return encode_actions(poses, phase, side)
+
+
+class ExpertPolicy:
+    name = "expert"
+
+    def __init__(self, horizon: int = 20):
+        self.horizon = horizon
+        self.actions: np.ndarray | None = None
+
+    def reset(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
+        self.actions = expert_actions(start, tgt.entry, tgt.target, tgt.right, tgt.side, ep)
+
+    def chunk(self, t: int, images, side: int, pose: np.ndarray) -> np.ndarray:
+        out = np.repeat(self.actions[-1:], self.horizon, axis=0)  # past the end: the stop
+        part = self.actions[t : t + self.horizon]
+        out[: len(part)] = part
+        return out
+
+
+class NoisyExpert(ExpertPolicy):
+    """The expert aiming at the plan moved ``offset_mm`` sideways (random direction across the axis)."""
+
+    def __init__(self, offset_mm: float, horizon: int = 20):
+        super().__init__(horizon)
+        self.offset_mm = float(offset_mm)
+        self.name = f"noisy-expert:{offset_mm:g}"
+
+    def reset(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
+        a = tgt.axis
+        u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(a, u)
+        phi = rng.uniform(0, 2 * np.pi)
+        shift = self.offset_mm * (np.cos(phi) * u + np.sin(phi) * v)
+        self.actions = expert_actions(start, tgt.entry + shift, tgt.target + shift, tgt.right, tgt.side, ep)
+
+
+class ActPolicy:
+    def __init__(self, checkpoint_path: str):
+        from .checkpoint import load
+
+        self.model, self.stats, self.meta = load(checkpoint_path)
+        self.views = self.model.cfg.views
+        self.horizon = self.model.cfg.chunk
+        self.name = "act"
+
+    def reset(self, start, tgt, ep, rng) -> None:
+        pass
+
+    def chunk(self, t: int, images: np.ndarray, side: int, pose: np.ndarray) -> np.ndarray:
+        from .train import predict
+
+        return predict(self.model, self.stats, images, side)
+
+
+@dataclass
+class RolloutResult:
+    final_pose: np.ndarray
+    poses: np.ndarray
+    steps: int
+    post_insertion_updates: int
+    reached_depth: bool
+
+
+def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Target, steps: int, query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, tol: float = 1e-6) -> RolloutResult:
+    """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring)."""
+    side = 0 if tgt.side == "left" else 1
+    ens = TemporalEnsembler(policy.horizon, m)
+    pose, poses = start.copy(), [start.copy()]
+    inserting, updates, reached = False, 0, False
+    length = float(np.linalg.norm(tgt.target - tgt.entry))
+    t = 0
+    for t in range(steps):
+        if t % query_every == 0:
+            frames = scene.render(pose)
+            images = np.stack([frames[v] for v in views])
+            ens.add(policy.chunk(t, images, side, pose))
+        a = harden(ens.pop(), side)
+        if a[7 + INSERTION] == 1.0:
+            inserting = True
+        if inserting:
+            if np.abs(a[0:6]).max() > tol:
+                updates += 1
+            if lock_insertion:
+                a[0:6] = 0.0
+        pose = apply_action(pose, a)
+        poses.append(pose.copy())
+        if inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
+            reached = True
+            break
+    return RolloutResult(pose, np.stack(poses), t + 1, updates, reached)
