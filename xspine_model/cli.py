@@ -65,6 +65,49 @@ def train(
     )
 
 
+@app.command("eval")
+def eval_(
+    run: str = typer.Argument(None, help="Run folder (its best checkpoint) or a checkpoint file; needed for --policy act."),
+    store: str = typer.Option(..., "--store", "-s", help="Store with plans (and episodes: their imaging settings are used)."),
+    out: str = typer.Option(..., "--out", "-o", help="Evaluation table (.parquet), one row per rollout."),
+    policy: str = typer.Option("act", "--policy", help="act | expert | noisy-expert:K (entry offset K mm)."),
+    split: str = typer.Option("test", "--split", help="train | val | test | all."),
+    init: str = typer.Option("random", "--init", help="random | center (the study's ablation)."),
+    repeats: int = typer.Option(1, "--repeats", min=1, help="Rollouts per trajectory."),
+    query_every: int = typer.Option(1, "--query-every", min=1, help="Query the policy every N steps (temporal ensembling in between)."),
+    m: float = typer.Option(0.01, "--ensemble-m", help="Temporal ensembling weight exp(-m i), i = 0 the oldest prediction."),
+    lock_insertion: bool = typer.Option(False, "--lock-insertion", help="Freeze translation and rotation once insertion starts."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the cases (views, start), the same for every policy."),
+    limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+):
+    """Roll a policy out on a split's planned trajectories in the simulator and grade each rollout (Gertzbein-Robbins)."""
+    import pandas as pd
+
+    from xspine_data.errors import XspineError
+
+    from .evaluate import evaluate, write_table
+
+    if init not in ("random", "center"):
+        typer.secho(f"error: expected --init random or center. Got {init!r} instead", fg="red", err=True)
+        raise typer.Exit(1)
+    try:
+        rows = evaluate(store, policy, split, init, run, seed, repeats, query_every, m, lock_insertion, limit, progress)
+    except (XspineError, KeyError, FileNotFoundError) as e:
+        typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
+        raise typer.Exit(1)
+    params = {"policy": policy, "split": split, "init": init, "repeats": repeats, "query_every": query_every, "ensemble_m": m, "lock_insertion": lock_insertion, "seed": seed, "run": run}
+    write_table(rows, out, params)
+    df = pd.DataFrame(rows)
+    dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)
+    ok = df[df.inserted]
+    typer.echo(
+        f"{len(df)} rollouts ({policy}, {split}, {init}): acceptable {100 * df.acceptable.mean():.1f} % ("
+        + ", ".join(f"{g} {100 * v:.1f}" for g, v in dist.items())
+        + f"); entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
+    )
+
+
 def main() -> None:
     app()
 

@@ -134,8 +134,22 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str =
     return out
 
 
+_cat = pa.dictionary(pa.int32(), pa.string())
+EVAL_SCHEMA = pa.schema(
+    [
+        ("run", _cat), ("checkpoint_digest", pa.string()), ("policy", _cat), ("split", _cat), ("subject", _cat), ("dataset", _cat),
+        ("level", _cat), ("side", _cat), ("trajectory", pa.string()), ("repeat", pa.int32()), ("init", _cat), ("inputs", _cat),
+        ("seed", pa.uint64()), ("grade", _cat), ("acceptable", pa.bool_()), ("breach_mm", pa.float64()), ("breach_direction", _cat),
+        ("extra_pedicular", pa.bool_()), ("inserted", pa.bool_()), ("entry_mm", pa.float64()), ("angle_deg", pa.float64()),
+        ("depth_mm", pa.float64()), ("steps", pa.int32()), ("post_insertion_updates", pa.int32()), ("reached_depth", pa.bool_()),
+        ("seconds", pa.float64()),
+    ]
+)  # fmt: skip
+
+
 def write_table(rows: list[dict], path: str, params: dict) -> None:
-    t = pa.Table.from_pylist(rows)
+    """The evaluation table (``EVAL_SCHEMA``; the eval's params in the metadata)."""
+    t = pa.Table.from_pylist(rows, schema=EVAL_SCHEMA)
     t = t.replace_schema_metadata({b"xspine.table": b"eval", b"xspine.params": json.dumps(params).encode()})
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(t, path)
