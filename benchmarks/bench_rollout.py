@@ -1,0 +1,82 @@
+"""Rollout step time on the real CT: simulator + policy per step, rollouts per hour (issue 7).
+
+For 128 and 256 px views: one closed-loop rollout of the real CT's T8 left
+trajectory (T = 200, query every step, temporal ensembling) with the
+scripted expert (the simulator's share alone) and with untrained ACT
+models of both configs (the cost of a trained one is the same), through
+``xspine_model.rollout`` on the plan store ``bench_plan.py`` writes. Target:
+<= 50 ms per step at 128 px (the study: ~150 ms per chunk on a GPU).
+
+    python benchmarks/bench_rollout.py [--store benchmarks/out/plan-store]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xspine_data.config import load_pipeline
+from xspine_data.scenes import cameras, load_volume, vertebra_frame
+from xspine_data.sim.carm import random_offsets
+from xspine_data.sim.scene import Scene
+from xspine_data.store import Store
+from xspine_model import checkpoint
+from xspine_model.act import ACT
+from xspine_model.config import load_config
+from xspine_model.data import Stats
+from xspine_model.rollout import ActPolicy, ExpertPolicy, Target, initial_pose, rollout
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", default="benchmarks/out/plan-store")
+    ap.add_argument("--trajectory", default="cxr/T8/left")
+    ap.add_argument("--out", default="benchmarks/out/rollout.json")
+    args = ap.parse_args()
+    st = Store(args.store)
+    rows = {r["trajectory"]: r for r in st.read_table("trajectories").to_pylist()}
+    r = rows[args.trajectory]
+    sides = {x["side"]: x for x in rows.values() if x["subject"] == r["subject"] and x["level"] == r["level"]}
+    vf = vertebra_frame(st, r["subject"], r["level"], sides)
+    vol = load_volume(st, r["subject"], r["import_key"])
+    p = load_pipeline()
+    tgt = Target(r["trajectory"], r["side"], np.array(r["entry_mm"]), np.array(r["target_mm"]), vf.right, vf.isocentre, vf.ap_beam)
+    out = {"threads": torch.get_num_threads(), "steps": p.episodes.steps}
+    stats = Stats(tuple([0.0] * 11), tuple([1.0] * 11), 3.0, 1.5)
+    with tempfile.TemporaryDirectory() as tmp:
+        policies = {"expert": ExpertPolicy()}
+        for name in ("act-tiny", "act-paper"):
+            torch.manual_seed(0)
+            path = Path(tmp) / f"{name}.safetensors"
+            checkpoint.save(path, ACT(load_config(REPO / "pipelines" / f"{name}.toml").model), stats, "untrained")
+            policies[name] = ActPolicy(str(path))
+        for px in (128, 256):
+            sim = dataclasses.replace(p.sim, image_px=px, crop_px=px)
+            for name, pol in policies.items():
+                rng = np.random.default_rng(0)
+                offsets = random_offsets(rng, sim.carm)
+                start = initial_pose(rng, tgt, p.episodes, "random")
+                t = time.perf_counter()
+                scene = Scene(vol, cameras(vf, sim, offsets), sim.spectrum(), sim.cannula, step_mm=sim.step_mm)
+                setup = time.perf_counter() - t
+                pol.reset(start, tgt, p.episodes, np.random.default_rng(1))
+                t = time.perf_counter()
+                res = rollout(scene, p.episodes.views, pol, start, tgt, p.episodes.steps)
+                dt = time.perf_counter() - t
+                step_ms = 1000 * dt / res.steps
+                out[f"{name}@{px}"] = {"scene_setup_s": setup, "steps": res.steps, "step_ms": step_ms, "rollouts_per_hour": 3600 / (setup + dt * p.episodes.steps / res.steps)}
+                print(name, px, out[f"{name}@{px}"], flush=True)
+    Path(args.out).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
