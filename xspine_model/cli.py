@@ -108,6 +108,21 @@ def eval_(
     )
 
 
+@app.command()
+def report(
+    evals: list[str] = typer.Argument(..., help="Evaluation tables (.parquet) from xspine-model eval; several are compared side by side."),
+    out: str = typer.Option(..., "--out", "-o", help="Folder for report.md and the figures."),
+):
+    """The study's tables and figures: grade distribution, grades per level, entry / angle by level and side, ablation table."""
+    from .report import write_report
+
+    missing = [e for e in evals if not os.path.exists(e)]
+    if missing:
+        typer.secho(f"error: no such evaluation table: {', '.join(missing)}", fg="red", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"wrote {write_report(list(evals), out)}")
+
+
 def main() -> None:
     app()
 
