@@ -73,3 +73,16 @@ def test_recipes_parse_and_the_demo_manifest_matches_the_embedded_one():
     assert load_pipeline(REPO / "pipelines" / "paper.toml").episodes.steps == 200
     embedded = resources.files("xspine_data").joinpath("recipes/demo.csv").read_text()
     assert (REPO / "manifests" / "demo.csv").read_text() == embedded  # keep the two in step
+
+
+def test_ablation_recipes_and_the_fractured_manifest_parse():
+    from helpers import REPO
+    from xspine_data.manifest import read_manifest
+    from xspine_model.config import load_config
+
+    views = {n: load_config(REPO / "pipelines" / f"act-paper-{n}.toml").model.views for n in ("ap-only", "lat-only", "no-crops")}
+    assert views == {"ap-only": ("ap", "ap-crop"), "lat-only": ("lat", "lat-crop"), "no-crops": ("ap", "lat")}
+    assert load_config(REPO / "pipelines" / "act-small.toml").model.hidden == 128
+    assert load_pipeline(REPO / "pipelines" / "center.toml").episodes.init == "center"
+    m = read_manifest(REPO / "manifests" / "fractures.csv")
+    assert not m.errors and {s.dataset for s in m.subjects} == {"fractured"} and len(m.subjects) == 4
