@@ -72,6 +72,7 @@ def eval_(
     out: str = typer.Option(..., "--out", "-o", help="Evaluation table (.parquet), one row per rollout."),
     policy: str = typer.Option("act", "--policy", help="act | expert | noisy-expert:K (entry offset K mm)."),
     split: str = typer.Option("test", "--split", help="train | val | test | all."),
+    dataset: str = typer.Option(None, "--dataset", help="Only this dataset's subjects (e.g. an unseen fractured set)."),
     init: str = typer.Option("random", "--init", help="random | center (the study's ablation)."),
     repeats: int = typer.Option(1, "--repeats", min=1, help="Rollouts per trajectory."),
     query_every: int = typer.Option(1, "--query-every", min=1, help="Query the policy every N steps (temporal ensembling in between)."),
@@ -92,11 +93,11 @@ def eval_(
         typer.secho(f"error: expected --init random or center. Got {init!r} instead", fg="red", err=True)
         raise typer.Exit(1)
     try:
-        rows = evaluate(store, policy, split, init, run, seed, repeats, query_every, m, lock_insertion, limit, progress)
+        rows = evaluate(store, policy, split, init, run, seed, repeats, query_every, m, lock_insertion, limit, progress, dataset)
     except (XspineError, KeyError, FileNotFoundError) as e:
         typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
         raise typer.Exit(1)
-    params = {"policy": policy, "split": split, "init": init, "repeats": repeats, "query_every": query_every, "ensemble_m": m, "lock_insertion": lock_insertion, "seed": seed, "run": run}
+    params = {"policy": policy, "split": split, "dataset": dataset, "init": init, "repeats": repeats, "query_every": query_every, "ensemble_m": m, "lock_insertion": lock_insertion, "seed": seed, "run": run}
     write_table(rows, out, params)
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)

@@ -70,7 +70,8 @@ def _seed(seed: int, trajectory: str, repeat: int) -> int:
 
 
 def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str = "random", run: str | None = None, seed: int = 0, repeats: int = 1,
-             query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, limit: int | None = None, progress: bool = False) -> list[dict]:
+             query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, limit: int | None = None, progress: bool = False,
+             dataset: str | None = None) -> list[dict]:
     store = Store(store_root)
     sim, ep = store_settings(store)
     policy = make_policy(policy_spec, run)
@@ -78,9 +79,10 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str =
     table = store.read_table("trajectories")
     if table is None:
         raise InputError("no trajectories table (build the store first)", file=store.table_path("trajectories"))
-    rows = [r for r in table.to_pylist() if r["accepted"] and (split == "all" or r["split"] == split)]
+    rows = [r for r in table.to_pylist() if r["accepted"] and (split == "all" or r["split"] == split) and (dataset is None or r["dataset"] == dataset)]
     if not rows:
-        raise InputError(f"no accepted trajectories in split {split!r} (build the splits stage, or pick another split)", file=store.table_path("trajectories"))
+        what = f"split {split!r}" + (f" of dataset {dataset!r}" if dataset else "")
+        raise InputError(f"no accepted trajectories in {what} (build the splits stage, or pick another split)", file=store.table_path("trajectories"))
     rows = rows[:limit] if limit else rows
     by_vertebra: dict = {}
     for r in table.to_pylist():
