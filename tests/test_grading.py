@@ -81,3 +81,25 @@ def test_planned_phantom_trajectories_grade_a(tiny_store):
         res = grade(surface, frame(target, target - entry, vpose[:3, 0]), r["side"], vpose, entry, target, isthmus=isthmus)
         assert res.grade == "A", (r["trajectory"], res)
         assert res.entry_mm < 0.3 and res.angle_deg < 1e-4 and not res.extra_pedicular
+
+
+def test_a_path_beside_the_pedicle_into_the_body_is_extra_pedicular():
+    """A 'pedicle' box in front of a 'body' box: a cannula passing beside the pedicle and
+    entering bone only at the body crosses the isthmus plane outside its outline: E, even
+    though the body holds it without breach."""
+    body = trimesh.creation.box(extents=[20.0, 20.0, 20.0])
+    ped = trimesh.creation.box(extents=[6.0, 14.0, 6.0])
+    ped.apply_translation([0.0, -18.0, 0.0])  # y from -25 to -11, clear of the body's face at -10
+    surface = BoneSurface(*(lambda m: (m.vertices, m.faces))(trimesh.util.concatenate([body, ped])))
+    square = np.array([[-3.0, -13.0, -3.0], [3.0, -13.0, -3.0], [3.0, -13.0, 3.0], [-3.0, -13.0, 3.0]])
+    isthmus = (square, np.array([0.0, -13.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    beside = grade(surface, _pose(4.5, tip_y=5.0), "left", EYE, np.array([4.5, -10.0, 0.0]), np.array([4.5, 5.0, 0.0]), isthmus=isthmus)
+    assert beside.inserted and beside.breach_mm == 0.0 and beside.extra_pedicular and beside.grade == "E"
+    through = grade(surface, _pose(0.0, tip_y=5.0), "left", EYE, np.array([0.0, -25.0, 0.0]), np.array([0.0, 5.0, 0.0]), isthmus=isthmus)
+    assert not through.extra_pedicular
+
+
+def test_a_cannula_whose_axis_never_enters_the_bone_is_not_inserted():
+    """Lying along the outside of the cortex (axis 0.5 mm out, the wall grazing the bone): not inserted, E."""
+    r = grade(BOX, _pose(10.5), "left", EYE, np.array([10.0, -20.0, 0.0]), np.array([10.0, 5.0, 0.0]))
+    assert not r.inserted and r.grade == "E" and not r.acceptable

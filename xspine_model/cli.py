@@ -73,7 +73,7 @@ def eval_(
     policy: str = typer.Option("act", "--policy", help="act | expert | noisy-expert:K (entry offset K mm)."),
     split: str = typer.Option("test", "--split", help="train | val | test | all."),
     dataset: str = typer.Option(None, "--dataset", help="Only this dataset's subjects (e.g. an unseen fractured set)."),
-    init: str = typer.Option("random", "--init", help="random | center (the study's ablation)."),
+    init: str = typer.Option(None, "--init", help="random | center (the study's ablation); default: what the store's episodes used."),
     repeats: int = typer.Option(1, "--repeats", min=1, help="Rollouts per trajectory."),
     query_every: int = typer.Option(1, "--query-every", min=1, help="Query the policy every N steps (temporal ensembling in between)."),
     m: float = typer.Option(0.01, "--ensemble-m", help="Temporal ensembling weight exp(-m i), i = 0 the oldest prediction."),
@@ -89,7 +89,7 @@ def eval_(
 
     from .evaluate import evaluate, write_table
 
-    if init not in ("random", "center"):
+    if init is not None and init not in ("random", "center"):
         typer.secho(f"error: expected --init random or center. Got {init!r} instead", fg="red", err=True)
         raise typer.Exit(1)
     try:
@@ -103,7 +103,7 @@ def eval_(
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)
     ok = df[df.inserted]
     typer.echo(
-        f"{len(df)} rollouts ({policy}, {split}, {init}): acceptable {100 * df.acceptable.mean():.1f} % ("
+        f"{len(df)} rollouts ({policy}, {split}, {df['init'].iloc[0]}): acceptable {100 * df.acceptable.mean():.1f} % ("
         + ", ".join(f"{g} {100 * v:.1f}" for g, v in dist.items())
         + f"); entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
     )

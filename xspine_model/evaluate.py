@@ -69,11 +69,12 @@ def _seed(seed: int, trajectory: str, repeat: int) -> int:
     return int(hashlib.sha256(f"{seed}/{trajectory}/{repeat}".encode()).hexdigest()[:16], 16)
 
 
-def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str = "random", run: str | None = None, seed: int = 0, repeats: int = 1,
+def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str | None = None, run: str | None = None, seed: int = 0, repeats: int = 1,
              query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, limit: int | None = None, progress: bool = False,
              dataset: str | None = None) -> list[dict]:
     store = Store(store_root)
     sim, ep = store_settings(store)
+    init = init or ep.init  # the start the store's episodes used, unless asked otherwise
     policy = make_policy(policy_spec, run)
     views = tuple(policy.views) if hasattr(policy, "views") else ep.views
     table = store.read_table("trajectories")
@@ -120,10 +121,10 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str =
             scene = Scene(volumes[r["import_key"]], cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
             policy.reset(start, tgt, ep, np.random.default_rng([s, 1]))
             t0 = time.perf_counter()
-            res = rollout(scene, views, policy, start, tgt, ep.steps, query_every, m, lock_insertion)
+            res = rollout(scene, views, policy, start, tgt, ep.steps, query_every, m, lock_insertion, noise=np.random.default_rng([s, 2]))
             g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
             out.append({
-                "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": split, "subject": r["subject"], "dataset": r["dataset"],
+                "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": r["split"], "subject": r["subject"], "dataset": r["dataset"],
                 "level": r["level"], "side": r["side"], "trajectory": r["trajectory"], "repeat": rep, "init": init, "inputs": ",".join(views), "seed": s,
                 "grade": g.grade, "acceptable": g.acceptable, "breach_mm": g.breach_mm, "breach_direction": g.direction, "extra_pedicular": g.extra_pedicular,
                 "inserted": g.inserted, "entry_mm": g.entry_mm, "angle_deg": g.angle_deg, "depth_mm": g.depth_mm, "steps": res.steps,

@@ -17,9 +17,11 @@ clearance c (distance to the mesh, positive inside; ``BoneSurface``):
 Grades, half-open and in mm (the modern A-E scale; the study writes B <=
 2, here B is [tol, 2)): A < ``tol_mm`` (0.1: mesh faceting), B [tol, 2),
 C [2, 4), D [4, 6), E >= 6; E also for an extra-pedicular path (the axis
-crosses the pedicle's isthmus plane outside its outline). A cannula whose
-tip is less than ``min_insert_mm`` (10) past the entry, or short of the
-docking depth, is ``inserted = False``: graded E and never acceptable. Acceptable = A or B. Also reported: the direction of the
+crosses the pedicle's isthmus plane outside its outline, whether or not it
+is in bone there). A cannula whose axis never enters the bone (its wall
+at most grazing the cortex), or whose tip is less than ``min_insert_mm``
+(10) past the entry or short of the docking depth, is ``inserted = False``:
+graded E and never acceptable. Acceptable = A or B. Also reported: the direction of the
 worst breach in the vertebra's frame (medial, lateral, superior, inferior,
 anterior, posterior), the entry's distance from the reference entry and
 the axis's angle from the reference axis.
@@ -99,25 +101,15 @@ def grade(
     pts = tip + s[:, None] * axis
     c = surface.clearance_exact(pts)
     inside = np.nonzero(c > 0)[0]
-    touching = np.nonzero(c > -radius_mm)[0]  # the cylinder's wall reaches the bone
-    if len(touching) == 0:
+    if len(inside) == 0:  # the axis never enters the bone (at most the wall grazes it): not inserted
         return GradeResult("E", False, float("nan"), "", False, False, float("nan"), angle, 0.0)
-    if len(inside):  # the axis enters: the entry is where it crosses the surface
-        i0 = inside[0]
-        entry = _refine(surface, pts[i0 - 1] if i0 > 0 else pts[i0], pts[i0], 0.0)
-    else:  # only the cylinder's side enters (a breach wider than the radius): the surface point nearest the axis
-        import trimesh
-
-        i0 = touching[0]
-        p = _refine(surface, pts[i0 - 1] if i0 > 0 else pts[i0], pts[i0], -radius_mm)
-        entry = p
-        closest, _, _ = trimesh.proximity.closest_point(surface.mesh, p[None])
-        entry_on_surface = closest[0]
+    i0 = inside[0]
+    entry = _refine(surface, pts[i0 - 1] if i0 > 0 else pts[i0], pts[i0], 0.0)
     entry_s = float((entry - tip) @ axis)
     depth = -entry_s
     docked = np.nonzero((c >= radius_mm) & (s >= entry_s) & (s <= entry_s + dock_mm))[0]
     dock_s = s[docked[0]] if len(docked) else entry_s + dock_mm
-    entry_mm = float(np.linalg.norm((entry if len(inside) else entry_on_surface) - reference_entry))
+    entry_mm = float(np.linalg.norm(entry - reference_entry))
     if dock_s > 0 or depth < min_insert_mm:  # docked at most: not inserted
         return GradeResult("E", False, float("nan"), "", False, False, entry_mm, angle, depth)
     part = s >= dock_s
@@ -149,7 +141,7 @@ def _refine(surface: BoneSurface, outside: np.ndarray, inside: np.ndarray, level
 
 
 def _misses_isthmus(tip: np.ndarray, axis: np.ndarray, entry: np.ndarray, isthmus) -> bool:
-    """Does the inserted part cross the isthmus plane outside the isthmus outline?"""
+    """Does the cannula's line, up to its tip, cross the isthmus plane outside the isthmus outline?"""
     from shapely.geometry import Point, Polygon
 
     outline, centre, normal = (np.asarray(a, float) for a in isthmus)
@@ -158,9 +150,10 @@ def _misses_isthmus(tip: np.ndarray, axis: np.ndarray, entry: np.ndarray, isthmu
     if abs(denom) < 1e-9 or len(outline) < 3:
         return False
     t = ((centre - tip) @ n) / denom  # tip + t axis on the plane (t <= 0: behind the tip)
-    entry_t = (entry - tip) @ axis
-    if not entry_t <= t <= 0.0:
-        return False  # the inserted part does not reach the plane
+    if t > 0.0:
+        return False  # the tip has not reached the plane yet
+    # no lower bound at the entry: a path that passes beside the pedicle and enters the bone
+    # only at the body crosses the plane before its entry, and is extra-pedicular all the same
     hit = tip + t * axis
     u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     u /= np.linalg.norm(u)

@@ -132,8 +132,9 @@ class RolloutResult:
     reached_depth: bool
 
 
-def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Target, steps: int, query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, tol: float = 1e-6) -> RolloutResult:
-    """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring)."""
+def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Target, steps: int, query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, tol: float = 1e-6, noise: np.random.Generator | None = None) -> RolloutResult:
+    """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
+    ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered)."""
     side = 0 if tgt.side == "left" else 1
     ens = TemporalEnsembler(policy.horizon, m)
     pose, poses = start.copy(), [start.copy()]
@@ -142,7 +143,7 @@ def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Targe
     t = 0
     for t in range(steps):
         if t % query_every == 0:
-            frames = scene.render(pose)
+            frames = scene.render(pose, noise)
             images = np.stack([frames[v] for v in views])
             ens.add(policy.chunk(t, images, side, pose))
         a = harden(ens.pop(), side)
