@@ -23,7 +23,7 @@ its chunk (2 ms). The small arrays use Blosc zstd::
     projections   (V, 3, 4) float64     world mm -> pixels (u, v, 1) per view
     intrinsics    (V, 3, 3) float64     K per view
     extrinsics    (V, 4, 4) float64     world -> camera per view
-    attrs: episode, subject, dataset, level, side, trajectory, repeat, seed,
+    attrs: episode, subject, level, side, trajectory, repeat, seed,
         entry_mm, target_mm, offsets, init (mode, distance, angle), phase
         steps, views, image_scale, the stage params (sim included) and the
         plan / import keys: all that is needed to redraw or re-simulate it.
@@ -105,16 +105,18 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
         for v, name in enumerate(ep.views):
             images[t, v] = np.clip(np.rint(frames[name] * IMAGE_SCALE), 0, 65535)
     names = list(cams)
-    ident = episode_id(payload["trajectory"], inputs["repeat"])
-    row = {
-        "episode": ident,
+    ids = {  # in the table row and the object's attrs (not dataset: it is not in the key)
+        "episode": episode_id(payload["trajectory"], inputs["repeat"]),
         "subject": subject,
-        "dataset": payload.get("dataset", ""),
         "level": level,
         "side": side,
         "trajectory": payload["trajectory"],
         "repeat": int(inputs["repeat"]),
         "seed": seed,
+    }
+    row = {
+        **ids,
+        "dataset": payload.get("dataset", ""),
         "steps": ep.steps,
         "image_px": int(h),
         "views": ",".join(names),
@@ -144,14 +146,7 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
         "extrinsics": (np.stack([cams[n].world_to_camera for n in names]), None),
     }
     attrs = {
-        "episode": ident,
-        "subject": subject,
-        "dataset": payload.get("dataset", ""),
-        "level": level,
-        "side": side,
-        "trajectory": payload["trajectory"],
-        "repeat": int(inputs["repeat"]),
-        "seed": seed,
+        **ids,
         "entry_mm": entry.tolist(),
         "target_mm": target.tolist(),
         "offsets": offsets,
