@@ -122,9 +122,10 @@ def load_volume(store, subject: str, import_key: str) -> Volume:
 
 def open_scene(store, subject: str, level: str, sim: SimParams, offsets: dict | None = None, volume: Volume | None = None) -> Scene:
     """A scene of ``subject``'s ``level`` with the four views; anatomy projected once, the cannula per frame."""
-    frame = vertebra_frame(store, subject, level)
+    rows = _rows(store, subject, level)  # read the table once for the frame and the volume
+    frame = vertebra_frame(store, subject, level, rows)
     if volume is None:
-        volume = load_volume(store, subject, next(iter(_rows(store, subject, level).values()))["import_key"])
+        volume = load_volume(store, subject, next(iter(rows.values()))["import_key"])
     cams = cameras(frame, sim, offsets)
     return Scene(volume, cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
 

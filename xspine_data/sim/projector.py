@@ -18,6 +18,7 @@ are g/cm^3: the step is converted to cm).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,17 +105,17 @@ def _seen_box(shape, affine: np.ndarray, camera: Camera, margin: int = 2):
     t1 = np.nanmin(np.maximum(a, b), axis=1)
     hit = t1 > t0
     pts = [src + t0[hit, None] * d[hit], src + t1[hit, None] * d[hit]]
-    corners = np.array([[i, j, k] for i in box_lo[:1].tolist() + box_hi[:1].tolist() for j in (box_lo[1], box_hi[1]) for k in (box_lo[2], box_hi[2])])
+    corners = np.array(list(itertools.product(*zip(box_lo, box_hi))))  # the box's 8 corners, index space
     world = corners @ affine[:3, :3].T + affine[:3, 3]
     cam = world @ camera.world_to_camera[:3, :3].T + camera.world_to_camera[:3, 3]
     front = cam[:, 2] > 0
     uv = camera.project(world)
     inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
     pts.append(corners[inside])
-    if src_inside := bool(np.all(src >= box_lo) & np.all(src <= box_hi)):
+    if np.all(src >= box_lo) and np.all(src <= box_hi):
         pts.append(src[None])
     pts = np.concatenate(pts)
-    if not len(pts) or not (hit.any() or inside.any() or src_inside):
+    if not len(pts):  # no ray reaches the box
         return None, None
     reach = float(np.nanmax(np.where(hit, t1, 0.0))) if hit.any() else 0.0
     spacing = reach / abs(camera.K[0, 0]) * float(np.abs(inv[:3, :3]).sum(axis=1).max())  # border ray gap, voxels
