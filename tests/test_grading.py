@@ -103,3 +103,15 @@ def test_a_cannula_whose_axis_never_enters_the_bone_is_not_inserted():
     """Lying along the outside of the cortex (axis 0.5 mm out, the wall grazing the bone): not inserted, E."""
     r = grade(BOX, _pose(10.5), "left", EYE, np.array([10.0, -20.0, 0.0]), np.array([10.0, 5.0, 0.0]))
     assert not r.inserted and r.grade == "E" and not r.acceptable
+
+
+def test_in_out_in_is_graded_by_how_far_the_cannula_leaves_the_bone():
+    """A thin plate (a stray process) 4 mm in front of the box: the axis enters the plate first,
+    leaves it across the gap and re-enters the box. Across the gap the cylinder is outside the
+    bone; the breach is its greatest distance there: 2 mm (mid gap) + 1 mm radius = 3 mm, C."""
+    plate = trimesh.creation.box(extents=[20.0, 4.0, 20.0])
+    plate.apply_translation([0.0, -26.0, 0.0])  # y in [-28, -24]; the box's face is at -20
+    both = trimesh.util.concatenate([plate, trimesh.creation.box(extents=[20.0, 40.0, 20.0])])
+    r = grade(BoneSurface(both.vertices, both.faces), _pose(0.0), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert r.inserted and r.entry_mm == pytest.approx(8.0, abs=0.01)  # entered at the plate's face, y = -28
+    assert r.breach_mm == pytest.approx(3.0, abs=0.05) and r.grade == "C"

@@ -12,7 +12,7 @@ from xspine_data.errors import ConfigError, ManifestError, StoreError, StoreLock
 from xspine_data.pipeline import build, gc, store_status, verify
 from xspine_data.store import Store
 
-from helpers import REPO, TINY_PIPELINE, write_manifest
+from helpers import REPO, TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 
 @pytest.fixture(scope="module")
@@ -209,13 +209,27 @@ def test_locked_store_refuses_a_second_build(files, tmp_path):
             _build(root, good, store, wait_s=0.1)
 
 
-def test_pool_and_serial_builds_are_identical(tmp_path):
-    """Two workers on the local pool produce the same objects and manifests as one."""
-    manifest = REPO / "manifests" / "tiny.csv"
-    a = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "a"), workers=1)
-    b = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "b"), workers=2)
-    assert a.ok and b.ok
-    assert _snapshot(tmp_path / "a") == _snapshot(tmp_path / "b")
+@pytest.mark.parametrize("where", [{"workers": 2}, {"scheduler": "local:2"}], ids=["pool", "dask"])
+def test_parallel_builds_equal_the_serial_build(tiny_store, tmp_path, where):
+    """Two workers on the local pool, or a 2-worker Dask LocalCluster, write the
+    same object and manifest bytes (so the same digests) as one process did."""
+    if "scheduler" in where:
+        pytest.importorskip("distributed")
+    b = build(str(TINY_MANIFEST), str(TINY_PIPELINE), str(tmp_path / "b"), **where)
+    assert b.ok, b.record
+    assert _snapshot(tmp_path / "b") == _snapshot(tiny_store)
+
+
+@pytest.mark.parametrize("where, match", [
+    ({"scheduler": "local:0"}, "local:N with N >= 1"),
+    ({"scheduler": "mpi://x"}, "tcp://HOST:PORT or local:N"),
+    ({"scheduler": "local:2", "workers": 2}, "not both"),
+])  # fmt: skip
+def test_bad_schedulers_stop_before_work(files, tmp_path, where, match):
+    root, good, _ = files
+    with pytest.raises(ConfigError, match=match):
+        build(_manifest(root, good), str(TINY_PIPELINE), str(tmp_path / "s"), until="import", **where)
+    assert not (tmp_path / "s" / "objects").exists()
 
 
 def test_parquet_manifest_and_embedded_demo_plan(tmp_path):

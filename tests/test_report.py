@@ -36,3 +36,13 @@ def test_summary_and_levels_match_hand_counts(tmp_path):
     text = path.read_text()
     assert "| a | 4 | 75.00 |" in text and (tmp_path / "rep" / "grades.png").exists() and (tmp_path / "rep" / "levels-b.png").exists()
     assert isinstance(pd.read_parquet(a).grade.dtype, pd.CategoricalDtype) and EVAL_SCHEMA.field("seed").type == pa.uint64()
+
+
+def test_eval_tables_with_one_stem_get_their_folders_names(tmp_path):
+    paths = []
+    for run, g in (("run-a", "AA"), ("run-b", "EE")):
+        (tmp_path / run).mkdir()
+        paths.append(str(tmp_path / run / "test.parquet"))
+        write_table(_rows(g, ["L1", "L2"], [1.0, 2.0]), paths[-1], {})
+    s = summary(load(paths))
+    assert s.loc["run-a/test", "acceptable %"] == 100.0 and s.loc["run-b/test", "acceptable %"] == 0.0

@@ -20,6 +20,31 @@ def test_online_ensembling_equals_the_offline_formula(every):
         assert np.allclose(ens.pop(), offline(chunks, t, m), atol=1e-12)
 
 
+def test_chunks_longer_than_the_horizon_are_cut_alike():
+    rng = np.random.default_rng(1)
+    chunks = {q: rng.normal(size=(12, 11)) for q in range(20)}
+    ens = TemporalEnsembler(5, 0.1)
+    for t in range(20):
+        ens.add(chunks[t])
+        assert np.allclose(ens.pop(), offline(chunks, t, 0.1, horizon=5), atol=1e-12)
+    assert not np.allclose(offline(chunks, 10, 0.1, horizon=5), offline(chunks, 10, 0.1))
+
+
+def test_a_rollout_of_zero_steps_takes_none():
+    from xspine_model.rollout import Target, rollout
+
+    class Never:
+        horizon = 4
+
+        def chunk(self, *a):
+            raise AssertionError("queried")
+
+    z = np.zeros(3)
+    tgt = Target("s/L1/left", "left", z, np.array([0.0, 0.0, 30.0]), np.array([1.0, 0.0, 0.0]), z, np.array([0.0, 1.0, 0.0]))
+    res = rollout(None, ("ap",), Never(), np.eye(4), tgt, steps=0)
+    assert res.steps == 0 and len(res.poses) == 1 and not res.reached_depth
+
+
 def test_older_predictions_weigh_more_and_flags_are_hardened():
     chunks = {0: np.zeros((4, 11)), 1: np.ones((4, 11))}
     a = offline(chunks, 1, 0.5)  # weights 1 (oldest) and exp(-0.5)

@@ -62,6 +62,9 @@ def build(
     store: str = STORE_OPT,
     until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="Local worker processes (default: cores)."),
+    scheduler: Optional[str] = typer.Option(
+        None, "--scheduler", help="Run units on Dask: tcp://HOST:PORT (a running cluster) or local:N (a LocalCluster of N workers). Needs xspine[dask]."
+    ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (cached / to build / failing) and stop."),
     wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for another build's lock."),
 ):
@@ -98,7 +101,7 @@ def build(
             _report_failure(u)
 
     try:
-        res = run_build(manifest, pipeline, store, until=until, workers=workers, dry_run=dry_run, wait_s=wait, on_plan=on_plan, on_done=on_done)
+        res = run_build(manifest, pipeline, store, until=until, workers=workers, scheduler=scheduler, dry_run=dry_run, wait_s=wait, on_plan=on_plan, on_done=on_done)
     finally:
         if "bar" in bar:
             bar["bar"].close()

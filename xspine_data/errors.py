@@ -41,3 +41,7 @@ class StoreError(XspineError):
 
 class StoreLockedError(StoreError):
     """Another build holds the store's lock."""
+
+
+class SchedulerError(ConfigError):
+    """The ``--scheduler`` is malformed, unreachable, or Dask is not installed."""

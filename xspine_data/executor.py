@@ -1,18 +1,27 @@
-"""Where units of work run: in this process, or on a local process pool.
+"""Where units of work run: in this process, on a local process pool, or on a Dask cluster.
 
 The runner only needs ``map_unordered(fn, tasks)``: it yields ``(index,
 outcome)`` as tasks finish, where ``outcome`` is whatever ``fn`` returned.
 Task functions catch their own errors and return them as values, so a
 failing unit never takes the pool down; a worker that dies (killed, out of
-memory) is reported per task. A cluster backend implements the same method.
+memory) is reported per task.
+
+Tasks carry paths and params only (never arrays or models), write their own
+objects under content-addressed keys (a retried or duplicated task finds its
+key published and writes nothing) and return manifest rows; the driver alone
+writes manifests. So any backend may retry or duplicate a task.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing as mp
 import os
+import uuid
 from typing import Any, Callable, Iterator, Protocol, Sequence
+
+from .errors import SchedulerError
 
 
 class Executor(Protocol):
@@ -31,9 +40,12 @@ class SerialExecutor:
             yield i, fn(*args)
 
 
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
 def _limit_threads() -> None:
     # Each worker is one unit of parallelism; BLAS/OpenMP threads on top would oversubscribe the cores.
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    for var in _THREAD_VARS:
         os.environ[var] = "1"
 
 
@@ -80,3 +92,108 @@ def make_executor(workers: int | None, n_tasks: int) -> Executor:
     n = workers or os.cpu_count() or 1
     n = max(1, min(n, n_tasks))
     return SerialExecutor() if n == 1 else LocalPoolExecutor(n)
+
+
+def limit_task_threads() -> None:
+    """One thread per task for numba, torch and BLAS, set inside a running worker.
+
+    A Dask worker runs ``nthreads`` tasks at once in one process, and its
+    environment was fixed when it started, so the pool's environment
+    variables are not enough there."""
+    import sys
+
+    import numba
+
+    numba.set_num_threads(1)  # numba's count is per calling thread
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # the [dask] extra installs it; without it BLAS keeps its default
+        return
+    threadpool_limits(1)
+
+
+def _dask_task(fn, *args):
+    limit_task_threads()
+    return fn(*args)
+
+
+class DaskExecutor:
+    """Tasks on a Dask cluster: ``tcp://HOST:PORT`` (a running scheduler) or
+    ``local:N`` (a LocalCluster of N single-threaded worker processes).
+
+    The workers must see the store root and the manifest's input files at
+    the same paths (a shared file system or an object-store URL). Tasks are
+    submitted in unit order with falling priority, so a worker tends to get
+    consecutive units (one subject's episodes share its CT layout). A task
+    whose worker dies is retried by Dask on another worker (``distributed``'s
+    ``allowed-failures``, 3 by default) and then reported as failed.
+    """
+
+    def __init__(self, address: str):
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            raise SchedulerError(f"--scheduler {address} needs Dask: pip install 'xspine[dask]'") from None
+        self.address, self._cluster = address, None
+        if address.startswith("local:"):
+            try:
+                n = int(address.split(":", 1)[1])
+                if n < 1:
+                    raise ValueError
+            except ValueError:
+                raise SchedulerError(f"Expected --scheduler local:N with N >= 1 workers. Got {address!r}.") from None
+            env = {v: "1" for v in _THREAD_VARS}
+            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, env=env)
+            self.client = Client(self._cluster)
+        elif address.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
+            try:
+                self.client = Client(address, timeout="30s")
+            except OSError as e:
+                raise SchedulerError(f"Could not reach the Dask scheduler at {address}: {e}") from None
+        else:
+            raise SchedulerError(f"Expected --scheduler tcp://HOST:PORT or local:N. Got {address!r}.")
+        self.workers = max(1, sum(self.client.nthreads().values()))
+
+    def map_unordered(self, fn, tasks):
+        from distributed import as_completed
+        from distributed.scheduler import KilledWorker
+
+        futures = {
+            self.client.submit(_dask_task, fn, *args, pure=False, priority=len(tasks) - i, key=f"xspine-unit-{i}-{uuid.uuid4().hex[:8]}"): i
+            for i, args in enumerate(tasks)
+        }
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                out = fut.result()
+            except KilledWorker:
+                out = {"error": "worker process died on every try (killed or out of memory)"}
+            except Exception as e:  # fn never raises; this is the cluster (lost scheduler, unpicklable result)
+                out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+            fut.release()
+            yield i, out
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
+@contextlib.contextmanager
+def executors(workers: int | None = None, scheduler: str | None = None) -> Iterator[Callable[[int], Executor]]:
+    """For one build: ``get(n_tasks)`` gives the executor for a stage's tasks.
+
+    Without a scheduler it is ``make_executor``; with one, the same Dask
+    client serves every stage and is closed at the end."""
+    if scheduler is None:
+        yield lambda n: make_executor(workers, n)
+        return
+    if workers is not None:
+        raise SchedulerError("Expected --workers or --scheduler, not both (a cluster has its own workers).")
+    dask = DaskExecutor(scheduler)
+    try:
+        yield lambda n: dask
+    finally:
+        dask.close()

@@ -23,7 +23,7 @@ from . import __version__, atlas
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, StoreError, XspineError
-from .executor import make_executor
+from .executor import Executor, executors
 from .manifest import Manifest, SubjectInput, read_manifest
 from .stages import episodes as episodes_stage, import_ct, plan as plan_stage, splits as splits_stage, ssm as ssm_stage
 from .store import Store
@@ -234,13 +234,15 @@ def _run_stage(stage: str, payload, params, inputs: dict, key: str, store_root: 
         return {"error": f"unexpected {type(e).__name__}: {first_line}", "file": file, "traceback": traceback.format_exc()}
 
 
-def execute(plan: BuildPlan, store: Store, workers: int | None, on_done: Callable[[Unit], None] | None = None, stage: str | None = None) -> None:
-    """Build the units of ``plan`` (of ``stage``, or all) that need it, in place."""
+def execute(plan: BuildPlan, store: Store, executor: Callable[[int], Executor], on_done: Callable[[Unit], None] | None = None, stage: str | None = None) -> None:
+    """Build the units of ``plan`` (of ``stage``, or all) that need it, in place;
+    ``executor(n_tasks)`` gives where they run."""
     todo = [u for u in plan.units if u.status == "build" and (stage is None or u.stage == stage)]
     if not todo:
         return
-    tasks = [(u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, store.root) for u in todo]
-    executor = make_executor(workers, len(tasks))
+    root = store.base if store.local else store.root  # absolute: workers need not share the driver's cwd
+    tasks = [(u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root) for u in todo]
+    executor = executor(len(tasks))
     for i, out in executor.map_unordered(_run_unit, tasks):
         u = todo[i]
         u.seconds = out.get("seconds", 0.0)
@@ -384,6 +386,7 @@ def build(
     *,
     until: str | None = None,
     workers: int | None = None,
+    scheduler: str | None = None,
     dry_run: bool = False,
     wait_s: float = 0.0,
     on_plan: Callable[[BuildPlan, str], None] | None = None,
@@ -391,7 +394,9 @@ def build(
 ) -> BuildResult:
     """Plan and (unless ``dry_run``) run a build, stage by stage (a stage's
     units are known once the stage before it has run); config errors raise
-    before any work. ``on_plan(plan, stage)`` is called once a stage is planned."""
+    before any work. Units run on ``workers`` local processes, or on the Dask
+    ``scheduler`` (``tcp://HOST:PORT`` or ``local:N``). ``on_plan(plan, stage)``
+    is called once a stage is planned."""
     started = time.time()
     stages = stages_until(until)
     pipe = load_pipeline(pipeline)
@@ -407,7 +412,7 @@ def build(
             if on_plan:
                 on_plan(plan, stage)
         return BuildResult(plan, None, {})
-    with store.lock(wait_s):
+    with store.lock(wait_s), executors(workers, scheduler) as executor:
         cache = DigestCache(store.read_cache("file-digests"))
         plan = BuildPlan(man, pipe, stages, [])
         for stage in stages:
@@ -417,7 +422,7 @@ def build(
                 cache.dirty = False
             if on_plan:
                 on_plan(plan, stage)
-            execute(plan, store, workers, on_done, stage)
+            execute(plan, store, executor, on_done, stage)
         tables = write_tables(plan, store)
         record = build_record(plan, store, started, until)
         store.write_build_record(record)

@@ -17,9 +17,9 @@ import numpy as np
 from xspine_data.motion import ACTION_DIM
 
 
-def offline(chunks: dict[int, np.ndarray], t: int, m: float) -> np.ndarray:
-    """The ensembled action at step t from {query step q: chunk (H, A)}."""
-    preds = [chunks[q][t - q] for q in sorted(chunks) if 0 <= t - q < len(chunks[q])]
+def offline(chunks: dict[int, np.ndarray], t: int, m: float, horizon: int | None = None) -> np.ndarray:
+    """The ensembled action at step t from {query step q: chunk (H, A)}, each chunk cut at ``horizon`` if given."""
+    preds = [chunks[q][t - q] for q in sorted(chunks) if 0 <= t - q < min(len(chunks[q]), horizon or len(chunks[q]))]
     w = np.exp(-m * np.arange(len(preds)))
     return (w[:, None] * np.stack(preds)).sum(axis=0) / w.sum()
 

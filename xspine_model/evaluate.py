@@ -80,7 +80,7 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str |
     table = store.read_table("trajectories")
     if table is None:
         raise InputError("no trajectories table (build the store first)", file=store.table_path("trajectories"))
-    rows = [r for r in table.to_pylist() if r["accepted"] and (split == "all" or r["split"] == split) and (dataset is None or r["dataset"] == dataset)]
+    rows = [r for r in table.to_pylist() if r["accepted"] and (split == "all" or r.get("split") == split) and (dataset is None or r["dataset"] == dataset)]
     if not rows:
         what = f"split {split!r}" + (f" of dataset {dataset!r}" if dataset else "")
         raise InputError(f"no accepted trajectories in {what} (build the splits stage, or pick another split)", file=store.table_path("trajectories"))
@@ -124,7 +124,7 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str |
             res = rollout(scene, views, policy, start, tgt, ep.steps, query_every, m, lock_insertion, noise=np.random.default_rng([s, 2]))
             g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
             out.append({
-                "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": r["split"], "subject": r["subject"], "dataset": r["dataset"],
+                "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": r.get("split") or "", "subject": r["subject"], "dataset": r["dataset"],
                 "level": r["level"], "side": r["side"], "trajectory": r["trajectory"], "repeat": rep, "init": init, "inputs": ",".join(views), "seed": s,
                 "grade": g.grade, "acceptable": g.acceptable, "breach_mm": g.breach_mm, "breach_direction": g.direction, "extra_pedicular": g.extra_pedicular,
                 "inserted": g.inserted, "entry_mm": g.entry_mm, "angle_deg": g.angle_deg, "depth_mm": g.depth_mm, "steps": res.steps,

@@ -5,7 +5,11 @@ The cannula is graded as a cylinder of ``radius_mm`` (1 mm: the study's
 along -z (DESIGN's cannula frame). Along the axis, with the signed
 clearance c (distance to the mesh, positive inside; ``BoneSurface``):
 
-- entry: the first axis point inside the bone, coming from the shaft;
+- entry: the first axis point inside the bone, coming from the shaft
+  (within ``reach_mm``). A path that enters bone, leaves it and re-enters
+  (in-out-in: through a process and across a gap into the pedicle, or out
+  of the pedicle into the canal and back into the body) is graded by how
+  far the cylinder leaves the bone in between: the gap is a breach;
 - docking: the first point after the entry where the whole cylinder is in
   the bone (c >= radius), or ``dock_mm`` past the entry if it never is
   there (as the plan stage docks: the entry zone, where the cannula goes

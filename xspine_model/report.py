@@ -22,11 +22,16 @@ GRADES = list("ABCDE")
 
 
 def load(paths: list[str]) -> pd.DataFrame:
-    """Evaluation tables, concatenated, with ``eval`` naming each (file stem)."""
+    """Evaluation tables, concatenated, with ``eval`` naming each: its file stem, or
+    ``folder/stem`` where two files share a stem (run-a/test.parquet, run-b/test.parquet)."""
+    stems = [Path(p).stem for p in paths]
+    names = [f"{Path(p).parent.name}/{Path(p).stem}" if stems.count(Path(p).stem) > 1 else Path(p).stem for p in paths]
+    if len(set(names)) < len(names):
+        names = [str(Path(p).with_suffix("")) for p in paths]
     frames = []
-    for p in paths:
+    for p, name in zip(paths, names):
         df = pd.read_parquet(p)
-        df["eval"] = Path(p).stem
+        df["eval"] = name
         frames.append(df)
     out = pd.concat(frames, ignore_index=True)
     for c in ("grade", "level", "side", "eval"):

@@ -140,7 +140,7 @@ def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Targe
     pose, poses = start.copy(), [start.copy()]
     inserting, updates, reached = False, 0, False
     length = float(np.linalg.norm(tgt.target - tgt.entry))
-    t = 0
+    taken = 0
     for t in range(steps):
         if t % query_every == 0:
             frames = scene.render(pose, noise)
@@ -156,7 +156,8 @@ def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Targe
                 a[0:6] = 0.0
         pose = apply_action(pose, a)
         poses.append(pose.copy())
+        taken = t + 1
         if inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
             reached = True
             break
-    return RolloutResult(pose, np.stack(poses), t + 1, updates, reached)
+    return RolloutResult(pose, np.stack(poses), taken, updates, reached)

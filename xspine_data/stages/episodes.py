@@ -31,6 +31,8 @@ its chunk (2 ms). The small arrays use Blosc zstd::
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from ..config import EpisodeStageParams
@@ -46,6 +48,7 @@ IMAGE_SCALE = 4096.0  # uint16 units per unit of -ln(I/I0)
 CHUNK_STEPS = 16  # time steps per images chunk (see the module docstring)
 
 _VOLUME: dict = {}  # one subject's laid-out CT per worker process: consecutive units of a subject reuse it
+_VOLUME_LOCK = threading.Lock()
 
 
 def key_for(params: EpisodeStageParams, inputs: dict) -> str:
@@ -59,10 +62,12 @@ def episode_id(trajectory: str, repeat: int) -> str:
 def _volume(store, subject: str, import_key: str):
     from ..scenes import load_volume
 
-    if import_key not in _VOLUME:
-        _VOLUME.clear()
-        _VOLUME[import_key] = load_volume(store, subject, import_key)
-    return _VOLUME[import_key]
+    with _VOLUME_LOCK:  # a Dask worker may run several tasks on threads of one process
+        volume = _VOLUME.get(import_key)
+        if volume is None:
+            _VOLUME.clear()  # one subject's layout at a time (about 0.5 GiB for a real CT)
+            volume = _VOLUME[import_key] = load_volume(store, subject, import_key)
+    return volume
 
 
 def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:

@@ -19,7 +19,6 @@ object without its marker does not exist for readers.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import json
 import os
@@ -84,6 +83,7 @@ class Store:
         p = self.object_path(stage, key)
         if self.local:
             return os.path.exists(os.path.join(p, "zarr.json"))
+        self.fs.invalidate_cache(p + MARKER)  # a worker may have published it since this fs listed the folder
         return self.fs.exists(p + MARKER)
 
     def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
@@ -270,40 +270,88 @@ class Store:
     def lock(self, timeout_s: float = 0.0) -> Iterator[None]:
         """Hold the store's build lock; a second build waits ``timeout_s``, then stops.
 
-        Local stores lock ``<root>/build.lock``; for remote stores the lock is
-        a file in the local cache named after the URL, which serialises
-        builds started on this machine (cluster-wide locking is the
-        scheduler's job)."""
-        if self.local:
-            os.makedirs(self.base, exist_ok=True)
-            lock_path = os.path.join(self.base, "build.lock")
-        else:
-            cache = os.path.join(os.path.expanduser("~"), ".cache", "xspine", "locks")
-            os.makedirs(cache, exist_ok=True)
-            lock_path = os.path.join(cache, hashlib.sha256(self.root.encode()).hexdigest()[:16] + ".lock")
+        Local stores lock ``<root>/build.lock`` (an OS file lock: it dies with
+        its process). Object stores have no file locks: ``<root>/build.lock``
+        is created with a conditional put (S3's If-None-Match), which only one
+        writer wins, and removed when the build ends. A build that was killed
+        leaves it behind: on the same host a dead owner's lock is taken over;
+        otherwise the message names the owner and the object to remove."""
+        with self._local_lock(timeout_s) if self.local else self._object_lock(timeout_s):
+            yield
+
+    @contextlib.contextmanager
+    def _local_lock(self, timeout_s: float) -> Iterator[None]:
+        os.makedirs(self.base, exist_ok=True)
+        lock_path = os.path.join(self.base, "build.lock")
         owner = lock_path + ".owner"
         lock = FileLock(lock_path)
         try:
             lock.acquire(timeout=timeout_s)
         except Timeout:
-            who = ""
+            info = {}
             with contextlib.suppress(OSError, ValueError):
                 info = json.load(open(owner))
-                who = f" by pid {info['pid']} on {info['host']} since {info['since']}"
-            raise StoreLockedError(
-                f"Store {self.root} is locked{who}. Wait for that build, or pass --wait SECONDS to queue behind it."
-            ) from None
+            raise StoreLockedError(f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it.") from None
         try:
             with open(owner, "w") as f:
-                json.dump({"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}, f)
+                json.dump(_owner(), f)
             yield
         finally:
             with contextlib.suppress(OSError):
                 os.remove(owner)
             lock.release()
 
+    @contextlib.contextmanager
+    def _object_lock(self, timeout_s: float) -> Iterator[None]:
+        path = self._path("build.lock")
+        me = _owner()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.fs.pipe_file(path, json.dumps(me).encode(), mode="create")
+                break
+            except FileExistsError:
+                info = {}
+                with contextlib.suppress(OSError, ValueError):
+                    info = json.loads(self.fs.cat_file(path))
+                if info.get("host") == me["host"] and info.get("pid") and not _alive(info["pid"]):
+                    self.fs.rm_file(path)  # its build was killed on this host: take over
+                    continue
+                if time.monotonic() >= deadline:
+                    raise StoreLockedError(
+                        f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it; "
+                        f"if that build is gone, remove {self._url(path)}."
+                    ) from None
+                time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError, ValueError):
+                if json.loads(self.fs.cat_file(path)).get("token") == me["token"]:
+                    self.fs.rm_file(path)
+
+
+def _owner() -> dict:
+    return {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "token": uuid.uuid4().hex}
+
+
+def _by(info: dict) -> str:
+    return f" by pid {info['pid']} on {info['host']} since {info['since']}" if {"pid", "host", "since"} <= set(info) else ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
 
 def _names(fs, path: str) -> list[str]:
+    # other processes (workers) write here: a remote file system's cached listing may be stale
+    fs.invalidate_cache(path)
     return [e.rstrip("/").rsplit("/", 1)[-1] for e in fs.ls(path, detail=False)]
 
 
