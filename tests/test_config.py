@@ -71,6 +71,8 @@ def test_recipes_parse_and_the_demo_manifest_matches_the_embedded_one():
 
     assert load_pipeline(REPO / "pipelines" / "paper.toml").splits.by == "episode"
     assert load_pipeline(REPO / "pipelines" / "paper.toml").episodes.steps == 200
+    scale = load_pipeline(REPO / "pipelines" / "scale.toml")
+    assert (scale.import_.spacing_mm, scale.sim.image_px, scale.episodes.steps) == (1.5, 256, 200)
     embedded = resources.files("xspine_data").joinpath("recipes/demo.csv").read_text()
     assert (REPO / "manifests" / "demo.csv").read_text() == embedded  # keep the two in step
 

@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 from xspine_data.executor import LocalPoolExecutor, SerialExecutor
 
 
@@ -20,3 +22,29 @@ def test_dead_worker_fails_only_its_task():
 
 def test_serial_keeps_order():
     assert list(SerialExecutor().map_unordered(lambda x: x + 1, [(1,), (2,)])) == [(0, 2), (1, 3)]
+
+
+def _probe(x):
+    import numba
+    from threadpoolctl import threadpool_info
+
+    if x == 3:
+        os._exit(9)
+    blas = {i["internal_api"]: i["num_threads"] for i in threadpool_info()}
+    return {"numba": numba.get_num_threads(), "blas": blas, "x": x}
+
+
+def test_dask_workers_run_one_thread_per_task_and_a_dying_unit_fails_alone():
+    pytest.importorskip("distributed")
+    from xspine_data.executor import DaskExecutor
+
+    ex = DaskExecutor("local:2")
+    try:
+        assert ex.workers == 2
+        out = dict(ex.map_unordered(_probe, [(i,) for i in range(5)], groups=["a", "a", "b", "b", "b"]))
+    finally:
+        ex.close()
+    assert set(out) == set(range(5))
+    assert "worker process died on every try" in out[3]["error"]  # retried by Dask, then reported
+    for i in (0, 1, 2, 4):
+        assert out[i]["x"] == i and out[i]["numba"] == 1 and all(n == 1 for n in out[i]["blas"].values())

@@ -67,12 +67,14 @@ def test_crash_between_write_and_rename_leaves_no_object(tmp_path):
     st = Store(root)
     assert not st.has("import", KEY)
     assert list(st.iter_objects()) == []
-    temps = list(st.iter_temporaries())
+    assert list(st.iter_temporaries()) == []  # too young: a live writer may own it
+    temps = list(st.iter_temporaries(grace_s=0))
     assert len(temps) == 1 and os.path.basename(temps[0]).startswith(".tmp-")
     from xspine_data.pipeline import gc
 
-    removed = gc(st)
-    assert removed["temporaries"] == temps and list(st.iter_temporaries()) == []
+    assert gc(st)["temporaries"] == []
+    removed = gc(st, grace_s=0)
+    assert removed["temporaries"] == temps and list(st.iter_temporaries(grace_s=0)) == []
 
 
 def _chunk_files(obj_dir: Path):
@@ -142,13 +144,16 @@ def test_fsspec_memory_store_roundtrip():
     arrays = _arrays()
     st.write_object("import", KEY, arrays, {}, {"rows": {}})
     assert st.has("import", KEY)
-    assert fsspec.filesystem("memory").exists(st.object_path("import", KEY) + ".complete")
+    marker = st.object_path("import", KEY) + ".complete"
+    copy = st._data_path("import", KEY)
+    assert fsspec.filesystem("memory").exists(marker) and copy.startswith(st.object_path("import", KEY)[: -len(".zarr")] + ".")
     np.testing.assert_array_equal(st.open_object("import", KEY)["ct"][...], arrays["ct"][0])
     assert st.verify_object(next(st.iter_objects())) is None
+    assert list(st.iter_temporaries(grace_s=0)) == []  # the published copy is no leftover
     # an object without its marker does not exist for readers
-    fsspec.filesystem("memory").rm(st.object_path("import", KEY) + ".complete")
+    fsspec.filesystem("memory").rm(marker)
     assert not st.has("import", KEY) and list(st.iter_objects()) == []
-    assert list(st.iter_temporaries()) == [st.object_path("import", KEY)]
+    assert list(st.iter_temporaries(grace_s=0)) == [copy] and list(st.iter_temporaries()) == []
 
 
 def test_big_endian_input_stores_and_verifies(tmp_path):

@@ -160,12 +160,13 @@ def gc(
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed."),
     wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for a build's lock."),
     force: bool = typer.Option(False, "--force", help="Collect even when the store has no manifests."),
+    grace: float = typer.Option(3600.0, "--grace", min=0.0, help="Keep unpublished writes younger than this many seconds (a stray task may still be writing)."),
 ):
     """Remove objects that no manifest references and leftover temporaries."""
     from .pipeline import gc as run_gc
 
     st = _open_store(store)
-    removed = run_gc(st, dry_run=dry_run, wait_s=wait, force=force)
+    removed = run_gc(st, dry_run=dry_run, wait_s=wait, force=force, grace_s=grace)
     for kind, items in removed.items():
         for item in items:
             typer.echo(f"{'would remove' if dry_run else 'removed'} {kind[:-1]} {item}")

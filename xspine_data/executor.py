@@ -27,7 +27,9 @@ from .errors import SchedulerError
 class Executor(Protocol):
     workers: int
 
-    def map_unordered(self, fn: Callable[..., Any], tasks: Sequence[tuple]) -> Iterator[tuple[int, Any]]: ...
+    def map_unordered(self, fn: Callable[..., Any], tasks: Sequence[tuple], groups: Sequence[str] | None = None) -> Iterator[tuple[int, Any]]:
+        """``groups[i]`` names task i's group (its subject): a hint to run a group on one worker."""
+        ...
 
 
 class SerialExecutor:
@@ -35,7 +37,7 @@ class SerialExecutor:
 
     workers = 1
 
-    def map_unordered(self, fn, tasks):
+    def map_unordered(self, fn, tasks, groups=None):
         for i, args in enumerate(tasks):
             yield i, fn(*args)
 
@@ -60,7 +62,7 @@ class LocalPoolExecutor:
     def __init__(self, workers: int):
         self.workers = workers
 
-    def map_unordered(self, fn, tasks):
+    def map_unordered(self, fn, tasks, groups=None):
         done: set[int] = set()
         for i, out in self._run(fn, tasks, range(len(tasks)), self.workers):
             done.add(i)
@@ -114,9 +116,27 @@ def limit_task_threads() -> None:
     threadpool_limits(1)
 
 
-def _dask_task(fn, *args):
+def _dask_task(fn, anchor, *args):
     limit_task_threads()
     return fn(*args)
+
+
+def _anchor(group: str) -> str:
+    return group
+
+
+def check_scheduler(address: str | None, workers: int | None = None) -> None:
+    """Refuse a malformed ``--scheduler`` (or one given with ``--workers``) before any work."""
+    if address is None:
+        return
+    if workers is not None:
+        raise SchedulerError("Expected --workers or --scheduler, not both (a cluster has its own workers).")
+    if address.startswith("local:"):
+        n = address.split(":", 1)[1]
+        if not n.isdigit() or int(n) < 1:
+            raise SchedulerError(f"Expected --scheduler local:N with N >= 1 workers. Got {address!r}.")
+    elif not address.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
+        raise SchedulerError(f"Expected --scheduler tcp://HOST:PORT or local:N. Got {address!r}.")
 
 
 class DaskExecutor:
@@ -124,61 +144,78 @@ class DaskExecutor:
     ``local:N`` (a LocalCluster of N single-threaded worker processes).
 
     The workers must see the store root and the manifest's input files at
-    the same paths (a shared file system or an object-store URL). Tasks are
-    submitted in unit order with falling priority, so a worker tends to get
-    consecutive units (one subject's episodes share its CT layout). A task
-    whose worker dies is retried by Dask on another worker (``distributed``'s
-    ``allowed-failures``, 3 by default) and then reported as failed.
+    the same paths (a shared file system or an object-store URL). Tasks of
+    one group (a subject) tend to run on one worker, so one subject's
+    episodes share its CT layout; idle workers still steal. A task whose worker dies is
+    retried by Dask on another worker (``distributed``'s
+    ``allowed-failures``, 3 by default) and then reported as failed. Tasks
+    already running cannot be interrupted: if the build stops early, the
+    pending ones are cancelled and the running ones finish on their own
+    (harmless: their writes are attempts that only a marker publishes).
     """
 
     def __init__(self, address: str):
+        check_scheduler(address)
         try:
             from distributed import Client, LocalCluster
         except ImportError:
             raise SchedulerError(f"--scheduler {address} needs Dask: pip install 'xspine[dask]'") from None
-        self.address, self._cluster = address, None
-        if address.startswith("local:"):
-            try:
-                n = int(address.split(":", 1)[1])
-                if n < 1:
-                    raise ValueError
-            except ValueError:
-                raise SchedulerError(f"Expected --scheduler local:N with N >= 1 workers. Got {address!r}.") from None
-            env = {v: "1" for v in _THREAD_VARS}
-            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, env=env)
-            self.client = Client(self._cluster)
-        elif address.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
-            try:
-                self.client = Client(address, timeout="30s")
-            except OSError as e:
-                raise SchedulerError(f"Could not reach the Dask scheduler at {address}: {e}") from None
-        else:
-            raise SchedulerError(f"Expected --scheduler tcp://HOST:PORT or local:N. Got {address!r}.")
-        self.workers = max(1, sum(self.client.nthreads().values()))
+        self.address, self._cluster, self.client = address, None, None
+        try:
+            if address.startswith("local:"):
+                env = {v: "1" for v in _THREAD_VARS}
+                self._cluster = LocalCluster(n_workers=int(address.split(":", 1)[1]), threads_per_worker=1, processes=True, dashboard_address=None, env=env)
+                self.client = Client(self._cluster)
+            else:
+                try:
+                    self.client = Client(address, timeout="30s")
+                except OSError as e:
+                    raise SchedulerError(f"Could not reach the Dask scheduler at {address}: {e}") from None
+            self.workers = max(1, sum(self.client.nthreads().values()))
+        except BaseException:
+            self.close()
+            raise
 
-    def map_unordered(self, fn, tasks):
+    def map_unordered(self, fn, tasks, groups: Sequence[str] | None = None):
         from distributed import as_completed
         from distributed.scheduler import KilledWorker
 
-        futures = {
-            self.client.submit(_dask_task, fn, *args, pure=False, priority=len(tasks) - i, key=f"xspine-unit-{i}-{uuid.uuid4().hex[:8]}"): i
-            for i, args in enumerate(tasks)
-        }
-        for fut in as_completed(futures):
-            i = futures[fut]
-            try:
-                out = fut.result()
-            except KilledWorker:
-                out = {"error": "worker process died on every try (killed or out of memory)"}
-            except Exception as e:  # fn never raises; this is the cluster (lost scheduler, unpicklable result)
-                out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
-            fut.release()
-            yield i, out
+        # a group's tasks depend on one tiny anchor task, and Dask runs a task
+        # where its inputs are: so a group stays on one worker unless others
+        # idle (they steal), and a lost worker only moves the anchor
+        anchors: dict[str, Any] = {}
+        futures = {}
+        for i, args in enumerate(tasks):
+            group = groups[i] if groups is not None else str(i)
+            if group not in anchors:
+                anchors[group] = self.client.submit(_anchor, group, pure=False, key=f"xspine-group-{uuid.uuid4().hex[:8]}")
+            fut = self.client.submit(_dask_task, fn, anchors[group], *args, pure=False, priority=len(tasks) - i, key=f"xspine-unit-{i}-{uuid.uuid4().hex[:8]}")
+            futures[fut] = i
+        try:
+            for fut in as_completed(futures):
+                i = futures[fut]
+                try:
+                    out = fut.result()
+                except KilledWorker:
+                    out = {"error": "worker process died on every try (killed or out of memory)"}
+                except Exception as e:  # fn never raises; this is the cluster (lost scheduler, unpicklable result)
+                    out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+                fut.release()
+                yield i, out
+        finally:
+            pending = [f for f in futures if not f.done()]
+            if pending:  # the build stopped early (an error, Ctrl-C): run nothing more
+                with contextlib.suppress(Exception):
+                    self.client.cancel(pending, force=True)
+            anchors.clear()
 
     def close(self) -> None:
-        self.client.close()
-        if self._cluster is not None:
-            self._cluster.close()
+        try:
+            if self.client is not None:
+                self.client.close()
+        finally:
+            if self._cluster is not None:
+                self._cluster.close()
 
 
 @contextlib.contextmanager
@@ -187,11 +224,10 @@ def executors(workers: int | None = None, scheduler: str | None = None) -> Itera
 
     Without a scheduler it is ``make_executor``; with one, the same Dask
     client serves every stage and is closed at the end."""
+    check_scheduler(scheduler, workers)
     if scheduler is None:
         yield lambda n: make_executor(workers, n)
         return
-    if workers is not None:
-        raise SchedulerError("Expected --workers or --scheduler, not both (a cluster has its own workers).")
     dask = DaskExecutor(scheduler)
     try:
         yield lambda n: dask

@@ -23,10 +23,11 @@ from . import __version__, atlas
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, StoreError, XspineError
-from .executor import Executor, executors
+from .executor import Executor, check_scheduler, executors
 from .manifest import Manifest, SubjectInput, read_manifest
 from .stages import episodes as episodes_stage, import_ct, plan as plan_stage, splits as splits_stage, ssm as ssm_stage
 from .store import Store
+from .store.objects import GRACE_S
 from .store.hashing import DigestCache, canonical_json, sha256_text
 from .store.tables import SCHEMAS, to_table
 
@@ -209,9 +210,19 @@ def plan_build(manifest: Manifest, pipeline: Pipeline, store: Store, stages: tup
     return plan
 
 
-def _run_unit(stage: str, payload, params, inputs: dict, key: str, store_root: str) -> dict:
-    """Executor task: build one unit, return {"rows": ...} or {"error": ...} (never raises)."""
+def _code(stage: str) -> tuple[str, str]:
+    """What a unit's key assumes of the code that builds it."""
+    return __version__, STAGES[STAGE_NAMES.index(stage)].VERSION
+
+
+def _run_unit(stage: str, payload, params, inputs: dict, key: str, store_root: str, code: tuple[str, str] | None = None) -> dict:
+    """Executor task: build one unit, return {"rows": ...} or {"error": ...} (never raises).
+
+    ``code`` is the driver's (xspine version, stage version), which its key
+    holds: a cluster worker running other code must not publish under it."""
     started = time.perf_counter()
+    if code is not None and tuple(code) != _code(stage):
+        return {"error": f"worker runs xspine {__version__} ({stage} v{_code(stage)[1]}), the driver {code[0]} ({stage} v{code[1]}): install the same code on both", "seconds": 0.0}
     out = _run_stage(stage, payload, params, inputs, key, store_root)
     out["seconds"] = round(time.perf_counter() - started, 3)
     return out
@@ -241,9 +252,9 @@ def execute(plan: BuildPlan, store: Store, executor: Callable[[int], Executor], 
     if not todo:
         return
     root = store.base if store.local else store.root  # absolute: workers need not share the driver's cwd
-    tasks = [(u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root) for u in todo]
+    tasks = [(u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root, _code(u.stage)) for u in todo]
     executor = executor(len(tasks))
-    for i, out in executor.map_unordered(_run_unit, tasks):
+    for i, out in executor.map_unordered(_run_unit, tasks, groups=[u.subject or u.name for u in todo]):
         u = todo[i]
         u.seconds = out.get("seconds", 0.0)
         if "rows" in out:
@@ -403,6 +414,7 @@ def build(
     man = read_manifest(manifest)
     if "ssm" in stages and not pipe.ssm.is_phantom:
         atlas.read_atlas_csv(pipe.ssm.atlas)  # a broken atlas stops the build before any work
+    check_scheduler(scheduler, workers)
     store = Store(store_root)
     if dry_run:
         plan = BuildPlan(man, pipe, stages, [])
@@ -473,11 +485,12 @@ def verify(store: Store) -> list[str]:
     return problems
 
 
-def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = False) -> dict[str, list[str]]:
+def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = False, grace_s: float = GRACE_S) -> dict[str, list[str]]:
     """Remove objects that neither a manifest nor the last build record
-    references, and leftover temporaries. A store with objects but no
-    manifests is refused (a lost manifests/ folder must not empty the store)
-    unless ``force``."""
+    references, and leftover temporaries of interrupted writes older than
+    ``grace_s`` (a stray task of a killed build may still be writing a
+    younger one). A store with objects but no manifests is refused (a lost
+    manifests/ folder must not empty the store) unless ``force``."""
     with store.lock(wait_s):
         referenced: set[tuple[str, str]] = set()
         names = store.table_names()
@@ -498,7 +511,7 @@ def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = F
                 removed["objects"].append(f"{ref.stage}/{ref.key}")
                 if not dry_run:
                     store.remove(store.object_path(ref.stage, ref.key))
-        for path in list(store.iter_temporaries()):
+        for path in list(store.iter_temporaries(grace_s)):
             removed["temporaries"].append(path)
             if not dry_run:
                 store.remove(path)

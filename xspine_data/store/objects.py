@@ -8,22 +8,27 @@ Layout (../shared/DESIGN.md)::
     <root>/cache/file-digests.json                input-file digest cache
 
 Publishing: on a local filesystem an object is written under a temporary
-name (``.tmp-<key>-<nonce>.zarr`` beside its final place) and renamed into
-place; ``os.replace`` onto a new name is atomic, so a crash leaves at most a
-temporary that ``gc`` removes and readers never see. On an object store
-(any other fsspec URL) there is no rename: the object is written at its
-content address and a ``<key>.zarr.complete`` marker is written last; an
-object without its marker does not exist for readers.
+name (``.tmp-<key>-<time>-<nonce>.zarr`` beside its final place) and renamed
+into place; ``os.replace`` onto a new name is atomic, so a crash leaves at
+most a temporary that ``gc`` removes and readers never see. On an object
+store (any other fsspec URL) there is no rename: each attempt writes its own
+``<key>.<time>-<nonce>.zarr`` and then creates the ``<key>.zarr.complete``
+marker naming it, by exclusive create (S3's If-None-Match), so exactly one
+attempt wins; a loser deletes its own copy. Readers resolve an object
+through its marker, so an object without one does not exist for them, and
+a duplicated or late writer can never touch a published copy.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import io
 import json
 import os
 import shutil
 import socket
+import tempfile
 import time
 import uuid
 from dataclasses import dataclass
@@ -37,11 +42,12 @@ import zarr
 from filelock import FileLock, Timeout
 
 from ..errors import StoreError, StoreLockedError
-from .hashing import canonical_json, content_digest, little_endian
+from .hashing import canonical_json, content_digest, little_endian, sha256_text
 
 COMPRESSOR = zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 TMP_PREFIX = ".tmp-"
 MARKER = ".complete"
+GRACE_S = 3600.0  # gc leaves younger unpublished writes alone: a stray task (a dead driver's) may still be writing
 
 
 @dataclass(frozen=True)
@@ -60,6 +66,8 @@ class Store:
         except (ValueError, ImportError) as e:
             raise StoreError(f"Expected a local path or an fsspec URL for the store. Got {self.root!r} ({e}).") from None
         self.local = "file" in (self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
+        if not self.local and "mode" not in inspect.signature(getattr(type(self.fs), "_pipe_file", type(self.fs).pipe_file)).parameters:
+            raise StoreError(f"Store {self.root} needs exclusive create (pipe_file mode='create'): upgrade fsspec and s3fs to 2024.12 or later.")
         if self.local:
             self.base = os.path.abspath(self.base)
             if os.path.exists(self.base) and not os.path.isdir(self.base):
@@ -76,15 +84,27 @@ class Store:
         return self._path("objects", stage, key[:2], f"{key}.zarr")
 
     def exists(self) -> bool:
-        return self.fs.exists(self._path("objects")) or self.fs.exists(self._path("manifests"))
+        return self._exists(self._path("objects")) or self._exists(self._path("manifests"))
+
+    def _exists(self, path: str) -> bool:
+        if not self.local:
+            self.fs.invalidate_cache(path)  # other processes write here: a cached listing may be stale
+        return self.fs.exists(path)
 
     # ---------- objects ----------
     def has(self, stage: str, key: str) -> bool:
         p = self.object_path(stage, key)
         if self.local:
             return os.path.exists(os.path.join(p, "zarr.json"))
-        self.fs.invalidate_cache(p + MARKER)  # a worker may have published it since this fs listed the folder
-        return self.fs.exists(p + MARKER)
+        return self._exists(p + MARKER)
+
+    def _data_path(self, stage: str, key: str) -> str:
+        """Where the published copy's data lives (remote: the attempt its marker names)."""
+        final = self.object_path(stage, key)
+        if self.local:
+            return final
+        marker = json.loads(self.fs.cat_file(final + MARKER))
+        return f"{os.path.dirname(final)}/{marker['attempt']}"
 
     def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
         """Publish an object holding ``arrays`` (name -> (array, chunks) or
@@ -99,7 +119,8 @@ class Store:
         attrs, meta = json.loads(canonical_json(attrs)), json.loads(canonical_json(meta))
         if self.has(stage, key):
             return self.read_meta(stage, key)["digest"]
-        target = f"{os.path.dirname(final)}/{TMP_PREFIX}{key}-{uuid.uuid4().hex[:8]}.zarr" if self.local else final
+        attempt = f"{int(time.time())}-{uuid.uuid4().hex[:8]}"
+        target = f"{os.path.dirname(final)}/" + (f"{TMP_PREFIX}{key}-{attempt}.zarr" if self.local else f"{key}.{attempt}.zarr")
         if self.local:
             os.makedirs(os.path.dirname(final), exist_ok=True)
         try:
@@ -119,8 +140,8 @@ class Store:
             digest = content_digest(((n, v[0]) for n, v in arrays.items()), {"attrs": attrs, "xspine": meta})
             root.attrs.update({**attrs, "xspine": {**meta, "digest": digest}})
         except BaseException:
-            if self.local:
-                shutil.rmtree(target, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                self._rm_tree(target)
             raise
         if self.local:
             try:
@@ -130,13 +151,24 @@ class Store:
                 if not self.has(stage, key):
                     raise
         else:
-            self.fs.pipe(final + MARKER, digest.encode())
+            try:
+                marker = json.dumps({"attempt": os.path.basename(target), "digest": digest}).encode()
+                self.fs.pipe_file(final + MARKER, marker, mode="create")
+            except FileExistsError:  # a concurrent writer published the same key (same content) first
+                self._rm_tree(target)
+                return self.read_meta(stage, key)["digest"]
         return digest
+
+    def _rm_tree(self, path: str) -> None:
+        if self.local:
+            shutil.rmtree(path, ignore_errors=True)
+        elif self._exists(path):
+            self.fs.rm(path, recursive=True)
 
     def open_object(self, stage: str, key: str) -> zarr.Group:
         if not self.has(stage, key):
             raise StoreError(f"Expected object {stage}/{key[:12]} in store {self.root}. It is missing or incomplete.")
-        return zarr.open_group(self._url(self.object_path(stage, key)), mode="r")
+        return zarr.open_group(self._url(self._data_path(stage, key)), mode="r")
 
     def read_meta(self, stage: str, key: str) -> dict:
         return dict(self.open_object(stage, key).attrs["xspine"])
@@ -144,7 +176,7 @@ class Store:
     def _object_entries(self) -> Iterator[tuple[str, str, str]]:
         """(stage, name, path) of every entry under objects/<stage>/<prefix>/, sorted."""
         top = self._path("objects")
-        if not self.fs.exists(top):
+        if not self._exists(top):
             return
         for stage in sorted(_names(self.fs, top)):
             for prefix in sorted(_names(self.fs, f"{top}/{stage}")):
@@ -154,18 +186,30 @@ class Store:
     def iter_objects(self) -> Iterator[ObjectRef]:
         """Every published object (sorted by stage and key)."""
         for stage, name, _ in self._object_entries():
-            if name.endswith(".zarr") and not name.startswith(TMP_PREFIX) and self.has(stage, name[: -len(".zarr")]):
+            if self.local and name.endswith(".zarr") and not name.startswith(TMP_PREFIX) and self.has(stage, name[: -len(".zarr")]):
                 yield ObjectRef(stage, name[: -len(".zarr")])
+            elif not self.local and name.endswith(".zarr" + MARKER):
+                yield ObjectRef(stage, name[: -len(".zarr" + MARKER)])
 
-    def iter_temporaries(self) -> Iterator[str]:
-        """Leftovers of interrupted writes: temporaries, and remote objects without a marker."""
-        for _, name, path in self._object_entries():
-            if name.startswith(TMP_PREFIX):
-                yield path
-            elif not self.local and name.endswith(".zarr") and not self.fs.exists(path + MARKER):
+    def iter_temporaries(self, grace_s: float = GRACE_S) -> Iterator[str]:
+        """Leftovers of interrupted writes: local temporaries, and remote attempts
+        no marker names, once older than ``grace_s`` (a younger one may still be
+        being written by a stray task); temporaries of manifests and records."""
+        now = time.time()
+        for stage, name, path in self._object_entries():
+            if self.local and name.startswith(TMP_PREFIX) and name.endswith(".zarr"):
+                key, started = name[len(TMP_PREFIX) :].split("-")[:2]
+            elif not self.local and name.endswith(".zarr") and name.count(".") == 2:
+                key, attempt = name[: -len(".zarr")].split(".")
+                started = attempt.split("-")[0]
+                if self.has(stage, key) and self._data_path(stage, key) == path:
+                    continue  # the published copy
+            else:
+                continue
+            if not started.isdigit() or now - int(started) >= grace_s:
                 yield path
         for d in ("manifests", "cache", "builds"):
-            if self.fs.exists(self._path(d)):
+            if self._exists(self._path(d)):
                 for name in _names(self.fs, self._path(d)):
                     if name.startswith(TMP_PREFIX):
                         yield self._path(d, name)
@@ -191,11 +235,12 @@ class Store:
                 shutil.rmtree(path, ignore_errors=True)
             elif os.path.exists(path):
                 os.remove(path)
+        elif self._exists(path + MARKER):  # a published object: unpublish first, then delete its copy
+            data = f"{os.path.dirname(path)}/{json.loads(self.fs.cat_file(path + MARKER))['attempt']}"
+            self.fs.rm_file(path + MARKER)
+            self._rm_tree(data)
         else:
-            if self.fs.exists(path + MARKER):
-                self.fs.rm(path + MARKER)
-            if self.fs.exists(path):
-                self.fs.rm(path, recursive=True)
+            self._rm_tree(path)
 
     # ---------- tables ----------
     def table_path(self, name: str) -> str:
@@ -209,14 +254,14 @@ class Store:
 
     def read_table(self, name: str) -> pa.Table | None:
         p = self.table_path(name)
-        if not self.fs.exists(p):
+        if not self._exists(p):
             return None
         with self.fs.open(p, "rb") as f:
             return pq.read_table(f)
 
     def table_names(self) -> list[str]:
         d = self._path("manifests")
-        if not self.fs.exists(d):
+        if not self._exists(d):
             return []
         return sorted(n[: -len(".parquet")] for n in _names(self.fs, d) if n.endswith(".parquet") and not n.startswith(TMP_PREFIX))
 
@@ -235,7 +280,7 @@ class Store:
 
     def build_records(self) -> list[str]:
         d = self._path("builds")
-        if not self.fs.exists(d):
+        if not self._exists(d):
             return []
         return sorted(self._path("builds", n) for n in _names(self.fs, d) if n.endswith(".json") and not n.startswith(TMP_PREFIX))
 
@@ -246,7 +291,7 @@ class Store:
     def read_cache(self, name: str) -> dict:
         p = self._path("cache", f"{name}.json")
         try:
-            return self.read_json(p) if self.fs.exists(p) else {}
+            return self.read_json(p) if self._exists(p) else {}
         except (ValueError, OSError):
             return {}  # a damaged cache only costs re-hashing
 
@@ -309,30 +354,74 @@ class Store:
         while True:
             try:
                 self.fs.pipe_file(path, json.dumps(me).encode(), mode="create")
-                break
+                if self._lock_owner(path).get("token") == me["token"]:  # read back: a backend must not have let two creates win
+                    break
+                continue
             except FileExistsError:
-                info = {}
-                with contextlib.suppress(OSError, ValueError):
-                    info = json.loads(self.fs.cat_file(path))
-                if info.get("host") == me["host"] and info.get("pid") and not _alive(info["pid"]):
-                    self.fs.rm_file(path)  # its build was killed on this host: take over
-                    continue
-                if time.monotonic() >= deadline:
-                    raise StoreLockedError(
-                        f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it; "
-                        f"if that build is gone, remove {self._url(path)}."
-                    ) from None
-                time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
+                pass
+            except OSError as e:
+                if "onflict" not in str(e):  # S3 answers racing conditional puts with 409 ConditionalRequestConflict: wait
+                    raise
+            info = self._lock_owner(path)
+            if not info:
+                continue  # released between our create and the read: try again at once
+            if _same_machine(info, me) and info.get("pid") and not _alive(info["pid"]):
+                self._take_over(path, info)
+                continue
+            if time.monotonic() >= deadline:
+                raise StoreLockedError(
+                    f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it; "
+                    f"if that build is gone, remove {self._url(path)}."
+                ) from None
+            time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
         try:
             yield
         finally:
-            with contextlib.suppress(OSError, ValueError):
-                if json.loads(self.fs.cat_file(path)).get("token") == me["token"]:
-                    self.fs.rm_file(path)
+            for attempt in range(3):  # a lock left behind blocks every other host: retry a transient failure
+                try:
+                    if self._lock_owner(path).get("token") == me["token"]:
+                        self.fs.rm_file(path)
+                    break
+                except OSError:
+                    time.sleep(0.2 * (attempt + 1))
+
+    def _lock_owner(self, path: str) -> dict:
+        try:
+            self.fs.invalidate_cache(path)
+            return json.loads(self.fs.cat_file(path))
+        except (OSError, ValueError):
+            return {}
+
+    def _take_over(self, path: str, dead: dict) -> None:
+        """Remove a lock whose owner died on this host. Builds on this host
+        serialise the check and the removal with a host-local file lock, so
+        two of them cannot both remove it (and one the other's new lock)."""
+        local = os.path.join(tempfile.gettempdir(), f"xspine-takeover-{sha256_text(self.root)[:16]}.lock")
+        with FileLock(local):
+            if self._lock_owner(path).get("token") == dead.get("token"):  # else taken over or released meanwhile
+                self.fs.rm_file(path)
 
 
 def _owner() -> dict:
-    return {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "token": uuid.uuid4().hex}
+    return {
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "pid_namespace": _pid_namespace(),
+        "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "token": uuid.uuid4().hex,
+    }
+
+
+def _pid_namespace() -> str:
+    try:
+        return os.readlink("/proc/self/ns/pid")  # containers sharing a host name need not share pids
+    except OSError:
+        return ""
+
+
+def _same_machine(info: dict, me: dict) -> bool:
+    """Whether a lock owner's pid can be checked from here (same host name and pid namespace)."""
+    return info.get("host") == me["host"] and info.get("pid_namespace", "") == me["pid_namespace"]
 
 
 def _by(info: dict) -> str:
