@@ -207,3 +207,36 @@ def test_racing_builds_never_hold_the_object_lock_together(s3):
     for t in threads:
         t.join()
     assert most[0] == 1 and wins[0] == 4  # one at a time, and all got their turn within the wait
+
+
+def test_a_build_into_s3_killed_mid_episodes_loses_nothing_and_the_rerun_finishes_it(s3, tmp_path):
+    import signal
+
+    manifest = write_manifest(tmp_path / "m.csv", [{"subject": "s3-kill", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"}])
+    url = f"{s3}/killed"
+    assert build(str(manifest), str(TINY_PIPELINE), url, workers=1, until="plan").ok
+    st = Store(url)
+    before = {n: st.read_table(n) for n in st.table_names()}
+    cmd = [sys.executable, "-c", "from xspine_data.cli import main; main()", "build", "-m", str(manifest), "-p", str(TINY_PIPELINE), "-s", url, "-j", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    t0 = time.monotonic()
+    while not any(r.stage == "episodes" for r in st.iter_objects()):
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        assert time.monotonic() - t0 < 180, "no episode was published"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = sum(r.stage == "episodes" for r in st.iter_objects())
+    assert 1 <= done < 4
+    assert {n: st.read_table(n) for n in st.table_names()}.keys() == before.keys()
+    assert all(st.read_table(n).equals(t) for n, t in before.items())  # the last good manifests, untouched
+    assert verify(st) == []
+    # the killed build's lock object is left behind; this host sees its owner is dead and takes it over
+    rerun = build(str(manifest), str(TINY_PIPELINE), url, workers=1)
+    assert rerun.ok
+    eps = rerun.record["stages"]["episodes"]
+    assert len(eps["reused"]) == done and len(eps["built"]) == 4 - done
+    assert verify(st) == [] and len(Episodes(url)) == 4
+    removed = gc(st, grace_s=0)
+    assert removed["objects"] == [] and all(".zarr" in p for p in removed["temporaries"])
+    assert list(st.iter_temporaries(grace_s=0)) == [] and verify(st) == []
