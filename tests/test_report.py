@@ -44,5 +44,6 @@ def test_eval_tables_with_one_stem_get_their_folders_names(tmp_path):
         (tmp_path / run).mkdir()
         paths.append(str(tmp_path / run / "test.parquet"))
         write_table(_rows(g, ["L1", "L2"], [1.0, 2.0]), paths[-1], {})
-    s = summary(load(paths))
+    s = summary(load(paths[::-1]))
+    assert list(s.index) == ["run-b/test", "run-a/test"]  # in the order given
     assert s.loc["run-a/test", "acceptable %"] == 100.0 and s.loc["run-b/test", "acceptable %"] == 0.0

@@ -53,7 +53,7 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
         "angle sd": ins.angle_deg.std(),
         "not inserted %": (1 - g.inserted.mean()) * 100,
     })
-    return out.join(grades.add_prefix("% "))
+    return out.join(grades.add_prefix("% ")).reindex(pd.unique(df["eval"]))  # the tables in the order given
 
 
 def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
