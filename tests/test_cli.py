@@ -84,3 +84,4 @@ def test_phantom_command_writes_a_buildable_manifest(tmp_path):
 def test_a_bad_scheduler_is_one_line_and_exit_1(tmp_path):
     r = runner.invoke(app, ["build", *TINY, "--store", str(tmp_path / "s"), "--scheduler", "local:two", "--until", "import"])
     assert r.exit_code == 1 and "Expected --scheduler local:N" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "s").exists()  # refused before the lock (which would create the store folder)

@@ -28,23 +28,25 @@ def _probe(x):
     import numba
     from threadpoolctl import threadpool_info
 
-    if x == 3:
+    if x == 0:
         os._exit(9)
     blas = {i["internal_api"]: i["num_threads"] for i in threadpool_info()}
     return {"numba": numba.get_num_threads(), "blas": blas, "x": x}
 
 
 def test_dask_workers_run_one_thread_per_task_and_a_dying_unit_fails_alone():
+    """Six subjects of two units (enough groups that Dask keeps each on its anchor's
+    worker); unit 0 kills its worker every time, its sibling unit 1 must still succeed."""
     pytest.importorskip("distributed")
     from xspine_data.executor import DaskExecutor
 
     ex = DaskExecutor("local:2")
     try:
         assert ex.workers == 2
-        out = dict(ex.map_unordered(_probe, [(i,) for i in range(5)], groups=["a", "a", "b", "b", "b"]))
+        out = dict(ex.map_unordered(_probe, [(i,) for i in range(12)], groups=[f"s{i // 2}" for i in range(12)]))
     finally:
         ex.close()
-    assert set(out) == set(range(5))
-    assert "worker process died on every try" in out[3]["error"]  # retried by Dask, then reported
-    for i in (0, 1, 2, 4):
-        assert out[i]["x"] == i and out[i]["numba"] == 1 and all(n == 1 for n in out[i]["blas"].values())
+    assert set(out) == set(range(12))
+    assert "worker process died on every try" in out[0]["error"]  # retried by Dask, then reported
+    for i in range(1, 12):
+        assert out[i]["x"] == i and out[i]["numba"] == 1 and all(n == 1 for n in out[i]["blas"].values()), out[i]

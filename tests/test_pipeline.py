@@ -223,6 +223,7 @@ def test_parallel_builds_equal_the_serial_build(tiny_store, tmp_path, where):
 @pytest.mark.parametrize("where, match", [
     ({"scheduler": "local:0"}, "local:N with N >= 1"),
     ({"scheduler": "mpi://x"}, "tcp://HOST:PORT or local:N"),
+    ({"scheduler": "tcp://localhost:abc"}, "tcp://HOST:PORT or local:N"),
     ({"scheduler": "local:2", "workers": 2}, "not both"),
 ])  # fmt: skip
 def test_bad_schedulers_stop_before_work(files, tmp_path, where, match):
@@ -283,3 +284,12 @@ def test_unreadable_input_path_is_a_unit_error(files, tmp_path):
     res = _build(tmp_path, rows, tmp_path / "store")
     (failed,) = res.record["stages"]["import"]["failed"]
     assert failed["subject"] == "odd" and "vertebrae_L1.nii.gz" in (failed["file"] or "") + failed["cause"]
+
+
+def test_a_worker_running_other_code_refuses_the_unit(tmp_path):
+    """A cluster worker whose xspine or stage version differs from the driver's must not
+    publish under the driver's key."""
+    from xspine_data.pipeline import _code, _run_unit
+
+    out = _run_unit("import", None, None, {}, "ab" * 32, str(tmp_path / "s"), ("0.0.0", _code("import")[1]))
+    assert "install the same code on both" in out["error"] and not (tmp_path / "s").exists()

@@ -240,3 +240,35 @@ def test_a_build_into_s3_killed_mid_episodes_loses_nothing_and_the_rerun_finishe
     removed = gc(st, grace_s=0)
     assert removed["objects"] == [] and all(".zarr" in p for p in removed["temporaries"])
     assert list(st.iter_temporaries(grace_s=0)) == [] and verify(st) == []
+
+
+def test_a_create_whose_retry_is_refused_still_publishes_its_own_copy(s3, monkeypatch):
+    """s3fs and botocore retry a PUT whose answer was lost; the retry of our own conditional
+    create is refused as "exists". The marker then names our copy: keep it."""
+    st = Store(f"{s3}/retried")
+    real = type(st.fs).pipe_file
+
+    def lost_answer(self, path, data, mode="overwrite", **kw):
+        real(self, path, data, mode=mode, **kw)
+        if path.endswith(".complete"):
+            raise FileExistsError(path)  # the retry's 412
+
+    monkeypatch.setattr(type(st.fs), "pipe_file", lost_answer)
+    digest = st.write_object("import", "ab" * 32, ARRAYS, {}, {})
+    monkeypatch.undo()
+    assert st.verify_object(ObjectRef("import", "ab" * 32)) is None and st.read_meta("import", "ab" * 32)["digest"] == digest
+
+
+def test_an_unreadable_lock_object_is_waited_on_not_spun_on(s3):
+    st = Store(f"{s3}/garbled")
+    st.fs.pipe_file(st._path("build.lock"), b"")  # not JSON: an owner we cannot read
+    t0 = time.monotonic()
+    with pytest.raises(StoreLockedError, match="is locked"):
+        with st.lock(0.5):
+            pass
+    assert 0.4 < time.monotonic() - t0 < 5.0
+
+
+def test_stores_without_atomic_create_are_refused():
+    with pytest.raises(StoreError, match="no atomic exclusive create"):
+        Store("http://127.0.0.1:9/store")

@@ -16,7 +16,7 @@ import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=False, help="Build reproducible bi-plane X-ray datasets from CTs.")
 
-STORE_OPT = typer.Option("xspine-store", "--store", "-s", help="Store root: a local path or an fsspec URL.")
+STORE_OPT = typer.Option("xspine-store", "--store", "-s", help="Store root: a local path or an s3:// URL.")
 
 
 def _fail(msg: str) -> None:
@@ -160,7 +160,7 @@ def gc(
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed."),
     wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for a build's lock."),
     force: bool = typer.Option(False, "--force", help="Collect even when the store has no manifests."),
-    grace: float = typer.Option(3600.0, "--grace", min=0.0, help="Keep unpublished writes younger than this many seconds (a stray task may still be writing)."),
+    grace: float = typer.Option(3600.0, "--grace", min=0.0, help="Keep unpublished writes younger than this many seconds: a stray task of a killed build may still be writing one. Keep it above the longest unit while such tasks may run."),
 ):
     """Remove objects that no manifest references and leftover temporaries."""
     from .pipeline import gc as run_gc

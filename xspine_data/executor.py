@@ -135,7 +135,10 @@ def check_scheduler(address: str | None, workers: int | None = None) -> None:
         n = address.split(":", 1)[1]
         if not n.isdigit() or int(n) < 1:
             raise SchedulerError(f"Expected --scheduler local:N with N >= 1 workers. Got {address!r}.")
-    elif not address.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
+        return
+    scheme, _, rest = address.partition("://")
+    host, _, port = rest.rpartition(":")
+    if scheme not in ("tcp", "tls", "ucx") or not host or not port.isdigit():
         raise SchedulerError(f"Expected --scheduler tcp://HOST:PORT or local:N. Got {address!r}.")
 
 
@@ -145,8 +148,10 @@ class DaskExecutor:
 
     The workers must see the store root and the manifest's input files at
     the same paths (a shared file system or an object-store URL). Tasks of
-    one group (a subject) tend to run on one worker, so one subject's
-    episodes share its CT layout; idle workers still steal. A task whose worker dies is
+    one group (a subject) depend on one anchor task and so tend to run on
+    its worker, where one subject's episodes share its CT layout; idle
+    workers still steal. (With fewer than 5 groups Dask schedules such
+    tasks as root tasks, ignoring the anchor: little is lost there.) A task whose worker dies is
     retried by Dask on another worker (``distributed``'s
     ``allowed-failures``, 3 by default) and then reported as failed. Tasks
     already running cannot be interrupted: if the build stops early, the
@@ -191,16 +196,33 @@ class DaskExecutor:
                 anchors[group] = self.client.submit(_anchor, group, pure=False, key=f"xspine-group-{uuid.uuid4().hex[:8]}")
             fut = self.client.submit(_dask_task, fn, anchors[group], *args, pure=False, priority=len(tasks) - i, key=f"xspine-unit-{i}-{uuid.uuid4().hex[:8]}")
             futures[fut] = i
+        killed = []
         try:
             for fut in as_completed(futures):
                 i = futures[fut]
                 try:
                     out = fut.result()
                 except KilledWorker:
-                    out = {"error": "worker process died on every try (killed or out of memory)"}
+                    # Dask blames every task of a dying worker, so a group's healthy units share the
+                    # blame of the one that kills it: each is retried alone below
+                    killed.append(i)
+                    continue
                 except Exception as e:  # fn never raises; this is the cluster (lost scheduler, unpicklable result)
                     out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
-                fut.release()
+                finally:
+                    fut.release()
+                yield i, out
+            for i in sorted(killed):  # one at a time, no anchor: only a unit that kills its worker alone fails
+                alone = self.client.submit(_dask_task, fn, None, *tasks[i], pure=False, retries=0, key=f"xspine-alone-{i}-{uuid.uuid4().hex[:8]}")
+                futures[alone] = i
+                try:
+                    out = alone.result()
+                except KilledWorker:
+                    out = {"error": "worker process died on every try (killed or out of memory)"}
+                except Exception as e:
+                    out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+                finally:
+                    alone.release()
                 yield i, out
         finally:
             pending = [f for f in futures if not f.done()]

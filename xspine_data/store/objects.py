@@ -11,7 +11,7 @@ Publishing: on a local filesystem an object is written under a temporary
 name (``.tmp-<key>-<time>-<nonce>.zarr`` beside its final place) and renamed
 into place; ``os.replace`` onto a new name is atomic, so a crash leaves at
 most a temporary that ``gc`` removes and readers never see. On an object
-store (any other fsspec URL) there is no rename: each attempt writes its own
+store (s3://, memory://) there is no rename: each attempt writes its own
 ``<key>.<time>-<nonce>.zarr`` and then creates the ``<key>.zarr.complete``
 marker naming it, by exclusive create (S3's If-None-Match), so exactly one
 attempt wins; a loser deletes its own copy. Readers resolve an object
@@ -26,11 +26,13 @@ import inspect
 import io
 import json
 import os
+import re
 import shutil
 import socket
 import tempfile
 import time
 import uuid
+import warnings
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -47,6 +49,11 @@ from .hashing import canonical_json, content_digest, little_endian, sha256_text
 COMPRESSOR = zarr.codecs.BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 TMP_PREFIX = ".tmp-"
 MARKER = ".complete"
+# object stores whose fsspec create is atomic: S3's conditional put (If-None-Match; AWS S3 and
+# compatible servers that honour it) and the in-process memory store
+EXCLUSIVE_CREATE = {"s3", "s3a", "memory"}
+_LOCAL_TMP = re.compile(r"^\.tmp-([0-9a-f]{64})-(\d+)-[0-9a-f]{8}\.zarr$")
+_REMOTE_COPY = re.compile(r"^([0-9a-f]{64})\.(\d+)-[0-9a-f]{8}\.zarr$")
 GRACE_S = 3600.0  # gc leaves younger unpublished writes alone: a stray task (a dead driver's) may still be writing
 
 
@@ -66,8 +73,15 @@ class Store:
         except (ValueError, ImportError) as e:
             raise StoreError(f"Expected a local path or an fsspec URL for the store. Got {self.root!r} ({e}).") from None
         self.local = "file" in (self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
-        if not self.local and "mode" not in inspect.signature(getattr(type(self.fs), "_pipe_file", type(self.fs).pipe_file)).parameters:
-            raise StoreError(f"Store {self.root} needs exclusive create (pipe_file mode='create'): upgrade fsspec and s3fs to 2024.12 or later.")
+        if not self.local:
+            protocols = set(self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
+            if not protocols & EXCLUSIVE_CREATE:
+                raise StoreError(
+                    f"Store {self.root}: {'/'.join(sorted(protocols))}:// has no atomic exclusive create, which publishing and the "
+                    f"build lock need. Use a local path, a shared file system, or one of {', '.join(sorted(EXCLUSIVE_CREATE))}://."
+                )
+            if "mode" not in inspect.signature(getattr(type(self.fs), "_pipe_file", type(self.fs).pipe_file)).parameters:
+                raise StoreError(f"Store {self.root} needs exclusive create (pipe_file mode='create'): upgrade fsspec and s3fs to 2024.12 or later.")
         if self.local:
             self.base = os.path.abspath(self.base)
             if os.path.exists(self.base) and not os.path.isdir(self.base):
@@ -103,7 +117,10 @@ class Store:
         final = self.object_path(stage, key)
         if self.local:
             return final
-        marker = json.loads(self.fs.cat_file(final + MARKER))
+        try:
+            marker = json.loads(self.fs.cat_file(final + MARKER))
+        except FileNotFoundError:
+            raise StoreError(f"Expected object {stage}/{key[:12]} in store {self.root}. It is missing or incomplete.") from None
         return f"{os.path.dirname(final)}/{marker['attempt']}"
 
     def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
@@ -151,10 +168,22 @@ class Store:
                 if not self.has(stage, key):
                     raise
         else:
+            if not self._exists(f"{target}/zarr.json"):  # gc took it (a writer slower than the grace): publish nothing
+                raise StoreError(f"Copy {self._url(target)} of {stage}/{key[:12]} vanished before it was published (removed by gc?).")
+            marker = json.dumps({"attempt": os.path.basename(target), "digest": digest}).encode()
             try:
-                marker = json.dumps({"attempt": os.path.basename(target), "digest": digest}).encode()
                 self.fs.pipe_file(final + MARKER, marker, mode="create")
-            except FileExistsError:  # a concurrent writer published the same key (same content) first
+            except OSError:  # exists (FileExistsError), or a conflict or transient failure
+                pass
+            # read the marker back, whatever the create said: a retried request of our own
+            # create is refused as "exists", and then the marker names our copy
+            try:
+                self.fs.invalidate_cache(final + MARKER)
+                winner = json.loads(self.fs.cat_file(final + MARKER))["attempt"]
+            except (OSError, ValueError, KeyError):
+                self._rm_tree(target)
+                raise StoreError(f"Could not publish {stage}/{key[:12]} in {self.root}: its marker was not created.") from None
+            if winner != os.path.basename(target):  # a concurrent writer published the same key (same content) first
                 self._rm_tree(target)
                 return self.read_meta(stage, key)["digest"]
         return digest
@@ -197,16 +226,13 @@ class Store:
         being written by a stray task); temporaries of manifests and records."""
         now = time.time()
         for stage, name, path in self._object_entries():
-            if self.local and name.startswith(TMP_PREFIX) and name.endswith(".zarr"):
-                key, started = name[len(TMP_PREFIX) :].split("-")[:2]
-            elif not self.local and name.endswith(".zarr") and name.count(".") == 2:
-                key, attempt = name[: -len(".zarr")].split(".")
-                started = attempt.split("-")[0]
-                if self.has(stage, key) and self._data_path(stage, key) == path:
-                    continue  # the published copy
-            else:
-                continue
-            if not started.isdigit() or now - int(started) >= grace_s:
+            m = (_LOCAL_TMP if self.local else _REMOTE_COPY).match(name)
+            if m is None:
+                continue  # a published object, a marker, or nothing of ours
+            key, started = m.group(1), int(m.group(2))
+            if not self.local and self.has(stage, key) and self._data_path(stage, key) == path:
+                continue  # the published copy
+            if now - started >= grace_s:
                 yield path
         for d in ("manifests", "cache", "builds"):
             if self._exists(self._path(d)):
@@ -231,7 +257,14 @@ class Store:
 
     def remove(self, path: str) -> None:
         if self.local:
-            if os.path.isdir(path):
+            name = os.path.basename(path)
+            if os.path.isdir(path) and re.fullmatch(r"[0-9a-f]{64}\.zarr", name):
+                # out of its place first (atomic), so no reader or writer sees it half deleted; as a
+                # temporary dated 0, gc finishes the job if this is interrupted
+                doomed = f"{os.path.dirname(path)}/{TMP_PREFIX}{name[: -len('.zarr')]}-0-{uuid.uuid4().hex[:8]}.zarr"
+                os.replace(path, doomed)
+                shutil.rmtree(doomed, ignore_errors=True)
+            elif os.path.isdir(path):
                 shutil.rmtree(path, ignore_errors=True)
             elif os.path.exists(path):
                 os.remove(path)
@@ -354,21 +387,20 @@ class Store:
         while True:
             try:
                 self.fs.pipe_file(path, json.dumps(me).encode(), mode="create")
-                if self._lock_owner(path).get("token") == me["token"]:  # read back: a backend must not have let two creates win
-                    break
-                continue
             except FileExistsError:
-                pass
+                pass  # held, or our own create went through and a retried request was refused: read it
             except OSError as e:
                 if "onflict" not in str(e):  # S3 answers racing conditional puts with 409 ConditionalRequestConflict: wait
                     raise
-            info = self._lock_owner(path)
-            if not info:
-                continue  # released between our create and the read: try again at once
+            info = self._lock_owner(path, retries=3)
+            if info is None:
+                continue  # gone (released meanwhile): try again at once
+            if info.get("token") == me["token"]:  # ours (read back: a backend must not have let two creates win)
+                break
             if _same_machine(info, me) and info.get("pid") and not _alive(info["pid"]):
                 self._take_over(path, info)
                 continue
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline:  # held (also by an owner we cannot read: never spin on it)
                 raise StoreLockedError(
                     f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it; "
                     f"if that build is gone, remove {self._url(path)}."
@@ -377,20 +409,31 @@ class Store:
         try:
             yield
         finally:
-            for attempt in range(3):  # a lock left behind blocks every other host: retry a transient failure
+            for attempt in range(4):  # a lock left behind blocks every other host: retry a transient failure
                 try:
-                    if self._lock_owner(path).get("token") == me["token"]:
+                    self.fs.invalidate_cache(path)
+                    if json.loads(self.fs.cat_file(path)).get("token") == me["token"]:
                         self.fs.rm_file(path)
                     break
-                except OSError:
+                except FileNotFoundError:
+                    break
+                except (OSError, ValueError):
+                    if attempt == 3:
+                        warnings.warn(f"could not release the build lock {self._url(path)}: remove it by hand", stacklevel=2)
                     time.sleep(0.2 * (attempt + 1))
 
-    def _lock_owner(self, path: str) -> dict:
-        try:
-            self.fs.invalidate_cache(path)
-            return json.loads(self.fs.cat_file(path))
-        except (OSError, ValueError):
-            return {}
+    def _lock_owner(self, path: str, retries: int = 0) -> dict | None:
+        """The lock's owner record; None if there is no lock, {} if it cannot be read."""
+        for attempt in range(retries + 1):
+            try:
+                self.fs.invalidate_cache(path)
+                return json.loads(self.fs.cat_file(path))
+            except FileNotFoundError:
+                return None
+            except (OSError, ValueError):
+                if attempt < retries:
+                    time.sleep(0.1)
+        return {}
 
     def _take_over(self, path: str, dead: dict) -> None:
         """Remove a lock whose owner died on this host. Builds on this host
@@ -398,7 +441,7 @@ class Store:
         two of them cannot both remove it (and one the other's new lock)."""
         local = os.path.join(tempfile.gettempdir(), f"xspine-takeover-{sha256_text(self.root)[:16]}.lock")
         with FileLock(local):
-            if self._lock_owner(path).get("token") == dead.get("token"):  # else taken over or released meanwhile
+            if (self._lock_owner(path) or {}).get("token") == dead.get("token"):  # else taken over or released meanwhile
                 self.fs.rm_file(path)
 
 
@@ -407,6 +450,7 @@ def _owner() -> dict:
         "pid": os.getpid(),
         "host": socket.gethostname(),
         "pid_namespace": _pid_namespace(),
+        "boot_id": _boot_id(),
         "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "token": uuid.uuid4().hex,
     }
@@ -419,9 +463,17 @@ def _pid_namespace() -> str:
         return ""
 
 
+def _boot_id() -> str:
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            return f.read().strip()  # tells apart machines that share a host name (cloned VMs)
+    except OSError:
+        return ""
+
+
 def _same_machine(info: dict, me: dict) -> bool:
-    """Whether a lock owner's pid can be checked from here (same host name and pid namespace)."""
-    return info.get("host") == me["host"] and info.get("pid_namespace", "") == me["pid_namespace"]
+    """Whether a lock owner's pid can be checked from here (same host name, boot and pid namespace)."""
+    return all(info.get(k, "") == me[k] for k in ("host", "boot_id", "pid_namespace"))
 
 
 def _by(info: dict) -> str:
