@@ -125,6 +125,20 @@ def _anchor(group: str) -> str:
     return group
 
 
+def _outcome(fut) -> dict | None:
+    """A finished Dask future's result, released; None if Dask gave up on it (KilledWorker)."""
+    from distributed.scheduler import KilledWorker
+
+    try:
+        return fut.result()
+    except KilledWorker:
+        return None
+    except Exception as e:  # fn never raises; this is the cluster (lost scheduler, unpicklable result)
+        return {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+    finally:
+        fut.release()
+
+
 def check_scheduler(address: str | None, workers: int | None = None) -> None:
     """Refuse a malformed ``--scheduler`` (or one given with ``--workers``) before any work."""
     if address is None:
@@ -183,7 +197,6 @@ class DaskExecutor:
 
     def map_unordered(self, fn, tasks, groups: Sequence[str] | None = None):
         from distributed import as_completed
-        from distributed.scheduler import KilledWorker
 
         # a group's tasks depend on one tiny anchor task, and Dask runs a task
         # where its inputs are: so a group stays on one worker unless others
@@ -199,31 +212,17 @@ class DaskExecutor:
         killed = []
         try:
             for fut in as_completed(futures):
-                i = futures[fut]
-                try:
-                    out = fut.result()
-                except KilledWorker:
+                out = _outcome(fut)
+                if out is None:
                     # Dask blames every task of a dying worker, so a group's healthy units share the
                     # blame of the one that kills it: each is retried alone below
-                    killed.append(i)
-                    continue
-                except Exception as e:  # fn never raises; this is the cluster (lost scheduler, unpicklable result)
-                    out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
-                finally:
-                    fut.release()
-                yield i, out
+                    killed.append(futures[fut])
+                else:
+                    yield futures[fut], out
             for i in sorted(killed):  # one at a time, no anchor: only a unit that kills its worker alone fails
-                alone = self.client.submit(_dask_task, fn, None, *tasks[i], pure=False, retries=0, key=f"xspine-alone-{i}-{uuid.uuid4().hex[:8]}")
+                alone = self.client.submit(_dask_task, fn, None, *tasks[i], pure=False, key=f"xspine-alone-{i}-{uuid.uuid4().hex[:8]}")
                 futures[alone] = i
-                try:
-                    out = alone.result()
-                except KilledWorker:
-                    out = {"error": "worker process died on every try (killed or out of memory)"}
-                except Exception as e:
-                    out = {"error": f"Dask task failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
-                finally:
-                    alone.release()
-                yield i, out
+                yield i, _outcome(alone) or {"error": "worker process died on every try (killed or out of memory)"}
         finally:
             pending = [f for f in futures if not f.done()]
             if pending:  # the build stopped early (an error, Ctrl-C): run nothing more
