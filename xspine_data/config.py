@@ -245,6 +245,14 @@ class SimParams:
 VIEW_NAMES: tuple[str, ...] = ("ap", "lat", "ap-crop", "lat-crop")
 
 
+def canonical_views(views, what: str = "views") -> tuple[str, ...]:
+    """Known views, each once, in canonical order (ConfigError otherwise)."""
+    given = list(views) if isinstance(views, (list, tuple)) else [views]
+    if not given or any(v not in VIEW_NAMES for v in given) or len(set(given)) != len(given):
+        raise ConfigError(f"Expected {what} from {list(VIEW_NAMES)}, each once. Got {given} instead.")
+    return tuple(v for v in VIEW_NAMES if v in given)
+
+
 @dataclass(frozen=True)
 class EpisodeParams:
     """Stage ``episodes`` (per accepted trajectory x repeat), see ``xspine_data.motion``.
@@ -295,11 +303,7 @@ class EpisodeParams:
             )
         if self.init_distance_min_mm > self.init_distance_max_mm or self.init_angle_min_deg > self.init_angle_max_deg:
             raise ConfigError("Expected each init_*_min no larger than its init_*_max.")
-        views = list(self.views) if isinstance(self.views, (list, tuple)) else [self.views]
-        unknown = [v for v in views if v not in VIEW_NAMES]
-        if unknown or not views or len(set(views)) != len(views):
-            raise ConfigError(f"Expected views from {list(VIEW_NAMES)}, each once. Got {views} instead.")
-        object.__setattr__(self, "views", tuple(v for v in VIEW_NAMES if v in views))
+        object.__setattr__(self, "views", canonical_views(self.views))
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

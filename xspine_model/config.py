@@ -13,7 +13,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from xspine_data.config import VIEW_NAMES
+from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.errors import ConfigError
 from xspine_data.motion import ACTION_DIM
 
@@ -42,10 +42,7 @@ class ModelConfig:
     action_dim: int = ACTION_DIM
 
     def __post_init__(self):
-        views = list(self.views)
-        if not views or any(v not in VIEW_NAMES for v in views) or len(set(views)) != len(views):
-            raise ConfigError(f"Expected model views from {list(VIEW_NAMES)}, each once. Got {views} instead.")
-        object.__setattr__(self, "views", tuple(v for v in VIEW_NAMES if v in views))
+        object.__setattr__(self, "views", canonical_views(self.views, "model views"))
         for name, lo in (("backbone_width", 4), ("hidden", 8), ("feedforward", 8), ("heads", 1), ("encoder_layers", 1), ("decoder_layers", 1), ("vae_layers", 1), ("latent", 1), ("chunk", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
