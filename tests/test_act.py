@@ -17,7 +17,7 @@ import torch
 
 from xspine_model import checkpoint
 from xspine_model.act import ACT, act_loss, parameter_count, sine_2d
-from xspine_model.config import ActConfig, ModelConfig, load_config
+from xspine_model.config import RunConfig, ModelConfig, load_config
 from xspine_model.data import Stats
 
 REPO = Path(__file__).resolve().parents[1]
@@ -111,10 +111,26 @@ def test_bad_checkpoints_are_refused_and_never_unpickled(tmp_path):
 
     foreign = tmp_path / "f.safetensors"
     save_file({"x": torch.zeros(1)}, str(foreign))
-    with pytest.raises(checkpoint.CheckpointError, match="not an xspine ACT checkpoint"):
+    with pytest.raises(checkpoint.CheckpointError, match="not an xspine policy checkpoint"):
         checkpoint.load(foreign)
     with pytest.raises(checkpoint.CheckpointError, match="does not exist"):
         checkpoint.load(tmp_path / "none.safetensors")
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(good), framework="pt") as f:
+        meta = dict(f.metadata())
+    unknown = tmp_path / "u.safetensors"
+    save_file(load_file(str(good)), str(unknown), metadata={**meta, "kind": "diffusion"})
+    with pytest.raises(checkpoint.CheckpointError, match="policy kind"):
+        checkpoint.load(unknown)
+    # written before policy kinds existed: format xspine-act-1, no kind, the model config without one
+    legacy = tmp_path / "legacy.safetensors"
+    model = {k: v for k, v in json.loads(meta["model"]).items() if k != "kind"}
+    old = {k: v for k, v in meta.items() if k != "kind"} | {"format": "xspine-act-1", "model": json.dumps(model)}
+    save_file(load_file(str(good)), str(legacy), metadata=old)
+    back, _, _ = checkpoint.load(legacy)
+    assert isinstance(back, ACT) and back.cfg == m.cfg
 
 
 def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
@@ -125,7 +141,7 @@ def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
         p.write_text(text)
         with pytest.raises(ConfigError, match=needle):
             load_config(p)
-    assert ActConfig().model == ModelConfig()
+    assert RunConfig().model == ModelConfig()
 
 
 def test_training_overfits_one_episode(tiny_store, tmp_path):

@@ -36,6 +36,9 @@ def test_a_rollout_of_zero_steps_takes_none():
     class Never:
         horizon = 4
 
+        def reset(self):
+            pass
+
         def chunk(self, *a):
             raise AssertionError("queried")
 
@@ -98,3 +101,78 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
     assert r.exit_code == 0, r.output
     row = pd.read_parquet(tmp_path / "act.parquet").iloc[0]
     assert row["policy"] == "act" and row["checkpoint_digest"] and row["inputs"] == "ap,lat,ap-crop,lat-crop"
+
+
+def test_rollout_frames_are_the_stored_frames_and_replay_starts_where_episodes_did(tiny_store, monkeypatch):
+    """--replay rolls out from each stored episode's own start and views; the rollout's
+    images (quantised and clipped as stored) equal the stored ones, frame for frame."""
+    import xspine_model.evaluate as evaluate
+    from xspine_data.dataset import Episodes
+
+    seen = {}
+
+    class Recorder:
+        name, horizon, views = "recorder", 1, ("ap", "lat", "ap-crop", "lat-crop")
+
+        def reset(self):
+            pass
+
+        def chunk(self, obs):
+            if obs.t == 0:
+                seen.setdefault("frames", []).append(obs.images)
+            a = np.zeros((1, 11))
+            a[0, 7] = 1.0
+            return a
+
+    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: Recorder())
+    rows = evaluate.evaluate(str(tiny_store), None, split="all", run="x", replay=True, max_steps=1)
+    eps = Episodes(tiny_store)
+    assert len(rows) == len(eps) and all(r["init"] == "replay" for r in rows)
+    by_traj = {(r["trajectory"], r["repeat"]): i for i, r in enumerate(rows)}
+    for eid, e in eps.rows.items():
+        stored = eps.open(eid).images_at(0)
+        got = seen["frames"][by_traj[(e["trajectory"], e["repeat"])]]
+        assert got.dtype == np.float32 and np.array_equal(got, stored), eid
+
+
+def test_observed_images_are_clipped_like_stored_ones():
+    """-ln(I/I0) beyond 16 (end-on steel reaches about 33) is clipped as the uint16 store clips it."""
+    from xspine_data.scenes import observe
+    from xspine_data.sim.quantise import IMAGE_SCALE, dequantise, quantise
+
+    class Flat:
+        def render(self, pose, rng=None):
+            return {"ap": np.array([[0.0, 1.0 / 3.0], [16.5, 33.0]], np.float32)}
+
+    img = observe(Flat(), None, ("ap",))[0]
+    assert img[1, 0] == img[1, 1] == np.float32(65535 / IMAGE_SCALE)  # 16.5 and 33 both clip as stored
+    assert img[0, 1] == np.float32(1365 / IMAGE_SCALE) == dequantise(quantise(np.float32(1.0 / 3.0)))  # the store's rounding
+
+
+def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
+    """1.5 T steps by default, --max-steps otherwise; the table is written after every
+    rollout, and --resume keeps the finished rows and runs only the rest."""
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    import xspine_model.evaluate as evaluate
+    from xspine_data.errors import InputError
+
+    out = tmp_path / "e.parquet"
+    params = {"policy": "expert", "limit": 3}
+    rows = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=3, out=str(out), params=params)
+    t = evaluate.store_settings(__import__("xspine_data.store", fromlist=["Store"]).Store(tiny_store))[1].steps
+    assert all(r["max_steps"] == (3 * t) // 2 and r["steps"] == t - 1 for r in rows)
+    assert len(pd.read_parquet(out)) == 3
+    # an interrupted run: only the first row made it to disk
+    first = pq.read_table(out).slice(0, 1)
+    pq.write_table(first, out)
+    calls = []
+    real = evaluate.rollout
+    monkeypatch.setattr(evaluate, "rollout", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=3, out=str(out), resume=True, params=params)
+    assert len(calls) == 2 and len(again) == 3 and again[0]["seconds"] == first.column("seconds")[0].as_py()
+    with pytest.raises(InputError, match="other settings"):
+        evaluate.evaluate(str(tiny_store), "expert", split="all", limit=2, out=str(out), resume=True, params={"policy": "expert", "limit": 2})
+    short = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=1, max_steps=5)
+    assert short[0]["steps"] == 5 and short[0]["max_steps"] == 5 and short[0]["phase_reached"] == "navigation"

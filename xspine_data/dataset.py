@@ -7,7 +7,7 @@
     acts, mask = ep.window(17, 20)       # actions 17..36, zero-padded past the end, mask True where real
     sample = eps.sample(rng, horizon=20) # a random (episode, t) window
 
-Images are stored as uint16 (``stages.episodes.IMAGE_SCALE`` units per unit
+Images are stored as uint16 (``sim.quantise.IMAGE_SCALE`` units per unit
 of -ln(I/I0)) in chunks of 16 steps, so a window decodes one chunk (2 ms at
 256 px), never a whole episode. Actions, poses and
 phases are small and read once per opened episode.
@@ -21,7 +21,11 @@ from functools import cached_property
 import numpy as np
 
 from .errors import InputError
+from .sim.quantise import dequantise
 from .store import Store
+
+
+LANDMARKS: tuple[str, ...] = ("tip", "shaft", "entry", "target")
 
 
 class Episode:
@@ -60,11 +64,11 @@ class Episode:
         """(V, H, W) float32 -ln(I/I0) at step t."""
         if not 0 <= t < self.steps:
             raise IndexError(f"Expected a step in 0-{self.steps - 1} of episode {self.id}. Got {t} instead.")
-        return np.asarray(self._images[t], np.float32) / np.float32(self.scale)
+        return dequantise(self._images[t], self.scale)
 
     def images(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(n, V, H, W) float32 for steps start..stop-1."""
-        return np.asarray(self._images[start:stop], np.float32) / np.float32(self.scale)
+        return dequantise(self._images[start:stop], self.scale)
 
     def window(self, t: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """Actions t..t+horizon-1 (horizon, 11), zero past the end, and the mask of real steps."""
@@ -78,6 +82,26 @@ class Episode:
         """(V, n, 2) pixels (u, v) of world points (n, 3) in every view."""
         h = np.c_[points, np.ones(len(points))] @ self.projections.transpose(0, 2, 1)  # (V, n, 3)
         return h[..., :2] / h[..., 2:3]
+
+    def landmark_points(self, t: int, shaft_mm: float) -> np.ndarray:
+        """(4, 3) world RAS+ mm at step t, in ``LANDMARKS`` order: the cannula tip, the
+        shaft point ``shaft_mm`` behind it, and the episode's planned entry and target."""
+        pose = self.poses[t]
+        tip = pose[:3, 3]
+        return np.stack([tip, tip - shaft_mm * pose[:3, 2], np.asarray(self.attrs["entry_mm"], float), np.asarray(self.attrs["target_mm"], float)])
+
+    def landmarks(self, t: int, shaft_mm: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+        """Landmark labels at step t from the stored poses, plan and projection matrices
+        (no simulation): (V, 4, 2) float64 pixels (u, v) per view and ``LANDMARKS``
+        entry, and (V, 4) bool visible: in front of the source and inside the image
+        (pixel centres run 0..W-1, so the image spans -0.5..W-0.5)."""
+        pts = self.landmark_points(t, shaft_mm)
+        h = np.c_[pts, np.ones(len(pts))] @ self.projections.transpose(0, 2, 1)  # (V, 4, 3)
+        depth = h[..., 2]
+        uv = h[..., :2] / np.where(np.abs(depth) < 1e-9, 1e-9, depth)[..., None]
+        height, width = self._images.shape[-2:]
+        inside = (uv[..., 0] >= -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < height - 0.5)
+        return uv, inside & (depth > 0)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import uuid
 from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from .errors import SchedulerError
+from .threads import THREAD_VARS, cap_threads
 
 
 class Executor(Protocol):
@@ -33,21 +34,20 @@ class Executor(Protocol):
 
 
 class SerialExecutor:
-    """Runs tasks one after another in this process (``--workers 1``)."""
+    """Runs tasks one after another in this process (``--workers 1``), its thread pools
+    capped at ``XSPINE_THREADS`` (``threads.cap_threads``) like every other process."""
 
     workers = 1
 
     def map_unordered(self, fn, tasks, groups=None):
+        cap_threads()
         for i, args in enumerate(tasks):
             yield i, fn(*args)
 
 
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS", "NUMBA_NUM_THREADS")
-
-
 def _limit_threads() -> None:
     # Each worker is one unit of parallelism; BLAS/OpenMP threads on top would oversubscribe the cores.
-    for var in _THREAD_VARS:
+    for var in THREAD_VARS:
         os.environ[var] = "1"
 
 
@@ -102,18 +102,7 @@ def limit_task_threads() -> None:
     A Dask worker runs ``nthreads`` tasks at once in one process, and its
     environment was fixed when it started, so the pool's environment
     variables are not enough there."""
-    import sys
-
-    import numba
-
-    numba.set_num_threads(1)  # numba's count is per calling thread
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # the [dask] extra installs it; without it BLAS keeps its default
-        return
-    threadpool_limits(1)
+    cap_threads(1)
 
 
 def _dask_task(fn, anchor, *args):
@@ -182,7 +171,7 @@ class DaskExecutor:
         self.address, self._cluster, self.client = address, None, None
         try:
             if address.startswith("local:"):
-                env = {v: "1" for v in _THREAD_VARS}
+                env = {v: "1" for v in THREAD_VARS}
                 self._cluster = LocalCluster(n_workers=int(address.split(":", 1)[1]), threads_per_worker=1, processes=True, dashboard_address=None, env=env)
                 self.client = Client(self._cluster)
             else:

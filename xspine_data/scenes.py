@@ -13,6 +13,12 @@ stages stored and returns a ``sim.scene.Scene`` with the four views
   along the fitted vertebra frame's superior axis, crops round the mesh;
 - per-episode view offsets (``sim.carm.random_offsets``) if given.
 
+``observe(scene, pose, views, noise)`` is the one way images leave the
+simulator: quantised to the episode store's uint16 (``IMAGE_SCALE`` units
+per unit of -ln(I/I0), so clipped at 65535 / 4096 = 16) and read back, so
+rollouts see exactly what training saw (near end-on steel reaches about 33
+unclipped).
+
 A side whose plan has no axis (a rejected, unfitted vertebra) takes the
 other side's axis mirrored in the vertebra's sagittal plane; a vertebra
 with neither has no views (``InputError``).
@@ -27,10 +33,17 @@ import numpy as np
 from .config import VIEW_NAMES, SimParams
 from .errors import InputError
 from .sim.carm import carm_views, crop_camera, view_axes
+from .sim.quantise import IMAGE_SCALE, dequantise, quantise  # noqa: F401  (IMAGE_SCALE: part of this API)
 from .sim.projector import Camera, Volume
 from .sim.scene import Scene
 
 VIEWS: tuple[str, ...] = VIEW_NAMES  # ap, lat, ap-crop, lat-crop
+
+
+def observe(scene: Scene, pose: np.ndarray | None, views: tuple[str, ...], noise: np.random.Generator | None = None) -> np.ndarray:
+    """(V, H, W) float32 -ln(I/I0) of ``views`` with the cannula at ``pose``, exactly as an episode stores them."""
+    frames = scene.render(pose, noise)
+    return np.stack([dequantise(quantise(frames[v])) for v in views])
 
 
 @dataclass(frozen=True)

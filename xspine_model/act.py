@@ -27,11 +27,25 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
 from .config import ModelConfig
+from .data import ChunkDataset, Stats, compute_stats
 from .resnet import ResNet18
+
+Config = ModelConfig
+
+
+def train_stats(eps, cfg) -> Stats:
+    """Action and image statistics of the train episodes (``cfg``: the run config)."""
+    return compute_stats(eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
+
+
+def dataset(store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]) -> ChunkDataset:
+    """Training windows: images, the action chunk and its mask, the side."""
+    return ChunkDataset(store_root, split, cfg.model.views, cfg.model.chunk, stats, samples, seed, ids)
 
 
 def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
@@ -67,9 +81,13 @@ def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
 
 
 class ACT(nn.Module):
-    def __init__(self, cfg: ModelConfig):
+    """The ACT policy (``policy.KINDS["act"]``); ``stats`` normalise its inputs and outputs."""
+
+    def __init__(self, cfg: ModelConfig, stats: Stats | None = None):
         super().__init__()
-        self.cfg = cfg
+        self.cfg, self.stats = cfg, stats
+        self.views, self.horizon = cfg.views, cfg.chunk
+        self.loss_parts = ("l1", "kl")
         d = cfg.hidden
         self.backbone = ResNet18(cfg.backbone_width)
         self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
@@ -123,6 +141,34 @@ class ACT(nn.Module):
         memory = self.encoder(torch.cat([extra, tokens], dim=1))
         out = self.decoder(self.queries.weight[None].expand(b, -1, -1), memory)
         return self.head(out), mu, logvar
+
+
+    # -- the policy interface (policy.py) --
+    def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
+        """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows."""
+        pred, mu, logvar = self(batch["images"], batch["side"], batch["actions"], batch["mask"])
+        return act_loss(pred, batch["actions"], batch["mask"], mu, logvar, train.kl_weight)
+
+    def parameter_groups(self, train) -> list[dict]:
+        """The backbone at its own learning rate (ACT's recipe), the rest at ``lr``."""
+        backbone = [p for n, p in self.named_parameters() if n.startswith("backbone.")]
+        others = [p for n, p in self.named_parameters() if not n.startswith("backbone.")]
+        return [{"params": others, "lr": train.lr}, {"params": backbone, "lr": train.backbone_lr}]
+
+    def reset(self) -> None:
+        """ACT keeps no state between queries (the rollout's ensembler does)."""
+
+    @torch.no_grad()
+    def chunk(self, obs) -> np.ndarray:
+        """(chunk, 11) actions in physical units for one observation (z = 0)."""
+        self.eval()
+        device = next(self.parameters()).device
+        x = torch.from_numpy(self.stats.normalise_images(obs.images))[None]
+        pred, _, _ = self(x.to(device), torch.tensor([obs.side], device=device))
+        return self.stats.denormalise_actions(pred[0].cpu().numpy())
+
+
+Policy = ACT
 
 
 def act_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, dict]:

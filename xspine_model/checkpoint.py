@@ -1,11 +1,13 @@
-"""Checkpoints: safetensors weights with their config, statistics and dataset digest.
+"""Checkpoints of any policy kind: safetensors weights with their config, statistics and dataset digest.
 
 Nothing is ever unpickled: weights are safetensors, whose metadata (strings)
-carries the model config, the normalisation statistics, the digest of the
-train split and a format tag; optimizer state for resuming is a torch file
-read with ``weights_only=True``. A checkpoint is refused, with the reason,
-when it is not a safetensors file, lacks xspine metadata, or does not match
-what the caller asks for (action size, views).
+carries the policy kind, its model config, its statistics, the digest of
+the train split and a format tag; optimizer state for resuming is a torch
+file read with ``weights_only=True``. A checkpoint is refused, with the
+reason, when it is not a safetensors file, lacks xspine metadata, names an
+unknown kind, or does not match what the caller asks for (action size,
+views). Checkpoints written before policy kinds existed (format
+``xspine-act-1``) load as ACT.
 """
 
 from __future__ import annotations
@@ -15,22 +17,23 @@ from pathlib import Path
 
 from xspine_data.errors import ConfigError
 
-from .act import ACT
-from .config import ModelConfig
-from .data import Stats
+from .policy import kind_module
 
-FORMAT = "xspine-act-1"
+FORMAT = "xspine-policy-1"
+LEGACY = {"xspine-act-1": "act"}  # format -> kind, for checkpoints that do not name theirs
 
 
 class CheckpointError(ConfigError):
     """A checkpoint that cannot be used, and why."""
 
 
-def save(path: str | Path, model: ACT, stats: Stats, digest: str, extra: dict | None = None) -> None:
+def save(path: str | Path, model, stats, digest: str, extra: dict | None = None) -> None:
+    """Write ``model`` (any registered kind) with its ``stats`` (the kind's ``Stats``)."""
     from safetensors.torch import save_file
 
     meta = {
         "format": FORMAT,
+        "kind": model.cfg.kind,
         "model": json.dumps({**model.cfg.__dict__, "views": list(model.cfg.views)}),
         "stats": json.dumps(stats.to_dict()),
         "dataset_digest": digest,
@@ -41,8 +44,8 @@ def save(path: str | Path, model: ACT, stats: Stats, digest: str, extra: dict | 
     tmp.replace(path)
 
 
-def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int | None = None) -> tuple[ACT, Stats, dict]:
-    """(model in eval mode, stats, metadata) from a checkpoint, refusing mismatches."""
+def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int | None = None):
+    """(policy in eval mode, its stats, metadata) from a checkpoint, refusing mismatches."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file, safe_open
 
@@ -55,18 +58,25 @@ def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int
         tensors = load_file(str(p))
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{p}: not a readable safetensors checkpoint ({str(e).splitlines()[0]}).") from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{p}: not an xspine ACT checkpoint (format {meta.get('format')!r}, expected {FORMAT!r}).")
+    fmt = meta.get("format")
+    if fmt != FORMAT and fmt not in LEGACY:
+        raise CheckpointError(f"{p}: not an xspine policy checkpoint (format {fmt!r}, expected {FORMAT!r}).")
+    kind = meta.get("kind", LEGACY.get(fmt))
     try:
-        cfg = ModelConfig(**{**json.loads(meta["model"]), "views": tuple(json.loads(meta["model"])["views"])})
-        stats = Stats.from_dict(json.loads(meta["stats"]))
+        module = kind_module(kind)
+    except ConfigError as e:
+        raise CheckpointError(f"{p}: {e}") from None
+    try:
+        d = json.loads(meta["model"])
+        cfg = module.Config(**{**d, "kind": kind, "views": tuple(d["views"])})
+        stats = module.Stats.from_dict(json.loads(meta["stats"]))
     except (KeyError, TypeError, ValueError, ConfigError) as e:
         raise CheckpointError(f"{p}: damaged metadata ({e}).") from None
     if views is not None and tuple(views) != cfg.views:
         raise CheckpointError(f"{p}: trained on views {list(cfg.views)}; asked for {list(views)}.")
     if action_dim is not None and action_dim != cfg.action_dim:
         raise CheckpointError(f"{p}: predicts {cfg.action_dim}-D actions; asked for {action_dim}-D.")
-    model = ACT(cfg)
+    model = module.Policy(cfg, stats)
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as e:

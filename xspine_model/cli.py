@@ -41,17 +41,19 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
 def train(
     store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),
     out: str = typer.Option(..., "--out", "-o", help="Run folder (config, logs, checkpoints, loss plot)."),
-    config: str = typer.Option(None, "--config", "-c", help="ACT config TOML (pipelines/act-tiny.toml, pipelines/act-paper.toml; default: the study's sizes)."),
+    config: str = typer.Option(None, "--config", "-c", help="Run config TOML; [model] kind picks the policy (pipelines/landmarks.toml, act-tiny.toml, act-paper.toml; default: ACT at the study's sizes)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from RUN/checkpoints (last.safetensors + state.pt)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ):
-    """Train ACT on the store's train split, validating on val each epoch."""
+    """Train a policy (ACT or landmarks) on the store's train split, validating on val each epoch."""
     from xspine_data.errors import XspineError
+    from xspine_data.threads import cap_threads
 
     from .config import load_config
     from .train import train as run_training
 
     try:
+        cap_threads()
         cfg = load_config(config)
         summary = run_training(store, out, cfg, resume=resume, progress=progress)
     except (XspineError, KeyError) as e:
@@ -61,7 +63,7 @@ def train(
         return  # under torchrun only rank 0 reports
     typer.echo(
         f"trained {summary['parameters']:,} parameters for {summary['epoch'] + 1} epochs ({summary['step']} steps): "
-        f"train L1 {summary['train_l1']:.4f}, val loss {summary['val_loss']:.4f} (best {summary['best_val_loss']:.4f}); run {out}"
+        f"train loss {summary['train_loss']:.4f}, val loss {summary['val_loss']:.4f} (best {summary['best_val_loss']:.4f}); run {out}"
     )
 
 
@@ -70,7 +72,7 @@ def eval_(
     run: str = typer.Argument(None, help="Run folder (its best checkpoint) or a checkpoint file; needed for --policy act."),
     store: str = typer.Option(..., "--store", "-s", help="Store with plans (and episodes: their imaging settings are used)."),
     out: str = typer.Option(..., "--out", "-o", help="Evaluation table (.parquet), one row per rollout."),
-    policy: str = typer.Option("act", "--policy", help="act | expert | noisy-expert:K (entry offset K mm)."),
+    policy: str = typer.Option(None, "--policy", help="expert | noisy-expert:K (entry offset K mm) | a kind (act, landmarks; checked against RUN). Default: RUN's policy."),
     split: str = typer.Option("test", "--split", help="train | val | test | all."),
     dataset: str = typer.Option(None, "--dataset", help="Only this dataset's subjects (e.g. an unseen fractured set)."),
     init: str = typer.Option(None, "--init", help="random | center (the study's ablation); default: what the store's episodes used."),
@@ -80,33 +82,71 @@ def eval_(
     lock_insertion: bool = typer.Option(False, "--lock-insertion", help="Freeze translation and rotation once insertion starts."),
     seed: int = typer.Option(0, "--seed", help="Seeds the cases (views, start), the same for every policy."),
     limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
+    max_steps: int = typer.Option(None, "--max-steps", min=0, help="Step budget per rollout (default 1.5 T; the expert uses T - 1)."),
+    replay: bool = typer.Option(False, "--replay", help="Roll out from each stored episode's own start and view offsets (what training saw)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted eval into the same --out (same settings): finished rollouts are kept."),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
-    """Roll a policy out on a split's planned trajectories in the simulator and grade each rollout (Gertzbein-Robbins)."""
+    """Roll a policy out on a split's planned trajectories in the simulator and grade each rollout (Gertzbein-Robbins).
+
+    The table is rewritten after every rollout, so an interrupted eval keeps what it finished."""
     import pandas as pd
 
     from xspine_data.errors import XspineError
+    from xspine_data.threads import cap_threads
 
-    from .evaluate import evaluate, write_table
+    from .evaluate import evaluate
 
     if init is not None and init not in ("random", "center"):
         typer.secho(f"error: expected --init random or center. Got {init!r} instead", fg="red", err=True)
         raise typer.Exit(1)
+    if init is not None and replay:
+        typer.secho("error: --replay starts from the stored episodes; leave out --init", fg="red", err=True)
+        raise typer.Exit(1)
+    params = {"policy": policy, "split": split, "dataset": dataset, "init": init, "repeats": repeats, "query_every": query_every, "ensemble_m": m,
+              "lock_insertion": lock_insertion, "seed": seed, "run": run, "limit": limit, "max_steps": max_steps, "replay": replay}  # fmt: skip
     try:
-        rows = evaluate(store, policy, split, init, run, seed, repeats, query_every, m, lock_insertion, limit, progress, dataset)
+        cap_threads()
+        rows = evaluate(store, policy, split, init, run, seed, repeats, query_every, m, lock_insertion, limit, progress, dataset,
+                        max_steps=max_steps, replay=replay, out=out, resume=resume, params=params)  # fmt: skip
     except (XspineError, KeyError, FileNotFoundError) as e:
         typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
         raise typer.Exit(1)
-    params = {"policy": policy, "split": split, "dataset": dataset, "init": init, "repeats": repeats, "query_every": query_every, "ensemble_m": m, "lock_insertion": lock_insertion, "seed": seed, "run": run}
-    write_table(rows, out, params)
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)
     ok = df[df.inserted]
     typer.echo(
-        f"{len(df)} rollouts ({policy}, {split}, {df['init'].iloc[0]}): acceptable {100 * df.acceptable.mean():.1f} % ("
+        f"{len(df)} rollouts ({df['policy'].iloc[0]}, {split}, {df['init'].iloc[0]}, {df.steps.mean():.1f} of {df.max_steps.iloc[0]} steps): acceptable {100 * df.acceptable.mean():.1f} % ("
         + ", ".join(f"{g} {100 * v:.1f}" for g, v in dist.items())
         + f"); entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
     )
+
+
+@app.command()
+def diagnose(
+    run: str = typer.Argument(..., help="Run folder (its best checkpoint) or a checkpoint file."),
+    store: str = typer.Option(..., "--store", "-s", help="Store with episodes and splits."),
+    split: str = typer.Option("val", "--split", help="The held-out split to compare with train."),
+    out: str = typer.Option(..., "--out", "-o", help="Folder for the Parquet tables and PNGs."),
+    frames: int = typer.Option(200, "--frames", min=1, help="Random frames per split."),
+    seed: int = typer.Option(0, "--seed"),
+):
+    """Open-loop errors per action dimension and phase against predicting the mean; the landmark policy's pixel and 3-D errors."""
+    from xspine_data.errors import XspineError
+    from xspine_data.threads import cap_threads
+
+    from .diagnose import diagnose as run_diagnose
+    from .diagnose import summaries
+
+    try:
+        cap_threads()
+        tables = run_diagnose(run, store, split, out, frames, seed)
+    except (XspineError, KeyError, FileNotFoundError) as e:
+        typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
+        raise typer.Exit(1)
+    for name, df in summaries(tables).items():
+        typer.echo(f"{name}:\n{df.round(3).to_string()}\n")
+    typer.echo(f"wrote {out}")
 
 
 @app.command()

@@ -1,7 +1,9 @@
-"""ACT configs (TOML): ``[model]`` and ``[train]``, frozen and validated.
+"""Run configs (TOML): ``[model]`` and ``[train]``, frozen and validated.
 
-Unknown keys are errors naming the file and the key. Defaults are the
-study's / ACT's (REFERENCE.md "ACT facts"); ``pipelines/act-paper.toml``
+``[model] kind`` picks the policy (``policy.KINDS``: ``act`` by default,
+``landmarks``); the rest of ``[model]`` is that kind's ``Config``. Unknown
+keys are errors naming the file and the key. ACT's defaults are the
+study's / ACT's (see docs/policies.md); ``pipelines/act-paper.toml``
 spells them out and ``pipelines/act-tiny.toml`` is the CI size.
 """
 
@@ -28,6 +30,7 @@ class ModelConfig:
     latent : CVAE latent size; chunk : actions predicted per query (H).
     dropout : transformer dropout."""
 
+    kind: str = "act"
     views: tuple = VIEW_NAMES
     backbone_width: int = 64
     hidden: int = 512
@@ -42,6 +45,8 @@ class ModelConfig:
     action_dim: int = ACTION_DIM
 
     def __post_init__(self):
+        if self.kind != "act":
+            raise ConfigError(f"Expected kind = \"act\" for ACT's model config. Got {self.kind!r} instead.")
         object.__setattr__(self, "views", canonical_views(self.views, "model views"))
         for name, lo in (("backbone_width", 4), ("hidden", 8), ("feedforward", 8), ("heads", 1), ("encoder_layers", 1), ("decoder_layers", 1), ("vae_layers", 1), ("latent", 1), ("chunk", 1)):
             v = getattr(self, name)
@@ -101,9 +106,11 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class ActConfig:
+class RunConfig:
+    """name; model : the policy kind's config (``ModelConfig`` for ACT); train."""
+
     name: str = "act"
-    model: ModelConfig = field(default_factory=ModelConfig)
+    model: object = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def to_dict(self) -> dict:
@@ -115,13 +122,19 @@ class ActConfig:
         return json.dumps(self.to_dict(), indent=1, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict, source: str = "<dict>") -> "ActConfig":
+    def from_dict(cls, d: dict, source: str = "<dict>") -> "RunConfig":
+        from .policy import kind_module
+
         known = {"name", "model", "train"}
         extra = set(d) - known
         if extra:
             raise ConfigError(f"{source}: unknown key(s) {sorted(extra)}. Expected {sorted(known)}.")
         parts = {}
-        for key, kind in (("model", ModelConfig), ("train", TrainConfig)):
+        try:
+            model_kind = kind_module(d.get("model", {}).get("kind", "act")).Config
+        except ConfigError as e:
+            raise ConfigError(f"{source}: [model] {e}") from None
+        for key, kind in (("model", model_kind), ("train", TrainConfig)):
             table = d.get(key, {})
             names = {f.name for f in dataclasses.fields(kind)}
             bad = set(table) - names
@@ -134,10 +147,10 @@ class ActConfig:
         return cls(name=str(d.get("name", "act")), **parts)
 
 
-def load_config(path: str | Path | None) -> ActConfig:
-    """A TOML config (None: the defaults, i.e. the study's sizes)."""
+def load_config(path: str | Path | None) -> RunConfig:
+    """A TOML config (None: the defaults, i.e. ACT at the study's sizes)."""
     if path is None:
-        return ActConfig()
+        return RunConfig()
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"Expected a config file. Got {p}, which does not exist.")
@@ -145,4 +158,4 @@ def load_config(path: str | Path | None) -> ActConfig:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML ({e}).") from None
-    return ActConfig.from_dict(data, str(p))
+    return RunConfig.from_dict(data, str(p))

@@ -1,6 +1,8 @@
 """``xspine-model eval``: roll a policy out on a split's planned trajectories and grade it.
 
-One rollout per accepted trajectory (x ``repeats``) of the split's subjects.
+One rollout per accepted trajectory (x ``repeats``) of the split's subjects,
+or, with ``replay``, one per stored episode from its own start and view
+offsets (what the policy was trained on, for memorisation checks).
 The imaging and motion settings are those the store's episodes were built
 with (their ``[sim]`` and ``[episodes]`` params), so a policy is evaluated
 in the world it was trained in. Each rollout's generator is seeded from
@@ -11,14 +13,17 @@ The table (DESIGN.md "Evaluation table"), one row per rollout: run,
 checkpoint digest, policy, split, subject, dataset, level, side,
 trajectory, repeat, init, inputs (views), seed, grade, acceptable,
 breach_mm, breach direction, extra_pedicular, inserted, entry_mm,
-angle_deg, depth_mm, steps, post-insertion updates, reached_depth.
+angle_deg, depth_mm, steps (used) and max_steps (the budget), the
+furthest phase reached, post-insertion updates, reached_depth.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,24 +39,35 @@ from xspine_data.sim.scene import Scene
 from xspine_data.store import Store
 
 from .grading import grade
-from .rollout import ActPolicy, ExpertPolicy, NoisyExpert, Target, initial_pose, rollout
+from .policy import KINDS
+from .rollout import ExpertPolicy, NoisyExpert, Target, initial_pose, rollout
 
 
-def make_policy(spec: str, run: str | None):
+def make_policy(spec: str | None, run: str | None):
+    """A reference policy (expert, noisy-expert:K) or the trained policy of ``run``
+    (a run folder: its best checkpoint, or a checkpoint file); a kind named in
+    ``spec`` must be the checkpoint's."""
     if spec == "expert":
         return ExpertPolicy()
-    if spec.startswith("noisy-expert:"):
+    if spec and spec.startswith("noisy-expert:"):
         try:
             k = float(spec.split(":", 1)[1])
         except ValueError:
-            raise InputError(f"expected --policy noisy-expert:K with K in mm. Got {spec!r}") from None
+            raise InputError(f"expected noisy-expert:K with K in mm. Got {spec!r}") from None
         return NoisyExpert(k)
-    if spec == "act":
-        if not run:
-            raise InputError("--policy act needs a RUN folder or checkpoint")
-        p = Path(run)
-        return ActPolicy(str(p / "checkpoints" / "best.safetensors") if p.is_dir() else str(p))
-    raise InputError(f"expected --policy act, expert or noisy-expert:K. Got {spec!r}")
+    if spec is not None and spec not in KINDS:
+        raise InputError(f"expected a policy kind ({', '.join(KINDS)}), expert or noisy-expert:K. Got {spec!r}")
+    if not run:
+        raise InputError(f"policy {spec or 'trained'} needs a RUN folder or checkpoint")
+    from .checkpoint import CheckpointError, load
+
+    p = Path(run)
+    path = p / "checkpoints" / "best.safetensors" if p.is_dir() else p
+    policy, _, meta = load(path)
+    if spec is not None and policy.cfg.kind != spec:
+        raise CheckpointError(f"{path}: a {policy.cfg.kind} checkpoint; asked for policy {spec!r}")
+    policy.name, policy.meta = policy.cfg.kind, meta
+    return policy
 
 
 def store_settings(store: Store) -> tuple[SimParams, EpisodeParams]:
@@ -69,12 +85,60 @@ def _seed(seed: int, trajectory: str, repeat: int) -> int:
     return int(hashlib.sha256(f"{seed}/{trajectory}/{repeat}".encode()).hexdigest()[:16], 16)
 
 
-def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str | None = None, run: str | None = None, seed: int = 0, repeats: int = 1,
+@dataclass
+class Case:
+    """One rollout to run: a trajectory row, its repeat, views and start (world RAS+ mm)."""
+
+    row: dict
+    repeat: int
+    seed: int
+    offsets: dict
+    start: np.ndarray
+    noise_seed: object
+
+
+def cases(store: Store, rows: list[dict], repeats: int, seed: int, init: str, sim: SimParams, ep: EpisodeParams, targets) -> list[Case]:
+    """Fresh cases: view offsets and start seeded by (seed, trajectory, repeat), the same for every policy."""
+    out = []
+    for r in rows:
+        for rep in range(repeats):
+            s = _seed(seed, r["trajectory"], rep)
+            rng = np.random.default_rng(s)
+            offsets = random_offsets(rng, sim.carm)
+            out.append(Case(r, rep, s, offsets, initial_pose(rng, targets(r), ep, init), [s, 2]))
+    return out
+
+
+def replay_cases(store: Store, rows: list[dict], split: str) -> list[Case]:
+    """One case per stored episode of the trajectories: its own start, view offsets and noise."""
+    from xspine_data.dataset import Episodes
+
+    eps = Episodes(store)
+    by_traj: dict = {}
+    for e in eps.rows.values():
+        by_traj.setdefault(e["trajectory"], []).append(e)
+    out = []
+    for r in rows:
+        for e in sorted(by_traj.get(r["trajectory"], []), key=lambda e: e["repeat"]):
+            ep = eps.open(e["episode"])
+            seed = int(e["key"][:16], 16)  # the episode's own generator (stages.episodes)
+            out.append(Case(r, int(e["repeat"]), seed, dict(ep.attrs["offsets"]), ep.poses[0].copy(), [seed, 1]))
+    if not out:
+        raise InputError(f"no episodes of the accepted trajectories in split {split!r} to replay", file=store.table_path("episodes"))
+    return out
+
+
+def evaluate(store_root: str, policy_spec: str | None, split: str = "test", init: str | None = None, run: str | None = None, seed: int = 0, repeats: int = 1,
              query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, limit: int | None = None, progress: bool = False,
-             dataset: str | None = None) -> list[dict]:
+             dataset: str | None = None, max_steps: int | None = None, replay: bool = False, out: str | None = None, resume: bool = False,
+             params: dict | None = None) -> list[dict]:
+    """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
+    rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
+    table already holds, if it was written with the same ``params``."""
     store = Store(store_root)
     sim, ep = store_settings(store)
-    init = init or ep.init  # the start the store's episodes used, unless asked otherwise
+    init = "replay" if replay else (init or ep.init)  # the start the store's episodes used, unless asked otherwise
+    steps = max_steps if max_steps is not None else (3 * ep.steps) // 2
     policy = make_policy(policy_spec, run)
     views = tuple(policy.views) if hasattr(policy, "views") else ep.views
     table = store.read_table("trajectories")
@@ -88,17 +152,34 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str |
     by_vertebra: dict = {}
     for r in table.to_pylist():
         by_vertebra.setdefault((r["subject"], r["level"]), {})[r["side"]] = r
-    run_name = Path(run).name if run else policy_spec
+    frames: dict = {}
+
+    def frame_of(r):
+        key = (r["subject"], r["level"])
+        if key not in frames:
+            frames[key] = vertebra_frame(store, r["subject"], r["level"], by_vertebra[key])
+        return frames[key]
+
+    def target_of(r):
+        vf = frame_of(r)
+        return Target(r["trajectory"], r["side"], np.array(r["entry_mm"]), np.array(r["target_mm"]), vf.right, vf.isocentre, vf.ap_beam)
+
+    todo = replay_cases(store, rows, split) if replay else cases(store, rows, repeats, seed, init, sim, ep, target_of)
+    params = params or {}
+    done_rows = _resumed(out, params) if (resume and out) else []
+    finished = {(r["trajectory"], int(r["repeat"])) for r in done_rows}
+    todo = [c for c in todo if (c.row["trajectory"], c.repeat) not in finished]
+    run_name = Path(run).name if run else policy.name
     digest = getattr(policy, "meta", {}).get("dataset_digest", "")
-    out, volumes, surfaces = [], {}, {}
+    result, volumes, surfaces = list(done_rows), {}, {}
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(rows) * repeats, desc=f"eval {policy.name}", unit="rollout")
-    for r in rows:
-        sides = by_vertebra[(r["subject"], r["level"])]
-        vf = vertebra_frame(store, r["subject"], r["level"], sides)
+        bar = tqdm(total=len(todo), desc=f"eval {policy.name}", unit="rollout")
+    for case in todo:
+        r = case.row
+        vf = frame_of(r)
         if r["import_key"] not in volumes:
             volumes.clear()
             volumes[r["import_key"]] = load_volume(store, r["subject"], r["import_key"])
@@ -108,33 +189,44 @@ def evaluate(store_root: str, policy_spec: str, split: str = "test", init: str |
             plan = store.open_object("plan", r["key"])
             surfaces = {key: (BoneSurface(np.asarray(g[f"meshes/{r['level']}/vertices"][...]), np.asarray(g[f"meshes/{r['level']}/faces"][...])), np.asarray(plan["pose"][...]), plan)}
         surface, vpose, plan = surfaces[key]
-        tgt = Target(r["trajectory"], r["side"], np.array(r["entry_mm"]), np.array(r["target_mm"]), vf.right, vf.isocentre, vf.ap_beam)
+        tgt = target_of(r)
         isthmus = None
         if r["isthmus_found"] and f"isthmus/{r['side']}" in plan:
             isthmus = (np.asarray(plan[f"isthmus/{r['side']}"][...]), np.array(r["isthmus_centre_mm"]), np.array(r["isthmus_normal"]))
-        for rep in range(repeats):
-            s = _seed(seed, r["trajectory"], rep)
-            rng = np.random.default_rng(s)
-            offsets = random_offsets(rng, sim.carm)
-            start = initial_pose(rng, tgt, ep, init)
-            cams = cameras(vf, sim, offsets, views)
-            scene = Scene(volumes[r["import_key"]], cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
-            policy.reset(start, tgt, ep, np.random.default_rng([s, 1]))
-            t0 = time.perf_counter()
-            res = rollout(scene, views, policy, start, tgt, ep.steps, query_every, m, lock_insertion, noise=np.random.default_rng([s, 2]))
-            g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
-            out.append({
-                "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": r.get("split") or "", "subject": r["subject"], "dataset": r["dataset"],
-                "level": r["level"], "side": r["side"], "trajectory": r["trajectory"], "repeat": rep, "init": init, "inputs": ",".join(views), "seed": s,
-                "grade": g.grade, "acceptable": g.acceptable, "breach_mm": g.breach_mm, "breach_direction": g.direction, "extra_pedicular": g.extra_pedicular,
-                "inserted": g.inserted, "entry_mm": g.entry_mm, "angle_deg": g.angle_deg, "depth_mm": g.depth_mm, "steps": res.steps,
-                "post_insertion_updates": res.post_insertion_updates, "reached_depth": res.reached_depth, "seconds": time.perf_counter() - t0,
-            })
-            if bar is not None:
-                bar.update(1)
+        cams = cameras(vf, sim, case.offsets, views)
+        scene = Scene(volumes[r["import_key"]], cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
+        if hasattr(policy, "script"):  # a reference policy: scripted from the plan
+            policy.script(case.start, tgt, ep, np.random.default_rng([case.seed, 1]))
+        t0 = time.perf_counter()
+        res = rollout(scene, views, policy, case.start, tgt, steps, query_every, m, lock_insertion, noise=np.random.default_rng(case.noise_seed))
+        g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
+        result.append({
+            "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": r.get("split") or "", "subject": r["subject"], "dataset": r["dataset"],
+            "level": r["level"], "side": r["side"], "trajectory": r["trajectory"], "repeat": case.repeat, "init": init, "inputs": ",".join(views), "seed": case.seed,
+            "grade": g.grade, "acceptable": g.acceptable, "breach_mm": g.breach_mm, "breach_direction": g.direction, "extra_pedicular": g.extra_pedicular,
+            "inserted": g.inserted, "entry_mm": g.entry_mm, "angle_deg": g.angle_deg, "depth_mm": g.depth_mm, "steps": res.steps, "max_steps": steps,
+            "phase_reached": res.phase, "post_insertion_updates": res.post_insertion_updates, "reached_depth": res.reached_depth, "seconds": time.perf_counter() - t0,
+        })  # fmt: skip
+        if out:
+            write_table(result, out, params)
+        if bar is not None:
+            bar.update(1)
     if bar is not None:
         bar.close()
-    return out
+    return result
+
+
+def _resumed(path: str, params: dict) -> list[dict]:
+    """The rows of an earlier, interrupted eval into ``path`` (none if there is no table)."""
+    if not Path(path).exists():
+        return []
+    t = pq.read_table(path)
+    meta = t.schema.metadata or {}
+    earlier = json.loads(meta.get(b"xspine.params", b"{}"))
+    if earlier != json.loads(json.dumps(params)):
+        changed = sorted(k for k in set(earlier) | set(params) if earlier.get(k) != params.get(k))
+        raise InputError(f"cannot resume: the table was written with other settings ({', '.join(changed)}); write to a new file", file=path)
+    return t.to_pylist()
 
 
 _cat = pa.dictionary(pa.int32(), pa.string())
@@ -144,15 +236,19 @@ EVAL_SCHEMA = pa.schema(
         ("level", _cat), ("side", _cat), ("trajectory", pa.string()), ("repeat", pa.int32()), ("init", _cat), ("inputs", _cat),
         ("seed", pa.uint64()), ("grade", _cat), ("acceptable", pa.bool_()), ("breach_mm", pa.float64()), ("breach_direction", _cat),
         ("extra_pedicular", pa.bool_()), ("inserted", pa.bool_()), ("entry_mm", pa.float64()), ("angle_deg", pa.float64()),
-        ("depth_mm", pa.float64()), ("steps", pa.int32()), ("post_insertion_updates", pa.int32()), ("reached_depth", pa.bool_()),
+        ("depth_mm", pa.float64()), ("steps", pa.int32()), ("max_steps", pa.int32()), ("phase_reached", _cat),
+        ("post_insertion_updates", pa.int32()), ("reached_depth", pa.bool_()),
         ("seconds", pa.float64()),
     ]
 )  # fmt: skip
 
 
 def write_table(rows: list[dict], path: str, params: dict) -> None:
-    """The evaluation table (``EVAL_SCHEMA``; the eval's params in the metadata)."""
+    """The evaluation table (``EVAL_SCHEMA``; the eval's params in the metadata), replaced atomically."""
     t = pa.Table.from_pylist(rows, schema=EVAL_SCHEMA)
     t = t.replace_schema_metadata({b"xspine.table": b"eval", b"xspine.params": json.dumps(params).encode()})
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(t, path)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    pq.write_table(t, tmp)
+    os.replace(tmp, p)

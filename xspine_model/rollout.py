@@ -2,23 +2,28 @@
 
 One rollout of a planned trajectory: seeded view offsets and start (as
 episode synthesis draws them), then per step: render the views at the
-current pose (the anatomy is cached; only the cannula is composited),
-query the policy every ``query_every`` steps for a chunk, combine the
-chunks' predictions for this step (``ensemble.TemporalEnsembler``), apply
-the first aggregated action (``motion.apply_action``). It stops after T
-steps or once the insertion reaches the planned depth. Options: lock
-translation and rotation once insertion starts (the study's proposed
-safeguard); pose updates after insertion started are counted either way.
+current pose exactly as episodes store them (``scenes.observe``: the
+anatomy is cached, the cannula composited, the image quantised and
+clipped as stored), query the policy every ``query_every`` steps for a
+chunk, combine the chunks' predictions for this step
+(``ensemble.TemporalEnsembler``), apply the first aggregated action
+(``motion.apply_action``). It stops after ``steps`` steps (eval's
+``--max-steps``, 1.5 T by default: the expert needs T - 1), when a policy
+that stops itself says it is done (the landmark policy, at its estimated
+depth), or, for the others, once the insertion reaches the planned depth.
+Options: lock translation and rotation once insertion starts (the study's
+proposed safeguard); pose updates after insertion started are counted
+either way.
 
-Policies map (step, images (V, H, W), side, pose) to a chunk (H, 11) in
-physical units:
+A learned policy sees a ``policy.Observation`` only (images, projection
+matrices, side): never the plan or the pose. The reference policies are
+scripted from the plan, which ``script`` hands them before the rollout:
 
 - ``ExpertPolicy``: replays the expert motion from the rollout's start
   (what episode synthesis records), so simulator and grader can be checked
   without learning;
 - ``NoisyExpert(k)``: the expert aiming at a plan shifted sideways by k mm
-  (a parallel path), so acceptance must fall as k grows;
-- ``ActPolicy``: a trained checkpoint (z = 0).
+  (a parallel path), so acceptance must fall as k grows.
 """
 
 from __future__ import annotations
@@ -28,9 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from xspine_data.config import EpisodeParams
-from xspine_data.motion import INSERTION, apply_action, center_initial_pose, encode_actions, expert_poses, frame, phase_steps, random_initial_pose
+from xspine_data.motion import INSERTION, PHASES, apply_action, center_initial_pose, encode_actions, expert_poses, frame, phase_steps, random_initial_pose
+from xspine_data.scenes import observe
 
 from .ensemble import TemporalEnsembler, harden
+from .policy import Observation
 
 
 @dataclass
@@ -71,16 +78,22 @@ def expert_actions(start: np.ndarray, entry: np.ndarray, target: np.ndarray, rig
 
 
 class ExpertPolicy:
+    """The scripted expert (a reference, not a learned policy: it is given the plan)."""
+
     name = "expert"
 
     def __init__(self, horizon: int = 20):
         self.horizon = horizon
         self.actions: np.ndarray | None = None
 
-    def reset(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
+    def script(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
         self.actions = expert_actions(start, tgt.entry, tgt.target, tgt.right, tgt.side, ep)
 
-    def chunk(self, t: int, images, side: int, pose: np.ndarray) -> np.ndarray:
+    def reset(self) -> None:
+        pass
+
+    def chunk(self, obs: Observation) -> np.ndarray:
+        t = obs.t
         out = np.repeat(self.actions[-1:], self.horizon, axis=0)  # past the end: the stop
         part = self.actions[t : t + self.horizon]
         out[: len(part)] = part
@@ -95,7 +108,7 @@ class NoisyExpert(ExpertPolicy):
         self.offset_mm = float(offset_mm)
         self.name = f"noisy-expert:{offset_mm:g}"
 
-    def reset(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
+    def script(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
         a = tgt.axis
         u = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
         u /= np.linalg.norm(u)
@@ -105,24 +118,6 @@ class NoisyExpert(ExpertPolicy):
         self.actions = expert_actions(start, tgt.entry + shift, tgt.target + shift, tgt.right, tgt.side, ep)
 
 
-class ActPolicy:
-    def __init__(self, checkpoint_path: str):
-        from .checkpoint import load
-
-        self.model, self.stats, self.meta = load(checkpoint_path)
-        self.views = self.model.cfg.views
-        self.horizon = self.model.cfg.chunk
-        self.name = "act"
-
-    def reset(self, start, tgt, ep, rng) -> None:
-        pass
-
-    def chunk(self, t: int, images: np.ndarray, side: int, pose: np.ndarray) -> np.ndarray:
-        from .train import predict
-
-        return predict(self.model, self.stats, images, side)
-
-
 @dataclass
 class RolloutResult:
     final_pose: np.ndarray
@@ -130,23 +125,31 @@ class RolloutResult:
     steps: int
     post_insertion_updates: int
     reached_depth: bool
+    phase: str = PHASES[0]  # the furthest phase the executed actions reached
 
 
 def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Target, steps: int, query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, tol: float = 1e-6, noise: np.random.Generator | None = None) -> RolloutResult:
     """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
-    ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered)."""
+    ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered).
+    ``tgt`` ends the rollout at the planned depth for policies that do not stop themselves
+    and measures the depth reached; it never reaches the policy."""
     side = 0 if tgt.side == "left" else 1
+    stops_itself = hasattr(policy, "done")
+    policy.reset()
     ens = TemporalEnsembler(policy.horizon, m)
+    projections = np.stack([scene.cameras[v].P for v in views]) if scene is not None else None
     pose, poses = start.copy(), [start.copy()]
-    inserting, updates, reached = False, 0, False
+    inserting, updates, reached, furthest = False, 0, False, 0
     length = float(np.linalg.norm(tgt.target - tgt.entry))
     taken = 0
     for t in range(steps):
         if t % query_every == 0:
-            frames = scene.render(pose, noise)
-            images = np.stack([frames[v] for v in views])
-            ens.add(policy.chunk(t, images, side, pose))
+            obs = Observation(t, observe(scene, pose, views, noise), projections, tuple(views), side)
+            ens.add(policy.chunk(obs))
+        if stops_itself and policy.done:
+            break
         a = harden(ens.pop(), side)
+        furthest = max(furthest, int(np.argmax(a[7:10])))
         if a[7 + INSERTION] == 1.0:
             inserting = True
         if inserting:
@@ -157,7 +160,8 @@ def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Targe
         pose = apply_action(pose, a)
         poses.append(pose.copy())
         taken = t + 1
-        if inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
-            reached = True
+        depth_reached = inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6
+        reached = reached or bool(depth_reached)
+        if depth_reached and not stops_itself:
             break
-    return RolloutResult(pose, np.stack(poses), taken, updates, reached)
+    return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest])

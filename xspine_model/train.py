@@ -1,8 +1,9 @@
 """Training ACT on an episode store: a run folder a person can read.
 
-    RUN/config.json          the ActConfig (and the store it trained on)
+    RUN/config.json          the RunConfig (and the store it trained on)
     RUN/stats.json           normalisation statistics (train split only)
-    RUN/log.csv              per epoch: step, train loss / L1 / KL, val loss / L1, lr, seconds
+    RUN/log.csv              per epoch: step, train and val loss and the kind's loss parts
+                             (ACT: l1, kl; landmarks: px, ce, vis), lr, seconds
     RUN/tensorboard/        the same scalars, when tensorboard is installed
     RUN/loss.png             the curves
     RUN/checkpoints/last.safetensors, best.safetensors (lowest val loss)
@@ -11,7 +12,8 @@
 
 AdamW with its own backbone learning rate, gradient clipping, a cosine (or
 constant) schedule with warmup, validation each epoch, seeded. Data come
-from ``data.ChunkDataset`` through a DataLoader (workers, prefetch).
+from the kind's ``dataset`` through a DataLoader (workers, prefetch); the
+loss, the parameter groups and the statistics come from the kind too.
 Several processes (``torchrun --nproc_per_node N``) train data-parallel
 through DistributedDataParallel (gloo on CPU, NCCL on CUDA); each rank
 takes every N-th sample and rank 0 writes the run folder.
@@ -26,7 +28,6 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from xspine_data.store import Store
@@ -34,9 +35,10 @@ from xspine_data.store import Store
 from xspine_data.dataset import Episodes
 
 from . import checkpoint
-from .act import ACT, act_loss, parameter_count
-from .config import ActConfig
-from .data import ChunkDataset, Stats, compute_stats, dataset_digest
+from .act import parameter_count
+from .config import RunConfig
+from .data import ChunkDataset, dataset_digest
+from .policy import build, kind_module
 
 
 def _device(name: str) -> torch.device:
@@ -64,7 +66,7 @@ class _Shard(torch.utils.data.Sampler):
         return len(self.idx)
 
 
-def _loader(ds: ChunkDataset, cfg: ActConfig, rank: int, world: int) -> torch.utils.data.DataLoader:
+def _loader(ds: ChunkDataset, cfg: RunConfig, rank: int, world: int) -> torch.utils.data.DataLoader:
     workers = cfg.train.workers
     return torch.utils.data.DataLoader(
         ds,
@@ -81,7 +83,7 @@ def _loader(ds: ChunkDataset, cfg: ActConfig, rank: int, world: int) -> torch.ut
     )
 
 
-def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episodes: list[str] | None = None, progress: bool = True) -> dict:
+def train(store_root: str, out: str, cfg: RunConfig, resume: bool = False, episodes: list[str] | None = None, progress: bool = True) -> dict:
     """Train; returns the final summary (also in RUN/summary.json). ``episodes``
     restricts the train split to those ids (and validates on them too: overfitting tests)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -98,6 +100,7 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
     if rank == 0:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.train.seed)
+    kind = kind_module(cfg.model.kind)
     store = Store(store_root)
     train_eps = Episodes(store, split="train" if episodes is None else None)
     if episodes is not None:
@@ -114,16 +117,13 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
                 f"{ckpt_dir / 'last.safetensors'}: trained on dataset {meta.get('dataset_digest', '?')[:12]}, the store's train split is now {digest[:12]}; start a new run"
             )
     else:
-        stats = compute_stats(train_eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
-    m = cfg.model
-    train_ds = ChunkDataset(store_root, "train" if episodes is None else None, m.views, m.chunk, stats, cfg.train.samples_per_epoch, cfg.train.seed, train_eps.ids)
+        stats = kind.train_stats(train_eps, cfg)
+    train_ds = kind.dataset(store_root, "train" if episodes is None else None, cfg, stats, cfg.train.samples_per_epoch, cfg.train.seed, train_eps.ids)
     val_ids = Episodes(store, split="val").ids if episodes is None else train_eps.ids
-    val_ds = ChunkDataset(store_root, "val" if episodes is None else None, m.views, m.chunk, stats, cfg.train.val_samples, cfg.train.seed + 1, val_ids) if val_ids else None
+    val_ds = kind.dataset(store_root, "val" if episodes is None else None, cfg, stats, cfg.train.val_samples, cfg.train.seed + 1, val_ids) if val_ids else None
 
-    model = ACT(m).to(device)
-    backbone = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
-    others = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
-    opt = torch.optim.AdamW([{"params": others, "lr": cfg.train.lr}, {"params": backbone, "lr": cfg.train.backbone_lr}], weight_decay=cfg.train.weight_decay)
+    model = build(cfg.model, stats).to(device)
+    opt = torch.optim.AdamW(model.parameter_groups(cfg.train), weight_decay=cfg.train.weight_decay)
     steps_per_epoch = math.ceil(cfg.train.samples_per_epoch / (cfg.train.batch * world))
     total = steps_per_epoch * cfg.train.epochs
 
@@ -145,12 +145,14 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
         torch.set_rng_state(state["rng"].cpu())
         if device.type == "cuda" and "cuda_rng" in state:
             torch.cuda.set_rng_state(state["cuda_rng"].cpu(), device)
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    net = _Loss(model, cfg.train)  # the loss through forward, so that DDP's hooks see it
+    net = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     if rank == 0:
         (run / "config.json").write_text(json.dumps({**cfg.to_dict(), "store": str(store_root), "dataset_digest": digest, "parameters": parameter_count(model), "world_size": world}, indent=1))
         (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
     log_path = run / "log.csv"
-    fields = ["epoch", "step", "train_loss", "train_l1", "train_kl", "val_loss", "val_l1", "lr", "seconds"]
+    parts = ("loss", *model.loss_parts)
+    fields = ["epoch", "step", *[f"train_{k}" for k in parts], *[f"val_{k}" for k in parts], "lr", "seconds"]
     if rank == 0 and not (resuming and log_path.exists()):
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
@@ -173,12 +175,11 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
         started = time.perf_counter()
         train_loader.sampler.set_epoch(epoch)
         net.train()
-        sums = {"loss": 0.0, "l1": 0.0, "kl": 0.0}
+        sums = dict.fromkeys(parts, 0.0)
         n = 0
         for batch in train_loader:
             batch = {k: v.to(device) for k, v in batch.items()}
-            pred, mu, logvar = net(batch["images"], batch["side"], batch["actions"], batch["mask"])
-            loss, parts = act_loss(pred, batch["actions"], batch["mask"], mu, logvar, cfg.train.kl_weight)
+            loss, got = net(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
@@ -187,19 +188,16 @@ def train(store_root: str, out: str, cfg: ActConfig, resume: bool = False, episo
             step += 1
             n += 1
             for k in sums:
-                sums[k] += parts[k]
+                sums[k] += got[k]
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{parts['loss']:.3f}", l1=f"{parts['l1']:.3f}")
-        val = evaluate(model, val_ds, cfg, device) if val_ds is not None else {"loss": float("nan"), "l1": float("nan")}
+                bar.set_postfix({k: f"{got[k]:.3f}" for k in parts[:2]})
+        val = evaluate(model, val_ds, cfg, device) if val_ds is not None else dict.fromkeys(parts, float("nan"))
         last = {
             "epoch": epoch,
             "step": step,
-            "train_loss": sums["loss"] / max(n, 1),
-            "train_l1": sums["l1"] / max(n, 1),
-            "train_kl": sums["kl"] / max(n, 1),
-            "val_loss": val["loss"],
-            "val_l1": val["l1"],
+            **{f"train_{k}": sums[k] / max(n, 1) for k in parts},
+            **{f"val_{k}": val[k] for k in parts},
             "lr": sched.get_last_lr()[0],
             "seconds": time.perf_counter() - started,
         }
@@ -241,23 +239,36 @@ def _last_logged(log_csv: Path) -> dict:
     return {k: (int(v) if k in ("epoch", "step") else float(v)) for k, v in rows[-1].items()}
 
 
+class _Loss(torch.nn.Module):
+    """The policy's loss as a module's forward (what DistributedDataParallel wraps)."""
+
+    def __init__(self, policy, train):
+        super().__init__()
+        self.policy, self.train_cfg = policy, train
+
+    def forward(self, batch: dict):
+        return self.policy.loss(batch, self.train_cfg)
+
+
 @torch.no_grad()
-def evaluate(model: ACT, ds: ChunkDataset, cfg: ActConfig, device: torch.device) -> dict:
-    """Mean loss and L1 over the val windows (dropout off; z from the CVAE posterior, seeded)."""
+def evaluate(model, ds: ChunkDataset, cfg: RunConfig, device: torch.device) -> dict:
+    """Mean loss and its parts over the val windows (dropout off; ACT's z from the CVAE posterior, seeded)."""
     model.eval()
     loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch, num_workers=0)
-    total, l1s, n = 0.0, 0.0, 0
+    parts = ("loss", *model.loss_parts)
+    sums, n = dict.fromkeys(parts, 0.0), 0
     devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):  # the posterior's noise is seeded and leaves training's rngs (CPU and GPU) alone
         torch.manual_seed(cfg.train.seed)
         for batch in loader:
             batch = {k: v.to(device) for k, v in batch.items()}
-            pred, mu, logvar = model(batch["images"], batch["side"], batch["actions"], batch["mask"])
-            loss, parts = act_loss(pred, batch["actions"], batch["mask"], mu, logvar, cfg.train.kl_weight)
+            _, got = model.loss(batch, cfg.train)
             k = len(batch["side"])
-            total, l1s, n = total + parts["loss"] * k, l1s + parts["l1"] * k, n + k
+            for name in parts:
+                sums[name] += got[name] * k
+            n += k
     model.train()
-    return {"loss": total / max(n, 1), "l1": l1s / max(n, 1)}
+    return {name: sums[name] / max(n, 1) for name in parts}
 
 
 def plot_losses(log_csv: Path, out: Path) -> None:
@@ -269,23 +280,12 @@ def plot_losses(log_csv: Path, out: Path) -> None:
 
     df = pd.read_csv(log_csv)
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
-    ax.plot(df["step"], df["train_l1"], label="train L1")
-    if df["val_l1"].notna().any():
-        ax.plot(df["step"], df["val_l1"], label="val L1")
-    ax.plot(df["step"], df["train_kl"], label="train KL", alpha=0.6)
+    for col in [c for c in df.columns if c.startswith(("train_", "val_"))]:
+        if df[col].notna().any() and (df[col] > 0).any():
+            ax.plot(df["step"], df[col], label=col.replace("_", " "), alpha=1.0 if col.endswith("loss") else 0.6)
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.legend()
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
-
-
-def predict(model: ACT, stats: Stats, images: np.ndarray, side: int) -> np.ndarray:
-    """One query at inference (z = 0): images (V, H, W) -ln(I/I0) -> (chunk, 11) actions in physical units."""
-    model.eval()
-    with torch.no_grad():
-        device = next(model.parameters()).device
-        x = torch.from_numpy(stats.normalise_images(images))[None]
-        pred, _, _ = model(x.to(device), torch.tensor([side], device=device))
-    return stats.denormalise_actions(pred[0].cpu().numpy())

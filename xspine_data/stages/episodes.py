@@ -39,12 +39,12 @@ from ..config import EpisodeStageParams
 from ..errors import InputError
 from ..motion import ACTION_NAMES, PHASES, center_initial_pose, encode_actions, expert_poses, frame, phase_steps, random_initial_pose
 from ..sim.carm import random_offsets
+from ..sim.quantise import IMAGE_SCALE, quantise
 from ..store.hashing import artifact_key
 
 NAME = "episodes"
 VERSION = "1"
 TABLES = ("episodes",)
-IMAGE_SCALE = 4096.0  # uint16 units per unit of -ln(I/I0)
 CHUNK_STEPS = 16  # time steps per images chunk (see the module docstring)
 
 _VOLUME: dict = {}  # one subject's laid-out CT per worker process: consecutive units of a subject reuse it
@@ -108,7 +108,7 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
     for t, pose in enumerate(poses):
         frames = scene.render(pose, noise)
         for v, name in enumerate(ep.views):
-            images[t, v] = np.clip(np.rint(frames[name] * IMAGE_SCALE), 0, 65535)
+            images[t, v] = quantise(frames[name])
     names = list(cams)
     ids = {  # in the table row and the object's attrs (not dataset: it is not in the key)
         "episode": episode_id(payload["trajectory"], inputs["repeat"]),

@@ -1,0 +1,217 @@
+"""The landmark policy: labels from the store, triangulation, heatmap readout, control, and what it may see."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from xspine_data.dataset import Episodes
+from xspine_data.geometry.triangulate import camera_centres, dlt, project, triangulate
+from xspine_data.sim.carm import CarmParams, crop_camera, view_camera
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _views():
+    """An AP and a LAT C-arm view of the origin, and the AP view's crop (same source)."""
+    p = CarmParams()
+    ap = view_camera(np.array([0.0, 1.0, 0.0]), np.zeros(3), np.array([0.0, 0.0, 1.0]), p)
+    lat = view_camera(np.array([1.0, 0.0, 0.0]), np.zeros(3), np.array([0.0, 0.0, 1.0]), p)
+    crop = crop_camera(ap, np.random.default_rng(0).uniform(-30, 30, (50, 3)), 128, 8.0, p.sid_mm)
+    return ap, lat, crop
+
+
+def test_triangulation_recovers_a_point_and_says_when_it_cannot():
+    ap, lat, crop = _views()
+    P = np.stack([ap.P, lat.P, crop.P])
+    x = np.array([12.0, -7.5, 20.0])
+    uv = project(P, x)
+    assert np.allclose(camera_centres(P)[0], ap.source) and np.allclose(uv[0], ap.project(x[None])[0])
+    assert np.allclose(dlt(P, uv), x, atol=1e-6)
+    tri = triangulate(P, uv)
+    assert np.allclose(tri.point, x, atol=1e-6) and tri.residual_mm < 1e-6 and 85 < tri.baseline_deg < 95
+    # a 2 px error along the axis both views see (head-foot) moves the point, and the residual says so
+    bad = uv.copy()
+    bad[1, 1] += 2.0
+    off = triangulate(P, bad)
+    assert 0.05 < off.residual_mm < 1.0 and 0.1 < np.linalg.norm(off.point - x) < 2.0
+    # one along the LAT view's columns only moves it in depth for the AP views: no disagreement
+    bad = uv.copy()
+    bad[1, 0] += 2.0
+    assert triangulate(P, bad).residual_mm < 0.05
+    # a view and its own crop share the source: no depth
+    assert triangulate(P[[0, 2]], uv[[0, 2]]).baseline_deg < 1e-3
+    with pytest.raises(ValueError, match="at least two views"):
+        triangulate(P[:1], uv[:1])
+
+
+def test_soft_argmax_reads_gaussian_targets_back_at_sub_pixel_precision():
+    from xspine_model.landmarks import gaussian_targets, soft_argmax
+
+    uv = torch.tensor([[33.3, 27.8], [45.0, 21.2]])  # over 3 sigma from the border (truncation biases the readout there)
+    for stride in (2, 4):
+        h = gaussian_targets(uv, 32, 32, stride, sigma=1.0)
+        assert torch.allclose(h.sum((-2, -1)), torch.ones(2))
+        back = soft_argmax(torch.log(h.clamp_min(1e-30)), stride)
+        assert torch.allclose(back, uv, atol=1e-2)  # 0.01 px
+    one_hot = torch.full((1, 8, 8), -1e4)
+    one_hot[0, 2, 5] = 0.0  # cell (row 2, col 5) at stride 4: pixels 20..23 x 8..11
+    assert torch.allclose(soft_argmax(one_hot, 4), torch.tensor([[21.5, 9.5]]))
+
+
+def test_labels_come_from_the_stored_poses_plan_and_projections(tiny_store):
+    """At the last step the tip is at the target; the labels are the stored cameras' projections."""
+    eps = Episodes(tiny_store)
+    ep = eps.open(eps.ids[0])
+    uv, vis = ep.landmarks(ep.steps - 1, shaft_mm=30.0)
+    assert uv.shape == (4, 4, 2) and vis.shape == (4, 4)
+    assert np.allclose(uv[:, 0], uv[:, 3], atol=1e-6)  # tip == target at the end
+    target = np.asarray(ep.attrs["target_mm"])
+    h = ep.projections @ np.append(target, 1.0)
+    assert np.allclose(uv[:, 3], h[:, :2] / h[:, 2:3])
+    assert vis[:, 2:].all()  # the plan lies inside every view of its vertebra
+    shaft = ep.poses[0][:3, 3] - 1e4 * ep.poses[0][:3, 2]  # far outside: not visible
+    far = ep.projections @ np.append(shaft, 1.0)
+    u, v = far[:, :2].T / far[:, 2]
+    assert not ((u > -0.5) & (u < 47.5) & (v > -0.5) & (v < 47.5)).all()
+
+
+def _trajectories(store):
+    from xspine_data.store import Store
+
+    return Store(store).read_table("trajectories").to_pylist()
+
+
+class _Oracle:
+    """Perfect detections (the test's stand-in for the detector), for the control law alone."""
+
+    def __init__(self, policy, state):
+        self.policy, self.state = policy, state
+
+    def __call__(self, images, side):
+        pose, tgt, P = self.state["pose"], self.state["tgt"], self.state["P"]
+        tip = pose[:3, 3]
+        pts = np.stack([tip, tip - self.policy.cfg.shaft_mm * pose[:3, 2], tgt.entry, tgt.target])
+        h = np.c_[pts, np.ones(4)] @ P.transpose(0, 2, 1)
+        return h[..., :2] / h[..., 2:3], np.ones((len(P), 4))
+
+
+def _landmark_policy(tiny_store, **cfg):
+    from xspine_model.landmarks import Config, LandmarkPolicy, Stats
+
+    stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
+    torch.manual_seed(0)
+    return LandmarkPolicy(Config(width=4, **cfg), stats)
+
+
+def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch):
+    """Triangulation + phase logic + step bounds, with the detector replaced by exact projections."""
+    import xspine_model.evaluate as evaluate
+    import xspine_model.rollout as rollout
+
+    state = {}
+    observe = rollout.observe
+
+    def spy(scene, pose, views, noise=None):
+        state["pose"], state["P"] = pose.copy(), np.stack([scene.cameras[v].P for v in views])
+        return observe(scene, pose, views, noise)
+
+    real_rollout = rollout.rollout
+
+    def with_target(scene, views, policy, start, tgt, *a, **k):
+        state["tgt"] = tgt
+        return real_rollout(scene, views, policy, start, tgt, *a, **k)
+
+    policy = _landmark_policy(tiny_store)
+    policy.detect = _Oracle(policy, state)
+    policy.name, policy.meta = "oracle", {}
+    monkeypatch.setattr(rollout, "observe", spy)
+    monkeypatch.setattr(evaluate, "rollout", with_target)
+    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: policy)
+    rows = evaluate.evaluate(str(tiny_store), None, split="all", run="oracle", limit=4)
+    assert all(r["grade"] == "A" and r["inserted"] for r in rows), [(r["grade"], r["entry_mm"]) for r in rows]
+    assert max(r["entry_mm"] for r in rows) < 1.0 and max(r["angle_deg"] for r in rows) < 1.0
+    assert all(r["phase_reached"] == "insertion" and r["steps"] < r["max_steps"] for r in rows)  # it stopped itself
+    planned = {r["trajectory"]: np.linalg.norm(np.subtract(r["target_mm"], r["entry_mm"])) for r in _trajectories(tiny_store)}
+    assert all(abs(r["depth_mm"] - planned[r["trajectory"]]) < 1.0 for r in rows)  # stopped at the target depth
+
+
+def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
+    """Scrambling the plan and the pose fields handed to the rollout changes nothing it does."""
+    from xspine_model.evaluate import store_settings
+    from xspine_model.rollout import Target, rollout
+    from xspine_data.motion import frame
+    from xspine_data.scenes import open_scene, vertebra_frame
+    from xspine_data.store import Store
+
+    store = Store(tiny_store)
+    sim, ep = store_settings(store)
+    row = next(r for r in store.read_table("trajectories").to_pylist() if r["accepted"])
+    scene = open_scene(store, row["subject"], row["level"], sim)
+    vf = vertebra_frame(store, row["subject"], row["level"])
+    entry, target = np.array(row["entry_mm"]), np.array(row["target_mm"])
+    axis = (target - entry) / np.linalg.norm(target - entry)
+    start = frame(entry - 30.0 * axis, axis, vf.right)
+    policy = _landmark_policy(tiny_store, vis_threshold=0.0)  # untrained, but it uses every view: it moves
+    true = Target(row["trajectory"], row["side"], entry, target, vf.right, vf.isocentre, vf.ap_beam)
+    rng = np.random.default_rng(5)
+    scrambled = Target(row["trajectory"], row["side"], rng.normal(size=3) * 50, rng.normal(size=3) * 50, rng.normal(size=3), rng.normal(size=3), rng.normal(size=3))
+    a = rollout(scene, ep.views, policy, start, true, 12)
+    b = rollout(scene, ep.views, policy, start, scrambled, 12)
+    assert a.steps == b.steps and np.array_equal(a.poses, b.poses)
+    assert not np.allclose(a.poses[-1], start)  # it did act
+    from dataclasses import fields
+
+    from xspine_model.policy import Observation
+
+    assert {f.name for f in fields(Observation)} == {"t", "images", "projections", "views", "side"}
+
+
+def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_model import checkpoint
+    from xspine_model.cli import app
+
+    cfg = tmp_path / "lm.toml"
+    cfg.write_text('name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n')
+    run = tmp_path / "run"
+    runner = CliRunner()
+    r = runner.invoke(app, ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    log = (run / "log.csv").read_text().splitlines()
+    assert log[0].startswith("epoch,step,train_loss,train_px,train_ce,train_vis,val_loss") and len(log) == 3
+    policy, stats, meta = checkpoint.load(run / "checkpoints" / "best.safetensors")
+    assert meta["kind"] == "landmarks" and policy.cfg.width == 4 and stats.step_mm > 0 and len(stats.phase_steps) == 3
+    out = tmp_path / "lm.parquet"
+    r = runner.invoke(app, ["eval", str(run), "--store", str(tiny_store), "--split", "all", "--limit", "1", "--max-steps", "5", "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    import pandas as pd
+
+    row = pd.read_parquet(out).iloc[0]
+    assert row["policy"] == "landmarks" and row["max_steps"] == 5 and row["steps"] <= 5
+    r = runner.invoke(app, ["eval", str(run), "--policy", "act", "--store", str(tiny_store), "--split", "all", "--out", str(tmp_path / "x.parquet")])
+    assert r.exit_code == 1 and "a landmarks checkpoint" in r.output
+    r = runner.invoke(app, ["diagnose", str(run), "--store", str(tiny_store), "--split", "train", "--frames", "3", "--out", str(tmp_path / "diag")])
+    assert r.exit_code == 0, r.output
+    lm = pd.read_parquet(tmp_path / "diag" / "landmarks.parquet")
+    assert set(lm["landmark"]) == {"tip", "shaft", "entry", "target"} and (tmp_path / "diag" / "actions.png").exists()
+    acts = pd.read_parquet(tmp_path / "diag" / "actions.parquet")
+    assert {"error", "baseline", "phase", "dim"} <= set(acts.columns)
+
+
+def test_landmark_configs_are_checked():
+    from xspine_data.errors import ConfigError
+    from xspine_model.config import RunConfig, load_config
+
+    cfg = load_config(REPO / "pipelines" / "landmarks.toml")
+    assert cfg.model.kind == "landmarks" and cfg.model.stride == 4
+    with pytest.raises(ConfigError, match="an AP and a LAT view"):
+        RunConfig.from_dict({"model": {"kind": "landmarks", "views": ["ap", "ap-crop"]}})
+    with pytest.raises(ConfigError, match="stride 2 or 4"):
+        RunConfig.from_dict({"model": {"kind": "landmarks", "stride": 8}})
+    with pytest.raises(ConfigError, match="policy kind"):
+        RunConfig.from_dict({"model": {"kind": "diffusion"}}, "x.toml")
+    with pytest.raises(ConfigError, match="unknown key"):
+        RunConfig.from_dict({"model": {"kind": "landmarks", "hidden": 3}})
