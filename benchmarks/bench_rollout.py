@@ -31,7 +31,7 @@ from xspine_model import checkpoint
 from xspine_model.act import ACT
 from xspine_model.config import load_config
 from xspine_model.data import Stats
-from xspine_model.rollout import ActPolicy, ExpertPolicy, Target, initial_pose, rollout
+from xspine_model.rollout import ExpertPolicy, Target, initial_pose, rollout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,7 +58,7 @@ def main() -> None:
             torch.manual_seed(0)
             path = Path(tmp) / f"{name}.safetensors"
             checkpoint.save(path, ACT(load_config(REPO / "pipelines" / f"{name}.toml").model), stats, "untrained")
-            policies[name] = ActPolicy(str(path))
+            policies[name] = checkpoint.load(path)[0]
         for px in (128, 256):
             sim = dataclasses.replace(p.sim, image_px=px, crop_px=px)
             for name, pol in policies.items():
@@ -68,7 +68,8 @@ def main() -> None:
                 t = time.perf_counter()
                 scene = Scene(vol, cameras(vf, sim, offsets), sim.spectrum(), sim.cannula, step_mm=sim.step_mm)
                 setup = time.perf_counter() - t
-                pol.reset(start, tgt, p.episodes, np.random.default_rng(1))
+                if hasattr(pol, "script"):  # the expert is scripted from the plan
+                    pol.script(start, tgt, p.episodes, np.random.default_rng(1))
                 t = time.perf_counter()
                 res = rollout(scene, p.episodes.views, pol, start, tgt, p.episodes.steps)
                 dt = time.perf_counter() - t

@@ -83,7 +83,7 @@ def _landmark_rows(policy, ep, t: int, sel: list[int], obs: Observation, split: 
     points = ep.landmark_points(t, policy.cfg.shaft_mm)
     rows = []
     for k, mark in enumerate(LANDMARKS):
-        tri = located[k]
+        tri = located[k].tri
         for v, view in enumerate(policy.views):
             rows.append({
                 "split": split, "landmark": mark, "view": view, "visible": bool(vis_true[v, k]),

@@ -54,7 +54,7 @@ from torch.nn import functional as F
 from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.dataset import LANDMARKS, Episodes
 from xspine_data.errors import ConfigError, InputError
-from xspine_data.geometry.triangulate import triangulate
+from xspine_data.geometry.triangulate import camera_centres, triangulate
 from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
 
 from .data import ChunkDataset
@@ -81,7 +81,9 @@ class Config:
     tol_mm, tol_deg : when the tip is at the entry and the shaft on the axis.
     conf_mm : residual (mm) at which a step is halved.
     filter : weight of the commanded prediction in the tip and shaft estimate.
-    min_baseline_deg : a landmark needs views at least this far apart."""
+    min_baseline_deg : a landmark needs views at least this far apart.
+    reject_px : a view whose reprojection error exceeds this is dropped (while two views that
+        far apart remain) and the landmark triangulated again."""
 
     kind: str = "landmarks"
     views: tuple = VIEW_NAMES
@@ -98,6 +100,7 @@ class Config:
     conf_mm: float = 1.0
     filter: float = 0.5
     min_baseline_deg: float = 20.0
+    reject_px: float = 3.0
     action_dim: int = ACTION_DIM
 
     def __post_init__(self):
@@ -110,7 +113,7 @@ class Config:
             raise ConfigError(f"Expected a whole number >= 4 for model width. Got {self.width!r} instead.")
         if self.stride not in (2, 4):
             raise ConfigError(f"Expected model stride 2 or 4. Got {self.stride!r} instead.")
-        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg"):
+        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
@@ -339,14 +342,27 @@ class LandmarkPolicy(nn.Module):
         heat, vis = self.heatmaps(x, torch.tensor([side], device=device))
         return soft_argmax(heat, self.cfg.stride)[0].double().cpu().numpy(), torch.sigmoid(vis)[0].double().cpu().numpy()
 
-    def locate(self, obs) -> list:
-        """Per landmark, its ``Triangulation`` from the views that see it (None if too few or too close)."""
+    def locate(self, obs) -> list[Sighting]:
+        """Per landmark, where the views put it (``Sighting``): triangulated from the views that see
+        it, the worst-fitting view dropped while its reprojection error exceeds ``reject_px``."""
         uv, p = self.detect(obs.images, obs.side)
         out = []
         for k in range(K):
-            use = p[:, k] > self.cfg.vis_threshold
-            tri = triangulate(obs.projections[use], uv[use, k]) if use.sum() >= 2 else None
-            out.append(tri if tri is not None and tri.baseline_deg >= self.cfg.min_baseline_deg else None)
+            use = list(np.flatnonzero(p[:, k] > self.cfg.vis_threshold))
+            tri = None
+            while len(use) >= 2:
+                tri = triangulate(obs.projections[use], uv[use, k])
+                if tri.baseline_deg < self.cfg.min_baseline_deg:
+                    tri = None
+                    break
+                worst = int(np.argmax(tri.residual_px))
+                if tri.residual_px[worst] <= self.cfg.reject_px or len(use) == 2:
+                    break
+                trial = use[:worst] + use[worst + 1 :]
+                if not _spread(obs.projections[trial], tri.point, self.cfg.min_baseline_deg):
+                    break
+                use = trial
+            out.append(Sighting(tri, use, uv[:, k]))
         return out
 
     def reset(self) -> None:
@@ -366,11 +382,31 @@ class LandmarkPolicy(nn.Module):
 Policy = LandmarkPolicy
 
 
+@dataclass
+class Sighting:
+    """One landmark at one step: ``tri`` its triangulation (None when the views that see it
+    do not fix it in 3-D), ``views`` the indices of the views used (or that see it),
+    ``uv`` (V, 2) its detected pixels in every view."""
+
+    tri: object
+    views: list
+    uv: np.ndarray
+
+
+def _spread(P: np.ndarray, point: np.ndarray, min_deg: float) -> bool:
+    """Whether views P (n, 3, 4) look at ``point`` from directions at least ``min_deg`` apart."""
+    rays = point - camera_centres(P)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return bool(np.degrees(np.arccos(np.clip(rays @ rays.T, -1.0, 1.0))).max() >= min_deg)
+
+
 class Controller:
     """The closed-loop law of one rollout: state estimates and the phase logic."""
 
     def __init__(self, cfg: Config, stats: Stats, obs):
         self.cfg, self.stats, self.side = cfg, stats, obs.side
+        self.P, self.views = obs.projections, obs.views
+        self.size = obs.images.shape[-2:]  # (H, W)
         lat = [i for i, v in enumerate(obs.views) if v.startswith("lat")][0]
         self.right = obs.projections[lat, 2, :3] / np.linalg.norm(obs.projections[lat, 2, :3])  # the LAT beam
         self.phase, self.in_phase = "navigation", 0
@@ -379,50 +415,78 @@ class Controller:
         self.last = np.zeros(ACTION_DIM)
 
     # estimates
-    def _update(self, tri: list) -> float:
-        """Fold this step's triangulations into the estimates; returns the worst residual (mm) used."""
-        worst = 0.0
-        for k in (ENTRY, TARGET):
-            if tri[k] is not None:
-                w = 1.0 / (tri[k].residual_mm**2 + 0.25)
-                self.static[k][0] = self.static[k][0] + w * tri[k].point
-                self.static[k][1] += w
-        measured = tri[TIP] is not None and tri[SHAFT] is not None
-        if measured:
-            d = tri[TIP].point - tri[SHAFT].point
-            d_meas, tip_meas = d / np.linalg.norm(d), tri[TIP].point
-            worst = max(tri[TIP].residual_mm, tri[SHAFT].residual_mm)
-        if self.tip is None:
-            if not measured:
-                return np.inf
-            self.tip, self.rot = tip_meas, _frame(d_meas, self.right)
-        else:  # predict from the last command, then blend in the measurement
-            a = self.last
-            tip_pred = self.tip + self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]]))
-            rot_pred = self.rot @ Rotation.from_rotvec(a[3:6]).as_matrix()
-            if measured:
-                f = self.cfg.filter
-                self.tip = f * tip_pred + (1 - f) * tip_meas
-                z = f * rot_pred[:, 2] + (1 - f) * d_meas
-                self.rot = _align(rot_pred, z / np.linalg.norm(z))
-            else:
-                self.tip, self.rot = tip_pred, rot_pred
-        for k in (ENTRY, TARGET):
-            if tri[k] is not None:
-                worst = max(worst, tri[k].residual_mm)
-        return worst
-
     def _point(self, k: int) -> np.ndarray | None:
         total, weight = self.static[k]
         return total / weight if weight > 0 else None
 
+    def _update(self, seen: list) -> tuple[float, bool]:
+        """Fold this step's sightings into the estimates; returns (the worst residual used, mm;
+        whether the tip was triangulated this step)."""
+        worst = 0.0
+        for k in (ENTRY, TARGET):
+            tri = seen[k].tri
+            if tri is not None:
+                w = 1.0 / (tri.residual_mm**2 + 0.25)
+                self.static[k][0] = self.static[k][0] + w * tri.point
+                self.static[k][1] += w
+                worst = max(worst, tri.residual_mm)
+        entry, target = self._point(ENTRY), self._point(TARGET)
+        tip_tri, shaft_tri = seen[TIP].tri, seen[SHAFT].tri
+        # orientation: measured from tip and shaft, else carried from the last command, else the planned axis as prior
+        d_meas = None
+        if tip_tri is not None and shaft_tri is not None:
+            d = tip_tri.point - shaft_tri.point
+            d_meas = d / np.linalg.norm(d)
+            worst = max(worst, shaft_tri.residual_mm)
+        a = self.last
+        if self.rot is not None:
+            rot_pred = self.rot @ Rotation.from_rotvec(a[3:6]).as_matrix()
+            self.rot = rot_pred if d_meas is None else _align(rot_pred, _blend(rot_pred[:, 2], d_meas, self.cfg.filter))
+        elif d_meas is not None:
+            self.rot = _frame(d_meas, self.right)
+        elif entry is not None and target is not None:
+            self.rot = _frame((target - entry) / np.linalg.norm(target - entry), self.right)  # the start is 5-25 deg off it
+        # the tip: triangulated, else on the ray of the views that see it
+        tip_pred = None if self.tip is None else self.tip + (self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else 0.0)
+        if tip_tri is not None:
+            meas = tip_tri.point
+            self.tip = meas if tip_pred is None else self.cfg.filter * tip_pred + (1 - self.cfg.filter) * meas
+            return max(worst, tip_tri.residual_mm), True
+        if seen[TIP].views:
+            v = seen[TIP].views[-1]  # the finest view that sees it (crops come after their full view)
+            source = camera_centres(self.P[v : v + 1])[0]
+            ray = np.linalg.solve(self.P[v][:, :3], np.append(seen[TIP].uv[v], 1.0))
+            ray /= np.linalg.norm(ray)
+            if tip_pred is not None:
+                self.tip = source + ((tip_pred - source) @ ray) * ray
+            elif entry is not None:
+                self.tip = self._outside_other_views(source, ray, seen[TIP].views, entry)
+        elif tip_pred is not None:
+            self.tip = tip_pred
+        return (max(worst, self.cfg.conf_mm) if self.tip is not None else np.inf), False
+
+    def _outside_other_views(self, source: np.ndarray, ray: np.ndarray, seeing: list, entry: np.ndarray) -> np.ndarray:
+        """A first guess of a tip seen along one ray only: where the ray leaves the field of the
+        views that do not see it, on the source's side (the cannula comes in from the skin, and
+        the AP source is behind the patient); the point nearest the entry if the ray never
+        crosses their field."""
+        others = [i for i in range(len(self.P)) if i not in seeing]
+        s = np.arange(0.0, 2000.0, 2.0)
+        pts = source + s[:, None] * ray
+        h = np.c_[pts, np.ones(len(pts))] @ self.P[others].transpose(0, 2, 1)  # (n_other, n, 3)
+        uv = h[..., :2] / h[..., 2:3]
+        inside = ((uv[..., 0] > -0.5) & (uv[..., 0] < self.size[1] - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < self.size[0] - 0.5) & (h[..., 2] > 0)).any(axis=0)
+        if inside.any():
+            return pts[max(int(np.argmax(inside)) - 1, 0)]
+        return source + ((entry - source) @ ray) * ray
+
     # control
-    def step(self, tri: list) -> np.ndarray:
-        worst = self._update(tri)
+    def step(self, seen: list) -> np.ndarray:
+        worst, measured = self._update(seen)
         entry, target = self._point(ENTRY), self._point(TARGET)
         a = np.zeros(ACTION_DIM)
         a[10] = self.side
-        if self.tip is None or entry is None or target is None or not np.isfinite(worst) or self.phase == "done":
+        if self.tip is None or self.rot is None or entry is None or target is None or not np.isfinite(worst) or self.phase == "done":
             a[7 + (INSERTION if self.phase in ("insertion", "done") else NAVIGATION)] = 1.0
             self.last = a
             return a  # nothing reliable to act on: hold still
@@ -434,7 +498,7 @@ class Controller:
         angle = float(np.arccos(np.clip(z @ axis, -1.0, 1.0)))
         budget = self.stats.phase_steps
         self.in_phase += 1
-        if self.phase == "navigation":
+        if self.phase == "navigation" and measured:  # leave it only on a triangulated tip
             slack = 1.0 + self.in_phase / max(budget[0], 1)  # the tolerance widens once the phase runs long
             if np.linalg.norm(err) <= c.tol_mm * slack:
                 self.phase, self.in_phase = "orientation", 1
@@ -465,6 +529,12 @@ class Controller:
         a[3:6] = self.rot.T @ turn
         self.last = a
         return a
+
+
+def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """Unit vector between unit ``a`` (weight w) and ``b`` (weight 1 - w)."""
+    v = w * a + (1 - w) * b
+    return v / np.linalg.norm(v)
 
 
 def _limit(v: np.ndarray, most: float) -> np.ndarray:
