@@ -344,26 +344,41 @@ class LandmarkPolicy(nn.Module):
 
     def locate(self, obs) -> list[Sighting]:
         """Per landmark, where the views put it (``Sighting``): triangulated from the views that see
-        it, the worst-fitting view dropped while its reprojection error exceeds ``reject_px``."""
+        it, the worst-fitting view dropped while its reprojection error exceeds ``reject_px``; when
+        the views left share one direction, the landmark is only known to lie on their ray. A
+        landmark not fixed by the views above ``vis_threshold`` is tried with those above a fifth
+        of it (the plan is in every view; the reprojection check then decides)."""
         uv, p = self.detect(obs.images, obs.side)
         out = []
         for k in range(K):
-            use = list(np.flatnonzero(p[:, k] > self.cfg.vis_threshold))
-            tri = None
-            while len(use) >= 2:
-                tri = triangulate(obs.projections[use], uv[use, k])
-                if tri.baseline_deg < self.cfg.min_baseline_deg:
-                    tri = None
-                    break
-                worst = int(np.argmax(tri.residual_px))
-                if tri.residual_px[worst] <= self.cfg.reject_px or len(use) == 2:
-                    break
-                trial = use[:worst] + use[worst + 1 :]
-                if not _spread(obs.projections[trial], tri.point, self.cfg.min_baseline_deg):
-                    break
-                use = trial
+            static = k in (ENTRY, TARGET)
+            tri, use = self._triangulate(obs.projections, uv[:, k], p[:, k] > self.cfg.vis_threshold, static)
+            if tri is None:  # not fixed at the threshold: the views that half-see it too, and let the reprojection judge
+                tri, wider = self._triangulate(obs.projections, uv[:, k], p[:, k] > self.cfg.vis_threshold / 5, static)
+                use = wider if tri is not None else use
             out.append(Sighting(tri, use, uv[:, k]))
         return out
+
+    def _triangulate(self, P: np.ndarray, uv: np.ndarray, seen: np.ndarray, static: bool):
+        """(triangulation or None, views used) of one landmark from the views ``seen`` (V,) bool.
+
+        When no view can go without losing the second direction, a moving landmark (tip,
+        shaft) is left on the ray of the views that agree, and an anatomical one keeps its
+        triangulation: its residual then weighs it down in the running average."""
+        use = list(np.flatnonzero(seen))
+        tri = None
+        while len(use) >= 2:
+            tri = triangulate(P[use], uv[use])
+            if tri.baseline_deg < self.cfg.min_baseline_deg:
+                return None, use
+            worst = int(np.argmax(tri.residual_px))
+            if tri.residual_px[worst] <= self.cfg.reject_px:
+                break
+            trial = use[:worst] + use[worst + 1 :]  # the view that disagrees most goes
+            if len(trial) < 2 or not _spread(P[trial], tri.point, self.cfg.min_baseline_deg):
+                return (tri, use) if static else (None, trial)  # what is left sees it along one ray only
+            use = trial
+        return tri, use
 
     def reset(self) -> None:
         self.controller = None
@@ -429,7 +444,8 @@ class Controller:
                 w = 1.0 / (tri.residual_mm**2 + 0.25)
                 self.static[k][0] = self.static[k][0] + w * tri.point
                 self.static[k][1] += w
-                worst = max(worst, tri.residual_mm)
+            if self.static[k][1] > 0:  # the average's spread: 1 / sqrt(sum of weights), mm
+                worst = max(worst, 1.0 / np.sqrt(self.static[k][1]))
         entry, target = self._point(ENTRY), self._point(TARGET)
         tip_tri, shaft_tri = seen[TIP].tri, seen[SHAFT].tri
         # orientation: measured from tip and shaft, else carried from the last command, else the planned axis as prior
