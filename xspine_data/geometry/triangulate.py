@@ -38,6 +38,13 @@ def camera_centres(P: np.ndarray) -> np.ndarray:
     return np.stack([-np.linalg.solve(p[:, :3], p[:, 3]) for p in P])
 
 
+def baseline_deg(P: np.ndarray, point: np.ndarray) -> float:
+    """The widest angle (degrees) between the rays from views P (n, 3, 4) to ``point`` (3,)."""
+    rays = point - camera_centres(P)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return float(np.degrees(np.arccos(np.clip(rays @ rays.T, -1.0, 1.0).min())))
+
+
 def project(P: np.ndarray, point: np.ndarray) -> np.ndarray:
     """(n, 2) pixels of a world point (3,) in views P (n, 3, 4)."""
     h = P @ np.append(point, 1.0)
@@ -70,7 +77,4 @@ def triangulate(P: np.ndarray, uv: np.ndarray) -> Triangulation:
     depth = P[:, 2] @ np.append(x, 1.0)  # mm (K's last row is (0, 0, 1))
     focal = np.linalg.norm(np.cross(P[:, 0, :3], P[:, 2, :3]), axis=1)  # f_x of each view, pixels
     res_mm = float(np.sqrt(np.mean((res * np.abs(depth) / focal) ** 2)))
-    rays = x - camera_centres(P)
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    cos = np.clip(rays @ rays.T, -1.0, 1.0)
-    return Triangulation(x, res, res_mm, float(np.degrees(np.arccos(cos.min()))))
+    return Triangulation(x, res, res_mm, baseline_deg(P, x))
