@@ -86,7 +86,9 @@ class Config:
         far apart remain) and the landmark triangulated again.
     anatomy_from_crops : place the entry and target from the crops alone when the policy has
         an AP and a LAT crop: their pixels are finer (on the cohort's test subjects, single-frame
-        3-D errors of 0.98 and 2.45 mm from the crops against 1.34 and 3.09 mm from all views)."""
+        3-D errors of 0.98 and 2.45 mm from the crops against 1.34 and 3.09 mm from all views).
+    probe_mm : while no view sees the tip, the policy advances along its own shaft (a start
+        points into the patient), by half a navigation step at a time, up to this far."""
 
     kind: str = "landmarks"
     views: tuple = VIEW_NAMES
@@ -105,6 +107,7 @@ class Config:
     min_baseline_deg: float = 20.0
     reject_px: float = 3.0
     anatomy_from_crops: bool = True
+    probe_mm: float = 40.0
     action_dim: int = ACTION_DIM
 
     def __post_init__(self):
@@ -117,7 +120,7 @@ class Config:
             raise ConfigError(f"Expected a whole number >= 4 for model width. Got {self.width!r} instead.")
         if self.stride not in (2, 4):
             raise ConfigError(f"Expected model stride 2 or 4. Got {self.stride!r} instead.")
-        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px"):
+        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px", "probe_mm"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
@@ -431,6 +434,7 @@ class Controller:
         self.static = {ENTRY: [np.zeros(3), 0.0], TARGET: [np.zeros(3), 0.0]}  # weighted sums
         self.last = np.zeros(ACTION_DIM)
         self.direction_measured = False
+        self.probed = 0.0  # mm advanced along the shaft while no view saw the tip
 
     # estimates
     def _point(self, k: int) -> np.ndarray | None:
@@ -533,6 +537,13 @@ class Controller:
         entry, target = self._point(ENTRY), self._point(TARGET)
         a = np.zeros(ACTION_DIM)
         a[10] = self.side
+        if self.tip is None and entry is not None and self.probed < self.cfg.probe_mm:
+            # no view sees the tip: the start points into the patient, so advance along the shaft until one does
+            step = min(0.5 * self.stats.step_mm, self.cfg.probe_mm - self.probed)
+            self.probed += step
+            a[2], a[7 + NAVIGATION] = step, 1.0
+            self.last = a
+            return a
         if self.tip is None or self.rot is None or entry is None or target is None or not np.isfinite(worst) or self.phase == "done":
             a[7 + (INSERTION if self.phase in ("insertion", "done") else NAVIGATION)] = 1.0
             self.last = a
