@@ -38,7 +38,8 @@ def cap_threads(n: int | None = None) -> int:
     (default ``threads_wanted()``); child processes inherit the cap. Returns ``n``."""
     n = n or threads_wanted()
     for var in THREAD_VARS:  # for processes started from here, and libraries not loaded yet
-        os.environ[var] = str(n)
+        if var != "NUMBA_NUM_THREADS":  # numba refuses a new value once its pool runs: set_num_threads below
+            os.environ[var] = str(n)
     import numba
 
     from threadpoolctl import threadpool_limits
