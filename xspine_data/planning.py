@@ -12,7 +12,7 @@
 Angles are reported in the vertebra's own frame, which the fitted pose
 gives: transverse = medial convergence from the sagittal plane, sagittal =
 caudal tilt from the axial plane (positive: the axis descends going anterior),
-as in ../shared/REFERENCE.md's morphometry.
+as in the adult morphometry of ``anatomy/morphometry.py``.
 """
 
 from __future__ import annotations

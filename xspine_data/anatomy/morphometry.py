@@ -1,4 +1,4 @@
-"""Adult vertebral morphometry per level (../shared/REFERENCE.md).
+"""Adult vertebral morphometry per level (approximate published adult means).
 
 Values are approximate adult means from the published morphometry tables
 (pedicle: Zindrick 1987 / Panjabi 1991-92 style; body and canal: Panjabi).

@@ -3,7 +3,7 @@
 A phantom is composed from signed distance functions in each vertebra's
 local frame (x: patient right, y: anterior, z: superior, mm): a D-shaped
 vertebral body with a cortical shell and cancellous core, hourglass pedicles
-at the level's transverse and sagittal angles (../shared/REFERENCE.md), the
+at the level's transverse and sagittal angles (``morphometry.py``), the
 laminar arch round the spinal canal, spinous, transverse and articular
 processes; discs between bodies; spinal cord and CSF in the canal; a torso
 of muscle under a fat layer, lungs over the thoracic levels, bowel gas over

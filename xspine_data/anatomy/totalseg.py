@@ -1,6 +1,6 @@
 """Read and write CTs and TotalSegmentator segmentations (NIfTI, nibabel).
 
-Formats (../shared/REFERENCE.md):
+Formats (TotalSegmentator's documented outputs):
 - multilabel (``--ml``): one uint8 NIfTI; label names, when present, are in a
   Caret XML header extension written with extension code 0.
 - folder: ``segmentations/vertebrae_L1.nii.gz`` etc., one 0/1 file per class.

@@ -1,6 +1,6 @@
 """Content-addressed Zarr objects, Parquet manifests and build records.
 
-Layout (../shared/DESIGN.md)::
+Layout (the store contract, README "What a build does")::
 
     <root>/objects/<stage>/<key[:2]>/<key>.zarr   immutable
     <root>/manifests/<table>.parquet              written last, atomically
