@@ -101,22 +101,26 @@ class ChunkDataset(torch.utils.data.Dataset):
         return self.samples
 
     def __getitem__(self, i: int) -> dict:
-        if self._eps is None:
-            self._eps = Episodes(self.store_root, split=self.split)
         epoch, i = divmod(int(i), self.samples)
         rng = np.random.default_rng([self.seed, epoch, i])
         eid = self.ids[int(rng.integers(len(self.ids)))]
         t = int(rng.integers(self.steps[eid]))
         return self.item(eid, t)
 
-    def item(self, eid: str, t: int) -> dict:
+    def open(self, eid: str):
+        """The episode, from this worker's own lazily opened ``Episodes``."""
         if self._eps is None:
             self._eps = Episodes(self.store_root, split=self.split)
-        ep = self._eps.open(eid)
-        acts, mask = ep.window(t, self.chunk)
+        return self._eps.open(eid)
+
+    def observation(self, ep, t: int) -> dict:
+        """The inputs at step t: the model's views, normalised, and the side."""
         return {
             "images": torch.from_numpy(self.stats.normalise_images(ep.images_at(t)[self.view_index])),
-            "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
-            "mask": torch.from_numpy(mask),
             "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
         }
+
+    def item(self, eid: str, t: int) -> dict:
+        ep = self.open(eid)
+        acts, mask = ep.window(t, self.chunk)
+        return {**self.observation(ep, t), "actions": torch.from_numpy(self.stats.normalise_actions(acts)), "mask": torch.from_numpy(mask)}

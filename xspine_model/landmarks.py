@@ -199,16 +199,9 @@ class LandmarkDataset(ChunkDataset):
         self.shaft_mm = cfg.model.shaft_mm
 
     def item(self, eid: str, t: int) -> dict:
-        if self._eps is None:
-            self._eps = Episodes(self.store_root, split=self.split)
-        ep = self._eps.open(eid)
+        ep = self.open(eid)
         uv, vis = ep.landmarks(t, self.shaft_mm)
-        return {
-            "images": torch.from_numpy(self.stats.normalise_images(ep.images_at(t)[self.view_index])),
-            "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
-            "uv": torch.from_numpy(uv[self.view_index].astype(np.float32)),
-            "visible": torch.from_numpy(vis[self.view_index]),
-        }
+        return {**self.observation(ep, t), "uv": torch.from_numpy(uv[self.view_index].astype(np.float32)), "visible": torch.from_numpy(vis[self.view_index])}
 
 
 def dataset(store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]) -> LandmarkDataset:
