@@ -52,12 +52,16 @@ def model_figures(cfg, px: int, steps: int) -> dict:
             m(x[:1], side[:1])
             if i:
                 lat.append(time.perf_counter() - t)
-    return {"parameters": parameter_count(m), "train_samples_per_s": b / float(np.median(times)), "inference_ms": 1000 * float(np.median(lat))}
+    return {
+        "parameters": parameter_count(m),
+        "train_samples_per_s": b / float(np.median(times)),
+        "inference_ms": 1000 * float(np.median(lat)),
+    }
 
 
 def data_figures(store: str, cfg, n: int) -> dict:
-    from xspine_model.data import ChunkDataset, compute_stats
     from xspine_data.dataset import Episodes
+    from xspine_model.data import ChunkDataset, compute_stats
 
     eps = Episodes(store)
     stats = compute_stats(eps, 1e-2, frames=8)
@@ -66,7 +70,11 @@ def data_figures(store: str, cfg, n: int) -> dict:
     t = time.perf_counter()
     for i in range(n):
         ds[i]
-    return {"store": store, "windows_per_s_one_process": n / (time.perf_counter() - t), "image_px": int(next(iter(eps.rows.values()))["image_px"])}
+    return {
+        "store": store,
+        "windows_per_s_one_process": n / (time.perf_counter() - t),
+        "image_px": int(next(iter(eps.rows.values()))["image_px"]),
+    }
 
 
 def main() -> None:

@@ -67,16 +67,24 @@ def main() -> None:
     args = ap.parse_args()
     st = Store(args.store)
     sim = SimParams(image_px=args.px, crop_px=args.px, step_mm=args.step)
-    rows = {r["side"]: r for r in st.read_table("trajectories").to_pylist() if r["subject"] == args.subject and r["level"] == args.level}
+    rows = {
+        r["side"]: r
+        for r in st.read_table("trajectories").to_pylist()
+        if r["subject"] == args.subject and r["level"] == args.level
+    }
     import_key = rows["left"]["import_key"]
     g = st.open_object("import", import_key)
     shape, affine = tuple(g["ct"].shape), np.asarray(g.attrs["affine"])
-    Volume.from_ct(np.zeros((8, 8, 8), np.int16), np.zeros((8, 8, 8), np.uint8), affine)  # numba compile / cache load, not timed
+    Volume.from_ct(
+        np.zeros((8, 8, 8), np.int16), np.zeros((8, 8, 8), np.uint8), affine
+    )  # numba compile / cache load, not timed
     t = time.perf_counter()
     vol = load_volume(st, args.subject, import_key)
     volume_s = time.perf_counter() - t
     frame = vertebra_frame(st, args.subject, args.level)
-    Scene(vol, {"warm": cameras(frame, sim)["ap"]}, sim.spectrum(), step_mm=args.step)  # numba compile / cache load, not timed
+    Scene(
+        vol, {"warm": cameras(frame, sim)["ap"]}, sim.spectrum(), step_mm=args.step
+    )  # numba compile / cache load, not timed
     t = time.perf_counter()
     scene = open_scene(st, args.subject, args.level, sim, volume=vol)
     open_s = time.perf_counter() - t
@@ -100,7 +108,9 @@ def main() -> None:
     centre = corners[:, :3].mean(axis=0)
     trial = view_camera(frame.ap_beam, centre, frame.superior, CarmParams(image_px=512, detector_mm=1000.0))
     reach = np.abs(trial.project(corners[:, :3]) - (512 - 1) / 2).max() * 2 * 1000.0 / 512
-    whole = view_camera(frame.ap_beam, centre, frame.superior, CarmParams(image_px=512, detector_mm=float(reach) * 1.01))
+    whole = view_camera(
+        frame.ap_beam, centre, frame.superior, CarmParams(image_px=512, detector_mm=float(reach) * 1.01)
+    )
     vol.line_integrals(whole, 1.0)
     t = time.perf_counter()
     vol.line_integrals(whole, 1.0)

@@ -51,15 +51,23 @@ def main() -> None:
         (objects / stage_dir).symlink_to((Path(args.store) / "objects" / stage_dir).resolve())
     st = Store(scratch)
     params = load_pipeline().episode_stage
-    rows = [r for r in src.read_table("trajectories").to_pylist() if r["subject"] == args.subject and r["level"] in args.levels.split(",")]
+    rows = [
+        r
+        for r in src.read_table("trajectories").to_pylist()
+        if r["subject"] == args.subject and r["level"] in args.levels.split(",")
+    ]
     by_vertebra: dict = {}
     for r in rows:
-        by_vertebra.setdefault(r["level"], {})[r["side"]] = {k: r[k] for k in ("key", "import_key", "reason", "direction")}
+        by_vertebra.setdefault(r["level"], {})[r["side"]] = {
+            k: r[k] for k in ("key", "import_key", "reason", "direction")
+        }
     times, sizes, keys = [], [], []
     for r in rows:
         if not r["accepted"]:
             continue
-        payload = {k: r[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction", "dataset")}
+        payload = {
+            k: r[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction", "dataset")
+        }
         payload["sides"] = by_vertebra[r["level"]]
         for rep in range(args.repeats):
             inputs = {"trajectory": r["trajectory"], "plan": r["key"], "import": r["import_key"], "repeat": rep}

@@ -43,7 +43,11 @@ def main() -> None:
         pipe = Path(tmp, "p.toml")
         pipe.write_text(f"[import]\nspacing_mm = {args.spacing}\n")
         t = time.perf_counter()
-        res = subprocess.run([sys.executable, "-c", CHILD, str(manifest), str(pipe), str(Path(tmp, "store"))], capture_output=True, text=True)
+        res = subprocess.run(
+            [sys.executable, "-c", CHILD, str(manifest), str(pipe), str(Path(tmp, "store"))],
+            capture_output=True,
+            text=True,
+        )
         wall = time.perf_counter() - t
         if res.returncode:
             sys.exit(res.stderr)

@@ -42,9 +42,18 @@ def phantom_manifest(path: Path, subjects: int, levels: list[str]) -> None:
     for i in range(subjects):
         for lv in levels:
             seed = 101 + i
-            rows.append({"subject": f"ph{seed}-{lv}", "ct": f"phantom:seed={seed},levels={lv}", "seg": "", "dataset": "phantom"})
+            rows.append(
+                {"subject": f"ph{seed}-{lv}", "ct": f"phantom:seed={seed},levels={lv}", "seg": "", "dataset": "phantom"}
+            )
         lv = levels[i % len(levels)]
-        rows.append({"subject": f"fx{201 + i}-{lv}", "ct": f"phantom:seed={201 + i},levels={lv},fracture={lv}:wedge:2", "seg": "", "dataset": "fractured"})
+        rows.append(
+            {
+                "subject": f"fx{201 + i}-{lv}",
+                "ct": f"phantom:seed={201 + i},levels={lv},fracture={lv}:wedge:2",
+                "seg": "",
+                "dataset": "fractured",
+            }
+        )
     pd.DataFrame(rows).to_csv(path, index=False)
 
 
@@ -120,8 +129,16 @@ def main() -> None:
         "phantom_pedicles": int(len(normal)),
         "planned_within_1.5mm_3deg": float(within.mean()),
         "accepted": float(normal.accepted.mean()),
-        "entry_err_mm": {"median": float(normal.entry_err_mm.median()), "p95": float(normal.entry_err_mm.quantile(0.95)), "max": float(normal.entry_err_mm.max())},
-        "angle_err_deg": {"median": float(normal.angle_err_deg.median()), "p95": float(normal.angle_err_deg.quantile(0.95)), "max": float(normal.angle_err_deg.max())},
+        "entry_err_mm": {
+            "median": float(normal.entry_err_mm.median()),
+            "p95": float(normal.entry_err_mm.quantile(0.95)),
+            "max": float(normal.entry_err_mm.max()),
+        },
+        "angle_err_deg": {
+            "median": float(normal.angle_err_deg.median()),
+            "p95": float(normal.angle_err_deg.quantile(0.95)),
+            "max": float(normal.angle_err_deg.max()),
+        },
         "accepted_with_cylinder_outside_mask": int((err.accepted & (err.cylinder_outside_share > 0)).sum()),
         "fractured": {
             "pedicles": int((err.dataset == "fractured").sum()),
@@ -133,15 +150,26 @@ def main() -> None:
         "build_s": wall_ph,
     }
     print("## phantoms\n")
-    print(normal.groupby("level", observed=True)[["accepted", "entry_err_mm", "angle_err_deg", "isthmus_width_err_mm"]].mean().round(2).to_string())
+    print(
+        normal.groupby("level", observed=True)[["accepted", "entry_err_mm", "angle_err_deg", "isthmus_width_err_mm"]]
+        .mean()
+        .round(2)
+        .to_string()
+    )
     print(json.dumps(summary, indent=1))
     ssm_s = stage_seconds(st, "ssm")
     plan_s = stage_seconds(st, "plan")
-    out = {"phantoms": summary, "ssm_seconds_per_level": ssm_s.set_index("level")["seconds"].to_dict(), "plan_seconds_per_vertebra": {"median": float(plan_s.seconds.median()), "max": float(plan_s.seconds.max())}}
+    out = {
+        "phantoms": summary,
+        "ssm_seconds_per_level": ssm_s.set_index("level")["seconds"].to_dict(),
+        "plan_seconds_per_vertebra": {"median": float(plan_s.seconds.median()), "max": float(plan_s.seconds.max())},
+    }
     if not args.skip_real:
         files = fetch_example_ct(Path.home() / ".cache" / "xspine" / "example-ct")
         real = store_root.parent / "plan-real.csv"
-        pd.DataFrame([{"subject": "cxr", "ct": str(files["cxr.nii.gz"]), "seg": str(files["mask.nii.gz"]), "dataset": "diffdrr"}]).to_csv(real, index=False)
+        pd.DataFrame(
+            [{"subject": "cxr", "ct": str(files["cxr.nii.gz"]), "seg": str(files["mask.nii.gz"]), "dataset": "diffdrr"}]
+        ).to_csv(real, index=False)
         t = time.perf_counter()
         res = build(str(real), None, str(store_root), workers=args.workers)  # same store: shares the SSMs
         out["real_build_s"] = time.perf_counter() - t
@@ -164,10 +192,17 @@ def main() -> None:
         print(per.round(1).to_string())
         reasons = traj.loc[~traj.accepted, ["level", "side", "reason"]]
         print(reasons.to_string())
-        out["real"] = {"per_level": per.round(2).reset_index().to_dict("records"), "accepted": int(traj.accepted.sum()), "pedicles": int(len(traj)), "rejections": reasons.to_dict("records")}
+        out["real"] = {
+            "per_level": per.round(2).reset_index().to_dict("records"),
+            "accepted": int(traj.accepted.sum()),
+            "pedicles": int(len(traj)),
+            "rejections": reasons.to_dict("records"),
+        }
         rp = stage_seconds(rs, "plan", last_only=True)
         out["real_plan_seconds_per_vertebra"] = {"median": float(rp.seconds.median()), "max": float(rp.seconds.max())}
-        out["real_ssm_seconds_per_level"] = stage_seconds(rs, "ssm", last_only=True).set_index("level")["seconds"].to_dict()
+        out["real_ssm_seconds_per_level"] = (
+            stage_seconds(rs, "ssm", last_only=True).set_index("level")["seconds"].to_dict()
+        )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1, default=float))
     err.to_csv(Path(args.out).with_suffix(".phantoms.csv"), index=False)

@@ -46,7 +46,12 @@ def train_rate(store: str, cfg, steps: int) -> float:
     eps = Episodes(store, split="train")
     stats = kind.train_stats(eps, cfg)
     ds = kind.dataset(store, "train", cfg, stats, steps * cfg.train.batch + 3 * cfg.train.batch, 0, eps.ids)
-    loader = torch.utils.data.DataLoader(ds, batch_size=cfg.train.batch, num_workers=cfg.train.workers, multiprocessing_context="spawn" if cfg.train.workers else None)
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=cfg.train.batch,
+        num_workers=cfg.train.workers,
+        multiprocessing_context="spawn" if cfg.train.workers else None,
+    )
     torch.manual_seed(0)
     model = build(cfg.model, stats)
     opt = torch.optim.AdamW(model.parameter_groups(cfg.train))
@@ -77,11 +82,29 @@ def main() -> None:
     sim, ep = store_settings(st)
     rows = [r for r in st.read_table("trajectories").to_pylist() if r["accepted"] and r.get("split") == "test"]
     r = rows[0]
-    sides = {x["side"]: x for x in st.read_table("trajectories").to_pylist() if x["subject"] == r["subject"] and x["level"] == r["level"]}
+    sides = {
+        x["side"]: x
+        for x in st.read_table("trajectories").to_pylist()
+        if x["subject"] == r["subject"] and x["level"] == r["level"]
+    }
     vf = vertebra_frame(st, r["subject"], r["level"], sides)
     vol = load_volume(st, r["subject"], r["import_key"])
-    tgt = Target(r["trajectory"], r["side"], np.array(r["entry_mm"]), np.array(r["target_mm"]), vf.right, vf.isocentre, vf.ap_beam)
-    out = {"threads_per_process": threads, "torch_threads": torch.get_num_threads(), "image_px": sim.image_px, "steps": ep.steps, "trajectory": r["trajectory"]}
+    tgt = Target(
+        r["trajectory"],
+        r["side"],
+        np.array(r["entry_mm"]),
+        np.array(r["target_mm"]),
+        vf.right,
+        vf.isocentre,
+        vf.ap_beam,
+    )
+    out = {
+        "threads_per_process": threads,
+        "torch_threads": torch.get_num_threads(),
+        "image_px": sim.image_px,
+        "steps": ep.steps,
+        "trajectory": r["trajectory"],
+    }
     policies = {"expert": (ExpertPolicy(), None)}
     for path in configs:
         cfg = load_config(path)

@@ -49,7 +49,15 @@ def main() -> None:
     vf = vertebra_frame(st, r["subject"], r["level"], sides)
     vol = load_volume(st, r["subject"], r["import_key"])
     p = load_pipeline()
-    tgt = Target(r["trajectory"], r["side"], np.array(r["entry_mm"]), np.array(r["target_mm"]), vf.right, vf.isocentre, vf.ap_beam)
+    tgt = Target(
+        r["trajectory"],
+        r["side"],
+        np.array(r["entry_mm"]),
+        np.array(r["target_mm"]),
+        vf.right,
+        vf.isocentre,
+        vf.ap_beam,
+    )
     out = {"threads": torch.get_num_threads(), "steps": p.episodes.steps}
     stats = Stats(tuple([0.0] * 11), tuple([1.0] * 11), 3.0, 1.5)
     with tempfile.TemporaryDirectory() as tmp:
@@ -74,7 +82,12 @@ def main() -> None:
                 res = rollout(scene, p.episodes.views, pol, start, tgt, p.episodes.steps)
                 dt = time.perf_counter() - t
                 step_ms = 1000 * dt / res.steps
-                out[f"{name}@{px}"] = {"scene_setup_s": setup, "steps": res.steps, "step_ms": step_ms, "rollouts_per_hour": 3600 / (setup + dt * p.episodes.steps / res.steps)}
+                out[f"{name}@{px}"] = {
+                    "scene_setup_s": setup,
+                    "steps": res.steps,
+                    "step_ms": step_ms,
+                    "rollouts_per_hour": 3600 / (setup + dt * p.episodes.steps / res.steps),
+                }
                 print(name, px, out[f"{name}@{px}"], flush=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
 

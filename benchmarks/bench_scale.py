@@ -56,7 +56,9 @@ def store_mb(store: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", type=int, nargs="+", default=[1, 2, 4, 8])
-    ap.add_argument("--compare", type=int, default=4, help="Subjects for the 1 vs 2 workers and pool vs Dask comparison (0: skip).")
+    ap.add_argument(
+        "--compare", type=int, default=4, help="Subjects for the 1 vs 2 workers and pool vs Dask comparison (0: skip)."
+    )
     ap.add_argument("--pipeline", default=str(REPO / "pipelines" / "scale.toml"))
     ap.add_argument("--out", default="benchmarks/out/scale.json")
     args = ap.parse_args()
@@ -74,7 +76,9 @@ def main() -> None:
                 "subjects": n,
                 "units": sum(len(s["built"]) for s in rec["stages"].values()),
                 "episodes": len(rec["stages"]["episodes"]["built"]),
-                "stage_worker_s": {k: round(sum(u["seconds"] for u in s["built"]), 1) for k, s in rec["stages"].items()},
+                "stage_worker_s": {
+                    k: round(sum(u["seconds"] for u in s["built"]), 1) for k, s in rec["stages"].items()
+                },
                 "build_s_2_workers": round(cold, 1),
                 "noop_rebuild_s": round(noop, 3),
                 "store_mb": round(store_mb(store), 1),
@@ -89,7 +93,9 @@ def main() -> None:
                 timed_build(man, args.pipeline, ref, workers=2)
             one, _ = timed_build(man, args.pipeline, work / f"one-{n}", workers=1)
             two = next((r["build_s_2_workers"] for r in out["sweep"] if r["subjects"] == n), None)
-            dask_s, _ = timed_build(man, args.pipeline, work / f"dask-{n}", scheduler="local:2")  # cluster start included
+            dask_s, _ = timed_build(
+                man, args.pipeline, work / f"dask-{n}", scheduler="local:2"
+            )  # cluster start included
             same = digests(ref) == digests(work / f"one-{n}") == digests(work / f"dask-{n}")
             out["compare"] = {
                 "subjects": n,

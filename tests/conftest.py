@@ -11,7 +11,6 @@ from xspine_data.anatomy import totalseg
 from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
 
 
-
 @pytest.fixture(scope="session")
 def small_phantom():
     """Two lumbar levels at a coarse clinical-like spacing (fast)."""
@@ -26,7 +25,9 @@ def write_subject(tmp_path):
         d = tmp_path / name
         d.mkdir(parents=True, exist_ok=True)
         totalseg.write_ct(d / "ct.nii.gz", ct, affine)
-        totalseg.write_multilabel(d / "seg.nii.gz", labels, affine if seg_affine is None else seg_affine, with_table=with_table)
+        totalseg.write_multilabel(
+            d / "seg.nii.gz", labels, affine if seg_affine is None else seg_affine, with_table=with_table
+        )
         return d / "ct.nii.gz", d / "seg.nii.gz"
 
     return _write
@@ -44,9 +45,9 @@ def example_ct(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_store(tmp_path_factory):
     """The tiny manifest built through every stage once (read-only for tests: copy to modify)."""
-    from xspine_data.pipeline import build
-
     from helpers import TINY_MANIFEST, TINY_PIPELINE
+
+    from xspine_data.pipeline import build
 
     root = tmp_path_factory.mktemp("tiny") / "store"
     res = build(str(TINY_MANIFEST), str(TINY_PIPELINE), str(root), workers=1)

@@ -17,7 +17,7 @@ import torch
 
 from xspine_model import checkpoint
 from xspine_model.act import ACT, act_loss, parameter_count, sine_2d
-from xspine_model.config import RunConfig, ModelConfig, load_config
+from xspine_model.config import ModelConfig, RunConfig, load_config
 from xspine_model.data import Stats
 
 REPO = Path(__file__).resolve().parents[1]
@@ -136,7 +136,12 @@ def test_bad_checkpoints_are_refused_and_never_unpickled(tmp_path):
 def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
     from xspine_data.errors import ConfigError
 
-    for text, needle in (("[model]\nwidth = 3\n", "unknown key"), ("[model]\nviews = [\"top\"]\n", "model views"), ("[train]\nschedule = \"step\"\n", "schedule"), ("[model]\nhidden = 30\nheads = 4\n", "divisible")):
+    for text, needle in (
+        ("[model]\nwidth = 3\n", "unknown key"),
+        ('[model]\nviews = ["top"]\n', "model views"),
+        ('[train]\nschedule = "step"\n', "schedule"),
+        ("[model]\nhidden = 30\nheads = 4\n", "divisible"),
+    ):
         p = tmp_path / "c.toml"
         p.write_text(text)
         with pytest.raises(ConfigError, match=needle):
@@ -149,11 +154,23 @@ def test_training_overfits_one_episode(tiny_store, tmp_path):
     normalised actions falls from ~0.85 to below 0.25 (measured 0.18-0.20)."""
     from xspine_model.train import train
 
-    cfg = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, epochs=10, samples_per_epoch=256, val_samples=64, schedule="constant"))
+    cfg = dataclasses.replace(
+        TINY,
+        train=dataclasses.replace(TINY.train, epochs=10, samples_per_epoch=256, val_samples=64, schedule="constant"),
+    )
     s = train(str(tiny_store), str(tmp_path / "run"), cfg, episodes=["tiny-01/L1/left/0"], progress=False)
     assert s["train_l1"] < 0.25 and s["val_l1"] < 0.25
     run = tmp_path / "run"
-    for f in ("config.json", "stats.json", "log.csv", "loss.png", "summary.json", "checkpoints/last.safetensors", "checkpoints/best.safetensors", "checkpoints/state.pt"):
+    for f in (
+        "config.json",
+        "stats.json",
+        "log.csv",
+        "loss.png",
+        "summary.json",
+        "checkpoints/last.safetensors",
+        "checkpoints/best.safetensors",
+        "checkpoints/state.pt",
+    ):
         assert (run / f).exists(), f
     log = (run / "log.csv").read_text().splitlines()
     assert len(log) == 11 and float(log[1].split(",")[3]) > 0.5  # it started far off
@@ -164,13 +181,51 @@ def test_train_cli_and_resume(tiny_store, tmp_path):
 
     from xspine_model.cli import app
 
-    r = CliRunner().invoke(app, ["train", "--store", str(tiny_store), "--out", str(tmp_path / "run"), "--config", str(REPO / "pipelines" / "act-tiny.toml"), "--no-progress"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "--store",
+            str(tiny_store),
+            "--out",
+            str(tmp_path / "run"),
+            "--config",
+            str(REPO / "pipelines" / "act-tiny.toml"),
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "trained" in r.output and "2 epochs" in r.output
     first = (tmp_path / "run" / "checkpoints" / "last.safetensors").read_bytes()
-    r = CliRunner().invoke(app, ["train", "--store", str(tiny_store), "--out", str(tmp_path / "run"), "--config", str(REPO / "pipelines" / "act-tiny.toml"), "--no-progress", "--resume"])
-    assert r.exit_code == 0 and (tmp_path / "run" / "checkpoints" / "last.safetensors").read_bytes() == first  # nothing left to do
-    r = CliRunner().invoke(app, ["train", "--store", str(tmp_path / "empty"), "--out", str(tmp_path / "r2"), "--config", str(REPO / "pipelines" / "act-tiny.toml")])
+    r = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "--store",
+            str(tiny_store),
+            "--out",
+            str(tmp_path / "run"),
+            "--config",
+            str(REPO / "pipelines" / "act-tiny.toml"),
+            "--no-progress",
+            "--resume",
+        ],
+    )
+    assert (
+        r.exit_code == 0 and (tmp_path / "run" / "checkpoints" / "last.safetensors").read_bytes() == first
+    )  # nothing left to do
+    r = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "--store",
+            str(tmp_path / "empty"),
+            "--out",
+            str(tmp_path / "r2"),
+            "--config",
+            str(REPO / "pipelines" / "act-tiny.toml"),
+        ],
+    )
     assert r.exit_code == 1 and "no episodes table" in r.output
 
 
@@ -190,8 +245,24 @@ def test_two_process_ddp_on_gloo(tiny_store, tmp_path):
     import subprocess
 
     run = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "xspine_model.cli", "train",
-           "--store", str(tiny_store), "--out", str(run), "--config", str(REPO / "pipelines" / "act-tiny.toml"), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "xspine_model.cli",
+        "train",
+        "--store",
+        str(tiny_store),
+        "--out",
+        str(run),
+        "--config",
+        str(REPO / "pipelines" / "act-tiny.toml"),
+        "--no-progress",
+    ]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.count("trained") == 1  # rank 0 only

@@ -2,12 +2,11 @@
 
 from pathlib import Path
 
+from helpers import TINY_MANIFEST, TINY_PIPELINE
 from typer.testing import CliRunner
 
 from xspine_data.cli import app
 from xspine_model.cli import app as model_app
-
-from helpers import TINY_MANIFEST, TINY_PIPELINE
 
 TINY = ["--manifest", str(TINY_MANIFEST), "--pipeline", str(TINY_PIPELINE)]
 runner = CliRunner()
@@ -37,13 +36,17 @@ def test_build_status_verify_gc(tmp_path):
     r = runner.invoke(app, ["show", "tiny-01/T4", "--out", str(png), "--store", store])
     assert r.exit_code == 1 and "not in the trajectories table" in r.output
     for name in ("ep.png", "ep.gif"):
-        r = runner.invoke(app, ["show", "tiny-01/L1/left/0", "--out", str(tmp_path / name), "--store", store, "--every", "4"])
+        r = runner.invoke(
+            app, ["show", "tiny-01/L1/left/0", "--out", str(tmp_path / name), "--store", store, "--every", "4"]
+        )
         assert r.exit_code == 0, r.output
     assert (tmp_path / "ep.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "ep.gif").read_bytes()[:6] == b"GIF89a"
     r = runner.invoke(app, ["show", "tiny-01/L1/left/7", "--out", str(tmp_path / "x.png"), "--store", store])
     assert r.exit_code == 1 and "episode id" in r.output
     # damage one chunk: verify names the object and exits 1
-    chunk = next(p for p in sorted(Path(store, "objects").rglob("*")) if p.is_file() and "c" in p.parts and "ct" in p.parts)
+    chunk = next(
+        p for p in sorted(Path(store, "objects").rglob("*")) if p.is_file() and "c" in p.parts and "ct" in p.parts
+    )
     data = bytearray(chunk.read_bytes())
     data[-1] ^= 0xFF
     chunk.write_bytes(bytes(data))
@@ -53,8 +56,23 @@ def test_build_status_verify_gc(tmp_path):
 
 def test_build_with_a_bad_row_exits_1_and_names_it(tmp_path):
     m = tmp_path / "m.csv"
-    m.write_text("subject,ct,seg\nok,\"phantom:seed=1,levels=L1,inplane=1.5\",\nbad,nothere.nii.gz,nothere-seg.nii.gz\n")
-    r = runner.invoke(app, ["build", "--manifest", str(m), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1", "--until", "import"])
+    m.write_text('subject,ct,seg\nok,"phantom:seed=1,levels=L1,inplane=1.5",\nbad,nothere.nii.gz,nothere-seg.nii.gz\n')
+    r = runner.invoke(
+        app,
+        [
+            "build",
+            "--manifest",
+            str(m),
+            "--pipeline",
+            TINY[3],
+            "--store",
+            str(tmp_path / "s"),
+            "-j",
+            "1",
+            "--until",
+            "import",
+        ],
+    )
     assert r.exit_code == 1
     assert "FAILED import/bad" in r.output and "nothere.nii.gz" in r.output and "does not exist" in r.output
     assert "import: 1 built, 0 reused, 1 failed" in r.output
@@ -71,17 +89,36 @@ def test_config_errors_exit_1(tmp_path):
 
 def test_phantom_command_writes_a_buildable_manifest(tmp_path):
     out = tmp_path / "ph"
-    r = runner.invoke(app, ["phantom", str(out), "--subjects", "2", "--seed", "3", "--levels", "L1", "--format", "folder"])
+    r = runner.invoke(
+        app, ["phantom", str(out), "--subjects", "2", "--seed", "3", "--levels", "L1", "--format", "folder"]
+    )
     assert r.exit_code == 0, r.output
     assert (out / "phantom-000" / "segmentations" / "vertebrae_L1.nii.gz").exists()
     assert (out / "phantom-001" / "truth.json").exists()
-    r = runner.invoke(app, ["build", "--manifest", str(out / "manifest.csv"), "--pipeline", TINY[3], "--store", str(tmp_path / "s"), "-j", "1", "--until", "import"])
+    r = runner.invoke(
+        app,
+        [
+            "build",
+            "--manifest",
+            str(out / "manifest.csv"),
+            "--pipeline",
+            TINY[3],
+            "--store",
+            str(tmp_path / "s"),
+            "-j",
+            "1",
+            "--until",
+            "import",
+        ],
+    )
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["phantom", str(out), "--format", "nifti"])
     assert r.exit_code == 1 and "--format" in r.output
 
 
 def test_a_bad_scheduler_is_one_line_and_exit_1(tmp_path):
-    r = runner.invoke(app, ["build", *TINY, "--store", str(tmp_path / "s"), "--scheduler", "local:two", "--until", "import"])
+    r = runner.invoke(
+        app, ["build", *TINY, "--store", str(tmp_path / "s"), "--scheduler", "local:two", "--until", "import"]
+    )
     assert r.exit_code == 1 and "Expected --scheduler local:N" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "s").exists()  # refused before the lock (which would create the store folder)

@@ -43,7 +43,11 @@ def test_sim_table_is_validated_and_builds_the_simulator_parts():
     p = parse_pipeline("[sim]\nimage_px = 64\ncrop_px = 64\ncannula_length_mm = 100\n", "x.toml")
     assert p.sim.carm.image_px == 64 and p.sim.cannula.length_mm == 100.0
     assert p.sim.spectrum().energies_kev.max() < p.sim.kvp
-    for text, needle in (("[sim]\nimage_px = 0\n", "image_px"), ("[sim]\nsid_mm = 1100.0\n", "sid_mm < sdd_mm"), ("[sim]\nzoom = 2\n", "unknown key 'zoom'")):
+    for text, needle in (
+        ("[sim]\nimage_px = 0\n", "image_px"),
+        ("[sim]\nsid_mm = 1100.0\n", "sid_mm < sdd_mm"),
+        ("[sim]\nzoom = 2\n", "unknown key 'zoom'"),
+    ):
         with pytest.raises(ConfigError, match=needle):
             parse_pipeline(text, "x.toml")
 
@@ -53,8 +57,8 @@ def test_sim_table_is_validated_and_builds_the_simulator_parts():
     [
         ("[episodes]\nsteps = 20\n", "steps >= 3 x min_phase_steps"),
         ("[sim]\nimage_px = 0\n", "image_px within"),
-        ("[episodes]\nviews = [\"ap\", \"top\"]\n", "Expected views from"),
-        ("[episodes]\ninit = \"middle\"\n", "init ="),
+        ('[episodes]\nviews = ["ap", "top"]\n', "Expected views from"),
+        ('[episodes]\ninit = "middle"\n', "init ="),
         ("[sim]\ncrop_px = 64\n", "image_px = crop_px"),
         ("[splits]\ntrain = 0.9\n", "train \\+ val \\+ test = 1"),
     ],
@@ -79,10 +83,14 @@ def test_recipes_parse_and_the_demo_manifest_matches_the_embedded_one():
 
 def test_ablation_recipes_and_the_fractured_manifest_parse():
     from helpers import REPO
+
     from xspine_data.manifest import read_manifest
     from xspine_model.config import load_config
 
-    views = {n: load_config(REPO / "pipelines" / f"act-paper-{n}.toml").model.views for n in ("ap-only", "lat-only", "no-crops")}
+    views = {
+        n: load_config(REPO / "pipelines" / f"act-paper-{n}.toml").model.views
+        for n in ("ap-only", "lat-only", "no-crops")
+    }
     assert views == {"ap-only": ("ap", "ap-crop"), "lat-only": ("lat", "lat-crop"), "no-crops": ("ap", "lat")}
     assert load_config(REPO / "pipelines" / "act-small.toml").model.hidden == 128
     assert load_pipeline(REPO / "pipelines" / "center.toml").episodes.init == "center"

@@ -12,13 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 from xspine_data.dataset import Episodes
 from xspine_data.errors import StoreLockedError
 from xspine_data.pipeline import build, gc, verify
 from xspine_data.store import Store
-
-from helpers import TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 CLI = [sys.executable, "-c", "from xspine_data.cli import main; main()"]
 TWO_LEVELS = "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5"

@@ -4,8 +4,8 @@ import shutil
 
 import numpy as np
 import pytest
-
 from helpers import TINY_PIPELINE, write_manifest
+
 from xspine_data.config import SplitParams, load_pipeline
 from xspine_data.dataset import Episodes, open_episode
 from xspine_data.motion import replay
@@ -18,7 +18,12 @@ from xspine_data.store import Store
 
 TINY = [
     {"subject": "tiny-01", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"},
-    {"subject": "tiny-02", "ct": "phantom:seed=12,levels=T12-L1,fracture=L1:biconcave:2,inplane=1.2,slice=2.5", "dataset": "tiny", "tags": "fracture"},
+    {
+        "subject": "tiny-02",
+        "ct": "phantom:seed=12,levels=T12-L1,fracture=L1:biconcave:2,inplane=1.2,slice=2.5",
+        "dataset": "tiny",
+        "tags": "fracture",
+    },
 ]
 
 
@@ -52,7 +57,9 @@ def test_an_episode_re_simulates_from_its_attrs(tiny_store):
     sim = load_pipeline(TINY_PIPELINE).sim
     cams = cameras(vertebra_frame(st, row["subject"], row["level"]), sim, ep.attrs["offsets"])
     assert np.allclose(np.stack([c.P for c in cams.values()]), ep.projections, atol=1e-9)
-    scene = Scene(load_volume(st, row["subject"], row["import_key"]), cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm)
+    scene = Scene(
+        load_volume(st, row["subject"], row["import_key"]), cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm
+    )
     for t in (0, ep.steps // 2, ep.steps - 1):
         frames = scene.render(ep.poses[t])
         again = np.stack([np.clip(np.rint(frames[v] * IMAGE_SCALE), 0, 65535) for v in ep.views])

@@ -1,15 +1,13 @@
 """The real CT (diffdrr's chest-abdomen CT with its TotalSegmentator v2 mask)."""
 
-
 import numpy as np
+from helpers import REPO, write_manifest
 
 from xspine_data.anatomy.levels import LABEL_MAPS
 from xspine_data.anatomy.morphometry import expected_vertebra_volume_ml
 from xspine_data.manifest import read_manifest
 from xspine_data.pipeline import build
 from xspine_data.store import Store
-
-from helpers import REPO, write_manifest
 
 
 def test_example_manifest_resolves_beside_the_repo():
@@ -19,9 +17,19 @@ def test_example_manifest_resolves_beside_the_repo():
 
 
 def test_import_real_ct(example_ct, tmp_path):
-    manifest = write_manifest(tmp_path / "m.csv", [{"subject": "cxr", "ct": str(example_ct["cxr.nii.gz"]), "seg": str(example_ct["mask.nii.gz"]), "dataset": "diffdrr"}])
+    manifest = write_manifest(
+        tmp_path / "m.csv",
+        [
+            {
+                "subject": "cxr",
+                "ct": str(example_ct["cxr.nii.gz"]),
+                "seg": str(example_ct["mask.nii.gz"]),
+                "dataset": "diffdrr",
+            }
+        ],
+    )
     pipe = tmp_path / "p.toml"
-    pipe.write_text("[import]\nspacing_mm = 1.5\nlevels = \"T1-L5\"\n")
+    pipe.write_text('[import]\nspacing_mm = 1.5\nlevels = "T1-L5"\n')
     res = build(str(manifest), str(pipe), str(tmp_path / "store"), workers=1, until="import")
     assert res.ok, res.record
     st = Store(tmp_path / "store")
@@ -49,7 +57,10 @@ def test_plan_a_real_vertebra(example_ct, tmp_path):
     both pedicles accepted, angles in the range of adult morphometry
     (REFERENCE.md: T8 transverse 9 deg, sagittal 12 deg), isthmus width of a
     mid-thoracic pedicle (4-9 mm)."""
-    manifest = write_manifest(tmp_path / "m.csv", [{"subject": "cxr", "ct": str(example_ct["cxr.nii.gz"]), "seg": str(example_ct["mask.nii.gz"])}])
+    manifest = write_manifest(
+        tmp_path / "m.csv",
+        [{"subject": "cxr", "ct": str(example_ct["cxr.nii.gz"]), "seg": str(example_ct["mask.nii.gz"])}],
+    )
     pipe = tmp_path / "p.toml"
     pipe.write_text('[import]\nspacing_mm = 1.0\nlevels = "T8"\n[ssm]\natlas_subjects = 4\ntemplate_spacing_mm = 2.5\n')
     res = build(str(manifest), str(pipe), str(tmp_path / "store"), workers=1)

@@ -127,7 +127,9 @@ def test_each_rejection_reason_is_reported():
     # grazing along the mantle, 3.5 mm off the axis: never 1 mm inside
     assert evaluate_fast(s, np.array([[3.5, 0.0, 30.0]]), down, 0.0, 30.0, CorridorRules())[-1][0] == 3
     # a wall requirement above what the rod offers
-    assert evaluate_fast(s, np.array([[0.0, 0.0, 30.0]]), down, 0.0, 30.0, CorridorRules(min_mean_wall_mm=4.5))[-1][0] == 4
+    assert (
+        evaluate_fast(s, np.array([[0.0, 0.0, 30.0]]), down, 0.0, 30.0, CorridorRules(min_mean_wall_mm=4.5))[-1][0] == 4
+    )
     c = evaluate_exact(s, np.array([3.5, 0.0, 30.0]), down[0], 0.0, 30.0, CorridorRules())
     assert c.reason.startswith("cannula not fully in the bone")
 
@@ -150,7 +152,9 @@ def _hourglass_mesh(spacing=0.25):
 def test_isthmus_of_an_hourglass():
     mesh = _hourglass_mesh()
     entry, d = np.array([0.0, -18.0, 0.0]), np.array([0.0, 1.0, 0.0])
-    ist = find_isthmus(mesh, entry, d, 36.0, superior=np.array([0.0, 0.0, 1.0]), start_mm=2.0, stop_share=0.9, step_mm=0.5)
+    ist = find_isthmus(
+        mesh, entry, d, 36.0, superior=np.array([0.0, 0.0, 1.0]), start_mm=2.0, stop_share=0.9, step_mm=0.5
+    )
     assert ist is not None
     assert ist.depth_mm == pytest.approx(18.0, abs=0.6)  # at y = 0
     assert ist.width_mm == pytest.approx(6.0, abs=0.05) and ist.height_mm == pytest.approx(6.0, abs=0.05)
@@ -211,7 +215,10 @@ def test_dense_voxel_check_sees_a_cylinder_leave_a_box_mask():
 
 
 def test_slicer_markups_round_trip_lines_and_points(tmp_path):
-    traj = {"left": (np.array([-20.0, -40.0, 5.0]), np.array([-10.0, 5.0, 0.0])), "right": (np.array([20.0, -40.0, 5.0]), np.array([10.0, 5.0, 0.0]))}
+    traj = {
+        "left": (np.array([-20.0, -40.0, 5.0]), np.array([-10.0, 5.0, 0.0])),
+        "right": (np.array([20.0, -40.0, 5.0]), np.array([10.0, 5.0, 0.0])),
+    }
     write_trajectories(tmp_path / "lines.mrk.json", traj, system="LPS")
     raw = json.loads((tmp_path / "lines.mrk.json").read_text())
     assert raw["markups"][0]["controlPoints"][0]["position"] == [20.0, 40.0, 5.0]  # stored in LPS
@@ -238,10 +245,16 @@ def test_slicer_markups_round_trip_lines_and_points(tmp_path):
 @pytest.mark.parametrize(
     "doc, match",
     [
-        ({"markups": [{"type": "Fiducial", "controlPoints": [{"label": "left_entry", "position": [0, 0, 0]}]}]}, "no target"),
+        (
+            {"markups": [{"type": "Fiducial", "controlPoints": [{"label": "left_entry", "position": [0, 0, 0]}]}]},
+            "no target",
+        ),
         ({"markups": [{"type": "Line", "name": "middle", "controlPoints": []}]}, "named left or right"),
         ({"markups": [{"type": "Fiducial", "coordinateUnits": "um", "controlPoints": []}]}, "coordinateUnits mm"),
-        ({"markups": [{"type": "Fiducial", "controlPoints": [{"label": "tip", "position": [0, 0, 0]}]}]}, "point labels"),
+        (
+            {"markups": [{"type": "Fiducial", "controlPoints": [{"label": "tip", "position": [0, 0, 0]}]}]},
+            "point labels",
+        ),
         ({"nodes": []}, "markups"),
     ],
 )

@@ -10,14 +10,13 @@ cached phantom imports are stale (phantom output). Both need a deliberate versio
 
 import numpy as np
 import pytest
+from helpers import TINY_MANIFEST, TINY_PIPELINE
 
 from xspine_data.anatomy.phantom import PHANTOM_VERSION, PhantomSpec, make_phantom
 from xspine_data.config import load_pipeline
 from xspine_data.manifest import read_manifest
 from xspine_data.stages import import_ct
 from xspine_data.store.hashing import DigestCache
-
-from helpers import TINY_MANIFEST, TINY_PIPELINE
 
 PINNED_KEYS = {
     "tiny-01": "ba1f5fee60263fb0d4f38a2ab889bbd1af9875fd4abe1c446a3bfafade7b8a5c",
@@ -27,7 +26,10 @@ PINNED_KEYS = {
 
 def test_tiny_keys_are_pinned():
     params = load_pipeline(TINY_PIPELINE).import_
-    keys = {s.subject: import_ct.key_for(params, import_ct.unit_inputs(s, DigestCache())) for s in read_manifest(TINY_MANIFEST).subjects}
+    keys = {
+        s.subject: import_ct.key_for(params, import_ct.unit_inputs(s, DigestCache()))
+        for s in read_manifest(TINY_MANIFEST).subjects
+    }
     assert keys == PINNED_KEYS
 
 
@@ -64,5 +66,12 @@ def test_tiny_episode_key_is_pinned():
     from xspine_data.stages import episodes
 
     p = load_pipeline(TINY_PIPELINE)
-    inputs = {"trajectory": "tiny-01/L1/left", "plan": "7a854857e37b965c39eb5b5880c1ba0c20fb005a985b259df2c22ec9dc9ea702", "import": PINNED_KEYS["tiny-01"], "repeat": 0}
-    assert episodes.key_for(p.episode_stage, inputs) == "d6e00f79b42bfdcbbda2c66a30f11ca2dc426b3b524a37f66208a4621b95e85a"
+    inputs = {
+        "trajectory": "tiny-01/L1/left",
+        "plan": "7a854857e37b965c39eb5b5880c1ba0c20fb005a985b259df2c22ec9dc9ea702",
+        "import": PINNED_KEYS["tiny-01"],
+        "repeat": 0,
+    }
+    assert (
+        episodes.key_for(p.episode_stage, inputs) == "d6e00f79b42bfdcbbda2c66a30f11ca2dc426b3b524a37f66208a4621b95e85a"
+    )

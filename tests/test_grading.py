@@ -41,8 +41,17 @@ def test_directions_sides_and_reference_offsets():
     r = grade(BOX, frame(low, low - entry, np.array([1.0, 0.0, 0.0])), "left", EYE, entry, low)
     assert r.direction == "inferior" and r.grade == "C"
     through = grade(BOX, _pose(0.0, tip_y=26.0), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
-    assert through.direction == "anterior" and through.grade == "E" and through.breach_mm == pytest.approx(7.0, abs=0.01)  # 6 mm out of the far wall
-    tilted = grade(BOX, _pose(0.0, axis=(np.sin(0.1), np.cos(0.1), 0.0)), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    assert (
+        through.direction == "anterior" and through.grade == "E" and through.breach_mm == pytest.approx(7.0, abs=0.01)
+    )  # 6 mm out of the far wall
+    tilted = grade(
+        BOX,
+        _pose(0.0, axis=(np.sin(0.1), np.cos(0.1), 0.0)),
+        "left",
+        EYE,
+        np.array([0.0, -20.0, 0.0]),
+        np.array([0.0, 5.0, 0.0]),
+    )
     assert tilted.angle_deg == pytest.approx(np.rad2deg(0.1), abs=1e-6)
 
 
@@ -72,13 +81,19 @@ def test_planned_phantom_trajectories_grade_a(tiny_store):
     assert len(rows) >= 6
     for r in rows:
         g = st.open_object("import", r["import_key"])
-        surface = BoneSurface(np.asarray(g[f"meshes/{r['level']}/vertices"][...]), np.asarray(g[f"meshes/{r['level']}/faces"][...]))
+        surface = BoneSurface(
+            np.asarray(g[f"meshes/{r['level']}/vertices"][...]), np.asarray(g[f"meshes/{r['level']}/faces"][...])
+        )
         plan = st.open_object("plan", r["key"])
         vpose = np.asarray(plan["pose"][...])
         entry, target = np.array(r["entry_mm"]), np.array(r["target_mm"])
         outline = np.asarray(plan[f"isthmus/{r['side']}"][...]) if r["isthmus_found"] else None
-        isthmus = (outline, np.array(r["isthmus_centre_mm"]), np.array(r["isthmus_normal"])) if outline is not None else None
-        res = grade(surface, frame(target, target - entry, vpose[:3, 0]), r["side"], vpose, entry, target, isthmus=isthmus)
+        isthmus = (
+            (outline, np.array(r["isthmus_centre_mm"]), np.array(r["isthmus_normal"])) if outline is not None else None
+        )
+        res = grade(
+            surface, frame(target, target - entry, vpose[:3, 0]), r["side"], vpose, entry, target, isthmus=isthmus
+        )
         assert res.grade == "A", (r["trajectory"], res)
         assert res.entry_mm < 0.3 and res.angle_deg < 1e-4 and not res.extra_pedicular
 
@@ -93,9 +108,25 @@ def test_a_path_beside_the_pedicle_into_the_body_is_extra_pedicular():
     surface = BoneSurface(*(lambda m: (m.vertices, m.faces))(trimesh.util.concatenate([body, ped])))
     square = np.array([[-3.0, -13.0, -3.0], [3.0, -13.0, -3.0], [3.0, -13.0, 3.0], [-3.0, -13.0, 3.0]])
     isthmus = (square, np.array([0.0, -13.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    beside = grade(surface, _pose(4.5, tip_y=5.0), "left", EYE, np.array([4.5, -10.0, 0.0]), np.array([4.5, 5.0, 0.0]), isthmus=isthmus)
+    beside = grade(
+        surface,
+        _pose(4.5, tip_y=5.0),
+        "left",
+        EYE,
+        np.array([4.5, -10.0, 0.0]),
+        np.array([4.5, 5.0, 0.0]),
+        isthmus=isthmus,
+    )
     assert beside.inserted and beside.breach_mm == 0.0 and beside.extra_pedicular and beside.grade == "E"
-    through = grade(surface, _pose(0.0, tip_y=5.0), "left", EYE, np.array([0.0, -25.0, 0.0]), np.array([0.0, 5.0, 0.0]), isthmus=isthmus)
+    through = grade(
+        surface,
+        _pose(0.0, tip_y=5.0),
+        "left",
+        EYE,
+        np.array([0.0, -25.0, 0.0]),
+        np.array([0.0, 5.0, 0.0]),
+        isthmus=isthmus,
+    )
     assert not through.extra_pedicular
 
 
@@ -112,6 +143,13 @@ def test_in_out_in_is_graded_by_how_far_the_cannula_leaves_the_bone():
     plate = trimesh.creation.box(extents=[20.0, 4.0, 20.0])
     plate.apply_translation([0.0, -26.0, 0.0])  # y in [-28, -24]; the box's face is at -20
     both = trimesh.util.concatenate([plate, trimesh.creation.box(extents=[20.0, 40.0, 20.0])])
-    r = grade(BoneSurface(both.vertices, both.faces), _pose(0.0), "left", EYE, np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0]))
+    r = grade(
+        BoneSurface(both.vertices, both.faces),
+        _pose(0.0),
+        "left",
+        EYE,
+        np.array([0.0, -20.0, 0.0]),
+        np.array([0.0, 5.0, 0.0]),
+    )
     assert r.inserted and r.entry_mm == pytest.approx(8.0, abs=0.01)  # entered at the plate's face, y = -28
     assert r.breach_mm == pytest.approx(3.0, abs=0.05) and r.grade == "C"

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import trimesh
+from helpers import flip_to_ras
 
 from xspine_data.anatomy.levels import LABEL_MAPS
 from xspine_data.config import ImportParams
@@ -12,8 +13,6 @@ from xspine_data.manifest import SubjectInput
 from xspine_data.stages import import_ct
 from xspine_data.store import Store
 from xspine_data.store.hashing import DigestCache
-
-from helpers import flip_to_ras
 
 PARAMS = ImportParams(spacing_mm=1.0, margin_mm=5.0, ct_smooth_sigma_mm=0.5, mask_smooth_sigma_mm=0.5)
 
@@ -68,7 +67,9 @@ def test_resample_linear_ramp_is_exact():
     f = lambda p: 2.0 * p[..., 0] - 0.5 * p[..., 1] + 3.0 * p[..., 2]  # noqa: E731
     grid = Grid.covering([0.0, -10.0, -5.0], [18.0, 10.0, 12.0], 0.5)
     out = resample(f(world).astype(np.float32), aff, grid)
-    centres = np.stack(np.meshgrid(*[grid.origin[i] + grid.spacing * np.arange(grid.shape[i]) for i in range(3)], indexing="ij"), -1)
+    centres = np.stack(
+        np.meshgrid(*[grid.origin[i] + grid.spacing * np.arange(grid.shape[i]) for i in range(3)], indexing="ij"), -1
+    )
     np.testing.assert_allclose(out, f(centres), atol=1e-3)
 
 

@@ -49,7 +49,9 @@ def test_triangulation_recovers_a_point_and_says_when_it_cannot():
 def test_soft_argmax_reads_gaussian_targets_back_at_sub_pixel_precision():
     from xspine_model.landmarks import gaussian_targets, soft_argmax
 
-    uv = torch.tensor([[33.3, 27.8], [45.0, 21.2]])  # over 3 sigma from the border (truncation biases the readout there)
+    uv = torch.tensor(
+        [[33.3, 27.8], [45.0, 21.2]]
+    )  # over 3 sigma from the border (truncation biases the readout there)
     for stride in (2, 4):
         h = gaussian_targets(uv, 32, 32, stride, sigma=1.0)
         assert torch.allclose(h.sum((-2, -1)), torch.ones(2))
@@ -133,17 +135,19 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
     assert all(r["grade"] == "A" and r["inserted"] for r in rows), [(r["grade"], r["entry_mm"]) for r in rows]
     assert max(r["entry_mm"] for r in rows) < 1.0 and max(r["angle_deg"] for r in rows) < 1.0
     assert all(r["phase_reached"] == "insertion" and r["steps"] < r["max_steps"] for r in rows)  # it stopped itself
-    planned = {r["trajectory"]: np.linalg.norm(np.subtract(r["target_mm"], r["entry_mm"])) for r in _trajectories(tiny_store)}
+    planned = {
+        r["trajectory"]: np.linalg.norm(np.subtract(r["target_mm"], r["entry_mm"])) for r in _trajectories(tiny_store)
+    }
     assert all(abs(r["depth_mm"] - planned[r["trajectory"]]) < 1.0 for r in rows)  # stopped at the target depth
 
 
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     """Scrambling the plan and the pose fields handed to the rollout changes nothing it does."""
-    from xspine_model.evaluate import store_settings
-    from xspine_model.rollout import Target, rollout
     from xspine_data.motion import frame
     from xspine_data.scenes import open_scene, vertebra_frame
     from xspine_data.store import Store
+    from xspine_model.evaluate import store_settings
+    from xspine_model.rollout import Target, rollout
 
     store = Store(tiny_store)
     sim, ep = store_settings(store)
@@ -156,7 +160,15 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     policy = _landmark_policy(tiny_store, vis_threshold=0.0)  # untrained, but it uses every view: it moves
     true = Target(row["trajectory"], row["side"], entry, target, vf.right, vf.isocentre, vf.ap_beam)
     rng = np.random.default_rng(5)
-    scrambled = Target(row["trajectory"], row["side"], rng.normal(size=3) * 50, rng.normal(size=3) * 50, rng.normal(size=3), rng.normal(size=3), rng.normal(size=3))
+    scrambled = Target(
+        row["trajectory"],
+        row["side"],
+        rng.normal(size=3) * 50,
+        rng.normal(size=3) * 50,
+        rng.normal(size=3),
+        rng.normal(size=3),
+        rng.normal(size=3),
+    )
     a = rollout(scene, ep.views, policy, start, true, 12)
     b = rollout(scene, ep.views, policy, start, scrambled, 12)
     assert a.steps == b.steps and np.array_equal(a.poses, b.poses)
@@ -175,25 +187,75 @@ def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
     from xspine_model.cli import app
 
     cfg = tmp_path / "lm.toml"
-    cfg.write_text('name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n')
+    cfg.write_text(
+        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
+        "[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
+    )
     run = tmp_path / "run"
     runner = CliRunner()
-    r = runner.invoke(app, ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"])
+    r = runner.invoke(
+        app, ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"]
+    )
     assert r.exit_code == 0, r.output
     log = (run / "log.csv").read_text().splitlines()
     assert log[0].startswith("epoch,step,train_loss,train_px,train_ce,train_vis,val_loss") and len(log) == 3
     policy, stats, meta = checkpoint.load(run / "checkpoints" / "best.safetensors")
     assert meta["kind"] == "landmarks" and policy.cfg.width == 4 and stats.step_mm > 0 and len(stats.phase_steps) == 3
     out = tmp_path / "lm.parquet"
-    r = runner.invoke(app, ["eval", str(run), "--store", str(tiny_store), "--split", "all", "--limit", "1", "--max-steps", "5", "--out", str(out), "--no-progress"])
+    r = runner.invoke(
+        app,
+        [
+            "eval",
+            str(run),
+            "--store",
+            str(tiny_store),
+            "--split",
+            "all",
+            "--limit",
+            "1",
+            "--max-steps",
+            "5",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
     import pandas as pd
 
     row = pd.read_parquet(out).iloc[0]
     assert row["policy"] == "landmarks" and row["max_steps"] == 5 and row["steps"] <= 5
-    r = runner.invoke(app, ["eval", str(run), "--policy", "act", "--store", str(tiny_store), "--split", "all", "--out", str(tmp_path / "x.parquet")])
+    r = runner.invoke(
+        app,
+        [
+            "eval",
+            str(run),
+            "--policy",
+            "act",
+            "--store",
+            str(tiny_store),
+            "--split",
+            "all",
+            "--out",
+            str(tmp_path / "x.parquet"),
+        ],
+    )
     assert r.exit_code == 1 and "a landmarks checkpoint" in r.output
-    r = runner.invoke(app, ["diagnose", str(run), "--store", str(tiny_store), "--split", "train", "--frames", "3", "--out", str(tmp_path / "diag")])
+    r = runner.invoke(
+        app,
+        [
+            "diagnose",
+            str(run),
+            "--store",
+            str(tiny_store),
+            "--split",
+            "train",
+            "--frames",
+            "3",
+            "--out",
+            str(tmp_path / "diag"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     lm = pd.read_parquet(tmp_path / "diag" / "landmarks.parquet")
     assert set(lm["landmark"]) == {"tip", "shaft", "entry", "target"} and (tmp_path / "diag" / "actions.png").exists()

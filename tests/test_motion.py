@@ -24,7 +24,9 @@ RIGHT = np.array([1.0, 0.0, 0.0])
 
 def _episode(seed=0, steps=200):
     axis = (TARGET - ENTRY) / np.linalg.norm(TARGET - ENTRY)
-    init, dist, ang = random_initial_pose(np.random.default_rng(seed), ENTRY, axis, RIGHT, (20.0, 60.0), (5.0, 25.0), 45.0)
+    init, dist, ang = random_initial_pose(
+        np.random.default_rng(seed), ENTRY, axis, RIGHT, (20.0, 60.0), (5.0, 25.0), 45.0
+    )
     final = frame(TARGET, axis, RIGHT)
     pivot = np.arccos(np.clip(init[:3, 2] @ axis, -1, 1))
     counts = phase_steps(np.linalg.norm(ENTRY - init[:3, 3]), pivot, np.linalg.norm(TARGET - ENTRY), steps, 10, 50.0)

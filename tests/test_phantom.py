@@ -30,8 +30,15 @@ def test_uri_roundtrip():
 
 @pytest.mark.parametrize(
     "uri",
-    ["phantom:levels=T1-T2", "phantom:seed=-1", "phantom:seed=1,levels=C1-C3", "phantom:seed=1,fracture=L4",
-     "phantom:seed=1,colour=red", "phantom:seed=1,fracture=L1:spiral", "phantom:seed=1,inplane=abc"],
+    [
+        "phantom:levels=T1-T2",
+        "phantom:seed=-1",
+        "phantom:seed=1,levels=C1-C3",
+        "phantom:seed=1,fracture=L4",
+        "phantom:seed=1,colour=red",
+        "phantom:seed=1,fracture=L1:spiral",
+        "phantom:seed=1,inplane=abc",
+    ],
 )
 def test_bad_uris_are_refused(uri):
     with pytest.raises(ConfigError):
@@ -110,7 +117,7 @@ def test_pedicle_truth_matches_the_mask(levels):
             e1 /= np.linalg.norm(e1)
             ts = np.arange(-15, 15, 0.05)
 
-            def width(centre):
+            def width(centre, ts=ts, e1=e1, label=label):
                 return _run_length(ts[_sample(ph, centre + ts[:, None] * e1) == label], 0.05)
 
             w0 = width(c)

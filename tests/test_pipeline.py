@@ -6,13 +6,12 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import pytest
+from helpers import REPO, TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 from xspine_data.anatomy import totalseg
 from xspine_data.errors import ConfigError, ManifestError, StoreError, StoreLockedError
 from xspine_data.pipeline import build, gc, store_status, verify
 from xspine_data.store import Store
-
-from helpers import REPO, TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 
 @pytest.fixture(scope="module")
@@ -116,23 +115,40 @@ def test_bad_inputs_fail_alone_with_one_line_errors(files, tmp_path):
     store = tmp_path / "store"
     assert _build(root, good, store).ok
     before = _snapshot(store)
-    rows = good + list(bad.values()) + [
-        {"subject": "dup", "ct": "phantom:seed=1,levels=L1"},
-        {"subject": "dup", "ct": "phantom:seed=2,levels=L1"},
-        {"subject": "../x", "ct": "phantom:seed=3,levels=L1"},
-    ]
+    rows = (
+        good
+        + list(bad.values())
+        + [
+            {"subject": "dup", "ct": "phantom:seed=1,levels=L1"},
+            {"subject": "dup", "ct": "phantom:seed=2,levels=L1"},
+            {"subject": "../x", "ct": "phantom:seed=3,levels=L1"},
+        ]
+    )
     res = _build(root, rows, store)
     assert not res.ok
     failed = {f["subject"]: f for f in res.record["stages"]["import"]["failed"]}
     assert set(failed) == set(bad) | {"dup", "../x"}
     causes = {
-        "missing": "does not exist", "truncated": "truncated or corrupt", "four-d": "3-D", "affine": "affine",
-        "grid": "grid", "no-levels": "no vertebra of levels", "nan": "NaN", "dup": "duplicate", "../x": "unsafe",
+        "missing": "does not exist",
+        "truncated": "truncated or corrupt",
+        "four-d": "3-D",
+        "affine": "affine",
+        "grid": "grid",
+        "no-levels": "no vertebra of levels",
+        "nan": "NaN",
+        "dup": "duplicate",
+        "../x": "unsafe",
     }
     files_named = {  # which input each error must blame
-        "missing": "missing/ct.nii.gz", "truncated": "truncated/ct.nii.gz", "four-d": "four-d/ct.nii.gz",
-        "affine": "affine/seg.nii.gz", "grid": "grid/seg.nii.gz", "no-levels": "no-levels/seg.nii.gz",
-        "nan": "nan/ct.nii.gz", "dup": "m.csv line", "../x": "m.csv line",
+        "missing": "missing/ct.nii.gz",
+        "truncated": "truncated/ct.nii.gz",
+        "four-d": "four-d/ct.nii.gz",
+        "affine": "affine/seg.nii.gz",
+        "grid": "grid/seg.nii.gz",
+        "no-levels": "no-levels/seg.nii.gz",
+        "nan": "nan/ct.nii.gz",
+        "dup": "m.csv line",
+        "../x": "m.csv line",
     }
     for sid, needle in causes.items():
         f = failed[sid]
@@ -143,7 +159,10 @@ def test_bad_inputs_fail_alone_with_one_line_errors(files, tmp_path):
     # nothing already built changed
     assert _snapshot(store) == before
     st = store_status(Store(store))
-    assert st["stages"]["import"]["failed"] == len(res.record["stages"]["import"]["failed"]) == 10 and st["stages"]["import"]["built"] == 2
+    assert (
+        st["stages"]["import"]["failed"] == len(res.record["stages"]["import"]["failed"]) == 10
+        and st["stages"]["import"]["built"] == 2
+    )
 
 
 def test_failed_subject_keeps_its_last_good_rows(files, tmp_path):
@@ -220,12 +239,15 @@ def test_parallel_builds_equal_the_serial_build(tiny_store, tmp_path, where):
     assert _snapshot(tmp_path / "b") == _snapshot(tiny_store)
 
 
-@pytest.mark.parametrize("where, match", [
-    ({"scheduler": "local:0"}, "local:N with N >= 1"),
-    ({"scheduler": "mpi://x"}, "tcp://HOST:PORT or local:N"),
-    ({"scheduler": "tcp://localhost:abc"}, "tcp://HOST:PORT or local:N"),
-    ({"scheduler": "local:2", "workers": 2}, "not both"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "where, match",
+    [
+        ({"scheduler": "local:0"}, "local:N with N >= 1"),
+        ({"scheduler": "mpi://x"}, "tcp://HOST:PORT or local:N"),
+        ({"scheduler": "tcp://localhost:abc"}, "tcp://HOST:PORT or local:N"),
+        ({"scheduler": "local:2", "workers": 2}, "not both"),
+    ],
+)
 def test_bad_schedulers_stop_before_work(files, tmp_path, where, match):
     root, good, _ = files
     with pytest.raises(ConfigError, match=match):

@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 import trimesh
+from helpers import TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 from xspine_data.anatomy.markups import write_trajectories
 from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
@@ -16,8 +17,6 @@ from xspine_data.geometry.voxels import cylinder_outside_mask
 from xspine_data.pipeline import build, verify
 from xspine_data.stages.plan import mesh_problem
 from xspine_data.store import Store
-
-from helpers import TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 
 def _truth(store, subject):
@@ -39,7 +38,10 @@ def test_phantom_pedicles_are_planned_close_to_the_truth(tiny_store):
         assert np.linalg.norm(np.array(r["entry_mm"]) - tr["entry"]) <= 1.5
         assert np.degrees(np.arccos(np.clip(np.dot(r["direction"], tr["direction"]), -1, 1))) <= 3.0
         assert abs(r["isthmus_width_mm"] - tr["isthmus_width_mm"]) <= 1.0
-        assert abs(r["transverse_deg"] - tr["transverse_deg"]) <= 3.0 and abs(r["sagittal_deg"] - tr["sagittal_deg"]) <= 3.0
+        assert (
+            abs(r["transverse_deg"] - tr["transverse_deg"]) <= 3.0
+            and abs(r["sagittal_deg"] - tr["sagittal_deg"]) <= 3.0
+        )
         assert r["mean_wall_mm"] >= 1.0 and not r["breach"] and r["min_wall_mm"] >= 1.0 - 1e-6
 
 
@@ -56,7 +58,9 @@ def test_accepted_trajectories_stay_inside_the_voxel_mask(tiny_store):
         mask = np.asarray(g["labels"][...]) == vert[(r["subject"], r["level"])]
         d = np.array(r["direction"])
         start = np.array(r["entry_mm"]) + r["dock_depth_mm"] * d
-        assert cylinder_outside_mask(mask, np.asarray(g.attrs["affine"]), start, np.array(r["target_mm"]), 1.0) == 0.0, r["trajectory"]
+        assert (
+            cylinder_outside_mask(mask, np.asarray(g.attrs["affine"]), start, np.array(r["target_mm"]), 1.0) == 0.0
+        ), r["trajectory"]
         n += 1
     assert n >= 6
 
@@ -81,9 +85,16 @@ def test_plan_table_and_objects(tiny_store):
 def test_adding_a_subject_replans_no_one(tiny_store, tmp_path):
     store = tmp_path / "s"
     shutil.copytree(tiny_store, store)
-    rows = [{"subject": "tiny-01", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"},
-            {"subject": "tiny-02", "ct": "phantom:seed=12,levels=T12-L1,fracture=L1:biconcave:2,inplane=1.2,slice=2.5", "dataset": "tiny", "tags": "fracture"},
-            {"subject": "tiny-03", "ct": "phantom:seed=13,levels=L2,inplane=1.2,slice=2.5", "dataset": "tiny"}]
+    rows = [
+        {"subject": "tiny-01", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"},
+        {
+            "subject": "tiny-02",
+            "ct": "phantom:seed=12,levels=T12-L1,fracture=L1:biconcave:2,inplane=1.2,slice=2.5",
+            "dataset": "tiny",
+            "tags": "fracture",
+        },
+        {"subject": "tiny-03", "ct": "phantom:seed=13,levels=L2,inplane=1.2,slice=2.5", "dataset": "tiny"},
+    ]
     res = build(str(write_manifest(tmp_path / "m.csv", rows)), str(TINY_PIPELINE), str(store), workers=1)
     assert res.ok, res.record
     s = res.record["stages"]
@@ -93,7 +104,10 @@ def test_adding_a_subject_replans_no_one(tiny_store, tmp_path):
 
 def test_plans_are_deterministic(tiny_store, tmp_path):
     """A fresh build of one subject gives the same plan object (digest) and rows."""
-    m = write_manifest(tmp_path / "m.csv", [{"subject": "tiny-01", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"}])
+    m = write_manifest(
+        tmp_path / "m.csv",
+        [{"subject": "tiny-01", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"}],
+    )
     res = build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
     assert res.ok
     a, b = Store(tiny_store), Store(tmp_path / "s")
@@ -114,7 +128,10 @@ def user_atlas(tmp_path_factory):
         m = phantom_member(PhantomSpec(seed=seed, levels=("L1",)), "L1", imp)
         lps = m.vertices * [-1.0, -1.0, 1.0]
         trimesh.Trimesh(lps, m.faces).export(root / f"case{seed}.stl")
-        write_trajectories(root / f"case{seed}.mrk.json", {"left": (m.landmarks[0], m.landmarks[1]), "right": (m.landmarks[2], m.landmarks[3])})
+        write_trajectories(
+            root / f"case{seed}.mrk.json",
+            {"left": (m.landmarks[0], m.landmarks[1]), "right": (m.landmarks[2], m.landmarks[3])},
+        )
         rows.append(f"case{seed},L1,case{seed}.stl,case{seed}.mrk.json,LPS")
     (root / "atlas.csv").write_text("\n".join(rows) + "\n")
     return root
@@ -128,7 +145,9 @@ def _pipeline_with_atlas(tmp_path, atlas_csv, min_members=3):
 
 
 def test_user_atlas_plans_its_levels_and_rejects_the_others(user_atlas, tmp_path):
-    m = write_manifest(tmp_path / "m.csv", [{"subject": "a", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5"}])
+    m = write_manifest(
+        tmp_path / "m.csv", [{"subject": "a", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5"}]
+    )
     res = build(str(m), str(_pipeline_with_atlas(tmp_path, user_atlas / "atlas.csv")), str(tmp_path / "s"), workers=1)
     assert res.ok, res.record
     t = Store(tmp_path / "s").read_table("trajectories").to_pandas()
@@ -147,15 +166,23 @@ def test_atlas_with_missing_annotations_fails_that_level_clearly(user_atlas, tmp
     atlas = tmp_path / "atlas"
     shutil.copytree(user_atlas, atlas)
     (atlas / "case9002.mrk.json").unlink()
-    m = write_manifest(tmp_path / "m.csv", [{"subject": "a", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5"}])
+    m = write_manifest(
+        tmp_path / "m.csv", [{"subject": "a", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5"}]
+    )
     res = build(str(m), str(_pipeline_with_atlas(tmp_path, atlas / "atlas.csv")), str(tmp_path / "s"), workers=1)
     assert not res.ok
     (f,) = res.record["stages"]["ssm"]["failed"]
-    assert "2 usable atlas member(s) for L1, need 3" in f["cause"] and "case9002.mrk.json" in f["cause"] and "does not exist" in f["cause"]
+    assert (
+        "2 usable atlas member(s) for L1, need 3" in f["cause"]
+        and "case9002.mrk.json" in f["cause"]
+        and "does not exist" in f["cause"]
+    )
     (p,) = res.record["stages"]["plan"]["failed"]
     assert p["unit"] == "a/L1" and "shape model of L1 failed" in p["cause"]
     # with two members allowed, the level builds and notes the one left out
-    res = build(str(m), str(_pipeline_with_atlas(tmp_path, atlas / "atlas.csv", min_members=2)), str(tmp_path / "s"), workers=1)
+    res = build(
+        str(m), str(_pipeline_with_atlas(tmp_path, atlas / "atlas.csv", min_members=2)), str(tmp_path / "s"), workers=1
+    )
     assert res.ok
     (row,) = Store(tmp_path / "s").read_table("ssm").to_pylist()
     assert row["n_members"] == 2 and "case9002" in row["notes"]
@@ -186,7 +213,13 @@ def test_a_broken_vertebra_mesh_gives_rejected_rows_with_the_reason(tmp_path):
 
     st = Store(tmp_path / "s")
     box = trimesh.creation.box((30, 30, 30))
-    st.write_object("import", "k" * 64, {"meshes/L1/vertices": (box.vertices, None), "meshes/L1/faces": (box.faces.astype(np.int32), None)}, {}, {})
+    st.write_object(
+        "import",
+        "k" * 64,
+        {"meshes/L1/vertices": (box.vertices, None), "meshes/L1/faces": (box.faces.astype(np.int32), None)},
+        {},
+        {},
+    )
     subject = SubjectInput("x", "phantom:seed=1", None, "d", "auto", "", 2)
     inputs = {"subject": "x", "level": "L1", "import": "k" * 64, "ssm": "no-model-needed"}
     rows = plan_stage.run(subject, PlanParams(), inputs, "p" * 64, st)["trajectories"]
@@ -200,7 +233,10 @@ def test_a_failed_level_keeps_its_last_good_rows_only_for_current_subjects(user_
     atlas = tmp_path / "atlas"
     shutil.copytree(user_atlas, atlas)
     pipe = _pipeline_with_atlas(tmp_path, atlas / "atlas.csv")
-    two = [{"subject": "a", "ct": "phantom:seed=11,levels=L1,inplane=1.2,slice=2.5"}, {"subject": "b", "ct": "phantom:seed=12,levels=L1,inplane=1.2,slice=2.5"}]
+    two = [
+        {"subject": "a", "ct": "phantom:seed=11,levels=L1,inplane=1.2,slice=2.5"},
+        {"subject": "b", "ct": "phantom:seed=12,levels=L1,inplane=1.2,slice=2.5"},
+    ]
     assert build(str(write_manifest(tmp_path / "m2.csv", two)), str(pipe), str(tmp_path / "s"), workers=1).ok
     (atlas / "case9002.mrk.json").unlink()  # the L1 model can no longer be built
     res = build(str(write_manifest(tmp_path / "m1.csv", two[:1])), str(pipe), str(tmp_path / "s"), workers=1)
@@ -220,6 +256,12 @@ def test_a_plan_that_crashes_fails_alone_and_leaves_stand_in_rows(tmp_path, monk
     res = build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1)
     assert not res.ok
     (f,) = res.record["stages"]["plan"]["failed"]
-    assert f["unit"] == "a/L1" and "unexpected RuntimeError: simulated bug" in f["cause"] and "Traceback" in f["traceback"]
+    assert (
+        f["unit"] == "a/L1" and "unexpected RuntimeError: simulated bug" in f["cause"] and "Traceback" in f["traceback"]
+    )
     t = Store(tmp_path / "s").read_table("trajectories").to_pandas()
-    assert len(t) == 2 and (~t.accepted).all() and t.reason.str.startswith("planning failed: unexpected RuntimeError").all()
+    assert (
+        len(t) == 2
+        and (~t.accepted).all()
+        and t.reason.str.startswith("planning failed: unexpected RuntimeError").all()
+    )

@@ -43,7 +43,9 @@ def test_a_rollout_of_zero_steps_takes_none():
             raise AssertionError("queried")
 
     z = np.zeros(3)
-    tgt = Target("s/L1/left", "left", z, np.array([0.0, 0.0, 30.0]), np.array([1.0, 0.0, 0.0]), z, np.array([0.0, 1.0, 0.0]))
+    tgt = Target(
+        "s/L1/left", "left", z, np.array([0.0, 0.0, 30.0]), np.array([1.0, 0.0, 0.0]), z, np.array([0.0, 1.0, 0.0])
+    )
     res = rollout(None, ("ap",), Never(), np.eye(4), tgt, steps=0)
     assert res.steps == 0 and len(res.poses) == 1 and not res.reached_depth
 
@@ -70,7 +72,10 @@ def test_expert_rollouts_grade_a_and_noisy_experts_get_worse(tiny_store):
     assert len(rows) >= 6 and all(r["grade"] == "A" and r["reached_depth"] and r["inserted"] for r in rows)
     assert max(r["entry_mm"] for r in rows) < 0.3 and max(r["angle_deg"] for r in rows) < 0.01
     assert all(r["post_insertion_updates"] == 0 for r in rows)
-    acceptance = [np.mean([r["acceptable"] for r in evaluate(str(tiny_store), f"noisy-expert:{k}", split="all")]) for k in (0, 3, 6)]
+    acceptance = [
+        np.mean([r["acceptable"] for r in evaluate(str(tiny_store), f"noisy-expert:{k}", split="all")])
+        for k in (0, 3, 6)
+    ]
     assert acceptance[0] == 1.0 and acceptance[0] >= acceptance[1] >= acceptance[2] and acceptance[2] < 0.7
     centre = evaluate(str(tiny_store), "expert", split="all", init="center", limit=2)
     assert all(r["grade"] == "A" and r["init"] == "center" for r in centre)
@@ -84,20 +89,104 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
 
     runner = CliRunner()
     out = tmp_path / "expert.parquet"
-    r = runner.invoke(app, ["eval", "--store", str(tiny_store), "--policy", "expert", "--split", "all", "--limit", "2", "--out", str(out), "--no-progress"])
+    r = runner.invoke(
+        app,
+        [
+            "eval",
+            "--store",
+            str(tiny_store),
+            "--policy",
+            "expert",
+            "--split",
+            "all",
+            "--limit",
+            "2",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "acceptable 100.0 %" in r.output
     df = pd.read_parquet(out)
-    cols = {"run", "checkpoint_digest", "split", "subject", "dataset", "level", "side", "init", "inputs", "seed", "grade", "breach_mm",
-            "breach_direction", "inserted", "entry_mm", "angle_deg", "steps", "post_insertion_updates"}
+    cols = {
+        "run",
+        "checkpoint_digest",
+        "split",
+        "subject",
+        "dataset",
+        "level",
+        "side",
+        "init",
+        "inputs",
+        "seed",
+        "grade",
+        "breach_mm",
+        "breach_direction",
+        "inserted",
+        "entry_mm",
+        "angle_deg",
+        "steps",
+        "post_insertion_updates",
+    }
     assert cols <= set(df.columns) and len(df) == 2 and str(df["grade"].dtype) == "category"
-    r = runner.invoke(app, ["eval", "--store", str(tiny_store), "--policy", "act", "--split", "all", "--out", str(tmp_path / "x.parquet")])
+    r = runner.invoke(
+        app,
+        ["eval", "--store", str(tiny_store), "--policy", "act", "--split", "all", "--out", str(tmp_path / "x.parquet")],
+    )
     assert r.exit_code == 1 and "needs a RUN" in r.output
-    r = runner.invoke(app, ["eval", "--store", str(tiny_store), "--policy", "expert", "--split", "test", "--out", str(tmp_path / "x.parquet")])
-    assert r.exit_code == 1 and "no accepted trajectories in split 'test'" in r.output  # the tiny store has no test subject
+    r = runner.invoke(
+        app,
+        [
+            "eval",
+            "--store",
+            str(tiny_store),
+            "--policy",
+            "expert",
+            "--split",
+            "test",
+            "--out",
+            str(tmp_path / "x.parquet"),
+        ],
+    )
+    assert (
+        r.exit_code == 1 and "no accepted trajectories in split 'test'" in r.output
+    )  # the tiny store has no test subject
     run = tmp_path / "run"
-    assert runner.invoke(app, ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(Path(__file__).resolve().parents[1] / "pipelines" / "act-tiny.toml"), "--no-progress"]).exit_code == 0
-    r = runner.invoke(app, ["eval", str(run), "--store", str(tiny_store), "--policy", "act", "--split", "all", "--limit", "1", "--out", str(tmp_path / "act.parquet"), "--no-progress"])
+    assert (
+        runner.invoke(
+            app,
+            [
+                "train",
+                "--store",
+                str(tiny_store),
+                "--out",
+                str(run),
+                "--config",
+                str(Path(__file__).resolve().parents[1] / "pipelines" / "act-tiny.toml"),
+                "--no-progress",
+            ],
+        ).exit_code
+        == 0
+    )
+    r = runner.invoke(
+        app,
+        [
+            "eval",
+            str(run),
+            "--store",
+            str(tiny_store),
+            "--policy",
+            "act",
+            "--split",
+            "all",
+            "--limit",
+            "1",
+            "--out",
+            str(tmp_path / "act.parquet"),
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
     row = pd.read_parquet(tmp_path / "act.parquet").iloc[0]
     assert row["policy"] == "act" and row["checkpoint_digest"] and row["inputs"] == "ap,lat,ap-crop,lat-crop"
@@ -146,7 +235,9 @@ def test_observed_images_are_clipped_like_stored_ones():
 
     img = observe(Flat(), None, ("ap",))[0]
     assert img[1, 0] == img[1, 1] == np.float32(65535 / IMAGE_SCALE)  # 16.5 and 33 both clip as stored
-    assert img[0, 1] == np.float32(1365 / IMAGE_SCALE) == dequantise(quantise(np.float32(1.0 / 3.0)))  # the store's rounding
+    assert (
+        img[0, 1] == np.float32(1365 / IMAGE_SCALE) == dequantise(quantise(np.float32(1.0 / 3.0)))
+    )  # the store's rounding
 
 
 def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
@@ -173,6 +264,14 @@ def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
     again = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=3, out=str(out), resume=True, params=params)
     assert len(calls) == 2 and len(again) == 3 and again[0]["seconds"] == first.column("seconds")[0].as_py()
     with pytest.raises(InputError, match="other settings"):
-        evaluate.evaluate(str(tiny_store), "expert", split="all", limit=2, out=str(out), resume=True, params={"policy": "expert", "limit": 2})
+        evaluate.evaluate(
+            str(tiny_store),
+            "expert",
+            split="all",
+            limit=2,
+            out=str(out),
+            resume=True,
+            params={"policy": "expert", "limit": 2},
+        )
     short = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=1, max_steps=5)
     assert short[0]["steps"] == 5 and short[0]["max_steps"] == 5 and short[0]["phase_reached"] == "navigation"

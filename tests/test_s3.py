@@ -15,17 +15,15 @@ import textwrap
 import time
 
 import numpy as np
+import pyarrow as pa
 import pytest
+from helpers import TINY_PIPELINE, write_manifest
 
 from xspine_data.dataset import Episodes
-import pyarrow as pa
-
 from xspine_data.errors import StoreError, StoreLockedError
 from xspine_data.pipeline import build, gc, verify
 from xspine_data.store import Store
 from xspine_data.store.objects import ObjectRef, _owner
-
-from helpers import TINY_PIPELINE, write_manifest
 
 pytest.importorskip("s3fs")
 moto_server = pytest.importorskip("moto.server")
@@ -70,12 +68,16 @@ def _digests(store: Store) -> dict[str, str]:
 def test_build_into_s3_verifies_and_reads_back_like_a_local_build(s3, tmp_path):
     manifest = write_manifest(tmp_path / "m.csv", [{"subject": "s3-01", "ct": ONE_LEVEL, "dataset": "tiny"}])
     url = f"{s3}/store"
-    remote = build(str(manifest), str(TINY_PIPELINE), url, workers=2)  # worker processes publish, the driver plans and writes tables
+    remote = build(
+        str(manifest), str(TINY_PIPELINE), url, workers=2
+    )  # worker processes publish, the driver plans and writes tables
     assert remote.ok, remote.record
     local = build(str(manifest), str(TINY_PIPELINE), str(tmp_path / "local"), workers=1)
     st = Store(url)
     assert verify(st) == []
-    assert _digests(st) == _digests(Store(tmp_path / "local")) and len(_digests(st)) == 5  # import, ssm, plan, 2 episodes
+    assert (
+        _digests(st) == _digests(Store(tmp_path / "local")) and len(_digests(st)) == 5
+    )  # import, ssm, plan, 2 episodes
     for name in local.tables:
         assert st.read_table(name).equals(Store(tmp_path / "local").read_table(name))
     eps, ref = Episodes(url), Episodes(str(tmp_path / "local"))
@@ -109,7 +111,9 @@ def test_a_writer_killed_before_its_marker_leaves_no_object_and_gc_removes_its_c
     with pytest.raises(StoreError, match="missing or incomplete"):
         st.open_object("import", key)
     left = list(st.iter_temporaries(grace_s=0))
-    assert len(left) == 1 and os.path.basename(left[0]).startswith(key + ".") and list(st.iter_temporaries()) == []  # young: kept
+    assert (
+        len(left) == 1 and os.path.basename(left[0]).startswith(key + ".") and list(st.iter_temporaries()) == []
+    )  # young: kept
     st.write_table("subjects", pa.table({"key": ["ab" * 32]}))
     removed = gc(st, grace_s=0)
     assert removed == {"objects": [], "temporaries": left} and not st.fs.exists(left[0]) and st.has("import", "ab" * 32)
@@ -159,12 +163,16 @@ def test_the_object_lock_admits_one_build_and_takes_over_a_dead_one(s3):
     st = Store(f"{s3}/locked")
     with st.lock():
         assert json.loads(st.fs.cat_file(st._path("build.lock")))["pid"] == os.getpid()
-        with pytest.raises(StoreLockedError, match=r"is locked by pid \d+ on .*remove s3://xspine-test/locked/build.lock"):
+        with pytest.raises(
+            StoreLockedError, match=r"is locked by pid \d+ on .*remove s3://xspine-test/locked/build.lock"
+        ):
             with Store(f"{s3}/locked").lock(0.3):
                 pass
     assert not st.fs.exists(st._path("build.lock"))  # released
     # a lock left by a killed build on this host (its pid is gone) is taken over
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
     st.fs.pipe_file(st._path("build.lock"), json.dumps({**_owner(), "pid": int(dead), "token": "x"}).encode())
     with st.lock(0.0):
         assert json.loads(st.fs.cat_file(st._path("build.lock")))["pid"] == os.getpid()
@@ -182,7 +190,9 @@ def test_racing_builds_never_hold_the_object_lock_together(s3):
 
     url = f"{s3}/race"
     st = Store(url)
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True).stdout.strip()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
     st.fs.pipe_file(st._path("build.lock"), json.dumps({**_owner(), "pid": int(dead), "token": "x"}).encode())
     holders, most, wins, go = [0], [0], [0], threading.Barrier(4)
     guard = threading.Lock()
@@ -212,12 +222,28 @@ def test_racing_builds_never_hold_the_object_lock_together(s3):
 def test_a_build_into_s3_killed_mid_episodes_loses_nothing_and_the_rerun_finishes_it(s3, tmp_path):
     import signal
 
-    manifest = write_manifest(tmp_path / "m.csv", [{"subject": "s3-kill", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"}])
+    manifest = write_manifest(
+        tmp_path / "m.csv",
+        [{"subject": "s3-kill", "ct": "phantom:seed=11,levels=L1-L2,inplane=1.2,slice=2.5", "dataset": "tiny"}],
+    )
     url = f"{s3}/killed"
     assert build(str(manifest), str(TINY_PIPELINE), url, workers=1, until="plan").ok
     st = Store(url)
     before = {n: st.read_table(n) for n in st.table_names()}
-    cmd = [sys.executable, "-c", "from xspine_data.cli import main; main()", "build", "-m", str(manifest), "-p", str(TINY_PIPELINE), "-s", url, "-j", "1"]
+    cmd = [
+        sys.executable,
+        "-c",
+        "from xspine_data.cli import main; main()",
+        "build",
+        "-m",
+        str(manifest),
+        "-p",
+        str(TINY_PIPELINE),
+        "-s",
+        url,
+        "-j",
+        "1",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     t0 = time.monotonic()
     while not any(r.stage == "episodes" for r in st.iter_objects()):
@@ -256,7 +282,10 @@ def test_a_create_whose_retry_is_refused_still_publishes_its_own_copy(s3, monkey
     monkeypatch.setattr(type(st.fs), "pipe_file", lost_answer)
     digest = st.write_object("import", "ab" * 32, ARRAYS, {}, {})
     monkeypatch.undo()
-    assert st.verify_object(ObjectRef("import", "ab" * 32)) is None and st.read_meta("import", "ab" * 32)["digest"] == digest
+    assert (
+        st.verify_object(ObjectRef("import", "ab" * 32)) is None
+        and st.read_meta("import", "ab" * 32)["digest"] == digest
+    )
 
 
 def test_an_unreadable_lock_object_is_waited_on_not_spun_on(s3):

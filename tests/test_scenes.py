@@ -13,7 +13,11 @@ SIM = SimParams(image_px=64, crop_px=48, step_mm=1.5)
 
 
 def _entries(st, subject, level):
-    rows = {r["side"]: r for r in st.read_table("trajectories").to_pylist() if r["subject"] == subject and r["level"] == level}
+    rows = {
+        r["side"]: r
+        for r in st.read_table("trajectories").to_pylist()
+        if r["subject"] == subject and r["level"] == level
+    }
     return {s: np.array(r["entry_mm"]) for s, r in rows.items()}
 
 

@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from xspine_data.sim.physics import Spectrum, density_from_hu, intensity, log_image, mass_attenuation, nist_density, tube_spectrum
+from xspine_data.sim.physics import (
+    Spectrum,
+    density_from_hu,
+    intensity,
+    log_image,
+    mass_attenuation,
+    nist_density,
+    tube_spectrum,
+)
 from xspine_data.sim.projector import Camera, intrinsics, line_integrals, look_at
 
 H = 1.0  # voxel size, mm
@@ -100,7 +108,9 @@ def test_line_integrals_through_a_sphere_equal_the_chords():
     sdf = np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2) - r
     cam = _camera([1.0, 0.4, -0.3], size=56)
     li = line_integrals(_ramp(sdf, h), _affine(h, n), cam, step_mm=0.2)
-    n_ok, err = _compare(li, _chords(cam, _sphere_length(c, r)), 1.5 * r)  # rays within 0.66 R of the centre: not grazing
+    n_ok, err = _compare(
+        li, _chords(cam, _sphere_length(c, r)), 1.5 * r
+    )  # rays within 0.66 R of the centre: not grazing
     assert n_ok > 500 and err <= 0.005, err
 
 

@@ -25,7 +25,11 @@ def _dense_chord(pose, src, d, spec, step=0.002, reach=400.0):
     """Independent: sample the solid's indicator along the ray."""
     t = np.arange(0.0, reach, step)
     q = (src + t[:, None] * d - pose[:3, 3]) @ pose[:3, :3]
-    inside = (q[:, 0] ** 2 + q[:, 1] ** 2 <= (spec.outer_diameter_mm / 2) ** 2) & (q[:, 2] <= 0) & (q[:, 2] >= -spec.length_mm)
+    inside = (
+        (q[:, 0] ** 2 + q[:, 1] ** 2 <= (spec.outer_diameter_mm / 2) ** 2)
+        & (q[:, 2] <= 0)
+        & (q[:, 2] >= -spec.length_mm)
+    )
     return inside.sum() * step
 
 
@@ -39,7 +43,9 @@ def test_chords_in_closed_form_cases():
     assert chord_lengths(pose, src + [0.0, 2.0, 0.0], dirs[:1], SPEC)[0] == 0.0  # misses
     along = chord_lengths(pose, np.array([0.5, 0.0, -300.0]), np.array([[0.0, 0.0, 1.0]]), SPEC)[0]
     assert np.isclose(along, 60.0)  # parallel to the axis, inside the tube: the length
-    assert chord_lengths(pose, np.array([0.0, 0.0, 50.0]), np.array([[0.0, 0.0, 1.0]]), SPEC)[0] == 0.0  # beyond the tip, going away
+    assert (
+        chord_lengths(pose, np.array([0.0, 0.0, 50.0]), np.array([[0.0, 0.0, 1.0]]), SPEC)[0] == 0.0
+    )  # beyond the tip, going away
 
 
 def test_chords_of_random_rays_match_dense_sampling():
@@ -67,7 +73,10 @@ def _scene_inputs():
     aff = np.diag([h, h, h, 1.0])
     aff[:3, 3] = g[0]
     cams = {}
-    for name, axis, up in (("ap", np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])), ("lat", np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))):
+    for name, axis, up in (
+        ("ap", np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])),
+        ("lat", np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])),
+    ):
         src = -530.0 * axis
         cams[name] = Camera(intrinsics(1020.0, 0.6, 64, 64), look_at(src, np.zeros(3), up), 64, 64)
     return hu, mat, aff, cams

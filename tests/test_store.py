@@ -19,7 +19,10 @@ KEY = "ab" + "0" * 62
 
 def _arrays(seed=0):
     rng = np.random.default_rng(seed)
-    return {"ct": (rng.integers(-1000, 2000, (20, 16, 12)).astype(np.int16), (8, 8, 8)), "meshes/L1/faces": (np.arange(30, dtype=np.int32).reshape(10, 3), None)}
+    return {
+        "ct": (rng.integers(-1000, 2000, (20, 16, 12)).astype(np.int16), (8, 8, 8)),
+        "meshes/L1/faces": (np.arange(30, dtype=np.int32).reshape(10, 3), None),
+    }
 
 
 def test_publish_then_read_back(tmp_path):
@@ -103,9 +106,26 @@ def test_verify_catches_edited_attrs(tmp_path):
 
 def test_table_roundtrip_keeps_schema_version_and_categoricals(tmp_path):
     st = Store(tmp_path / "s")
-    row = dict(subject="a", dataset="d", level="L1", label=31, key=KEY, centroid_mm=[1.0, 2.0, 3.0], bbox_min_mm=[0.0] * 3,
-               bbox_max_mm=[1.0] * 3, volume_ml=1.0, mesh_volume_ml=1.0, mesh_area_mm2=2.0, n_vertices=3, n_faces=4,
-               watertight=True, truncated=False, dropped_fragment_ml=0.0, split="train", stale=False)
+    row = dict(
+        subject="a",
+        dataset="d",
+        level="L1",
+        label=31,
+        key=KEY,
+        centroid_mm=[1.0, 2.0, 3.0],
+        bbox_min_mm=[0.0] * 3,
+        bbox_max_mm=[1.0] * 3,
+        volume_ml=1.0,
+        mesh_volume_ml=1.0,
+        mesh_area_mm2=2.0,
+        n_vertices=3,
+        n_faces=4,
+        watertight=True,
+        truncated=False,
+        dropped_fragment_ml=0.0,
+        split="train",
+        stale=False,
+    )
     st.write_table("vertebrae", to_table("vertebrae", [row]))
     first = Path(st.table_path("vertebrae")).read_bytes()
     st.write_table("vertebrae", to_table("vertebrae", [row]))
@@ -146,7 +166,9 @@ def test_fsspec_memory_store_roundtrip():
     assert st.has("import", KEY)
     marker = st.object_path("import", KEY) + ".complete"
     copy = st._data_path("import", KEY)
-    assert fsspec.filesystem("memory").exists(marker) and copy.startswith(st.object_path("import", KEY)[: -len(".zarr")] + ".")
+    assert fsspec.filesystem("memory").exists(marker) and copy.startswith(
+        st.object_path("import", KEY)[: -len(".zarr")] + "."
+    )
     np.testing.assert_array_equal(st.open_object("import", KEY)["ct"][...], arrays["ct"][0])
     assert st.verify_object(next(st.iter_objects())) is None
     assert list(st.iter_temporaries(grace_s=0)) == []  # the published copy is no leftover

@@ -1,6 +1,5 @@
 """Reading CTs and TotalSegmentator outputs: formats, label maps, refusals."""
 
-
 import nibabel as nib
 import numpy as np
 import pytest

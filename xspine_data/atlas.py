@@ -68,7 +68,10 @@ def read_atlas_csv(path: str | Path) -> list[AtlasRow]:
     missing = [c for c in ATLAS_COLUMNS if c not in df.columns]
     extra = [c for c in df.columns if c not in ATLAS_COLUMNS + ("frame",)]
     if missing or extra:
-        raise ConfigError(f"{path}: expected columns {list(ATLAS_COLUMNS)} (+ optional frame). Got missing {missing}, unknown {extra} instead.")
+        raise ConfigError(
+            f"{path}: expected columns {list(ATLAS_COLUMNS)} (+ optional frame). "
+            f"Got missing {missing}, unknown {extra} instead."
+        )
     rows, seen = [], set()
     for i, r in enumerate(df.to_dict("records")):
         level, frame = r["level"].strip(), (r.get("frame", "") or "RAS").strip().upper()
@@ -79,7 +82,15 @@ def read_atlas_csv(path: str | Path) -> list[AtlasRow]:
             raise ConfigError(f"{path} line {i + 2}: expected a level in T1-L5. Got {level!r} instead.")
         if frame not in ("RAS", "LPS"):
             raise ConfigError(f"{path} line {i + 2}: expected frame RAS or LPS. Got {frame!r} instead.")
-        rows.append(AtlasRow(r["subject"].strip(), level, str((path.parent / r["mesh"].strip()).resolve()), str((path.parent / r["annotations"].strip()).resolve()), frame))
+        rows.append(
+            AtlasRow(
+                r["subject"].strip(),
+                level,
+                str((path.parent / r["mesh"].strip()).resolve()),
+                str((path.parent / r["annotations"].strip()).resolve()),
+                frame,
+            )
+        )
     return rows
 
 
@@ -104,7 +115,12 @@ def inputs_for(params: SsmParams, import_params: ImportParams, level: str, cache
             "import": import_params.to_dict(),
         }
     members = [  # a list in CSV order: the first member is the template
-        {"subject": r.subject, "mesh": _digest(cache, r.mesh), "annotations": _digest(cache, r.annotations), "frame": r.frame}
+        {
+            "subject": r.subject,
+            "mesh": _digest(cache, r.mesh),
+            "annotations": _digest(cache, r.annotations),
+            "frame": r.frame,
+        }
         for r in read_atlas_csv(params.atlas)
         if r.level == level
     ]
@@ -157,7 +173,9 @@ def user_member(row: AtlasRow) -> AtlasShape:
     try:
         mesh = trimesh.load(row.mesh, force="mesh")
     except Exception as e:  # trimesh raises many types on a bad file
-        raise InputError(f"cannot read the atlas mesh ({type(e).__name__}: {e})", subject=row.subject, file=row.mesh) from None
+        raise InputError(
+            f"cannot read the atlas mesh ({type(e).__name__}: {e})", subject=row.subject, file=row.mesh
+        ) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 100:
         raise InputError("atlas mesh has fewer than 100 triangles", subject=row.subject, file=row.mesh)
     if not mesh.is_watertight:
@@ -170,6 +188,8 @@ def user_member(row: AtlasRow) -> AtlasShape:
     traj = read_trajectories(row.annotations, row.subject)
     missing = [s for s in ("left", "right") if s not in traj]
     if missing:
-        raise InputError(f"annotations lack the {' and '.join(missing)} trajectory", subject=row.subject, file=row.annotations)
+        raise InputError(
+            f"annotations lack the {' and '.join(missing)} trajectory", subject=row.subject, file=row.annotations
+        )
     marks = np.array([traj[s][k] for s in ("left", "right") for k in (0, 1)])
     return AtlasShape(row.subject, v, np.asarray(mesh.faces), marks)

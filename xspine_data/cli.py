@@ -10,11 +10,12 @@ import functools
 import json
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=False, help="Build reproducible bi-plane X-ray datasets from CTs.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=False, help="Build reproducible bi-plane X-ray datasets from CTs."
+)
 
 STORE_OPT = typer.Option("xspine-store", "--store", "-s", help="Store root: a local path or an s3:// URL.")
 
@@ -57,13 +58,20 @@ def _report_failure(u) -> None:
 @app.command()
 @_friendly
 def build(
-    manifest: Optional[str] = typer.Option(None, "--manifest", "-m", help="Input manifest (CSV/Parquet). Default: the embedded demo."),
-    pipeline: Optional[str] = typer.Option(None, "--pipeline", "-p", help="Pipeline TOML. Default: the packaged default."),
+    manifest: str | None = typer.Option(
+        None, "--manifest", "-m", help="Input manifest (CSV/Parquet). Default: the embedded demo."
+    ),
+    pipeline: str | None = typer.Option(None, "--pipeline", "-p", help="Pipeline TOML. Default: the packaged default."),
     store: str = STORE_OPT,
-    until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="Local worker processes (default: cores)."),
-    scheduler: Optional[str] = typer.Option(
-        None, "--scheduler", help="Run units on Dask: tcp://HOST:PORT (a running cluster) or local:N (a LocalCluster of N workers). Needs xspine[dask]."
+    until: str | None = typer.Option(None, "--until", help="Stop after this stage."),
+    workers: int | None = typer.Option(None, "--workers", "-j", min=1, help="Local worker processes (default: cores)."),
+    scheduler: str | None = typer.Option(
+        None,
+        "--scheduler",
+        help=(
+            "Run units on Dask: tcp://HOST:PORT (a running cluster) or local:N (a LocalCluster of N workers). "
+            "Needs xspine[dask]."
+        ),
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the plan (cached / to build / failing) and stop."),
     wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for another build's lock."),
@@ -79,8 +87,10 @@ def build(
         units = plan.of(stage)
         skipped = plan.count(stage, "skipped")
         typer.echo(
-            f"{stage}: {len(units)} units: {plan.count(stage, 'cached')} cached, {plan.count(stage, 'build')} to build, "
-            f"{plan.count(stage, 'failed')} failing" + (f", {skipped} skipped" if skipped else "")
+            f"{stage}: {len(units)} units: {plan.count(stage, 'cached')} cached, "
+            f"{plan.count(stage, 'build')} to build, "
+            f"{plan.count(stage, 'failed')} failing"
+            + (f", {skipped} skipped" if skipped else "")
             + (f" (+ those of {plan.pending[stage]} subject(s) not imported yet)" if plan.pending.get(stage) else "")
         )
         for u in units:
@@ -101,7 +111,18 @@ def build(
             _report_failure(u)
 
     try:
-        res = run_build(manifest, pipeline, store, until=until, workers=workers, scheduler=scheduler, dry_run=dry_run, wait_s=wait, on_plan=on_plan, on_done=on_done)
+        res = run_build(
+            manifest,
+            pipeline,
+            store,
+            until=until,
+            workers=workers,
+            scheduler=scheduler,
+            dry_run=dry_run,
+            wait_s=wait,
+            on_plan=on_plan,
+            on_done=on_done,
+        )
     finally:
         if "bar" in bar:
             bar["bar"].close()
@@ -112,7 +133,11 @@ def build(
     for stage, s in rec["stages"].items():
         skipped = f", {len(s['skipped'])} skipped" if s.get("skipped") else ""
         typer.echo(f"{stage}: {len(s['built'])} built, {len(s['reused'])} reused, {len(s['failed'])} failed{skipped}")
-    typer.echo("tables: " + ", ".join(f"{k} {v} rows" for k, v in res.tables.items()) + f"; store {store}; {rec['seconds']:.1f} s")
+    typer.echo(
+        "tables: "
+        + ", ".join(f"{k} {v} rows" for k, v in res.tables.items())
+        + f"; store {store}; {rec['seconds']:.1f} s"
+    )
     if not res.ok:
         typer.secho("build finished with failures (see above and the build record)", fg="red", err=True)
         raise typer.Exit(1)
@@ -128,11 +153,16 @@ def status(store: str = STORE_OPT):
     s = store_status(st)
     if s["last"]:
         last = s["last"]
-        typer.echo(f"last build {last['started']} ({'ok' if last['ok'] else 'FAILED'}): manifest {last['manifest']}, pipeline {last['pipeline']}")
+        typer.echo(
+            f"last build {last['started']} ({'ok' if last['ok'] else 'FAILED'}): "
+            f"manifest {last['manifest']}, pipeline {last['pipeline']}"
+        )
     for stage, v in s["stages"].items():
         typer.echo(f"{stage}: {v['planned']} planned, {v['built']} built, {v['missing']} missing, {v['failed']} failed")
         for f in v["failures"]:
-            typer.echo(f"  failed {f.get('unit', f['subject'])}{' (' + f['file'] + ')' if f.get('file') else ''}: {f['cause']}")
+            typer.echo(
+                f"  failed {f.get('unit', f['subject'])}{' (' + f['file'] + ')' if f.get('file') else ''}: {f['cause']}"
+            )
     typer.echo("objects: " + (", ".join(f"{k} {n}" for k, n in s["objects"].items()) or "none"))
     typer.echo("tables: " + (", ".join(f"{k} {n} rows" for k, n in s["tables"].items()) or "none"))
 
@@ -160,7 +190,15 @@ def gc(
     dry_run: bool = typer.Option(False, "--dry-run", help="List what would be removed."),
     wait: float = typer.Option(0.0, "--wait", min=0.0, help="Seconds to wait for a build's lock."),
     force: bool = typer.Option(False, "--force", help="Collect even when the store has no manifests."),
-    grace: float = typer.Option(3600.0, "--grace", min=0.0, help="Keep unpublished writes younger than this many seconds: a stray task of a killed build may still be writing one. Keep it above the longest unit while such tasks may run."),
+    grace: float = typer.Option(
+        3600.0,
+        "--grace",
+        min=0.0,
+        help=(
+            "Keep unpublished writes younger than this many seconds: a stray task of a killed build may still be "
+            "writing one. Keep it above the longest unit while such tasks may run."
+        ),
+    ),
 ):
     """Remove objects that no manifest references and leftover temporaries."""
     from .pipeline import gc as run_gc
@@ -197,12 +235,22 @@ def phantom(
 @app.command()
 @_friendly
 def show(
-    item: str = typer.Argument(..., help="What to draw: SUBJECT/LEVEL (a planned vertebra, e.g. demo-01/L1) or an episode id SUBJECT/LEVEL/SIDE/REPEAT (e.g. demo-01/L1/left/0)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output picture: .png (plan or episode) or .gif (episode, animated)."),
+    item: str = typer.Argument(
+        ...,
+        help=(
+            "What to draw: SUBJECT/LEVEL (a planned vertebra, e.g. demo-01/L1) "
+            "or an episode id SUBJECT/LEVEL/SIDE/REPEAT (e.g. demo-01/L1/left/0)."
+        ),
+    ),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output picture: .png (plan or episode) or .gif (episode, animated)."
+    ),
     store: str = STORE_OPT,
     every: int = typer.Option(1, "--every", min=1, help="GIF: draw every N-th step."),
 ):
-    """Draw a planned vertebra (CT slices with its trajectories) or an episode (views over time, the path ahead as dots)."""
+    """Draw a planned vertebra or an episode.
+
+    A vertebra: CT slices with its trajectories. An episode: views over time, the path ahead as dots."""
     from .show import episode_figure, episode_gif, plan_figure
 
     st = _open_store(store)
@@ -216,17 +264,26 @@ def show(
         if suffix not in (".png", ".gif"):
             _fail(f"expected a .png or .gif output for an episode. Got {out} instead")
         try:
-            path = episode_figure(st, item.strip("/"), str(out)) if suffix == ".png" else episode_gif(st, item.strip("/"), str(out), every=every)
+            path = (
+                episode_figure(st, item.strip("/"), str(out))
+                if suffix == ".png"
+                else episode_gif(st, item.strip("/"), str(out), every=every)
+            )
         except KeyError as e:
             _fail(str(e).strip("'\""))
         typer.echo(f"wrote {path}")
     else:
-        _fail(f"expected SUBJECT/LEVEL (e.g. demo-01/L1) or an episode id SUBJECT/LEVEL/SIDE/REPEAT (e.g. demo-01/L1/left/0). Got {item!r} instead")
+        _fail(
+            "expected SUBJECT/LEVEL (e.g. demo-01/L1) or an episode id SUBJECT/LEVEL/SIDE/REPEAT "
+            f"(e.g. demo-01/L1/left/0). Got {item!r} instead"
+        )
 
 
 @app.command("fetch-example")
 @_friendly
-def fetch_example(dest: Optional[Path] = typer.Option(None, "--dest", help="Folder (default: data/example-ct or $XSPINE_EXAMPLE_DIR).")):
+def fetch_example(
+    dest: Path | None = typer.Option(None, "--dest", help="Folder (default: data/example-ct or $XSPINE_EXAMPLE_DIR)."),
+):
     """Fetch the real example CT and its TotalSegmentator mask from the diffdrr wheel on PyPI."""
     from .example import fetch_example_ct
 

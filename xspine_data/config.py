@@ -60,7 +60,9 @@ class ImportParams:
         _positive(self, "mask_smooth_sigma_mm", 0.0, 5.0)
         _positive(self, "mesh_smooth_sigma_vox", 0.0, 3.0)
         if not self.air_below_hu < self.bone_above_hu:
-            raise ConfigError(f"Expected air_below_hu < bone_above_hu. Got {self.air_below_hu} and {self.bone_above_hu} instead.")
+            raise ConfigError(
+                f"Expected air_below_hu < bone_above_hu. Got {self.air_below_hu} and {self.bone_above_hu} instead."
+            )
         object.__setattr__(self, "levels", _canonical_levels(self.levels))
 
     @property
@@ -101,7 +103,7 @@ class SsmParams:
         _positive(self, "variance_kept", 0.5, 1.0)
         _positive(self, "min_members", 2, 200)
         if not self.atlas:
-            raise ConfigError("Expected atlas = \"phantom\" or the path of an atlas CSV. Got an empty string instead.")
+            raise ConfigError('Expected atlas = "phantom" or the path of an atlas CSV. Got an empty string instead.')
 
     @property
     def is_phantom(self) -> bool:
@@ -211,19 +213,33 @@ class SimParams:
     photons: float = 0.0
 
     _BOUNDS = {
-        "kvp": (40.0, 150.0), "al_mm": (0.0, 20.0), "anode_deg": (5.0, 30.0), "bin_kev": (0.5, 10.0),
-        "step_mm": (0.05, 5.0), "sdd_mm": (300.0, 2000.0), "sid_mm": (100.0, 2000.0),
-        "detector_mm": (10.0, 500.0), "image_px": (8, 2048), "crop_px": (8, 2048), "crop_margin_mm": (0.0, 100.0),
-        "max_rotation_deg": (0.0, 45.0), "max_shift_mm": (0.0, 200.0),
-        "cannula_diameter_mm": (0.5, 10.0), "cannula_length_mm": (10.0, 500.0), "photons": (0.0, 1e9),
-    }  # fmt: skip
+        "kvp": (40.0, 150.0),
+        "al_mm": (0.0, 20.0),
+        "anode_deg": (5.0, 30.0),
+        "bin_kev": (0.5, 10.0),
+        "step_mm": (0.05, 5.0),
+        "sdd_mm": (300.0, 2000.0),
+        "sid_mm": (100.0, 2000.0),
+        "detector_mm": (10.0, 500.0),
+        "image_px": (8, 2048),
+        "crop_px": (8, 2048),
+        "crop_margin_mm": (0.0, 100.0),
+        "max_rotation_deg": (0.0, 45.0),
+        "max_shift_mm": (0.0, 200.0),
+        "cannula_diameter_mm": (0.5, 10.0),
+        "cannula_length_mm": (10.0, 500.0),
+        "photons": (0.0, 1e9),
+    }
 
     def __post_init__(self):
         _coerce_floats(self)
         for name, (lo, hi) in self._BOUNDS.items():
             _positive(self, name, lo, hi)
         if not self.sid_mm < self.sdd_mm:
-            raise ConfigError(f"Expected sid_mm < sdd_mm (the isocentre between source and detector). Got {self.sid_mm} and {self.sdd_mm} instead.")
+            raise ConfigError(
+                "Expected sid_mm < sdd_mm (the isocentre between source and detector). "
+                f"Got {self.sid_mm} and {self.sdd_mm} instead."
+            )
 
     @property
     def carm(self) -> CarmParams:
@@ -296,10 +312,11 @@ class EpisodeParams:
         for name in ("init_angle_min_deg", "init_angle_max_deg", "init_cone_deg"):
             _positive(self, name, 0.0, 90.0)
         if self.init not in ("random", "center"):
-            raise ConfigError(f"Expected init = \"random\" or \"center\". Got {self.init!r} instead.")
+            raise ConfigError(f'Expected init = "random" or "center". Got {self.init!r} instead.')
         if self.steps < 3 * self.min_phase_steps + 1:
             raise ConfigError(
-                f"Expected steps >= 3 x min_phase_steps + 1 = {3 * self.min_phase_steps + 1} (three phases, then the stop). Got steps = {self.steps} instead."
+                f"Expected steps >= 3 x min_phase_steps + 1 = {3 * self.min_phase_steps + 1} "
+                f"(three phases, then the stop). Got steps = {self.steps} instead."
             )
         if self.init_distance_min_mm > self.init_distance_max_mm or self.init_angle_min_deg > self.init_angle_max_deg:
             raise ConfigError("Expected each init_*_min no larger than its init_*_max.")
@@ -333,7 +350,7 @@ class SplitParams:
         if abs(self.train + self.val + self.test - 1.0) > 1e-9:
             raise ConfigError(f"Expected train + val + test = 1. Got {self.train + self.val + self.test:g} instead.")
         if self.by not in ("subject", "episode"):
-            raise ConfigError(f"Expected by = \"subject\" or \"episode\". Got {self.by!r} instead.")
+            raise ConfigError(f'Expected by = "subject" or "episode". Got {self.by!r} instead.')
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -350,7 +367,8 @@ class EpisodeStageParams:
         crops = [v.endswith("-crop") for v in self.episodes.views]
         if self.sim.image_px != self.sim.crop_px and any(crops) and not all(crops):
             raise ConfigError(
-                f"Expected [sim] image_px = crop_px for episodes (images are one (T, V, H, W) array). Got {self.sim.image_px} and {self.sim.crop_px} instead."
+                "Expected [sim] image_px = crop_px for episodes (images are one (T, V, H, W) array). "
+                f"Got {self.sim.image_px} and {self.sim.crop_px} instead."
             )
 
     def to_dict(self) -> dict:
@@ -445,7 +463,8 @@ def _build(cls, table, where: str):
 
 
 def _coerce_floats(obj) -> None:
-    """Float fields hold finite floats (so 15 and 15.0 hash alike, and inf never reaches a key); int fields hold ints."""
+    """Float fields hold finite floats (so 15 and 15.0 hash alike, and inf never reaches a key);
+    int fields hold ints."""
     for f in dataclasses.fields(obj):
         if f.type == "float":
             v = getattr(obj, f.name)

@@ -24,7 +24,6 @@ from .errors import InputError
 from .sim.quantise import dequantise
 from .store import Store
 
-
 LANDMARKS: tuple[str, ...] = ("tip", "shaft", "entry", "target")
 
 
@@ -88,7 +87,14 @@ class Episode:
         shaft point ``shaft_mm`` behind it, and the episode's planned entry and target."""
         pose = self.poses[t]
         tip = pose[:3, 3]
-        return np.stack([tip, tip - shaft_mm * pose[:3, 2], np.asarray(self.attrs["entry_mm"], float), np.asarray(self.attrs["target_mm"], float)])
+        return np.stack(
+            [
+                tip,
+                tip - shaft_mm * pose[:3, 2],
+                np.asarray(self.attrs["entry_mm"], float),
+                np.asarray(self.attrs["target_mm"], float),
+            ]
+        )
 
     def landmarks(self, t: int, shaft_mm: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
         """Landmark labels at step t from the stored poses, plan and projection matrices
@@ -121,7 +127,9 @@ class Episodes:
         self.store = store if isinstance(store, Store) else Store(store)
         table = self.store.read_table("episodes")
         if table is None:
-            raise InputError("no episodes table (build the episodes stage first)", file=self.store.table_path("episodes"))
+            raise InputError(
+                "no episodes table (build the episodes stage first)", file=self.store.table_path("episodes")
+            )
         rows = [r for r in table.to_pylist() if split is None or r["split"] == split]
         self.rows = {r["episode"]: r for r in rows}
         self.ids = sorted(self.rows)
@@ -133,7 +141,10 @@ class Episodes:
 
     def open(self, episode_id: str) -> Episode:
         if episode_id not in self.rows:
-            raise KeyError(f"Expected an episode id of this store (e.g. {self.ids[0] if self.ids else 'none built'}). Got {episode_id!r} instead.")
+            raise KeyError(
+                f"Expected an episode id of this store (e.g. {self.ids[0] if self.ids else 'none built'}). "
+                f"Got {episode_id!r} instead."
+            )
         ep = self._open.pop(episode_id, None) or Episode(self.store, self.rows[episode_id]["key"], episode_id)
         self._open[episode_id] = ep  # most recently used last
         while len(self._open) > self._cache:

@@ -19,7 +19,8 @@ import contextlib
 import multiprocessing as mp
 import os
 import uuid
-from typing import Any, Callable, Iterator, Protocol, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, Protocol
 
 from .errors import SchedulerError
 from .threads import THREAD_VARS, cap_threads
@@ -28,7 +29,9 @@ from .threads import THREAD_VARS, cap_threads
 class Executor(Protocol):
     workers: int
 
-    def map_unordered(self, fn: Callable[..., Any], tasks: Sequence[tuple], groups: Sequence[str] | None = None) -> Iterator[tuple[int, Any]]:
+    def map_unordered(
+        self, fn: Callable[..., Any], tasks: Sequence[tuple], groups: Sequence[str] | None = None
+    ) -> Iterator[tuple[int, Any]]:
         """``groups[i]`` names task i's group (its subject): a hint to run a group on one worker."""
         ...
 
@@ -76,7 +79,9 @@ class LocalPoolExecutor:
     def _run(fn, tasks, indices, workers):
         """Yield (index, result) until all are done or the pool breaks."""
         # spawn, not fork: the parent may hold threads (zarr's event loop) that fork would copy half-alive
-        pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_limit_threads)
+        pool = cf.ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_limit_threads
+        )
         try:
             futures = {pool.submit(fn, *tasks[i]): i for i in indices}
             for fut in cf.as_completed(futures):
@@ -172,7 +177,13 @@ class DaskExecutor:
         try:
             if address.startswith("local:"):
                 env = {v: "1" for v in THREAD_VARS}
-                self._cluster = LocalCluster(n_workers=int(address.split(":", 1)[1]), threads_per_worker=1, processes=True, dashboard_address=None, env=env)
+                self._cluster = LocalCluster(
+                    n_workers=int(address.split(":", 1)[1]),
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    env=env,
+                )
                 self.client = Client(self._cluster)
             else:
                 try:
@@ -195,8 +206,18 @@ class DaskExecutor:
         for i, args in enumerate(tasks):
             group = groups[i] if groups is not None else str(i)
             if group not in anchors:
-                anchors[group] = self.client.submit(_anchor, group, pure=False, key=f"xspine-group-{uuid.uuid4().hex[:8]}")
-            fut = self.client.submit(_dask_task, fn, anchors[group], *args, pure=False, priority=len(tasks) - i, key=f"xspine-unit-{i}-{uuid.uuid4().hex[:8]}")
+                anchors[group] = self.client.submit(
+                    _anchor, group, pure=False, key=f"xspine-group-{uuid.uuid4().hex[:8]}"
+                )
+            fut = self.client.submit(
+                _dask_task,
+                fn,
+                anchors[group],
+                *args,
+                pure=False,
+                priority=len(tasks) - i,
+                key=f"xspine-unit-{i}-{uuid.uuid4().hex[:8]}",
+            )
             futures[fut] = i
         killed = []
         try:
@@ -209,7 +230,9 @@ class DaskExecutor:
                 else:
                     yield futures[fut], out
             for i in sorted(killed):  # one at a time, no anchor: only a unit that kills its worker alone fails
-                alone = self.client.submit(_dask_task, fn, None, *tasks[i], pure=False, key=f"xspine-alone-{i}-{uuid.uuid4().hex[:8]}")
+                alone = self.client.submit(
+                    _dask_task, fn, None, *tasks[i], pure=False, key=f"xspine-alone-{i}-{uuid.uuid4().hex[:8]}"
+                )
                 futures[alone] = i
                 yield i, _outcome(alone) or {"error": "worker process died on every try (killed or out of memory)"}
         finally:

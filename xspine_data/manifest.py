@@ -71,7 +71,9 @@ def read_manifest(path: str | Path | None = None) -> Manifest:
     df.columns = [str(c).strip() for c in df.columns]
     unknown = [c for c in df.columns if c not in REQUIRED + OPTIONAL]
     if unknown:
-        raise ManifestError(f"{path}: unknown column(s) {unknown}. Expected {list(REQUIRED)} and optionally {list(OPTIONAL)}.")
+        raise ManifestError(
+            f"{path}: unknown column(s) {unknown}. Expected {list(REQUIRED)} and optionally {list(OPTIONAL)}."
+        )
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
         raise ManifestError(f"{path}: missing column(s) {missing}. Expected {list(REQUIRED)}.")

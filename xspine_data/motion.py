@@ -59,7 +59,9 @@ def min_jerk(tau: np.ndarray) -> np.ndarray:
     return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
 
 
-def phase_steps(nav_mm: float, pivot_rad: float, insert_mm: float, steps: int, min_steps: int, mm_per_rad: float) -> tuple[int, int, int]:
+def phase_steps(
+    nav_mm: float, pivot_rad: float, insert_mm: float, steps: int, min_steps: int, mm_per_rad: float
+) -> tuple[int, int, int]:
     """Moves per phase summing to ``steps - 1`` (largest remainder over the minimum)."""
     moves = steps - 1
     spare = moves - 3 * min_steps
@@ -73,7 +75,9 @@ def phase_steps(nav_mm: float, pivot_rad: float, insert_mm: float, steps: int, m
     return tuple(int(k) + min_steps for k in n)
 
 
-def expert_poses(initial: np.ndarray, entry: np.ndarray, final: np.ndarray, counts: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+def expert_poses(
+    initial: np.ndarray, entry: np.ndarray, final: np.ndarray, counts: tuple[int, int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """(T, 4, 4) poses and (T,) phase codes of the three phases (T = sum(counts) + 1)."""
     n_nav, n_or, n_ins = counts
     poses, phase = [], []
@@ -136,7 +140,15 @@ def replay(initial: np.ndarray, actions: np.ndarray) -> np.ndarray:
     return np.stack(poses)
 
 
-def random_initial_pose(rng: np.random.Generator, entry: np.ndarray, axis: np.ndarray, right: np.ndarray, distance_mm: tuple[float, float], angle_deg: tuple[float, float], cone_deg: float) -> tuple[np.ndarray, float, float]:
+def random_initial_pose(
+    rng: np.random.Generator,
+    entry: np.ndarray,
+    axis: np.ndarray,
+    right: np.ndarray,
+    distance_mm: tuple[float, float],
+    angle_deg: tuple[float, float],
+    cone_deg: float,
+) -> tuple[np.ndarray, float, float]:
     """A start near the entry: the tip ``distance_mm`` from it, back along the approach
     within ``cone_deg`` of -axis; the shaft tilted ``angle_deg`` off the planned axis
     about a random perpendicular. Returns (pose, distance mm, angle deg)."""

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import pyarrow as pa
 
@@ -25,13 +25,18 @@ from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, StoreError, XspineError
 from .executor import Executor, check_scheduler, executors
 from .manifest import Manifest, SubjectInput, read_manifest
-from .stages import episodes as episodes_stage, import_ct, plan as plan_stage, splits as splits_stage, ssm as ssm_stage
+from .stages import episodes as episodes_stage
+from .stages import import_ct
+from .stages import plan as plan_stage
+from .stages import splits as splits_stage
+from .stages import ssm as ssm_stage
 from .store import Store
-from .store.objects import GRACE_S
 from .store.hashing import DigestCache, canonical_json, sha256_text
+from .store.objects import GRACE_S
 from .store.tables import SCHEMAS, to_table
 
-#: Stages in dependency order. Each module has NAME, VERSION, TABLES, key_for and run(payload, params, inputs, key, store).
+#: Stages in dependency order. Each module has NAME, VERSION, TABLES, key_for and
+#: run(payload, params, inputs, key, store).
 STAGES = (import_ct, ssm_stage, plan_stage, episodes_stage, splits_stage)
 STAGE_NAMES = tuple(s.NAME for s in STAGES)
 
@@ -79,7 +84,13 @@ class BuildPlan:
 
 
 def stage_params(pipeline: Pipeline, stage: str):
-    return {"import": pipeline.import_, "ssm": pipeline.ssm, "plan": pipeline.plan, "episodes": pipeline.episode_stage, "splits": pipeline.splits}[stage]
+    return {
+        "import": pipeline.import_,
+        "ssm": pipeline.ssm,
+        "plan": pipeline.plan,
+        "episodes": pipeline.episode_stage,
+        "splits": pipeline.splits,
+    }[stage]
 
 
 def stages_until(until: str | None) -> tuple[str, ...]:
@@ -154,7 +165,11 @@ def _plan_plan(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
             u.inputs = {"subject": imp.subject, "level": lv, "import": imp.key, "ssm": model.key if model else ""}
             if model is None:
                 u.status = "skipped"
-                u.rows = {"trajectories": plan_stage.rejected_rows(imp.payload, lv, u.inputs, "", f"no atlas members for level {lv}")}
+                u.rows = {
+                    "trajectories": plan_stage.rejected_rows(
+                        imp.payload, lv, u.inputs, "", f"no atlas members for level {lv}"
+                    )
+                }
                 continue
             if model.status == "failed":
                 u.status, u.error = "failed", f"the shape model of {lv} failed to build: {model.error}"
@@ -172,11 +187,15 @@ def _plan_episodes(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
         if pu.rows is None or pu.status == "failed":
             waiting += pu.status == "build"
             continue
-        sides = {r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in pu.rows["trajectories"]}
+        sides = {
+            r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in pu.rows["trajectories"]
+        }
         for row in pu.rows["trajectories"]:
             if not row["accepted"]:
                 continue
-            payload = {k: row[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction")}
+            payload = {
+                k: row[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction")
+            }
             payload["dataset"] = pu.payload.dataset if isinstance(pu.payload, SubjectInput) else row["dataset"]
             payload["sides"] = sides  # both pedicles' axes aim the views
             for r in range(params.episodes.repeats):
@@ -193,7 +212,13 @@ def _plan_splits(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
     """No units: splits are assigned to the rows when the tables are written."""
 
 
-_PLANNERS = {"import": _plan_import, "ssm": _plan_ssm, "plan": _plan_plan, "episodes": _plan_episodes, "splits": _plan_splits}
+_PLANNERS = {
+    "import": _plan_import,
+    "ssm": _plan_ssm,
+    "plan": _plan_plan,
+    "episodes": _plan_episodes,
+    "splits": _plan_splits,
+}
 
 
 def plan_stage_units(plan: BuildPlan, stage: str, store: Store, cache: DigestCache) -> None:
@@ -201,7 +226,9 @@ def plan_stage_units(plan: BuildPlan, stage: str, store: Store, cache: DigestCac
     _PLANNERS[stage](plan, store, cache)
 
 
-def plan_build(manifest: Manifest, pipeline: Pipeline, store: Store, stages: tuple[str, ...], cache: DigestCache) -> BuildPlan:
+def plan_build(
+    manifest: Manifest, pipeline: Pipeline, store: Store, stages: tuple[str, ...], cache: DigestCache
+) -> BuildPlan:
     """Keys and cache status of every unit that can be known without building
     (a dry run): later stages see only the outputs of units already cached."""
     plan = BuildPlan(manifest, pipeline, stages, [])
@@ -215,14 +242,22 @@ def _code(stage: str) -> tuple[str, str]:
     return __version__, STAGES[STAGE_NAMES.index(stage)].VERSION
 
 
-def _run_unit(stage: str, payload, params, inputs: dict, key: str, store_root: str, code: tuple[str, str] | None = None) -> dict:
+def _run_unit(
+    stage: str, payload, params, inputs: dict, key: str, store_root: str, code: tuple[str, str] | None = None
+) -> dict:
     """Executor task: build one unit, return {"rows": ...} or {"error": ...} (never raises).
 
     ``code`` is the driver's (xspine version, stage version), which its key
     holds: a cluster worker running other code must not publish under it."""
     started = time.perf_counter()
     if code is not None and tuple(code) != _code(stage):
-        return {"error": f"worker runs xspine {__version__} ({stage} v{_code(stage)[1]}), the driver {code[0]} ({stage} v{code[1]}): install the same code on both", "seconds": 0.0}
+        return {
+            "error": (
+                f"worker runs xspine {__version__} ({stage} v{_code(stage)[1]}), "
+                f"the driver {code[0]} ({stage} v{code[1]}): install the same code on both"
+            ),
+            "seconds": 0.0,
+        }
     out = _run_stage(stage, payload, params, inputs, key, store_root)
     out["seconds"] = round(time.perf_counter() - started, 3)
     return out
@@ -242,17 +277,29 @@ def _run_stage(stage: str, payload, params, inputs: dict, key: str, store_root: 
     except Exception as e:  # a bug or an unforeseen input: record it, keep building the others
         first_line = str(e).splitlines()[0] if str(e) else ""
         file = payload.ct if isinstance(payload, SubjectInput) and stage == "import" else None
-        return {"error": f"unexpected {type(e).__name__}: {first_line}", "file": file, "traceback": traceback.format_exc()}
+        return {
+            "error": f"unexpected {type(e).__name__}: {first_line}",
+            "file": file,
+            "traceback": traceback.format_exc(),
+        }
 
 
-def execute(plan: BuildPlan, store: Store, executor: Callable[[int], Executor], on_done: Callable[[Unit], None] | None = None, stage: str | None = None) -> None:
+def execute(
+    plan: BuildPlan,
+    store: Store,
+    executor: Callable[[int], Executor],
+    on_done: Callable[[Unit], None] | None = None,
+    stage: str | None = None,
+) -> None:
     """Build the units of ``plan`` (of ``stage``, or all) that need it, in place;
     ``executor(n_tasks)`` gives where they run."""
     todo = [u for u in plan.units if u.status == "build" and (stage is None or u.stage == stage)]
     if not todo:
         return
     root = store.base if store.local else store.root  # absolute: workers need not share the driver's cwd
-    tasks = [(u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root, _code(u.stage)) for u in todo]
+    tasks = [
+        (u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root, _code(u.stage)) for u in todo
+    ]
     executor = executor(len(tasks))
     for i, out in executor.map_unordered(_run_unit, tasks, groups=[u.subject or u.name for u in todo]):
         u = todo[i]
@@ -262,13 +309,22 @@ def execute(plan: BuildPlan, store: Store, executor: Callable[[int], Executor], 
         else:
             u.status, u.error, u.file, u.traceback = "failed", out["error"], out.get("file"), out.get("traceback")
             if u.stage == "plan":  # every pedicle gets a row: a stand-in naming the failure, unless older rows survive
-                u.rows = {"trajectories": plan_stage.rejected_rows(u.payload, u.level, u.inputs, "", f"planning failed: {u.error}")}
+                u.rows = {
+                    "trajectories": plan_stage.rejected_rows(
+                        u.payload, u.level, u.inputs, "", f"planning failed: {u.error}"
+                    )
+                }
         if on_done:
             on_done(u)
 
 
 def _sort_key(r: dict):
-    return (str(r.get("subject", "")), ALL_LEVELS.index(r["level"]) if "level" in r else -1, str(r.get("side", "")), r.get("repeat", -1))
+    return (
+        str(r.get("subject", "")),
+        ALL_LEVELS.index(r["level"]) if "level" in r else -1,
+        str(r.get("side", "")),
+        r.get("repeat", -1),
+    )
 
 
 def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
@@ -292,7 +348,11 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
                 if u.rows is not None and u.status != "failed":
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table])
             fresh = {_identity(r) for r in rows}
-            rows.extend(r for r in _previous_rows(store, stage, table, failed) if _identity(r) not in fresh and r.get("subject", "") in keep)
+            rows.extend(
+                r
+                for r in _previous_rows(store, stage, table, failed)
+                if _identity(r) not in fresh and r.get("subject", "") in keep
+            )
             fresh = {_identity(r) for r in rows}
             for u in plan.of(stage):  # stand-in rows of failed units, where no earlier row survives
                 if u.rows is not None and u.status == "failed":
@@ -322,7 +382,9 @@ def _identity(r: dict) -> tuple:
 def _decorate(row: dict, payload) -> dict:
     """Manifest-level columns (not part of the key) come from the current manifest."""
     row = dict(row, stale=False)
-    if isinstance(payload, dict) and "dataset" in payload:  # episodes: the trajectory with the current manifest's dataset
+    if (
+        isinstance(payload, dict) and "dataset" in payload
+    ):  # episodes: the trajectory with the current manifest's dataset
         row["dataset"] = payload["dataset"]
     if isinstance(payload, SubjectInput):
         row["dataset"] = payload.dataset
@@ -353,9 +415,19 @@ def build_record(plan: BuildPlan, store: Store, started: float, until: str | Non
             "planned": len(us),
             "reused": [_entry(u) for u in us if u.status == "cached"],
             "built": [{**_entry(u), "seconds": u.seconds} for u in us if u.status == "built"],
-            "skipped": [{**_entry(u), "why": u.rows and next(iter(u.rows.values()))[0].get("reason", "")} for u in us if u.status == "skipped"],
+            "skipped": [
+                {**_entry(u), "why": u.rows and next(iter(u.rows.values()))[0].get("reason", "")}
+                for u in us
+                if u.status == "skipped"
+            ],
             "failed": [
-                {**_entry(u), "file": u.file, "cause": u.error, "seconds": u.seconds, **({"traceback": u.traceback} if u.traceback else {})}
+                {
+                    **_entry(u),
+                    "file": u.file,
+                    "cause": u.error,
+                    "seconds": u.seconds,
+                    **({"traceback": u.traceback} if u.traceback else {}),
+                }
                 for u in us
                 if u.status == "failed"
             ],
@@ -368,7 +440,12 @@ def build_record(plan: BuildPlan, store: Store, started: float, until: str | Non
         "seconds": round(time.time() - started, 3),
         "store": store.root,
         "manifest": plan.manifest.path,
-        "pipeline": {"name": p.name, "source": p.source, "params": params, "digest": sha256_text(canonical_json(params))},
+        "pipeline": {
+            "name": p.name,
+            "source": p.source,
+            "params": params,
+            "digest": sha256_text(canonical_json(params)),
+        },
         "until": until,
         "stages": stages,
         "ok": not any(u.status == "failed" for u in plan.units),
@@ -452,7 +529,12 @@ def store_status(store: Store) -> dict:
         t = store.read_table(name)
         out["tables"][name] = t.num_rows if isinstance(t, pa.Table) else 0
     if last:
-        out["last"] = {"started": last["started"], "ok": last["ok"], "manifest": last["manifest"], "pipeline": last["pipeline"]["source"]}
+        out["last"] = {
+            "started": last["started"],
+            "ok": last["ok"],
+            "manifest": last["manifest"],
+            "pipeline": last["pipeline"]["source"],
+        }
         for stage, s in last["stages"].items():
             keys = [e["key"] for e in s["reused"] + s["built"]]
             present = sum(1 for k in keys if store.has(stage, k))
@@ -485,7 +567,9 @@ def verify(store: Store) -> list[str]:
     return problems
 
 
-def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = False, grace_s: float = GRACE_S) -> dict[str, list[str]]:
+def gc(
+    store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = False, grace_s: float = GRACE_S
+) -> dict[str, list[str]]:
     """Remove objects that neither a manifest nor the last build record
     references, and leftover temporaries of interrupted writes older than
     ``grace_s`` (a stray task of a killed build may still be writing a
@@ -504,7 +588,9 @@ def gc(store: Store, dry_run: bool = False, wait_s: float = 0.0, force: bool = F
             for stage, s in store.read_json(records[-1])["stages"].items():
                 referenced.update((stage, e["key"]) for e in s["reused"] + s["built"])
         if not names and not force and any(True for _ in store.iter_objects()):
-            raise StoreError(f"Store {store.root} has objects but no manifests; refusing to collect everything (pass --force).")
+            raise StoreError(
+                f"Store {store.root} has objects but no manifests; refusing to collect everything (pass --force)."
+            )
         removed = {"objects": [], "temporaries": []}
         for ref in list(store.iter_objects()):
             if (ref.stage, ref.key) not in referenced:

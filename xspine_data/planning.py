@@ -78,10 +78,17 @@ def vertebra_angles(direction: np.ndarray, pose: np.ndarray, side: str) -> tuple
     return float(transverse), float(sagittal)
 
 
-def plan_vertebra(model: ShapeModel, vertices: np.ndarray, faces: np.ndarray, params: PlanParams, seed: int = 0) -> tuple[SsmFit, list[SidePlan]]:
+def plan_vertebra(
+    model: ShapeModel, vertices: np.ndarray, faces: np.ndarray, params: PlanParams, seed: int = 0
+) -> tuple[SsmFit, list[SidePlan]]:
     """Fit, propagate, search and check both pedicles of one vertebra mesh."""
     fit = fit_ssm(
-        model, vertices, faces, regularisation=params.fit_regularisation, residual_sigma_mm=params.residual_sigma_mm, seed=seed
+        model,
+        vertices,
+        faces,
+        regularisation=params.fit_regularisation,
+        residual_sigma_mm=params.residual_sigma_mm,
+        seed=seed,
     )
     surface = BoneSurface(vertices, faces)
     rules = rules_of(params)
@@ -92,7 +99,10 @@ def plan_vertebra(model: ShapeModel, vertices: np.ndarray, faces: np.ndarray, pa
         typical = float(np.linalg.norm(model.mean_landmarks[2 * i + 1] - model.mean_landmarks[2 * i]))
         if sp.accepted and sp.corridor.length_mm < params.min_length_share * typical:
             sp.accepted = False
-            sp.reason = f"trajectory {sp.corridor.length_mm:.1f} mm long, under {params.min_length_share:g} x the atlas mean {typical:.1f} mm (implausible fit)"
+            sp.reason = (
+                f"trajectory {sp.corridor.length_mm:.1f} mm long, "
+                f"under {params.min_length_share:g} x the atlas mean {typical:.1f} mm (implausible fit)"
+            )
         out.append(sp)
     if fit.rmse_mm > params.max_fit_rmse_mm:
         why = f"SSM fit RMSE {fit.rmse_mm:.2f} mm above {params.max_fit_rmse_mm} mm (mesh unlike the level's model)"
@@ -101,7 +111,9 @@ def plan_vertebra(model: ShapeModel, vertices: np.ndarray, faces: np.ndarray, pa
     return fit, out
 
 
-def _plan_side(surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, params: PlanParams, rules: CorridorRules) -> SidePlan:
+def _plan_side(
+    surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, params: PlanParams, rules: CorridorRules
+) -> SidePlan:
     axis = target0 - entry0
     length = float(np.linalg.norm(axis))
     d0 = axis / length
@@ -134,13 +146,14 @@ def _plan_side(surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, pa
     )
 
 
-
 def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, params: PlanParams, rules: CorridorRules):
     """Screen a bundle of offset radius ``radius``; exactly re-check the best.
 
     Returns (bundle arrays), accepted, chosen index, number passing the screen,
     why not, and the kept line's exact Corridor (None when none passed)."""
-    pts, dirs, offs, tilts = candidate_bundle(entry0, d0, radius, params.offset_step_mm, params.tilt_deg, params.tilt_step_deg)
+    pts, dirs, offs, tilts = candidate_bundle(
+        entry0, d0, radius, params.offset_step_mm, params.tilt_deg, params.tilt_step_deg
+    )
     entry_s, dock_s, mean, mn, score, reason = evaluate_fast(surface, pts, dirs, 0.0, length, rules, params.rank_cap_mm)
     valid = np.nonzero(reason == 0)[0]
     chosen, accepted, why, kept = None, False, "", None
@@ -156,5 +169,8 @@ def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, para
         chosen = int(np.argmax(np.where(np.isfinite(mn), mean, -np.inf)))
         why = REASONS[int(reason[chosen])]
     if not accepted:
-        why = f"none of {len(pts)} candidates within {radius:g} mm acceptable ({len(valid)} passed the screen); best: {why}"
+        why = (
+            f"none of {len(pts)} candidates within {radius:g} mm acceptable "
+            f"({len(valid)} passed the screen); best: {why}"
+        )
     return (pts, dirs, offs, tilts, entry_s, reason), accepted, int(chosen), int(len(valid)), why, kept

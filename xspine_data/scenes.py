@@ -33,14 +33,16 @@ import numpy as np
 from .config import VIEW_NAMES, SimParams
 from .errors import InputError
 from .sim.carm import carm_views, crop_camera, view_axes
-from .sim.quantise import IMAGE_SCALE, dequantise, quantise  # noqa: F401  (IMAGE_SCALE: part of this API)
 from .sim.projector import Camera, Volume
+from .sim.quantise import IMAGE_SCALE, dequantise, quantise  # noqa: F401  (IMAGE_SCALE: part of this API)
 from .sim.scene import Scene
 
 VIEWS: tuple[str, ...] = VIEW_NAMES  # ap, lat, ap-crop, lat-crop
 
 
-def observe(scene: Scene, pose: np.ndarray | None, views: tuple[str, ...], noise: np.random.Generator | None = None) -> np.ndarray:
+def observe(
+    scene: Scene, pose: np.ndarray | None, views: tuple[str, ...], noise: np.random.Generator | None = None
+) -> np.ndarray:
     """(V, H, W) float32 -ln(I/I0) of ``views`` with the cannula at ``pose``, exactly as an episode stores them."""
     frames = scene.render(pose, noise)
     return np.stack([dequantise(quantise(frames[v])) for v in views])
@@ -69,11 +71,17 @@ def _rows(store, subject: str, level: str) -> dict[str, dict]:
 
     t = store.read_table("trajectories")
     if t is None:
-        raise InputError("no trajectories table (build the plan stage first)", subject=subject, file=store.table_path("trajectories"))
+        raise InputError(
+            "no trajectories table (build the plan stage first)", subject=subject, file=store.table_path("trajectories")
+        )
     t = t.filter(pc.and_(pc.equal(t["subject"], subject), pc.equal(t["level"], level)))
     rows = {r["side"]: r for r in t.to_pylist()}
     if not rows:
-        raise InputError(f"no planned trajectories for {level} (build the plan stage first)", subject=subject, file=store.table_path("trajectories"))
+        raise InputError(
+            f"no planned trajectories for {level} (build the plan stage first)",
+            subject=subject,
+            file=store.table_path("trajectories"),
+        )
     return rows
 
 
@@ -110,7 +118,9 @@ def pedicle_axes(directions: dict[str, np.ndarray], right: np.ndarray) -> dict[s
     return axes if len(axes) == 2 else None
 
 
-def cameras(frame: VertebraFrame, sim: SimParams, offsets: dict | None = None, views: tuple[str, ...] = VIEWS) -> dict[str, Camera]:
+def cameras(
+    frame: VertebraFrame, sim: SimParams, offsets: dict | None = None, views: tuple[str, ...] = VIEWS
+) -> dict[str, Camera]:
     """The cameras (``VIEWS`` order, those in ``views``) of a vertebra, with per-episode ``offsets`` if given."""
     p = sim.carm
     full = carm_views(frame.isocentre, frame.ap_beam, frame.lat_beam, frame.superior, p, offsets)
@@ -133,7 +143,9 @@ def load_volume(store, subject: str, import_key: str) -> Volume:
     return Volume.from_ct(hu, materials, affine)
 
 
-def open_scene(store, subject: str, level: str, sim: SimParams, offsets: dict | None = None, volume: Volume | None = None) -> Scene:
+def open_scene(
+    store, subject: str, level: str, sim: SimParams, offsets: dict | None = None, volume: Volume | None = None
+) -> Scene:
     """A scene of ``subject``'s ``level`` with the four views; anatomy projected once, the cannula per frame."""
     rows = _rows(store, subject, level)  # read the table once for the frame and the volume
     frame = vertebra_frame(store, subject, level, rows)

@@ -38,7 +38,9 @@ def _plane_sample(volume: np.ndarray, affine: np.ndarray, centre, u, v, order: i
     a, b = np.meshgrid(g, -g)  # image rows top (+v) to bottom
     world = centre + a[..., None] * u + b[..., None] * v
     ijk = (world - affine[:3, 3]) @ np.linalg.inv(affine[:3, :3]).T
-    return ndimage.map_coordinates(volume, np.moveaxis(ijk, -1, 0), order=order, mode="constant", cval=volume.min() if order else 0)
+    return ndimage.map_coordinates(
+        volume, np.moveaxis(ijk, -1, 0), order=order, mode="constant", cval=volume.min() if order else 0
+    )
 
 
 def _project(p, centre, u, v):
@@ -55,21 +57,30 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
 
     traj = store.read_table("trajectories")
     if traj is None:
-        raise XspineError(f"Expected a trajectories table in store {store.root}. Got none (build the plan stage first).")
+        raise XspineError(
+            f"Expected a trajectories table in store {store.root}. Got none (build the plan stage first)."
+        )
     rows = [r for r in traj.to_pylist() if r["subject"] == subject and r["level"] == level]
     if not rows:
         known = sorted({f"{r['subject']}/{r['level']}" for r in traj.to_pylist()})
-        raise XspineError(f"Expected a planned vertebra. Got {subject}/{level}, which is not in the trajectories table (e.g. {', '.join(known[:5])}).")
+        raise XspineError(
+            f"Expected a planned vertebra. Got {subject}/{level}, "
+            f"which is not in the trajectories table (e.g. {', '.join(known[:5])})."
+        )
     sub = store.open_object("import", rows[0]["import_key"])
     ct, labels = np.asarray(sub["ct"][...], np.float32), np.asarray(sub["labels"][...])
     affine = np.asarray(sub.attrs["affine"])
     labels_of = {(r["subject"], r["level"]): r["label"] for r in store.read_table("vertebrae").to_pylist()}
     if (subject, level) not in labels_of:
-        raise XspineError(f"Expected {subject}/{level} in the vertebrae table of {store.root}. It is missing (rebuild the store).")
+        raise XspineError(
+            f"Expected {subject}/{level} in the vertebrae table of {store.root}. It is missing (rebuild the store)."
+        )
     label = labels_of[(subject, level)]
     mask = (labels == label).astype(np.float32)
     pose = np.eye(4)
-    plan = store.open_object("plan", rows[0]["key"]) if rows[0]["key"] and store.has("plan", rows[0]["key"]) else None  # both sides share it
+    plan = (
+        store.open_object("plan", rows[0]["key"]) if rows[0]["key"] and store.has("plan", rows[0]["key"]) else None
+    )  # both sides share it
     if plan is not None and "pose" in plan:
         pose = np.asarray(plan["pose"][...])
     right, sup = pose[:3, 0], pose[:3, 2]
@@ -93,15 +104,33 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
     e_v = e_v * np.sign(e_v @ sup)
     views = [
         ("axial (through both trajectories)", mids.mean(axis=0), right, fwd, False),
-        (f"sagittal ({side_row['side']} trajectory)", (np.array(side_row["entry_mm"]) + np.array(side_row["target_mm"])) / 2, s_u, s_v, False),
-        ("en face (down the pedicles, at the isthmus)", np.mean(ist, axis=0) if ist else mids.mean(axis=0), e_u, e_v, True),
+        (
+            f"sagittal ({side_row['side']} trajectory)",
+            (np.array(side_row["entry_mm"]) + np.array(side_row["target_mm"])) / 2,
+            s_u,
+            s_v,
+            False,
+        ),
+        (
+            "en face (down the pedicles, at the isthmus)",
+            np.mean(ist, axis=0) if ist else mids.mean(axis=0),
+            e_u,
+            e_v,
+            True,
+        ),
     ]
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), dpi=110)
     ext = [-HALF_MM, HALF_MM, -HALF_MM, HALF_MM]
     for ax, (title, c, u, v, en_face) in zip(axes, views):
         img = _plane_sample(ct, affine, c, u, v, order=1)
         ax.imshow(img, cmap="gray", vmin=-300, vmax=1300, extent=ext)
-        ax.contour(np.flipud(_plane_sample(mask, affine, c, u, v, order=1)), levels=[0.5], colors="#1f77b4", linewidths=0.8, extent=ext)
+        ax.contour(
+            np.flipud(_plane_sample(mask, affine, c, u, v, order=1)),
+            levels=[0.5],
+            colors="#1f77b4",
+            linewidths=0.8,
+            extent=ext,
+        )
         for r in rows:
             if r["length_mm"] <= 0:
                 continue
@@ -129,11 +158,15 @@ def plan_figure(store, subject: str, level: str, out: str) -> str:
         ax.set_ylim(-HALF_MM, HALF_MM)
     lines = [
         f"{r['side']}: {'accepted' if r['accepted'] else 'rejected'}, mean wall {r['mean_wall_mm']:.2f} mm, "
-        f"transverse {r['transverse_deg']:.1f} deg, sagittal {r['sagittal_deg']:.1f} deg, isthmus {r['isthmus_width_mm']:.1f} x {r['isthmus_height_mm']:.1f} mm"
+        f"transverse {r['transverse_deg']:.1f} deg, sagittal {r['sagittal_deg']:.1f} deg, "
+        f"isthmus {r['isthmus_width_mm']:.1f} x {r['isthmus_height_mm']:.1f} mm"
         + ("" if r["accepted"] else f" ({r['reason'][:70]})")
         for r in rows
     ]
-    fig.suptitle(f"{subject} {level}: planned trajectories (SSM fit RMSE {rows[0]['ssm_rmse_mm']:.2f} mm)\n" + "\n".join(lines), fontsize=9)
+    fig.suptitle(
+        f"{subject} {level}: planned trajectories (SSM fit RMSE {rows[0]['ssm_rmse_mm']:.2f} mm)\n" + "\n".join(lines),
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)

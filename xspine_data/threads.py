@@ -41,7 +41,6 @@ def cap_threads(n: int | None = None) -> int:
         if var != "NUMBA_NUM_THREADS":  # numba refuses a new value once its pool runs: set_num_threads below
             os.environ[var] = str(n)
     import numba
-
     from threadpoolctl import threadpool_limits
 
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))  # per calling thread

@@ -43,7 +43,9 @@ def train_stats(eps, cfg) -> Stats:
     return compute_stats(eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
 
 
-def dataset(store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]) -> ChunkDataset:
+def dataset(
+    store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]
+) -> ChunkDataset:
     """Training windows: images, the action chunk and its mask, the side."""
     return ChunkDataset(store_root, split, cfg.model.views, cfg.model.chunk, stats, samples, seed, ids)
 
@@ -57,7 +59,12 @@ def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
     py = ys[:, None] * freqs[None]  # (h, q)
     px = xs[:, None] * freqs[None]  # (w, q)
     code = torch.cat(
-        [py.sin()[:, None].expand(h, w, quarter), py.cos()[:, None].expand(h, w, quarter), px.sin()[None].expand(h, w, quarter), px.cos()[None].expand(h, w, quarter)],
+        [
+            py.sin()[:, None].expand(h, w, quarter),
+            py.cos()[:, None].expand(h, w, quarter),
+            px.sin()[None].expand(h, w, quarter),
+            px.cos()[None].expand(h, w, quarter),
+        ],
         dim=-1,
     )
     out = torch.zeros(h, w, dim)
@@ -76,7 +83,9 @@ def sine_1d(n: int, dim: int) -> torch.Tensor:
 
 
 def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(cfg.hidden, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True)
+    layer = nn.TransformerEncoderLayer(
+        cfg.hidden, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True
+    )
     return nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(cfg.hidden), enable_nested_tensor=False)
 
 
@@ -96,7 +105,9 @@ class ACT(nn.Module):
         self.latent_proj = nn.Linear(cfg.latent, d)
         self.extra_pos = nn.Embedding(2, d)  # positions of the latent and side tokens
         self.encoder = _encoder(cfg, cfg.encoder_layers)
-        dec = nn.TransformerDecoderLayer(d, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True)
+        dec = nn.TransformerDecoderLayer(
+            d, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True
+        )
         self.decoder = nn.TransformerDecoder(dec, cfg.decoder_layers, norm=nn.LayerNorm(d))
         self.queries = nn.Embedding(cfg.chunk, d)
         self.head = nn.Linear(d, cfg.action_dim)
@@ -108,17 +119,27 @@ class ACT(nn.Module):
         self.vae_out = nn.Linear(d, 2 * cfg.latent)
         self.register_buffer("vae_pos", sine_1d(cfg.chunk + 2, d), persistent=False)
 
-    def encode_latent(self, actions: torch.Tensor, mask: torch.Tensor, side: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode_latent(
+        self, actions: torch.Tensor, mask: torch.Tensor, side: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """actions (B, H, A) normalised, mask (B, H) True = real step, side (B,) -> mu, logvar (B, latent)."""
         b = actions.shape[0]
-        tokens = torch.cat([self.vae_cls.weight.expand(b, 1, -1), self.vae_side(side)[:, None], self.vae_action(actions)], dim=1)
+        tokens = torch.cat(
+            [self.vae_cls.weight.expand(b, 1, -1), self.vae_side(side)[:, None], self.vae_action(actions)], dim=1
+        )
         tokens = tokens + self.vae_pos[None]
         pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=mask.device), ~mask], dim=1)
         out = self.vae(tokens, src_key_padding_mask=pad)
         mu, logvar = self.vae_out(out[:, 0]).chunk(2, dim=-1)
         return mu, logvar
 
-    def forward(self, images: torch.Tensor, side: torch.Tensor, actions: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+    def forward(
+        self,
+        images: torch.Tensor,
+        side: torch.Tensor,
+        actions: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+    ):
         """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk).
 
         Returns (predicted actions (B, chunk, A), mu, logvar); mu, logvar are None at inference (z = 0)."""
@@ -141,7 +162,6 @@ class ACT(nn.Module):
         memory = self.encoder(torch.cat([extra, tokens], dim=1))
         out = self.decoder(self.queries.weight[None].expand(b, -1, -1), memory)
         return self.head(out), mu, logvar
-
 
     # -- the policy interface (policy.py) --
     def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
@@ -171,7 +191,14 @@ class ACT(nn.Module):
 Policy = ACT
 
 
-def act_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_weight: float) -> tuple[torch.Tensor, dict]:
+def act_loss(
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor,
+    mu: torch.Tensor,
+    logvar: torch.Tensor,
+    kl_weight: float,
+) -> tuple[torch.Tensor, dict]:
     """Masked L1 (mean over valid steps and action dims) + kl_weight x KL; returns (loss, parts)."""
     m = mask.to(pred.dtype)[..., None]
     l1 = (torch.abs(pred - target) * m).sum() / (m.sum() * pred.shape[-1]).clamp_min(1.0)

@@ -18,15 +18,14 @@ def _root() -> None:
 def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store root.")):
     """Vertebrae per dataset and level in a store (what the policy can be trained on)."""
     from xspine_data.anatomy.levels import PROCEDURE_LEVELS
-    from xspine_data.store import Store
-
     from xspine_data.errors import XspineError
+    from xspine_data.store import Store
 
     try:
         table = Store(store).read_table("vertebrae")
     except XspineError as e:
         typer.secho(f"error: {e}", fg="red", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     if table is None:
         typer.secho(f"error: store {store} has no vertebrae table; run xspine-data build first", fg="red", err=True)
         raise typer.Exit(1)
@@ -41,7 +40,15 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
 def train(
     store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),
     out: str = typer.Option(..., "--out", "-o", help="Run folder (config, logs, checkpoints, loss plot)."),
-    config: str = typer.Option(None, "--config", "-c", help="Run config TOML; [model] kind picks the policy (pipelines/landmarks.toml, act-tiny.toml, act-paper.toml; default: ACT at the study's sizes)."),
+    config: str = typer.Option(
+        None,
+        "--config",
+        "-c",
+        help=(
+            "Run config TOML; [model] kind picks the policy "
+            "(pipelines/landmarks.toml, act-tiny.toml, act-paper.toml; default: ACT at the study's sizes)."
+        ),
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue from RUN/checkpoints (last.safetensors + state.pt)."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ):
@@ -58,33 +65,61 @@ def train(
         summary = run_training(store, out, cfg, resume=resume, progress=progress)
     except (XspineError, KeyError) as e:
         typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun only rank 0 reports
     typer.echo(
         f"trained {summary['parameters']:,} parameters for {summary['epoch'] + 1} epochs ({summary['step']} steps): "
-        f"train loss {summary['train_loss']:.4f}, val loss {summary['val_loss']:.4f} (best {summary['best_val_loss']:.4f}); run {out}"
+        f"train loss {summary['train_loss']:.4f}, val loss {summary['val_loss']:.4f} "
+        f"(best {summary['best_val_loss']:.4f}); run {out}"
     )
 
 
 @app.command("eval")
 def eval_(
-    run: str = typer.Argument(None, help="Run folder (its best checkpoint) or a checkpoint file; needed for --policy act."),
-    store: str = typer.Option(..., "--store", "-s", help="Store with plans (and episodes: their imaging settings are used)."),
+    run: str = typer.Argument(
+        None, help="Run folder (its best checkpoint) or a checkpoint file; needed for --policy act."
+    ),
+    store: str = typer.Option(
+        ..., "--store", "-s", help="Store with plans (and episodes: their imaging settings are used)."
+    ),
     out: str = typer.Option(..., "--out", "-o", help="Evaluation table (.parquet), one row per rollout."),
-    policy: str = typer.Option(None, "--policy", help="expert | noisy-expert:K (entry offset K mm) | a kind (act, landmarks; checked against RUN). Default: RUN's policy."),
+    policy: str = typer.Option(
+        None,
+        "--policy",
+        help=(
+            "expert | noisy-expert:K (entry offset K mm) | a kind (act, landmarks; checked against RUN). "
+            "Default: RUN's policy."
+        ),
+    ),
     split: str = typer.Option("test", "--split", help="train | val | test | all."),
     dataset: str = typer.Option(None, "--dataset", help="Only this dataset's subjects (e.g. an unseen fractured set)."),
-    init: str = typer.Option(None, "--init", help="random | center (the study's ablation); default: what the store's episodes used."),
+    init: str = typer.Option(
+        None, "--init", help="random | center (the study's ablation); default: what the store's episodes used."
+    ),
     repeats: int = typer.Option(1, "--repeats", min=1, help="Rollouts per trajectory."),
-    query_every: int = typer.Option(1, "--query-every", min=1, help="Query the policy every N steps (temporal ensembling in between)."),
-    m: float = typer.Option(0.01, "--ensemble-m", help="Temporal ensembling weight exp(-m i), i = 0 the oldest prediction."),
-    lock_insertion: bool = typer.Option(False, "--lock-insertion", help="Freeze translation and rotation once insertion starts."),
+    query_every: int = typer.Option(
+        1, "--query-every", min=1, help="Query the policy every N steps (temporal ensembling in between)."
+    ),
+    m: float = typer.Option(
+        0.01, "--ensemble-m", help="Temporal ensembling weight exp(-m i), i = 0 the oldest prediction."
+    ),
+    lock_insertion: bool = typer.Option(
+        False, "--lock-insertion", help="Freeze translation and rotation once insertion starts."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seeds the cases (views, start), the same for every policy."),
     limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
-    max_steps: int = typer.Option(None, "--max-steps", min=0, help="Step budget per rollout (default 1.5 T; the expert uses T - 1)."),
-    replay: bool = typer.Option(False, "--replay", help="Roll out from each stored episode's own start and view offsets (what training saw)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted eval into the same --out (same settings): finished rollouts are kept."),
+    max_steps: int = typer.Option(
+        None, "--max-steps", min=0, help="Step budget per rollout (default 1.5 T; the expert uses T - 1)."
+    ),
+    replay: bool = typer.Option(
+        False, "--replay", help="Roll out from each stored episode's own start and view offsets (what training saw)."
+    ),
+    resume: bool = typer.Option(
+        False,
+        "--resume",
+        help="Continue an interrupted eval into the same --out (same settings): finished rollouts are kept.",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
 ):
     """Roll a policy out on a split's planned trajectories in the simulator and grade each rollout (Gertzbein-Robbins).
@@ -103,22 +138,56 @@ def eval_(
     if init is not None and replay:
         typer.secho("error: --replay starts from the stored episodes; leave out --init", fg="red", err=True)
         raise typer.Exit(1)
-    params = {"policy": policy, "split": split, "dataset": dataset, "init": init, "repeats": repeats, "query_every": query_every, "ensemble_m": m,
-              "lock_insertion": lock_insertion, "seed": seed, "run": run, "limit": limit, "max_steps": max_steps, "replay": replay}  # fmt: skip
+    params = {
+        "policy": policy,
+        "split": split,
+        "dataset": dataset,
+        "init": init,
+        "repeats": repeats,
+        "query_every": query_every,
+        "ensemble_m": m,
+        "lock_insertion": lock_insertion,
+        "seed": seed,
+        "run": run,
+        "limit": limit,
+        "max_steps": max_steps,
+        "replay": replay,
+    }
     try:
         cap_threads()
-        rows = evaluate(store, policy, split, init, run, seed, repeats, query_every, m, lock_insertion, limit, progress, dataset,
-                        max_steps=max_steps, replay=replay, out=out, resume=resume, params=params)  # fmt: skip
+        rows = evaluate(
+            store,
+            policy,
+            split,
+            init,
+            run,
+            seed,
+            repeats,
+            query_every,
+            m,
+            lock_insertion,
+            limit,
+            progress,
+            dataset,
+            max_steps=max_steps,
+            replay=replay,
+            out=out,
+            resume=resume,
+            params=params,
+        )
     except (XspineError, KeyError, FileNotFoundError) as e:
         typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)
     ok = df[df.inserted]
     typer.echo(
-        f"{len(df)} rollouts ({df['policy'].iloc[0]}, {split}, {df['init'].iloc[0]}, {df.steps.mean():.1f} of {df.max_steps.iloc[0]} steps): acceptable {100 * df.acceptable.mean():.1f} % ("
+        f"{len(df)} rollouts ({df['policy'].iloc[0]}, {split}, {df['init'].iloc[0]}, "
+        f"{df.steps.mean():.1f} of {df.max_steps.iloc[0]} steps): "
+        f"acceptable {100 * df.acceptable.mean():.1f} % ("
         + ", ".join(f"{g} {100 * v:.1f}" for g, v in dist.items())
-        + f"); entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
+        + f"); entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, "
+        f"angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
     )
 
 
@@ -131,7 +200,9 @@ def diagnose(
     frames: int = typer.Option(200, "--frames", min=1, help="Random frames per split."),
     seed: int = typer.Option(0, "--seed"),
 ):
-    """Open-loop errors per action dimension and phase against predicting the mean; the landmark policy's pixel and 3-D errors."""
+    """Open-loop errors of a trained policy on a split.
+
+    Per action dimension and phase against predicting the mean; for the landmark policy, its pixel and 3-D errors."""
     from xspine_data.errors import XspineError
     from xspine_data.threads import cap_threads
 
@@ -143,7 +214,7 @@ def diagnose(
         tables = run_diagnose(run, store, split, out, frames, seed)
     except (XspineError, KeyError, FileNotFoundError) as e:
         typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
     for name, df in summaries(tables).items():
         typer.echo(f"{name}:\n{df.round(3).to_string()}\n")
     typer.echo(f"wrote {out}")
@@ -151,10 +222,14 @@ def diagnose(
 
 @app.command()
 def report(
-    evals: list[str] = typer.Argument(..., help="Evaluation tables (.parquet) from xspine-model eval; several are compared side by side."),
+    evals: list[str] = typer.Argument(
+        ..., help="Evaluation tables (.parquet) from xspine-model eval; several are compared side by side."
+    ),
     out: str = typer.Option(..., "--out", "-o", help="Folder for report.md and the figures."),
 ):
-    """The study's tables and figures: grade distribution, grades per level, entry / angle by level and side, ablation table."""
+    """The study's tables and figures from evaluation tables.
+
+    Grade distribution, grades per level, entry / angle by level and side, ablation table."""
     from .report import write_report
 
     missing = [e for e in evals if not os.path.exists(e)]

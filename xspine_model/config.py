@@ -46,9 +46,19 @@ class ModelConfig:
 
     def __post_init__(self):
         if self.kind != "act":
-            raise ConfigError(f"Expected kind = \"act\" for ACT's model config. Got {self.kind!r} instead.")
+            raise ConfigError(f'Expected kind = "act" for ACT\'s model config. Got {self.kind!r} instead.')
         object.__setattr__(self, "views", canonical_views(self.views, "model views"))
-        for name, lo in (("backbone_width", 4), ("hidden", 8), ("feedforward", 8), ("heads", 1), ("encoder_layers", 1), ("decoder_layers", 1), ("vae_layers", 1), ("latent", 1), ("chunk", 1)):
+        for name, lo in (
+            ("backbone_width", 4),
+            ("hidden", 8),
+            ("feedforward", 8),
+            ("heads", 1),
+            ("encoder_layers", 1),
+            ("decoder_layers", 1),
+            ("vae_layers", 1),
+            ("latent", 1),
+            ("chunk", 1),
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"Expected a whole number >= {lo} for model {name}. Got {v!r} instead.")
@@ -57,7 +67,9 @@ class ModelConfig:
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
         if self.action_dim != ACTION_DIM:
-            raise ConfigError(f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead.")
+            raise ConfigError(
+                f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead."
+            )
 
 
 @dataclass(frozen=True)
@@ -100,7 +112,7 @@ class TrainConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"Expected a whole number >= 0 for train {name}. Got {v!r} instead.")
         if self.schedule not in ("cosine", "constant"):
-            raise ConfigError(f"Expected schedule = \"cosine\" or \"constant\". Got {self.schedule!r} instead.")
+            raise ConfigError(f'Expected schedule = "cosine" or "constant". Got {self.schedule!r} instead.')
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"Expected device = auto, cpu or cuda. Got {self.device!r} instead.")
 
@@ -122,7 +134,7 @@ class RunConfig:
         return json.dumps(self.to_dict(), indent=1, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict, source: str = "<dict>") -> "RunConfig":
+    def from_dict(cls, d: dict, source: str = "<dict>") -> RunConfig:
         from .policy import kind_module
 
         known = {"name", "model", "train"}

@@ -37,10 +37,15 @@ class Stats:
     image_std: float
 
     def to_dict(self) -> dict:
-        return {"action_mean": list(self.action_mean), "action_std": list(self.action_std), "image_mean": self.image_mean, "image_std": self.image_std}
+        return {
+            "action_mean": list(self.action_mean),
+            "action_std": list(self.action_std),
+            "image_mean": self.image_mean,
+            "image_std": self.image_std,
+        }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Stats":
+    def from_dict(cls, d: dict) -> Stats:
         return cls(tuple(d["action_mean"]), tuple(d["action_std"]), float(d["image_mean"]), float(d["image_std"]))
 
     def normalise_actions(self, a: np.ndarray) -> np.ndarray:
@@ -53,10 +58,15 @@ class Stats:
         return ((x - self.image_mean) / self.image_std).astype(np.float32)
 
 
-def compute_stats(eps: Episodes, std_floor: float, frames: int = 64, seed: int = 0, views: tuple[str, ...] | None = None) -> Stats:
+def compute_stats(
+    eps: Episodes, std_floor: float, frames: int = 64, seed: int = 0, views: tuple[str, ...] | None = None
+) -> Stats:
     """Action and image statistics of ``eps`` (the train split; images of ``views`` only)."""
     if not len(eps):
-        raise InputError("the train split has no episodes (build episodes and splits first, or change [splits])", file=eps.store.table_path("episodes"))
+        raise InputError(
+            "the train split has no episodes (build episodes and splits first, or change [splits])",
+            file=eps.store.table_path("episodes"),
+        )
     acts = np.concatenate([eps.open(i).actions for i in eps.ids])
     std = acts.std(axis=0)
     std = np.where(std < 1e-8, 1.0, np.maximum(std, std_floor))  # a constant dimension (one side only) keeps its scale
@@ -82,7 +92,17 @@ class ChunkDataset(torch.utils.data.Dataset):
     i = k mod samples of epoch e = k // samples, drawn from a generator seeded by
     (seed, e, i): any worker layout gives the same data."""
 
-    def __init__(self, store_root: str, split: str, views: tuple[str, ...], chunk: int, stats: Stats, samples: int, seed: int = 0, episodes: list[str] | None = None):
+    def __init__(
+        self,
+        store_root: str,
+        split: str,
+        views: tuple[str, ...],
+        chunk: int,
+        stats: Stats,
+        samples: int,
+        seed: int = 0,
+        episodes: list[str] | None = None,
+    ):
         self.store_root, self.split, self.views, self.chunk = store_root, split, tuple(views), chunk
         self.stats, self.samples, self.seed = stats, samples, seed
         eps = Episodes(store_root, split=split)
@@ -92,7 +112,10 @@ class ChunkDataset(torch.utils.data.Dataset):
         first = eps.open(self.ids[0])
         missing = [v for v in self.views if v not in first.views]
         if missing:
-            raise InputError(f"the episodes have views {first.views}; the model wants {list(self.views)} (missing {missing})", file=eps.store.table_path("episodes"))
+            raise InputError(
+                f"the episodes have views {first.views}; the model wants {list(self.views)} (missing {missing})",
+                file=eps.store.table_path("episodes"),
+            )
         self.view_index = [first.views.index(v) for v in self.views]
         self.steps = {i: int(eps.rows[i]["steps"]) for i in self.ids}
         self._eps: Episodes | None = None  # opened in each worker
@@ -123,4 +146,8 @@ class ChunkDataset(torch.utils.data.Dataset):
     def item(self, eid: str, t: int) -> dict:
         ep = self.open(eid)
         acts, mask = ep.window(t, self.chunk)
-        return {**self.observation(ep, t), "actions": torch.from_numpy(self.stats.normalise_actions(acts)), "mask": torch.from_numpy(mask)}
+        return {
+            **self.observation(ep, t),
+            "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
+            "mask": torch.from_numpy(mask),
+        }

@@ -39,7 +39,9 @@ def _frames(eps: Episodes, n: int, seed: int) -> list[tuple[str, int]]:
     return out
 
 
-def diagnose(run: str, store: str, split: str = "val", out: str = "diagnose", frames: int = 200, seed: int = 0) -> dict[str, pd.DataFrame]:
+def diagnose(
+    run: str, store: str, split: str = "val", out: str = "diagnose", frames: int = 200, seed: int = 0
+) -> dict[str, pd.DataFrame]:
     """Write the tables and figures into ``out``; returns the tables."""
     from .evaluate import make_policy
 
@@ -47,7 +49,9 @@ def diagnose(run: str, store: str, split: str = "val", out: str = "diagnose", fr
     train = Episodes(store, split="train")
     held = Episodes(store, split=split)
     if not len(train) or not len(held):
-        raise InputError(f"diagnose needs episodes in the train split and in {split!r}", file=train.store.table_path("episodes"))
+        raise InputError(
+            f"diagnose needs episodes in the train split and in {split!r}", file=train.store.table_path("episodes")
+        )
     mean = np.concatenate([train.open(i).actions for i in train.ids]).mean(axis=0)
     action_rows, mark_rows = [], []
     for name, eps in (("train", train), (split, held)):
@@ -61,7 +65,15 @@ def diagnose(run: str, store: str, split: str = "val", out: str = "diagnose", fr
             truth = ep.actions[t]
             phase = PHASES[int(ep.phase[t])]
             for d, dim in enumerate(ACTION_NAMES[:7]):
-                action_rows.append({"split": name, "phase": phase, "dim": dim, "error": abs(a[d] - truth[d]), "baseline": abs(mean[d] - truth[d])})
+                action_rows.append(
+                    {
+                        "split": name,
+                        "phase": phase,
+                        "dim": dim,
+                        "error": abs(a[d] - truth[d]),
+                        "baseline": abs(mean[d] - truth[d]),
+                    }
+                )
             if policy.cfg.kind == "landmarks":
                 mark_rows += _landmark_rows(policy, ep, t, sel, obs, name)
     tables = {"actions": pd.DataFrame(action_rows)}
@@ -85,23 +97,37 @@ def _landmark_rows(policy, ep, t: int, sel: list[int], obs: Observation, split: 
     for k, mark in enumerate(LANDMARKS):
         tri = located[k].tri
         for v, view in enumerate(policy.views):
-            rows.append({
-                "split": split, "landmark": mark, "view": view, "visible": bool(vis_true[v, k]),
-                "visibility_right": bool((p[v, k] > policy.cfg.vis_threshold) == vis_true[v, k]),
-                "pixel_error": float(np.linalg.norm(uv[v, k] - uv_true[v, k])) if vis_true[v, k] else np.nan,
-                "error_mm": float(np.linalg.norm(tri.point - points[k])) if tri is not None else np.nan,
-                "residual_mm": tri.residual_mm if tri is not None else np.nan,
-            })  # fmt: skip
+            rows.append(
+                {
+                    "split": split,
+                    "landmark": mark,
+                    "view": view,
+                    "visible": bool(vis_true[v, k]),
+                    "visibility_right": bool((p[v, k] > policy.cfg.vis_threshold) == vis_true[v, k]),
+                    "pixel_error": float(np.linalg.norm(uv[v, k] - uv_true[v, k])) if vis_true[v, k] else np.nan,
+                    "error_mm": float(np.linalg.norm(tri.point - points[k])) if tri is not None else np.nan,
+                    "residual_mm": tri.residual_mm if tri is not None else np.nan,
+                }
+            )
     return rows
 
 
 def summaries(tables: dict[str, pd.DataFrame]) -> dict[str, pd.DataFrame]:
     """The tables as a person reads them: mean errors per split, phase and dimension (and per landmark and view)."""
-    out = {"actions": tables["actions"].groupby(["split", "phase", "dim"], observed=True)[["error", "baseline"]].mean().unstack("dim")}
+    out = {
+        "actions": tables["actions"]
+        .groupby(["split", "phase", "dim"], observed=True)[["error", "baseline"]]
+        .mean()
+        .unstack("dim")
+    }
     if "landmarks" in tables:
         lm = tables["landmarks"]
         px = lm.groupby(["split", "landmark", "view"], observed=True)["pixel_error"].mean().unstack("view")
-        mm = lm.drop_duplicates(["split", "landmark", "error_mm", "residual_mm"]).groupby(["split", "landmark"], observed=True)[["error_mm", "residual_mm"]].mean()
+        mm = (
+            lm.drop_duplicates(["split", "landmark", "error_mm", "residual_mm"])
+            .groupby(["split", "landmark"], observed=True)[["error_mm", "residual_mm"]]
+            .mean()
+        )
         out["landmarks"] = px.join(mm)
     return out
 

@@ -97,7 +97,9 @@ class Case:
     noise_seed: object
 
 
-def cases(store: Store, rows: list[dict], repeats: int, seed: int, init: str, sim: SimParams, ep: EpisodeParams, targets) -> list[Case]:
+def cases(
+    store: Store, rows: list[dict], repeats: int, seed: int, init: str, sim: SimParams, ep: EpisodeParams, targets
+) -> list[Case]:
     """Fresh cases: view offsets and start seeded by (seed, trajectory, repeat), the same for every policy."""
     out = []
     for r in rows:
@@ -124,14 +126,32 @@ def replay_cases(store: Store, rows: list[dict], split: str) -> list[Case]:
             seed = int(e["key"][:16], 16)  # the episode's own generator (stages.episodes)
             out.append(Case(r, int(e["repeat"]), seed, dict(ep.attrs["offsets"]), ep.poses[0].copy(), [seed, 1]))
     if not out:
-        raise InputError(f"no episodes of the accepted trajectories in split {split!r} to replay", file=store.table_path("episodes"))
+        raise InputError(
+            f"no episodes of the accepted trajectories in split {split!r} to replay", file=store.table_path("episodes")
+        )
     return out
 
 
-def evaluate(store_root: str, policy_spec: str | None, split: str = "test", init: str | None = None, run: str | None = None, seed: int = 0, repeats: int = 1,
-             query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, limit: int | None = None, progress: bool = False,
-             dataset: str | None = None, max_steps: int | None = None, replay: bool = False, out: str | None = None, resume: bool = False,
-             params: dict | None = None) -> list[dict]:
+def evaluate(
+    store_root: str,
+    policy_spec: str | None,
+    split: str = "test",
+    init: str | None = None,
+    run: str | None = None,
+    seed: int = 0,
+    repeats: int = 1,
+    query_every: int = 1,
+    m: float = 0.01,
+    lock_insertion: bool = False,
+    limit: int | None = None,
+    progress: bool = False,
+    dataset: str | None = None,
+    max_steps: int | None = None,
+    replay: bool = False,
+    out: str | None = None,
+    resume: bool = False,
+    params: dict | None = None,
+) -> list[dict]:
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
     table already holds, if it was written with the same ``params``."""
@@ -144,10 +164,19 @@ def evaluate(store_root: str, policy_spec: str | None, split: str = "test", init
     table = store.read_table("trajectories")
     if table is None:
         raise InputError("no trajectories table (build the store first)", file=store.table_path("trajectories"))
-    rows = [r for r in table.to_pylist() if r["accepted"] and (split == "all" or r.get("split") == split) and (dataset is None or r["dataset"] == dataset)]
+    rows = [
+        r
+        for r in table.to_pylist()
+        if r["accepted"]
+        and (split == "all" or r.get("split") == split)
+        and (dataset is None or r["dataset"] == dataset)
+    ]
     if not rows:
         what = f"split {split!r}" + (f" of dataset {dataset!r}" if dataset else "")
-        raise InputError(f"no accepted trajectories in {what} (build the splits stage, or pick another split)", file=store.table_path("trajectories"))
+        raise InputError(
+            f"no accepted trajectories in {what} (build the splits stage, or pick another split)",
+            file=store.table_path("trajectories"),
+        )
     rows = rows[:limit] if limit else rows
     by_vertebra: dict = {}
     for r in table.to_pylist():
@@ -162,7 +191,15 @@ def evaluate(store_root: str, policy_spec: str | None, split: str = "test", init
 
     def target_of(r):
         vf = frame_of(r)
-        return Target(r["trajectory"], r["side"], np.array(r["entry_mm"]), np.array(r["target_mm"]), vf.right, vf.isocentre, vf.ap_beam)
+        return Target(
+            r["trajectory"],
+            r["side"],
+            np.array(r["entry_mm"]),
+            np.array(r["target_mm"]),
+            vf.right,
+            vf.isocentre,
+            vf.ap_beam,
+        )
 
     todo = replay_cases(store, rows, split) if replay else cases(store, rows, repeats, seed, init, sim, ep, target_of)
     params = params or {}
@@ -187,26 +224,82 @@ def evaluate(store_root: str, policy_spec: str | None, split: str = "test", init
         if key not in surfaces:
             g = store.open_object("import", r["import_key"])
             plan = store.open_object("plan", r["key"])
-            surfaces = {key: (BoneSurface(np.asarray(g[f"meshes/{r['level']}/vertices"][...]), np.asarray(g[f"meshes/{r['level']}/faces"][...])), np.asarray(plan["pose"][...]), plan)}
+            surfaces = {
+                key: (
+                    BoneSurface(
+                        np.asarray(g[f"meshes/{r['level']}/vertices"][...]),
+                        np.asarray(g[f"meshes/{r['level']}/faces"][...]),
+                    ),
+                    np.asarray(plan["pose"][...]),
+                    plan,
+                )
+            }
         surface, vpose, plan = surfaces[key]
         tgt = target_of(r)
         isthmus = None
         if r["isthmus_found"] and f"isthmus/{r['side']}" in plan:
-            isthmus = (np.asarray(plan[f"isthmus/{r['side']}"][...]), np.array(r["isthmus_centre_mm"]), np.array(r["isthmus_normal"]))
+            isthmus = (
+                np.asarray(plan[f"isthmus/{r['side']}"][...]),
+                np.array(r["isthmus_centre_mm"]),
+                np.array(r["isthmus_normal"]),
+            )
         cams = cameras(vf, sim, case.offsets, views)
-        scene = Scene(volumes[r["import_key"]], cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
+        scene = Scene(
+            volumes[r["import_key"]],
+            cams,
+            sim.spectrum(),
+            sim.cannula,
+            step_mm=sim.step_mm,
+            photons=photons_per_view(cams, sim),
+        )
         if hasattr(policy, "script"):  # a reference policy: scripted from the plan
             policy.script(case.start, tgt, ep, np.random.default_rng([case.seed, 1]))
         t0 = time.perf_counter()
-        res = rollout(scene, views, policy, case.start, tgt, steps, query_every, m, lock_insertion, noise=np.random.default_rng(case.noise_seed))
+        res = rollout(
+            scene,
+            views,
+            policy,
+            case.start,
+            tgt,
+            steps,
+            query_every,
+            m,
+            lock_insertion,
+            noise=np.random.default_rng(case.noise_seed),
+        )
         g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
-        result.append({
-            "run": run_name, "checkpoint_digest": digest, "policy": policy.name, "split": r.get("split") or "", "subject": r["subject"], "dataset": r["dataset"],
-            "level": r["level"], "side": r["side"], "trajectory": r["trajectory"], "repeat": case.repeat, "init": init, "inputs": ",".join(views), "seed": case.seed,
-            "grade": g.grade, "acceptable": g.acceptable, "breach_mm": g.breach_mm, "breach_direction": g.direction, "extra_pedicular": g.extra_pedicular,
-            "inserted": g.inserted, "entry_mm": g.entry_mm, "angle_deg": g.angle_deg, "depth_mm": g.depth_mm, "steps": res.steps, "max_steps": steps,
-            "phase_reached": res.phase, "post_insertion_updates": res.post_insertion_updates, "reached_depth": res.reached_depth, "seconds": time.perf_counter() - t0,
-        })  # fmt: skip
+        result.append(
+            {
+                "run": run_name,
+                "checkpoint_digest": digest,
+                "policy": policy.name,
+                "split": r.get("split") or "",
+                "subject": r["subject"],
+                "dataset": r["dataset"],
+                "level": r["level"],
+                "side": r["side"],
+                "trajectory": r["trajectory"],
+                "repeat": case.repeat,
+                "init": init,
+                "inputs": ",".join(views),
+                "seed": case.seed,
+                "grade": g.grade,
+                "acceptable": g.acceptable,
+                "breach_mm": g.breach_mm,
+                "breach_direction": g.direction,
+                "extra_pedicular": g.extra_pedicular,
+                "inserted": g.inserted,
+                "entry_mm": g.entry_mm,
+                "angle_deg": g.angle_deg,
+                "depth_mm": g.depth_mm,
+                "steps": res.steps,
+                "max_steps": steps,
+                "phase_reached": res.phase,
+                "post_insertion_updates": res.post_insertion_updates,
+                "reached_depth": res.reached_depth,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
         if out:
             write_table(result, out, params)
         if bar is not None:
@@ -225,22 +318,46 @@ def _resumed(path: str, params: dict) -> list[dict]:
     earlier = json.loads(meta.get(b"xspine.params", b"{}"))
     if earlier != json.loads(json.dumps(params)):
         changed = sorted(k for k in set(earlier) | set(params) if earlier.get(k) != params.get(k))
-        raise InputError(f"cannot resume: the table was written with other settings ({', '.join(changed)}); write to a new file", file=path)
+        raise InputError(
+            f"cannot resume: the table was written with other settings ({', '.join(changed)}); write to a new file",
+            file=path,
+        )
     return t.to_pylist()
 
 
 _cat = pa.dictionary(pa.int32(), pa.string())
 EVAL_SCHEMA = pa.schema(
     [
-        ("run", _cat), ("checkpoint_digest", pa.string()), ("policy", _cat), ("split", _cat), ("subject", _cat), ("dataset", _cat),
-        ("level", _cat), ("side", _cat), ("trajectory", pa.string()), ("repeat", pa.int32()), ("init", _cat), ("inputs", _cat),
-        ("seed", pa.uint64()), ("grade", _cat), ("acceptable", pa.bool_()), ("breach_mm", pa.float64()), ("breach_direction", _cat),
-        ("extra_pedicular", pa.bool_()), ("inserted", pa.bool_()), ("entry_mm", pa.float64()), ("angle_deg", pa.float64()),
-        ("depth_mm", pa.float64()), ("steps", pa.int32()), ("max_steps", pa.int32()), ("phase_reached", _cat),
-        ("post_insertion_updates", pa.int32()), ("reached_depth", pa.bool_()),
+        ("run", _cat),
+        ("checkpoint_digest", pa.string()),
+        ("policy", _cat),
+        ("split", _cat),
+        ("subject", _cat),
+        ("dataset", _cat),
+        ("level", _cat),
+        ("side", _cat),
+        ("trajectory", pa.string()),
+        ("repeat", pa.int32()),
+        ("init", _cat),
+        ("inputs", _cat),
+        ("seed", pa.uint64()),
+        ("grade", _cat),
+        ("acceptable", pa.bool_()),
+        ("breach_mm", pa.float64()),
+        ("breach_direction", _cat),
+        ("extra_pedicular", pa.bool_()),
+        ("inserted", pa.bool_()),
+        ("entry_mm", pa.float64()),
+        ("angle_deg", pa.float64()),
+        ("depth_mm", pa.float64()),
+        ("steps", pa.int32()),
+        ("max_steps", pa.int32()),
+        ("phase_reached", _cat),
+        ("post_insertion_updates", pa.int32()),
+        ("reached_depth", pa.bool_()),
         ("seconds", pa.float64()),
     ]
-)  # fmt: skip
+)
 
 
 def write_table(rows: list[dict], path: str, params: dict) -> None:

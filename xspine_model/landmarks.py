@@ -112,10 +112,13 @@ class Config:
 
     def __post_init__(self):
         if self.kind != "landmarks":
-            raise ConfigError(f"Expected kind = \"landmarks\". Got {self.kind!r} instead.")
+            raise ConfigError(f'Expected kind = "landmarks". Got {self.kind!r} instead.')
         object.__setattr__(self, "views", canonical_views(self.views, "model views"))
         if not ({"ap", "ap-crop"} & set(self.views) and {"lat", "lat-crop"} & set(self.views)):
-            raise ConfigError(f"Expected an AP and a LAT view among the landmark policy's views (it triangulates). Got {list(self.views)} instead.")
+            raise ConfigError(
+                "Expected an AP and a LAT view among the landmark policy's views (it triangulates). "
+                f"Got {list(self.views)} instead."
+            )
         if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 4:
             raise ConfigError(f"Expected a whole number >= 4 for model width. Got {self.width!r} instead.")
         if self.stride not in (2, 4):
@@ -132,11 +135,20 @@ class Config:
             object.__setattr__(self, name, float(v))
         for name in ("vis_threshold", "gain", "filter"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0 or (name == "gain" and v == 0):
-                raise ConfigError(f"Expected model {name} in {'(0, 1]' if name == 'gain' else '[0, 1]'}. Got {v!r} instead.")
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not 0.0 <= v <= 1.0
+                or (name == "gain" and v == 0)
+            ):
+                raise ConfigError(
+                    f"Expected model {name} in {'(0, 1]' if name == 'gain' else '[0, 1]'}. Got {v!r} instead."
+                )
             object.__setattr__(self, name, float(v))
         if not isinstance(self.anatomy_from_crops, bool):
-            raise ConfigError(f"Expected true or false for model anatomy_from_crops. Got {self.anatomy_from_crops!r} instead.")
+            raise ConfigError(
+                f"Expected true or false for model anatomy_from_crops. Got {self.anatomy_from_crops!r} instead."
+            )
         if self.action_dim != ACTION_DIM:
             raise ConfigError(f"Expected action_dim = {ACTION_DIM}. Got {self.action_dim} instead.")
 
@@ -159,8 +171,15 @@ class Stats:
         return {**self.__dict__, "phase_steps": list(self.phase_steps)}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Stats":
-        return cls(float(d["image_mean"]), float(d["image_std"]), float(d["step_mm"]), float(d["step_rad"]), float(d["insert_mm"]), tuple(int(x) for x in d["phase_steps"]))
+    def from_dict(cls, d: dict) -> Stats:
+        return cls(
+            float(d["image_mean"]),
+            float(d["image_std"]),
+            float(d["step_mm"]),
+            float(d["step_rad"]),
+            float(d["insert_mm"]),
+            tuple(int(x) for x in d["phase_steps"]),
+        )
 
     def normalise_images(self, x: np.ndarray) -> np.ndarray:
         return ((x - self.image_mean) / self.image_std).astype(np.float32)
@@ -169,7 +188,10 @@ class Stats:
 def train_stats(eps: Episodes, cfg, frames: int = 64) -> Stats:
     """Image statistics and per-phase step bounds of the train episodes."""
     if not len(eps):
-        raise InputError("the train split has no episodes (build episodes and splits first, or change [splits])", file=eps.store.table_path("episodes"))
+        raise InputError(
+            "the train split has no episodes (build episodes and splits first, or change [splits])",
+            file=eps.store.table_path("episodes"),
+        )
     step_mm = step_rad = insert_mm = 0.0
     longest = np.zeros(3, int)
     for i in eps.ids:
@@ -187,7 +209,9 @@ def train_stats(eps: Episodes, cfg, frames: int = 64) -> Stats:
         sel = [ep.views.index(v) for v in cfg.model.views]
         px.append(ep.images_at(int(rng.integers(ep.steps)))[sel].ravel()[::7])
     px = np.concatenate(px)
-    return Stats(float(px.mean()), float(max(px.std(), 1e-3)), step_mm, step_rad, insert_mm, tuple(int(n) for n in longest))
+    return Stats(
+        float(px.mean()), float(max(px.std(), 1e-3)), step_mm, step_rad, insert_mm, tuple(int(n) for n in longest)
+    )
 
 
 class LandmarkDataset(ChunkDataset):
@@ -201,10 +225,16 @@ class LandmarkDataset(ChunkDataset):
     def item(self, eid: str, t: int) -> dict:
         ep = self.open(eid)
         uv, vis = ep.landmarks(t, self.shaft_mm)
-        return {**self.observation(ep, t), "uv": torch.from_numpy(uv[self.view_index].astype(np.float32)), "visible": torch.from_numpy(vis[self.view_index])}
+        return {
+            **self.observation(ep, t),
+            "uv": torch.from_numpy(uv[self.view_index].astype(np.float32)),
+            "visible": torch.from_numpy(vis[self.view_index]),
+        }
 
 
-def dataset(store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]) -> LandmarkDataset:
+def dataset(
+    store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]
+) -> LandmarkDataset:
     return LandmarkDataset(store_root, split, cfg, stats, samples, seed, ids)
 
 
@@ -216,9 +246,13 @@ def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
         return nn.GroupNorm(min(8, c // 4), c)
 
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, stride, 1, bias=False), norm(cout), nn.ReLU(inplace=True),
-        nn.Conv2d(cout, cout, 3, 1, 1, bias=False), norm(cout), nn.ReLU(inplace=True),
-    )  # fmt: skip
+        nn.Conv2d(cin, cout, 3, stride, 1, bias=False),
+        norm(cout),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, 1, 1, bias=False),
+        norm(cout),
+        nn.ReLU(inplace=True),
+    )
 
 
 class Detector(nn.Module):
@@ -231,7 +265,9 @@ class Detector(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         w, self.stride = cfg.width, cfg.stride
-        self.down = nn.ModuleList([_block(1, w, 2), _block(w, 2 * w, 2), _block(2 * w, 4 * w, 2), _block(4 * w, 8 * w, 2)])
+        self.down = nn.ModuleList(
+            [_block(1, w, 2), _block(w, 2 * w, 2), _block(2 * w, 4 * w, 2), _block(4 * w, 8 * w, 2)]
+        )
         self.context = nn.Linear(8 * w, 8 * w)
         self.film_low = nn.Embedding(len(cfg.views) * 2, 2 * 8 * w)  # (view, side) -> scale, shift
         self.up3 = _block(8 * w + 4 * w, 4 * w, 1)  # stride 8
@@ -275,8 +311,8 @@ def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:
     centre is pixel j s + (s - 1) / 2 (pixel centres at integers)."""
     h, w = logits.shape[-2:]
     p = torch.softmax(logits.flatten(-2), dim=-1).unflatten(-1, (h, w))
-    u = (torch.arange(w, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2)
-    v = (torch.arange(h, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2)
+    u = torch.arange(w, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
+    v = torch.arange(h, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
     return torch.stack([(p.sum(-2) * u).sum(-1), (p.sum(-1) * v).sum(-1)], dim=-1)
 
 
@@ -330,7 +366,12 @@ class LandmarkPolicy(nn.Module):
         ce = (ce * m).sum() / n
         vis = F.binary_cross_entropy_with_logits(vis_logit, m)
         loss = l1 / s + self.cfg.ce_weight * ce + self.cfg.vis_weight * vis
-        return loss, {"loss": float(loss.detach()), "px": float(px.detach()), "ce": float(ce.detach()), "vis": float(vis.detach())}
+        return loss, {
+            "loss": float(loss.detach()),
+            "px": float(px.detach()),
+            "ce": float(ce.detach()),
+            "vis": float(vis.detach()),
+        }
 
     def parameter_groups(self, train) -> list[dict]:
         return [{"params": list(self.parameters()), "lr": train.lr}]
@@ -342,7 +383,9 @@ class LandmarkPolicy(nn.Module):
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(images))[None].to(device)
         heat, vis = self.heatmaps(x, torch.tensor([side], device=device))
-        return soft_argmax(heat, self.cfg.stride)[0].double().cpu().numpy(), torch.sigmoid(vis)[0].double().cpu().numpy()
+        return soft_argmax(heat, self.cfg.stride)[0].double().cpu().numpy(), torch.sigmoid(vis)[
+            0
+        ].double().cpu().numpy()
 
     def locate(self, obs) -> list[Sighting]:
         """Per landmark, where the views put it (``Sighting``): triangulated from the views that see
@@ -358,8 +401,12 @@ class LandmarkPolicy(nn.Module):
             static = k in (ENTRY, TARGET)
             only = crops if static and self.cfg.anatomy_from_crops and crops.sum() >= 2 else np.ones(len(crops), bool)
             tri, use = self._triangulate(obs.projections, uv[:, k], (p[:, k] > self.cfg.vis_threshold) & only, static)
-            if tri is None:  # not fixed at the threshold: the views that half-see it too, and let the reprojection judge
-                tri, wider = self._triangulate(obs.projections, uv[:, k], (p[:, k] > self.cfg.vis_threshold / 5) & only, static)
+            if (
+                tri is None
+            ):  # not fixed at the threshold: the views that half-see it too, and let the reprojection judge
+                tri, wider = self._triangulate(
+                    obs.projections, uv[:, k], (p[:, k] > self.cfg.vis_threshold / 5) & only, static
+                )
                 use = wider if tri is not None else use
             out.append(Sighting(tri, use, uv[:, k]))
         return out
@@ -466,9 +513,15 @@ class Controller:
         elif d_meas is not None:
             self.rot = _frame(d_meas, self.right)
         elif entry is not None and target is not None:
-            self.rot = _frame((target - entry) / np.linalg.norm(target - entry), self.right)  # the start is 5-25 deg off it
+            self.rot = _frame(
+                (target - entry) / np.linalg.norm(target - entry), self.right
+            )  # the start is 5-25 deg off it
         # the tip: triangulated, else on the ray of the views that see it
-        tip_pred = None if self.tip is None else self.tip + (self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else 0.0)
+        tip_pred = (
+            None
+            if self.tip is None
+            else self.tip + (self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else 0.0)
+        )
         if tip_tri is not None:
             meas = tip_tri.point
             self.tip = meas if tip_pred is None else self.cfg.filter * tip_pred + (1 - self.cfg.filter) * meas
@@ -510,7 +563,9 @@ class Controller:
         front = h[..., 2] > 1.0
         uv = h[..., :2] / np.where(front, h[..., 2], 1.0)[..., None]
         height, width = self.size
-        return (front & (uv[..., 0] > -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < height - 0.5)).any(axis=0)
+        return (
+            front & (uv[..., 0] > -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < height - 0.5)
+        ).any(axis=0)
 
     def _outside(self, source: np.ndarray, ray: np.ndarray, others: list, entry: np.ndarray) -> np.ndarray:
         """The tip seen along one ray only, placed where the ray enters the field of the views
@@ -537,7 +592,14 @@ class Controller:
             a[2], a[7 + NAVIGATION] = step, 1.0
             self.last = a
             return a
-        if self.tip is None or self.rot is None or entry is None or target is None or not np.isfinite(worst) or self.phase == "done":
+        if (
+            self.tip is None
+            or self.rot is None
+            or entry is None
+            or target is None
+            or not np.isfinite(worst)
+            or self.phase == "done"
+        ):
             a[7 + (INSERTION if self.phase in ("insertion", "done") else NAVIGATION)] = 1.0
             self.last = a
             return a  # nothing reliable to act on: hold still

@@ -40,25 +40,34 @@ def load(paths: list[str]) -> pd.DataFrame:
 
 
 def summary(df: pd.DataFrame) -> pd.DataFrame:
-    """The study's ablation table: per evaluation, n, acceptable %, grade %, entry and angle (mean, sd; inserted only)."""
+    """The study's ablation table: per evaluation, n, acceptable %, grade %, entry and angle
+    (mean, sd; inserted only)."""
     g = df.groupby("eval", sort=False)
     grades = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
     ins = df[df.inserted].groupby("eval", sort=False)
-    out = pd.DataFrame({
-        "n": g.size(),
-        "acceptable %": g.acceptable.mean() * 100,
-        "entry mm": ins.entry_mm.mean(),
-        "entry sd": ins.entry_mm.std(),
-        "angle deg": ins.angle_deg.mean(),
-        "angle sd": ins.angle_deg.std(),
-        "not inserted %": (1 - g.inserted.mean()) * 100,
-    })
+    out = pd.DataFrame(
+        {
+            "n": g.size(),
+            "acceptable %": g.acceptable.mean() * 100,
+            "entry mm": ins.entry_mm.mean(),
+            "entry sd": ins.entry_mm.std(),
+            "angle deg": ins.angle_deg.mean(),
+            "angle sd": ins.angle_deg.std(),
+            "not inserted %": (1 - g.inserted.mean()) * 100,
+        }
+    )
     return out.join(grades.add_prefix("% ")).reindex(pd.unique(df["eval"]))  # the tables in the order given
 
 
 def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
     """Grade shares (%) per vertebral level (cranial to caudal) for one evaluation."""
-    t = df.groupby("level").grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
+    t = (
+        df.groupby("level")
+        .grade.value_counts(normalize=True)
+        .unstack(fill_value=0.0)
+        .reindex(columns=GRADES, fill_value=0.0)
+        * 100
+    )
     return t.reindex([lv for lv in PROCEDURE_LEVELS if lv in t.index])
 
 
@@ -70,7 +79,9 @@ def markdown(df: pd.DataFrame, digits: int = 2) -> str:
 
     head = [str(df.index.name or "")] + [str(c) for c in df.columns]
     rows = [[cell(i)] + [cell(v) for v in r] for i, r in zip(df.index, df.itertuples(index=False))]
-    return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows])
+    return "\n".join(
+        ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
+    )
 
 
 def write_report(paths: list[str], out_dir: str) -> Path:
@@ -85,13 +96,26 @@ def write_report(paths: list[str], out_dir: str) -> Path:
     summ = summary(df)
     colours = {"A": "#2ca02c", "B": "#98df8a", "C": "#ffbb78", "D": "#ff7f0e", "E": "#d62728"}
     fig, ax = plt.subplots(figsize=(1.2 + 1.4 * len(summ), 3.2), dpi=110)
-    summ[[f"% {g}" for g in GRADES]].rename(columns=lambda c: c[2:]).plot.bar(ax=ax, color=[colours[g] for g in GRADES], rot=0)
+    summ[[f"% {g}" for g in GRADES]].rename(columns=lambda c: c[2:]).plot.bar(
+        ax=ax, color=[colours[g] for g in GRADES], rot=0
+    )
     ax.set_ylabel("% of rollouts")
     ax.set_title("Gertzbein-Robbins grades")
     fig.tight_layout()
     fig.savefig(out / "grades.png")
     plt.close(fig)
-    lines = ["# Evaluation report", "", f"Tables: {', '.join(paths)}", "", "## Summary (the study's ablation table form)", "", markdown(summ), "", "![grades](grades.png)", ""]
+    lines = [
+        "# Evaluation report",
+        "",
+        f"Tables: {', '.join(paths)}",
+        "",
+        "## Summary (the study's ablation table form)",
+        "",
+        markdown(summ),
+        "",
+        "![grades](grades.png)",
+        "",
+    ]
     for name, part in df.groupby("eval", sort=False):
         lv = grades_by_level(part)
         fig, ax = plt.subplots(figsize=(max(4, 0.5 * len(lv) + 1.5), 3.2), dpi=110)
@@ -111,7 +135,9 @@ def write_report(paths: list[str], out_dir: str) -> Path:
                 ax = axs[i, j]
                 keys = [k for k in (PROCEDURE_LEVELS if by == "level" else ("left", "right")) if k in set(ins[by])]
                 evals = list(dict.fromkeys(ins["eval"]))
-                data = [ins.loc[(ins[by] == k) & (ins["eval"] == e), col].dropna().to_numpy() for k in keys for e in evals]
+                data = [
+                    ins.loc[(ins[by] == k) & (ins["eval"] == e), col].dropna().to_numpy() for k in keys for e in evals
+                ]
                 labels = [k if len(evals) == 1 else f"{k}\n{e}" for k in keys for e in evals]
                 ax.boxplot(data, tick_labels=labels)
                 ax.tick_params(axis="x", labelsize=6 if len(evals) > 1 else 9)
@@ -119,7 +145,12 @@ def write_report(paths: list[str], out_dir: str) -> Path:
         fig.tight_layout()
         fig.savefig(out / "entry_angle.png")
         plt.close(fig)
-        lines += ["## Entry distance and angular offset (inserted rollouts)", "", "![entry and angle](entry_angle.png)", ""]
+        lines += [
+            "## Entry distance and angular offset (inserted rollouts)",
+            "",
+            "![entry and angle](entry_angle.png)",
+            "",
+        ]
     lines += [
         "## Repeat these numbers",
         "",

@@ -33,7 +33,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from xspine_data.config import EpisodeParams
-from xspine_data.motion import INSERTION, PHASES, apply_action, center_initial_pose, encode_actions, expert_poses, frame, phase_steps, random_initial_pose
+from xspine_data.motion import (
+    INSERTION,
+    PHASES,
+    apply_action,
+    center_initial_pose,
+    encode_actions,
+    expert_poses,
+    frame,
+    phase_steps,
+    random_initial_pose,
+)
 from xspine_data.scenes import observe
 
 from .ensemble import TemporalEnsembler, harden
@@ -62,17 +72,32 @@ def initial_pose(rng: np.random.Generator, tgt: Target, ep: EpisodeParams, init:
     if init == "center":
         return center_initial_pose(tgt.isocentre, tgt.ap_beam, tgt.right, ep.center_distance_mm)
     pose, _, _ = random_initial_pose(
-        rng, tgt.entry, tgt.axis, tgt.right, (ep.init_distance_min_mm, ep.init_distance_max_mm), (ep.init_angle_min_deg, ep.init_angle_max_deg), ep.init_cone_deg
+        rng,
+        tgt.entry,
+        tgt.axis,
+        tgt.right,
+        (ep.init_distance_min_mm, ep.init_distance_max_mm),
+        (ep.init_angle_min_deg, ep.init_angle_max_deg),
+        ep.init_cone_deg,
     )
     return pose
 
 
-def expert_actions(start: np.ndarray, entry: np.ndarray, target: np.ndarray, right: np.ndarray, side: str, ep: EpisodeParams) -> np.ndarray:
+def expert_actions(
+    start: np.ndarray, entry: np.ndarray, target: np.ndarray, right: np.ndarray, side: str, ep: EpisodeParams
+) -> np.ndarray:
     """(T, 11) the expert's actions from ``start`` to the plan (entry, target)."""
     axis = (target - entry) / np.linalg.norm(target - entry)
     final = frame(target, axis, right)
     pivot = float(np.arccos(np.clip(start[:3, 2] @ axis, -1.0, 1.0)))
-    counts = phase_steps(float(np.linalg.norm(entry - start[:3, 3])), pivot, float(np.linalg.norm(target - entry)), ep.steps, ep.min_phase_steps, ep.mm_per_rad)
+    counts = phase_steps(
+        float(np.linalg.norm(entry - start[:3, 3])),
+        pivot,
+        float(np.linalg.norm(target - entry)),
+        ep.steps,
+        ep.min_phase_steps,
+        ep.mm_per_rad,
+    )
     poses, phase = expert_poses(start, entry, final, counts)
     return encode_actions(poses, phase, side)
 
@@ -128,7 +153,19 @@ class RolloutResult:
     phase: str = PHASES[0]  # the furthest phase the executed actions reached
 
 
-def rollout(scene, views: tuple[str, ...], policy, start: np.ndarray, tgt: Target, steps: int, query_every: int = 1, m: float = 0.01, lock_insertion: bool = False, tol: float = 1e-6, noise: np.random.Generator | None = None) -> RolloutResult:
+def rollout(
+    scene,
+    views: tuple[str, ...],
+    policy,
+    start: np.ndarray,
+    tgt: Target,
+    steps: int,
+    query_every: int = 1,
+    m: float = 0.01,
+    lock_insertion: bool = False,
+    tol: float = 1e-6,
+    noise: np.random.Generator | None = None,
+) -> RolloutResult:
     """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
     ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered).
     ``tgt`` ends the rollout at the planned depth for policies that do not stop themselves

@@ -30,9 +30,8 @@ from pathlib import Path
 
 import torch
 
-from xspine_data.store import Store
-
 from xspine_data.dataset import Episodes
+from xspine_data.store import Store
 
 from . import checkpoint
 from .act import parameter_count
@@ -53,7 +52,9 @@ class _Shard(torch.utils.data.Sampler):
     their own copy of the dataset, so the epoch must travel with the index."""
 
     def __init__(self, n: int, rank: int, world: int):
-        per = -(-n // world)  # every rank the same count (wrapping round, as DistributedSampler pads): DDP steps pair up
+        per = -(
+            -n // world
+        )  # every rank the same count (wrapping round, as DistributedSampler pads): DDP steps pair up
         self.n, self.idx, self.epoch = n, [(rank + world * k) % n for k in range(per)], 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -77,13 +78,21 @@ def _loader(ds: ChunkDataset, cfg: RunConfig, rank: int, world: int) -> torch.ut
         prefetch_factor=4 if workers > 0 else None,
         # spawn, not fork: this process already runs zarr's event-loop thread, which fork would copy half-alive
         multiprocessing_context="spawn" if workers > 0 else None,
-        generator=torch.Generator().manual_seed(cfg.train.seed),  # its seed draws leave the global rng (the CVAE's noise) alone
-
+        generator=torch.Generator().manual_seed(
+            cfg.train.seed
+        ),  # its seed draws leave the global rng (the CVAE's noise) alone
         drop_last=False,
     )
 
 
-def train(store_root: str, out: str, cfg: RunConfig, resume: bool = False, episodes: list[str] | None = None, progress: bool = True) -> dict:
+def train(
+    store_root: str,
+    out: str,
+    cfg: RunConfig,
+    resume: bool = False,
+    episodes: list[str] | None = None,
+    progress: bool = True,
+) -> dict:
     """Train; returns the final summary (also in RUN/summary.json). ``episodes``
     restricts the train split to those ids (and validates on them too: overfitting tests)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -114,13 +123,34 @@ def train(store_root: str, out: str, cfg: RunConfig, resume: bool = False, episo
         _, stats, meta = checkpoint.load(ckpt_dir / "last.safetensors", views=cfg.model.views)
         if meta.get("dataset_digest") != digest:
             raise checkpoint.CheckpointError(
-                f"{ckpt_dir / 'last.safetensors'}: trained on dataset {meta.get('dataset_digest', '?')[:12]}, the store's train split is now {digest[:12]}; start a new run"
+                f"{ckpt_dir / 'last.safetensors'}: trained on dataset {meta.get('dataset_digest', '?')[:12]}, "
+                f"the store's train split is now {digest[:12]}; start a new run"
             )
     else:
         stats = kind.train_stats(train_eps, cfg)
-    train_ds = kind.dataset(store_root, "train" if episodes is None else None, cfg, stats, cfg.train.samples_per_epoch, cfg.train.seed, train_eps.ids)
+    train_ds = kind.dataset(
+        store_root,
+        "train" if episodes is None else None,
+        cfg,
+        stats,
+        cfg.train.samples_per_epoch,
+        cfg.train.seed,
+        train_eps.ids,
+    )
     val_ids = Episodes(store, split="val").ids if episodes is None else train_eps.ids
-    val_ds = kind.dataset(store_root, "val" if episodes is None else None, cfg, stats, cfg.train.val_samples, cfg.train.seed + 1, val_ids) if val_ids else None
+    val_ds = (
+        kind.dataset(
+            store_root,
+            "val" if episodes is None else None,
+            cfg,
+            stats,
+            cfg.train.val_samples,
+            cfg.train.seed + 1,
+            val_ids,
+        )
+        if val_ids
+        else None
+    )
 
     model = build(cfg.model, stats).to(device)
     opt = torch.optim.AdamW(model.parameter_groups(cfg.train), weight_decay=cfg.train.weight_decay)
@@ -148,7 +178,18 @@ def train(store_root: str, out: str, cfg: RunConfig, resume: bool = False, episo
     net = _Loss(model, cfg.train)  # the loss through forward, so that DDP's hooks see it
     net = torch.nn.parallel.DistributedDataParallel(net) if world > 1 else net
     if rank == 0:
-        (run / "config.json").write_text(json.dumps({**cfg.to_dict(), "store": str(store_root), "dataset_digest": digest, "parameters": parameter_count(model), "world_size": world}, indent=1))
+        (run / "config.json").write_text(
+            json.dumps(
+                {
+                    **cfg.to_dict(),
+                    "store": str(store_root),
+                    "dataset_digest": digest,
+                    "parameters": parameter_count(model),
+                    "world_size": world,
+                },
+                indent=1,
+            )
+        )
         (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
     log_path = run / "log.csv"
     parts = ("loss", *model.loss_parts)
@@ -211,8 +252,22 @@ def train(store_root: str, out: str, cfg: RunConfig, resume: bool = False, episo
             checkpoint.save(ckpt_dir / "last.safetensors", model, stats, digest, {"epoch": epoch, "step": step})
             if score < best:
                 best = score
-                checkpoint.save(ckpt_dir / "best.safetensors", model, stats, digest, {"epoch": epoch, "step": step, "val_loss": score})
-            state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch, "best": best, "step": step, "rng": torch.get_rng_state()}
+                checkpoint.save(
+                    ckpt_dir / "best.safetensors",
+                    model,
+                    stats,
+                    digest,
+                    {"epoch": epoch, "step": step, "val_loss": score},
+                )
+            state = {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "epoch": epoch,
+                "best": best,
+                "step": step,
+                "rng": torch.get_rng_state(),
+            }
             if device.type == "cuda":
                 state["cuda_rng"] = torch.cuda.get_rng_state(device)
             torch.save(state, ckpt_dir / "state.pt.tmp")
@@ -258,7 +313,9 @@ def evaluate(model, ds: ChunkDataset, cfg: RunConfig, device: torch.device) -> d
     parts = ("loss", *model.loss_parts)
     sums, n = dict.fromkeys(parts, 0.0), 0
     devices = [device] if device.type == "cuda" else []
-    with torch.random.fork_rng(devices=devices):  # the posterior's noise is seeded and leaves training's rngs (CPU and GPU) alone
+    with torch.random.fork_rng(
+        devices=devices
+    ):  # the posterior's noise is seeded and leaves training's rngs (CPU and GPU) alone
         torch.manual_seed(cfg.train.seed)
         for batch in loader:
             batch = {k: v.to(device) for k, v in batch.items()}

@@ -12,13 +12,9 @@ import re
 from ..errors import ConfigError
 
 #: Levels the procedure covers, cranial to caudal.
-PROCEDURE_LEVELS: tuple[str, ...] = tuple(
-    [f"T{k}" for k in range(1, 13)] + [f"L{k}" for k in range(1, 6)]
-)
+PROCEDURE_LEVELS: tuple[str, ...] = tuple([f"T{k}" for k in range(1, 13)] + [f"L{k}" for k in range(1, 6)])
 #: Every vertebra TotalSegmentator segments, cranial to caudal.
-ALL_LEVELS: tuple[str, ...] = tuple(
-    [f"C{k}" for k in range(1, 8)] + list(PROCEDURE_LEVELS) + ["S1"]
-)
+ALL_LEVELS: tuple[str, ...] = tuple([f"C{k}" for k in range(1, 8)] + list(PROCEDURE_LEVELS) + ["S1"])
 
 
 def _v2_ids() -> dict[str, int]:

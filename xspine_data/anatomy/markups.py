@@ -103,7 +103,9 @@ def _put(points: dict, side: str, role: str, p: np.ndarray, fail) -> None:
     points[side][role] = p
 
 
-def write_trajectories(path: str | Path, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], system: str = "LPS") -> None:
+def write_trajectories(
+    path: str | Path, trajectories: dict[str, tuple[np.ndarray, np.ndarray]], system: str = "LPS"
+) -> None:
     """Write side -> (entry, target) (world RAS+ mm) as Slicer line markups, as Slicer would."""
     flip = np.array([-1.0, -1.0, 1.0]) if system == "LPS" else np.ones(3)
     markups = []
@@ -120,5 +122,8 @@ def write_trajectories(path: str | Path, trajectories: dict[str, tuple[np.ndarra
                 ],
             }
         )
-    doc = {"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#", "markups": markups}
+    doc = {
+        "@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#",
+        "markups": markups,
+    }
     Path(path).write_text(json.dumps(doc, indent=2))

@@ -128,7 +128,7 @@ class PhantomSpec:
         return "phantom:" + ",".join(parts)
 
     @classmethod
-    def from_uri(cls, uri: str) -> "PhantomSpec":
+    def from_uri(cls, uri: str) -> PhantomSpec:
         if not uri.startswith("phantom:"):
             raise ConfigError(f"Expected a phantom URI 'phantom:seed=N,levels=A-B'. Got {uri!r} instead.")
         kv: dict[str, str] = {}
@@ -142,7 +142,9 @@ class PhantomSpec:
         known = {"seed", "levels", "fracture", "inplane", "slice", "orientation", "fov"}
         unknown = set(kv) - known
         if unknown:
-            raise ConfigError(f"Expected phantom URI keys among {sorted(known)}. Got {sorted(unknown)} in {uri!r} instead.")
+            raise ConfigError(
+                f"Expected phantom URI keys among {sorted(known)}. Got {sorted(unknown)} in {uri!r} instead."
+            )
         if "seed" not in kv or not re.fullmatch(r"\d+", kv["seed"]):
             raise ConfigError(f"Expected seed=<non-negative integer> in phantom URI {uri!r}.")
         fractures = []
@@ -447,7 +449,10 @@ def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra
         s_lo, s_up = lower.axes[:, 2], upper.axes[:, 2]
         s_mid = (s_lo + s_up) / np.linalg.norm(s_lo + s_up)
         upper.centre = (
-            lower.centre + s_lo * lower.stack_height() / 2 + s_mid * _disc_height(upper.level) + s_up * upper.stack_height() / 2
+            lower.centre
+            + s_lo * lower.stack_height() / 2
+            + s_mid * _disc_height(upper.level)
+            + s_up * upper.stack_height() / 2
         )
     return verts
 
@@ -470,7 +475,9 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
 
     # place the column in the torso: centred left-right, near the back, z centred
     centres = np.array([v.centre for v in verts])
-    shift = np.array([-centres[:, 0].mean(), -torso["b"] + torso["spine_depth"] - centres[:, 1].mean(), -centres[:, 2].mean()])
+    shift = np.array(
+        [-centres[:, 0].mean(), -torso["b"] + torso["spine_depth"] - centres[:, 1].mean(), -centres[:, 2].mean()]
+    )
     for v in verts:
         v.centre = v.centre + shift
 
@@ -542,7 +549,11 @@ def _subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray, points: bool = True):
 
 def _capsule(a: np.ndarray, b: np.ndarray, r: float) -> tuple:
     """A capsule component: (sdf, local lo, local hi)."""
-    return (lambda q: sdf.capsule(q, a.astype(q.dtype), b.astype(q.dtype), r), np.minimum(a, b) - r, np.maximum(a, b) + r)
+    return (
+        lambda q: sdf.capsule(q, a.astype(q.dtype), b.astype(q.dtype), r),
+        np.minimum(a, b) - r,
+        np.maximum(a, b) + r,
+    )
 
 
 def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
@@ -570,7 +581,13 @@ def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
     lumbar = [v for v in verts if v.level.startswith("L")]
     for _ in range(4 * len(lumbar)):
         v = lumbar[int(rng.integers(len(lumbar)))]
-        c = np.array([rng.uniform(-0.6, 0.6) * torso["a"], rng.uniform(0.1, 0.7) * torso["b"], v.centre[2] + rng.uniform(-15, 15)])
+        c = np.array(
+            [
+                rng.uniform(-0.6, 0.6) * torso["a"],
+                rng.uniform(0.1, 0.7) * torso["b"],
+                v.centre[2] + rng.uniform(-15, 15),
+            ]
+        )
         r = rng.uniform(6.0, 15.0)
         sl, pts = _subgrid(axes_1d, c - r, c + r)
         hu[sl] = np.where(np.linalg.norm(pts - c, axis=-1) <= r, -900.0, hu[sl])
@@ -585,7 +602,9 @@ def _discs_and_canal(axes_1d, verts, hu, labels, best) -> None:
         sl, pts = _subgrid(axes_1d, mid - r, mid + r)
         ql, qu = lower.to_local(pts), upper.to_local(pts)
         a, b = lower.W / 2 * 0.96, 1.35 * lower.B * 0.96
-        d_xy = np.maximum(sdf.ellipse(ql[..., 0], ql[..., 1] - (lower.B - 1.35 * lower.B), a, b), -(ql[..., 1] + lower.B * 0.96))
+        d_xy = np.maximum(
+            sdf.ellipse(ql[..., 0], ql[..., 1] - (lower.B - 1.35 * lower.B), a, b), -(ql[..., 1] + lower.B * 0.96)
+        )
         disc = (d_xy < 0) & (ql[..., 2] > 0) & (qu[..., 2] < 0) & (best[sl] >= 0)
         hu[sl] = np.where(disc, HU_DISC, hu[sl])
     for v in verts:

@@ -34,12 +34,18 @@ def phantom_specs(n: int, seed: int, levels: str = "T1-L5", fracture_rate: float
     for i in range(n):
         fractures = ()
         if rng.random() < fracture_rate:
-            fractures = (Fracture(str(rng.choice(lv)), str(rng.choice(FRACTURE_KINDS)), int(rng.choice(list(FRACTURE_HEIGHT_LOSS)))),)
+            fractures = (
+                Fracture(
+                    str(rng.choice(lv)), str(rng.choice(FRACTURE_KINDS)), int(rng.choice(list(FRACTURE_HEIGHT_LOSS)))
+                ),
+            )
         specs.append(PhantomSpec(seed=seed * 1000 + i, levels=lv, fractures=fractures))
     return specs
 
 
-def write_phantoms(out: str | Path, specs: list[PhantomSpec], fmt: str = "ml", prefix: str = "phantom", on_subject=None) -> Path:
+def write_phantoms(
+    out: str | Path, specs: list[PhantomSpec], fmt: str = "ml", prefix: str = "phantom", on_subject=None
+) -> Path:
     """Generate and write each spec; return the manifest path. ``on_subject(id)`` is
     called after each subject (progress)."""
     if fmt not in FORMATS:
@@ -61,7 +67,16 @@ def write_phantoms(out: str | Path, specs: list[PhantomSpec], fmt: str = "ml", p
             seg = f"{sid}/segmentations"
         (d / "truth.json").write_text(json.dumps(ph.truth, indent=1))
         tags = "fracture" if spec.fractures else ""
-        rows.append({"subject": sid, "ct": f"{sid}/ct.nii.gz", "seg": seg, "dataset": "phantom", "label_map": "v2", "tags": tags})
+        rows.append(
+            {
+                "subject": sid,
+                "ct": f"{sid}/ct.nii.gz",
+                "seg": seg,
+                "dataset": "phantom",
+                "label_map": "v2",
+                "tags": tags,
+            }
+        )
         if on_subject:
             on_subject(sid)
     manifest = out / "manifest.csv"

@@ -11,8 +11,8 @@ Whatever the input map (v1 or v2), labels come back in v2 ids.
 from __future__ import annotations
 
 import gzip
-import zlib
 import xml.etree.ElementTree as ET
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,19 +62,27 @@ def load_volume(path: str | Path, subject: str, *, integer: bool = False) -> Vol
         while len(shape) > 3 and shape[-1] == 1:
             shape = shape[:-1]
         if len(shape) != 3:  # checked on the header, before reading any voxel
-            raise InputError(f"expected a 3-D image. Got shape {tuple(img.shape)} instead", subject=subject, file=str(path))
+            raise InputError(
+                f"expected a 3-D image. Got shape {tuple(img.shape)} instead", subject=subject, file=str(path)
+            )
         scaled = getattr(img.dataobj, "slope", 1.0) != 1.0 or getattr(img.dataobj, "inter", 0.0) != 0.0
         data = img.get_fdata(dtype=np.float32) if scaled else np.asanyarray(img.dataobj)
         data = data.reshape(shape)
     except readable as e:
-        raise InputError(f"cannot read NIfTI (truncated or corrupt?): {type(e).__name__}: {e}", subject=subject, file=str(path)) from None
+        raise InputError(
+            f"cannot read NIfTI (truncated or corrupt?): {type(e).__name__}: {e}", subject=subject, file=str(path)
+        ) from None
     if np.issubdtype(data.dtype, np.floating):
         bad = int(np.count_nonzero(~np.isfinite(data)))
         if bad:
-            raise InputError(f"expected finite voxel values. Got {bad} NaN/inf voxels instead", subject=subject, file=str(path))
+            raise InputError(
+                f"expected finite voxel values. Got {bad} NaN/inf voxels instead", subject=subject, file=str(path)
+            )
         if integer:
             if not np.array_equal(data, np.rint(data)):
-                raise InputError("expected integer labels. Got fractional values instead", subject=subject, file=str(path))
+                raise InputError(
+                    "expected integer labels. Got fractional values instead", subject=subject, file=str(path)
+                )
             data = data.astype(np.uint8) if data.min() >= 0 and data.max() <= 255 else data.astype(np.int32)
     affine = np.asarray(img.affine, dtype=np.float64)
     if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-9:
@@ -151,12 +159,16 @@ def read_segmentation(seg_path: str | Path, ct: Volume, subject: str, label_map:
     check_same_grid(ct, vol, subject)
     raw = vol.data
     if raw.min() < 0 or raw.max() > 255:
-        raise InputError(f"expected label ids in 0-255. Got {raw.min()}..{raw.max()} instead", subject=subject, file=str(seg_path))
+        raise InputError(
+            f"expected label ids in 0-255. Got {raw.min()}..{raw.max()} instead", subject=subject, file=str(seg_path)
+        )
     table = parse_label_table(nib.load(str(seg_path)))
     if table:
         bad = sorted(k for k in table if not 0 <= k <= 255)
         if bad:
-            raise InputError(f"expected label-table keys in 0-255. Got {bad} instead", subject=subject, file=str(seg_path))
+            raise InputError(
+                f"expected label-table keys in 0-255. Got {bad} instead", subject=subject, file=str(seg_path)
+            )
         ids = {}
         for key, name in table.items():
             lv = level_from_structure(name)
@@ -207,7 +219,11 @@ def _read_folder(folder: Path, ct: Volume, subject: str) -> Segmentation:
         check_same_grid(ct, vol, subject)
         labels[(vol.data > 0) & (labels == 0)] = SPINAL_CORD_V2
     if not found:
-        raise InputError("expected vertebrae_*.nii.gz files in the segmentation folder. Found none", subject=subject, file=str(folder))
+        raise InputError(
+            "expected vertebrae_*.nii.gz files in the segmentation folder. Found none",
+            subject=subject,
+            file=str(folder),
+        )
     return Segmentation(labels=labels, label_map="v2", map_source="folder")
 
 

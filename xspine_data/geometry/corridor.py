@@ -130,7 +130,15 @@ def profile_depths(rules: CorridorRules, start: float, stop: float) -> np.ndarra
     return np.arange(start, stop + 1e-9, rules.step_mm)
 
 
-def evaluate_fast(surface: BoneSurface, points: np.ndarray, directions: np.ndarray, entry_depth: float, target_depth: float, rules: CorridorRules, cap_mm: float = 0.0):
+def evaluate_fast(
+    surface: BoneSurface,
+    points: np.ndarray,
+    directions: np.ndarray,
+    entry_depth: float,
+    target_depth: float,
+    rules: CorridorRules,
+    cap_mm: float = 0.0,
+):
     """Rank a bundle of lines by their approximate clearance profiles, vectorised.
 
     points, directions : (C, 3); depths are along each line from its point
@@ -180,7 +188,14 @@ REASONS = {
 }
 
 
-def evaluate_exact(surface: BoneSurface, point: np.ndarray, direction: np.ndarray, entry_s: float, target_s: float, rules: CorridorRules) -> Corridor:
+def evaluate_exact(
+    surface: BoneSurface,
+    point: np.ndarray,
+    direction: np.ndarray,
+    entry_s: float,
+    target_s: float,
+    rules: CorridorRules,
+) -> Corridor:
     """Exact clearance profile, docking depth and fcl breach of one line (depths from ``point``).
 
     The cannula docks at the first exact sample from the entry whose
@@ -190,7 +205,9 @@ def evaluate_exact(surface: BoneSurface, point: np.ndarray, direction: np.ndarra
     entry, target = point + entry_s * direction, point + target_s * direction
     docked = np.nonzero((c >= rules.radius_mm) & (s - entry_s <= rules.max_dock_mm))[0]
     if len(docked) == 0:
-        return Corridor(point, direction, entry, target, float(rules.max_dock_mm), float(c.mean()), float(c.min()), True, REASONS[3])
+        return Corridor(
+            point, direction, entry, target, float(rules.max_dock_mm), float(c.mean()), float(c.min()), True, REASONS[3]
+        )
     i = docked[0]
     dock_s, c = s[i], c[i:]
     breach = surface.cylinder_hits(point + dock_s * direction, target, rules.radius_mm)
@@ -215,7 +232,14 @@ def refine_entry(surface: BoneSurface, point: np.ndarray, direction: np.ndarray,
     return hi
 
 
-def candidate_bundle(entry: np.ndarray, direction: np.ndarray, offset_mm: float, offset_step_mm: float, tilt_deg: float, tilt_step_deg: float):
+def candidate_bundle(
+    entry: np.ndarray,
+    direction: np.ndarray,
+    offset_mm: float,
+    offset_step_mm: float,
+    tilt_deg: float,
+    tilt_step_deg: float,
+):
     """Lines around a reference (entry, direction): entry offsets in the plane
     across the axis (a disc of radius ``offset_mm``) times tilts of the axis
     (a cone of half-angle ``tilt_deg``), each tilt pivoting about its entry.

@@ -31,7 +31,7 @@ class Grid:
         return a
 
     @classmethod
-    def covering(cls, lo: np.ndarray, hi: np.ndarray, spacing: float) -> "Grid":
+    def covering(cls, lo: np.ndarray, hi: np.ndarray, spacing: float) -> Grid:
         """The grid of ``spacing`` whose voxel centres cover the world box [lo, hi]."""
         origin = np.floor(np.asarray(lo) / spacing) * spacing
         shape = np.floor((np.asarray(hi) - origin) / spacing + 1e-9).astype(int) + 1
@@ -66,7 +66,9 @@ def resample(
     out_shape = tuple(s.stop - s.start for s in out_slices)
     m = np.linalg.inv(src_affine) @ grid.affine  # output index -> source index
     # source index box the output needs (+ the interpolation footprint)
-    corners = np.array([[a, b, c, 1.0] for a in (0, out_shape[0] - 1) for b in (0, out_shape[1] - 1) for c in (0, out_shape[2] - 1)])
+    corners = np.array(
+        [[a, b, c, 1.0] for a in (0, out_shape[0] - 1) for b in (0, out_shape[1] - 1) for c in (0, out_shape[2] - 1)]
+    )
     src = (corners + np.r_[start, 0]) @ m.T
     lo = np.maximum(np.floor(src[:, :3].min(axis=0)).astype(int) - 2, 0)
     hi = np.minimum(np.ceil(src[:, :3].max(axis=0)).astype(int) + 3, np.array(data.shape))
@@ -77,4 +79,6 @@ def resample(
     offset = mat @ start + m[:3, 3] - lo
     if np.allclose(mat, np.diag(np.diag(mat)), atol=1e-12):
         mat = np.diag(mat)  # scipy's fast path for axis-aligned grids
-    return ndimage.affine_transform(sub, mat, offset=offset, output_shape=out_shape, order=order, mode="constant", cval=cval)
+    return ndimage.affine_transform(
+        sub, mat, offset=offset, output_shape=out_shape, order=order, mode="constant", cval=cval
+    )

@@ -94,7 +94,9 @@ class ShapeModel:
 
     @classmethod
     def from_arrays(cls, level: str, members: list[str], a: dict) -> ShapeModel:
-        return cls(level, a["mean"], a["faces"], a["mean_landmarks"], a["modes"], a["stdev"], members, a["registration_rmse"])
+        return cls(
+            level, a["mean"], a["faces"], a["mean_landmarks"], a["modes"], a["stdev"], members, a["registration_rmse"]
+        )
 
 
 @dataclass
@@ -144,7 +146,9 @@ def apply(m: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ m[:3, :3].T + m[:3, 3]
 
 
-def rigid_icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, iterations: int = 40, trim: float = 3.0) -> tuple[np.ndarray, float]:
+def rigid_icp(
+    src: np.ndarray, dst: np.ndarray, init: np.ndarray, iterations: int = 40, trim: float = 3.0
+) -> tuple[np.ndarray, float]:
     """Point-to-point ICP of src (n, 3) onto dst (m, 3) from pose ``init``; both-way, trimmed.
 
     Returns the pose and its RMS closest-point distance (mm)."""
@@ -203,7 +207,10 @@ _NICP_STEPS = [[0.02, 0.0, 0.0, 8], [0.007, 0.0, 0.0, 6], [0.002, 0.0, 0.0, 6]]
 def register_template(template: trimesh.Trimesh, member: AtlasShape) -> tuple[np.ndarray, np.ndarray, float]:
     """Template vertices placed on ``member`` (correspondence), rigid pose, and RMSE (mm)."""
     target = trimesh.Trimesh(member.vertices, member.faces, process=False)
-    best = min((rigid_icp(template.vertices, target.vertices, p) for p in _start_poses(template.vertices, target.vertices)), key=lambda r: r[1])
+    best = min(
+        (rigid_icp(template.vertices, target.vertices, p) for p in _start_poses(template.vertices, target.vertices)),
+        key=lambda r: r[1],
+    )
     pose = best[0]
     moved = template.copy()
     moved.vertices = apply(pose, template.vertices)
@@ -308,7 +315,9 @@ def fit_ssm(
     n, k = model.n_vertices, len(model.stdev)
     basis = model.modes[:, :n] * model.stdev[:, None, None]  # (K, N, 3) mm per unit coefficient
     coeffs = np.zeros(k)
-    pose = min((rigid_icp(model.mean, sub, p, iterations=25) for p in _start_poses(model.mean, sub)), key=lambda r: r[1])[0]
+    pose = min(
+        (rigid_icp(model.mean, sub, p, iterations=25) for p in _start_poses(model.mean, sub)), key=lambda r: r[1]
+    )[0]
     prev = np.inf
     for _ in range(iterations):
         shape = model.mean + np.tensordot(coeffs, basis, axes=1)

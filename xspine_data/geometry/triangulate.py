@@ -69,7 +69,9 @@ def triangulate(P: np.ndarray, uv: np.ndarray) -> Triangulation:
 
     P, uv = np.asarray(P, float), np.asarray(uv, float)
     if len(P) < 2 or len(P) != len(uv):
-        raise ValueError(f"Expected at least two views with one pixel each. Got {len(P)} views and {len(uv)} pixels instead.")
+        raise ValueError(
+            f"Expected at least two views with one pixel each. Got {len(P)} views and {len(uv)} pixels instead."
+        )
     x0 = dlt(P, uv)
     fit = least_squares(lambda x: (project(P, x) - uv).ravel(), x0, method="lm", x_scale=1.0)
     x = fit.x

@@ -11,7 +11,9 @@ import numpy as np
 from scipy import ndimage
 
 
-def cylinder_surface(start: np.ndarray, end: np.ndarray, radius: float, step_mm: float = 0.2, n_around: int = 48) -> np.ndarray:
+def cylinder_surface(
+    start: np.ndarray, end: np.ndarray, radius: float, step_mm: float = 0.2, n_around: int = 48
+) -> np.ndarray:
     """(M, 3) points on the mantle and both end discs of a cylinder (world mm)."""
     axis = end - start
     length = float(np.linalg.norm(axis))
@@ -28,7 +30,14 @@ def cylinder_surface(start: np.ndarray, end: np.ndarray, radius: float, step_mm:
     return np.concatenate([mantle.reshape(-1, 3)] + [d.reshape(-1, 3) for d in discs])
 
 
-def cylinder_outside_mask(mask: np.ndarray, affine: np.ndarray, start: np.ndarray, end: np.ndarray, radius: float, smooth_sigma_vox: float = 0.0) -> float:
+def cylinder_outside_mask(
+    mask: np.ndarray,
+    affine: np.ndarray,
+    start: np.ndarray,
+    end: np.ndarray,
+    radius: float,
+    smooth_sigma_vox: float = 0.0,
+) -> float:
     """Share of the cylinder's surface samples outside ``mask`` (X, Y, Z bool; ``affine`` voxel -> world mm).
 
     The mask is read as a continuous indicator (trilinear, after an optional

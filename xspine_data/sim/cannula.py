@@ -51,7 +51,9 @@ def chord_lengths(pose: np.ndarray, source: np.ndarray, directions: np.ndarray, 
     return np.where(hit, np.maximum(t_hi - t_lo, 0.0), 0.0)
 
 
-def voxelise(pose: np.ndarray, spec: CannulaSpec, affine: np.ndarray, shape: tuple[int, int, int], supersample: int = 3) -> np.ndarray:
+def voxelise(
+    pose: np.ndarray, spec: CannulaSpec, affine: np.ndarray, shape: tuple[int, int, int], supersample: int = 3
+) -> np.ndarray:
     """(X, Y, Z) float32 volume fraction of each voxel inside the cannula (supersampled), for checks."""
     r = spec.outer_diameter_mm / 2
     k = supersample
@@ -74,6 +76,8 @@ def voxelise(pose: np.ndarray, spec: CannulaSpec, affine: np.ndarray, shape: tup
                 ijk = np.stack([ii + ox, jj + oy, kk + oz], axis=-1)
                 p = ijk @ affine[:3, :3].T + affine[:3, 3]
                 q = (p - pose[:3, 3]) @ pose[:3, :3]
-                acc += ((q[..., 0] ** 2 + q[..., 1] ** 2 <= r * r) & (q[..., 2] <= 0) & (q[..., 2] >= -spec.length_mm)).astype(np.float32)
+                acc += (
+                    (q[..., 0] ** 2 + q[..., 1] ** 2 <= r * r) & (q[..., 2] <= 0) & (q[..., 2] >= -spec.length_mm)
+                ).astype(np.float32)
     out[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] = acc / k**3
     return out

@@ -45,7 +45,9 @@ class CarmParams:
     max_shift_mm: float = 25.0
 
 
-def view_axes(left_direction: np.ndarray, right_direction: np.ndarray, patient_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def view_axes(
+    left_direction: np.ndarray, right_direction: np.ndarray, patient_right: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Unit beam directions (AP, LAT) from the planned pedicle axes (world, unit)."""
     ap = left_direction + right_direction
     ap = ap / np.linalg.norm(ap)
@@ -81,7 +83,14 @@ def random_offsets(rng: np.random.Generator, p: CarmParams) -> dict:
     return out
 
 
-def carm_views(isocentre: np.ndarray, ap_beam: np.ndarray, lat_beam: np.ndarray, superior: np.ndarray, p: CarmParams, offsets: dict | None = None) -> dict[str, Camera]:
+def carm_views(
+    isocentre: np.ndarray,
+    ap_beam: np.ndarray,
+    lat_beam: np.ndarray,
+    superior: np.ndarray,
+    p: CarmParams,
+    offsets: dict | None = None,
+) -> dict[str, Camera]:
     """The AP and LAT cameras, with ``offsets`` (from ``random_offsets``) applied if given."""
     cams = {}
     for name, beam in (("ap", ap_beam), ("lat", lat_beam)):

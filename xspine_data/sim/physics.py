@@ -43,7 +43,9 @@ class Spectrum:
 
 
 @functools.lru_cache(maxsize=16)
-def tube_spectrum(kvp: float = 100.0, al_mm: float = 3.0, anode_deg: float = 12.0, bin_kev: float = 1.0, min_kev: float = 10.0) -> Spectrum:
+def tube_spectrum(
+    kvp: float = 100.0, al_mm: float = 3.0, anode_deg: float = 12.0, bin_kev: float = 1.0, min_kev: float = 10.0
+) -> Spectrum:
     """spekpy's tungsten-anode spectrum at ``kvp`` with ``al_mm`` added aluminium, rebinned to ``bin_kev``.
 
     Bins below ``min_kev`` are dropped (absorbed in any patient; they only cost time)."""
@@ -68,7 +70,12 @@ def mass_attenuation(material: str, energies_kev: np.ndarray) -> np.ndarray:
 
     e = np.asarray(energies_kev, dtype=np.float64)
     if material == "steel":
-        return np.array([sum(w * xraylib.CS_Total(xraylib.SymbolToAtomicNumber(el), float(x)) for el, w in STEEL_304.items()) for x in e])
+        return np.array(
+            [
+                sum(w * xraylib.CS_Total(xraylib.SymbolToAtomicNumber(el), float(x)) for el, w in STEEL_304.items())
+                for x in e
+            ]
+        )
     if material not in NIST:
         raise KeyError(f"Expected a material in {sorted(NIST) + ['steel']}. Got {material!r} instead.")
     return np.array([xraylib.CS_Total_CP(NIST[material], float(x)) for x in e])

@@ -24,7 +24,9 @@ def quantum_noise(log_image: np.ndarray, photons: float, rng: np.random.Generato
     return (-np.log(counts / photons)).astype(np.float32)
 
 
-def to_display(log_image: np.ndarray, window: tuple[float, float] | None = None, clahe_clip: float = 0.0, clahe_tiles: int = 8) -> np.ndarray:
+def to_display(
+    log_image: np.ndarray, window: tuple[float, float] | None = None, clahe_clip: float = 0.0, clahe_tiles: int = 8
+) -> np.ndarray:
     """(H, W) uint8: attenuation bright (as radiographs are shown), windowed to [lo, hi]
     (default: the 1st and 99.5th percentiles), then CLAHE if ``clahe_clip`` > 0."""
     import cv2

@@ -77,7 +77,9 @@ def look_at(source: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarra
     return m
 
 
-def intrinsics(sdd_mm: float, pixel_mm: float, height: int, width: int, cu: float | None = None, cv: float | None = None) -> np.ndarray:
+def intrinsics(
+    sdd_mm: float, pixel_mm: float, height: int, width: int, cu: float | None = None, cv: float | None = None
+) -> np.ndarray:
     """Pinhole K of a flat detector ``sdd_mm`` from the source with square pixels of ``pixel_mm``."""
     f = sdd_mm / pixel_mm
     cu = (width - 1) / 2 if cu is None else cu
@@ -141,11 +143,13 @@ class Volume:
         self.affine = np.asarray(affine, np.float64)
         self.channels = channels
         self.scale = float(scale)
-        self.origin = np.zeros(3) if origin is None else np.asarray(origin, float)  # index of voxel 0 in the affine's grid
+        self.origin = (
+            np.zeros(3) if origin is None else np.asarray(origin, float)
+        )  # index of voxel 0 in the affine's grid
         self._inv = np.linalg.inv(self.affine)
 
     @classmethod
-    def from_array(cls, volume: np.ndarray, affine: np.ndarray, box: tuple | None = None) -> "Volume":
+    def from_array(cls, volume: np.ndarray, affine: np.ndarray, box: tuple | None = None) -> Volume:
         """(C <= 3, X, Y, Z) non-negative channels (or (X, Y, Z)); ``box`` (lo, hi) keeps only that index range.
 
         The scale is the largest power of two that keeps the maximum within uint16."""
@@ -166,7 +170,7 @@ class Volume:
         return cls(bricks, sub.shape[1:], affine, vol4.shape[0], scale, lo)
 
     @classmethod
-    def from_ct(cls, hu: np.ndarray, materials: np.ndarray, affine: np.ndarray) -> "Volume":
+    def from_ct(cls, hu: np.ndarray, materials: np.ndarray, affine: np.ndarray) -> Volume:
         """Per-material densities (g/cm^3, ``MATERIALS`` order) from HU and material codes.
 
         Densities above 4 g/cm^3 (HU > 3000: metal, extended-range scans) are
@@ -177,9 +181,17 @@ class Volume:
         if hu.shape != materials.shape:
             raise ValueError(f"Expected HU and materials on one grid. Got {hu.shape} and {materials.shape} instead.")
         if materials.size and (int(materials.max()) >= CHANNELS or int(materials.min()) < 0):
-            raise ValueError(f"Expected material codes 0-{CHANNELS - 1}. Got {int(materials.min())}-{int(materials.max())} instead.")
+            raise ValueError(
+                f"Expected material codes 0-{CHANNELS - 1}. Got {int(materials.min())}-{int(materials.max())} instead."
+            )
         bricks = np.empty(brick_grid(hu.shape) + (9, 9, 9, CHANNELS), np.uint16)
-        fill_from_ct(bricks, np.ascontiguousarray(hu), np.ascontiguousarray(materials, np.uint8), np.float32(AIR_DENSITY), np.float32(DENSITY_SCALE))
+        fill_from_ct(
+            bricks,
+            np.ascontiguousarray(hu),
+            np.ascontiguousarray(materials, np.uint8),
+            np.float32(AIR_DENSITY),
+            np.float32(DENSITY_SCALE),
+        )
         return cls(bricks, hu.shape, affine, CHANNELS, DENSITY_SCALE)
 
     @property
@@ -220,5 +232,10 @@ def line_integrals(volume: np.ndarray, affine: np.ndarray, camera: Camera, step_
     if lo is None:
         out = np.zeros((c, camera.height, camera.width), np.float32)
     else:
-        out = np.concatenate([Volume.from_array(vol4[k : k + 3], affine, (lo, hi)).line_integrals(camera, step_mm) for k in range(0, c, 3)])
+        out = np.concatenate(
+            [
+                Volume.from_array(vol4[k : k + 3], affine, (lo, hi)).line_integrals(camera, step_mm)
+                for k in range(0, c, 3)
+            ]
+        )
     return out[0] if single else out

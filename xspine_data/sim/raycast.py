@@ -92,7 +92,9 @@ def fill_from_ct(bricks, hu, materials, air_density, scale):
                     m = -1
                     v = 0.0
                     if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
-                        rho = np.float32(1.0) + np.float32(hu[i, j, k]) / np.float32(1000.0)  # as density_from_hu, in float32
+                        rho = np.float32(1.0) + np.float32(hu[i, j, k]) / np.float32(
+                            1000.0
+                        )  # as density_from_hu, in float32
                         if rho < air_density:
                             rho = air_density
                         m = materials[i, j, k]
@@ -157,16 +159,34 @@ def integrate(bricks, shape, src, dirs, step, scale):
                 w000, w100, w010, w110 = gx * gy * gz, fx * gy * gz, gx * fy * gz, fx * fy * gz
                 w001, w101, w011, w111 = gx * gy * fz, fx * gy * fz, gx * fy * fz, fx * fy * fz
                 a0 += (
-                    w000 * vol[i, j, k, 0] + w100 * vol[i + 1, j, k, 0] + w010 * vol[i, j + 1, k, 0] + w110 * vol[i + 1, j + 1, k, 0]
-                    + w001 * vol[i, j, k + 1, 0] + w101 * vol[i + 1, j, k + 1, 0] + w011 * vol[i, j + 1, k + 1, 0] + w111 * vol[i + 1, j + 1, k + 1, 0]
+                    w000 * vol[i, j, k, 0]
+                    + w100 * vol[i + 1, j, k, 0]
+                    + w010 * vol[i, j + 1, k, 0]
+                    + w110 * vol[i + 1, j + 1, k, 0]
+                    + w001 * vol[i, j, k + 1, 0]
+                    + w101 * vol[i + 1, j, k + 1, 0]
+                    + w011 * vol[i, j + 1, k + 1, 0]
+                    + w111 * vol[i + 1, j + 1, k + 1, 0]
                 )
                 a1 += (
-                    w000 * vol[i, j, k, 1] + w100 * vol[i + 1, j, k, 1] + w010 * vol[i, j + 1, k, 1] + w110 * vol[i + 1, j + 1, k, 1]
-                    + w001 * vol[i, j, k + 1, 1] + w101 * vol[i + 1, j, k + 1, 1] + w011 * vol[i, j + 1, k + 1, 1] + w111 * vol[i + 1, j + 1, k + 1, 1]
+                    w000 * vol[i, j, k, 1]
+                    + w100 * vol[i + 1, j, k, 1]
+                    + w010 * vol[i, j + 1, k, 1]
+                    + w110 * vol[i + 1, j + 1, k, 1]
+                    + w001 * vol[i, j, k + 1, 1]
+                    + w101 * vol[i + 1, j, k + 1, 1]
+                    + w011 * vol[i, j + 1, k + 1, 1]
+                    + w111 * vol[i + 1, j + 1, k + 1, 1]
                 )
                 a2 += (
-                    w000 * vol[i, j, k, 2] + w100 * vol[i + 1, j, k, 2] + w010 * vol[i, j + 1, k, 2] + w110 * vol[i + 1, j + 1, k, 2]
-                    + w001 * vol[i, j, k + 1, 2] + w101 * vol[i + 1, j, k + 1, 2] + w011 * vol[i, j + 1, k + 1, 2] + w111 * vol[i + 1, j + 1, k + 1, 2]
+                    w000 * vol[i, j, k, 2]
+                    + w100 * vol[i + 1, j, k, 2]
+                    + w010 * vol[i, j + 1, k, 2]
+                    + w110 * vol[i + 1, j + 1, k, 2]
+                    + w001 * vol[i, j, k + 1, 2]
+                    + w101 * vol[i + 1, j, k + 1, 2]
+                    + w011 * vol[i, j + 1, k + 1, 2]
+                    + w111 * vol[i + 1, j + 1, k + 1, 2]
                 )
             out[0, p] = a0 * unit
             out[1, p] = a1 * unit

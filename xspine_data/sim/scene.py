@@ -38,7 +38,15 @@ class Scene:
     finer pixels catch fewer photons), applied by ``render`` given an rng.
     """
 
-    def __init__(self, volume: Volume, cameras: dict[str, Camera], spectrum: Spectrum, cannula: CannulaSpec = CannulaSpec(), step_mm: float = 0.5, photons: float | dict[str, float] = 0.0):
+    def __init__(
+        self,
+        volume: Volume,
+        cameras: dict[str, Camera],
+        spectrum: Spectrum,
+        cannula: CannulaSpec = CannulaSpec(),
+        step_mm: float = 0.5,
+        photons: float | dict[str, float] = 0.0,
+    ):
         self.cameras = dict(cameras)
         self.cannula = cannula
         self.spectrum = spectrum
@@ -46,8 +54,12 @@ class Scene:
         # float32 throughout (physics.log_signal): the image's relative error
         # stays ~1e-6 against the float64 physics.log_image (tested)
         self._w = detector_weights(spectrum).astype(np.float32)
-        self._mu = np.ascontiguousarray(np.stack([mass_attenuation(m, spectrum.energies_kev) for m in MATERIALS]).T, np.float32)  # (E, M) cm^2/g
-        self._mu_steel = (mass_attenuation("steel", spectrum.energies_kev) * nist_density("steel")).astype(np.float32)  # (E,) 1/cm
+        self._mu = np.ascontiguousarray(
+            np.stack([mass_attenuation(m, spectrum.energies_kev) for m in MATERIALS]).T, np.float32
+        )  # (E, M) cm^2/g
+        self._mu_steel = (mass_attenuation("steel", spectrum.energies_kev) * nist_density("steel")).astype(
+            np.float32
+        )  # (E,) 1/cm
         self._dirs, self._L, self._base = {}, {}, {}
         for name, cam in self.cameras.items():
             L = volume.line_integrals(cam, step_mm)  # (M, H, W) g/cm^2

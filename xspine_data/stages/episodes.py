@@ -37,7 +37,16 @@ import numpy as np
 
 from ..config import EpisodeStageParams
 from ..errors import InputError
-from ..motion import ACTION_NAMES, PHASES, center_initial_pose, encode_actions, expert_poses, frame, phase_steps, random_initial_pose
+from ..motion import (
+    ACTION_NAMES,
+    PHASES,
+    center_initial_pose,
+    encode_actions,
+    expert_poses,
+    frame,
+    phase_steps,
+    random_initial_pose,
+)
 from ..sim.carm import random_offsets
 from ..sim.quantise import IMAGE_SCALE, quantise
 from ..store.hashing import artifact_key
@@ -80,7 +89,11 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
     subject, level, side = payload["subject"], payload["level"], payload["side"]
     entry, target = np.asarray(payload["entry_mm"], float), np.asarray(payload["target_mm"], float)
     if not (np.all(np.isfinite(entry)) and np.all(np.isfinite(target))) or np.linalg.norm(target - entry) < 1.0:
-        raise InputError(f"trajectory {payload['trajectory']} has no usable entry and target", subject=subject, file=store.table_path("trajectories"))
+        raise InputError(
+            f"trajectory {payload['trajectory']} has no usable entry and target",
+            subject=subject,
+            file=store.table_path("trajectories"),
+        )
     seed = int(key[:16], 16)
     rng = np.random.default_rng(seed)
     offsets = random_offsets(rng, sim.carm)
@@ -89,19 +102,39 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
     final = frame(target, axis, vf.right)
     if ep.init == "random":
         initial, dist, angle = random_initial_pose(
-            rng, entry, axis, vf.right, (ep.init_distance_min_mm, ep.init_distance_max_mm), (ep.init_angle_min_deg, ep.init_angle_max_deg), ep.init_cone_deg
+            rng,
+            entry,
+            axis,
+            vf.right,
+            (ep.init_distance_min_mm, ep.init_distance_max_mm),
+            (ep.init_angle_min_deg, ep.init_angle_max_deg),
+            ep.init_cone_deg,
         )
     else:
         initial = center_initial_pose(vf.isocentre, vf.ap_beam, vf.right, ep.center_distance_mm)
         dist = float(np.linalg.norm(initial[:3, 3] - entry))
         angle = float(np.rad2deg(np.arccos(np.clip(initial[:3, 2] @ axis, -1.0, 1.0))))
     pivot = float(np.arccos(np.clip(initial[:3, 2] @ axis, -1.0, 1.0)))
-    counts = phase_steps(float(np.linalg.norm(entry - initial[:3, 3])), pivot, float(np.linalg.norm(target - entry)), ep.steps, ep.min_phase_steps, ep.mm_per_rad)
+    counts = phase_steps(
+        float(np.linalg.norm(entry - initial[:3, 3])),
+        pivot,
+        float(np.linalg.norm(target - entry)),
+        ep.steps,
+        ep.min_phase_steps,
+        ep.mm_per_rad,
+    )
     poses, phase = expert_poses(initial, entry, final, counts)
     actions = encode_actions(poses, phase, side)
 
     cams = cameras(vf, sim, offsets, ep.views)
-    scene = Scene(_volume(store, subject, inputs["import"]), cams, sim.spectrum(), sim.cannula, step_mm=sim.step_mm, photons=photons_per_view(cams, sim))
+    scene = Scene(
+        _volume(store, subject, inputs["import"]),
+        cams,
+        sim.spectrum(),
+        sim.cannula,
+        step_mm=sim.step_mm,
+        photons=photons_per_view(cams, sim),
+    )
     noise = np.random.default_rng([seed, 1])  # its own stream: noise on or off leaves the motion unchanged
     h = w = sim.image_px if ep.views[0] in ("ap", "lat") else sim.crop_px
     images = np.empty((ep.steps, len(ep.views), h, w), np.uint16)

@@ -64,7 +64,9 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
             else:
                 out[role] = cache.digest(p)
         except OSError as e:
-            raise InputError(f"cannot read ({type(e).__name__}: {e.strerror or e})", subject=subject.subject, file=e.filename or path) from None
+            raise InputError(
+                f"cannot read ({type(e).__name__}: {e.strerror or e})", subject=subject.subject, file=e.filename or path
+            ) from None
     return out
 
 
@@ -95,7 +97,10 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
         "label_map_source": seg.map_source,
         "labels": "TotalSegmentator v2 ids",
         "materials": list(MATERIALS),
-        "meshes": "meshes/<level>/vertices (N, 3) float64 world RAS+ mm; faces (M, 3) int32, counter-clockwise seen from outside",
+        "meshes": (
+            "meshes/<level>/vertices (N, 3) float64 world RAS+ mm; "
+            "faces (M, 3) int32, counter-clockwise seen from outside"
+        ),
         "source": {"shape": list(ct.data.shape), "affine": ct.affine.tolist()},
     }
     arrays = {"ct": (out["ct"], None), "labels": (out["labels"], None), "materials": (out["materials"], None)}
@@ -148,7 +153,11 @@ def process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file:
         meshes[p.level] = mask_to_mesh(mask, aff, params.mesh_smooth_sigma_vox)
         boxes[p.level] = aff
     if not meshes:
-        raise InputError(f"no vertebra of levels {params.levels} large enough to mesh ({'; '.join(notes)})", subject=sid, file=seg_file)
+        raise InputError(
+            f"no vertebra of levels {params.levels} large enough to mesh ({'; '.join(notes)})",
+            subject=sid,
+            file=seg_file,
+        )
     return {
         "grid": grid,
         "ct": hu,
@@ -182,7 +191,8 @@ def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: I
     if not parts:
         found = sorted({int(v) for v in np.unique(seg.labels)} - {0})
         raise InputError(
-            f"no vertebra of levels {params.levels} in the segmentation (read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
+            f"no vertebra of levels {params.levels} in the segmentation "
+            f"(read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
             subject=sid,
             file=seg_file,
         )
@@ -196,7 +206,9 @@ def _crop_grid(ct: totalseg.Volume, parts: list[_Part], params: ImportParams) ->
         wlo, whi = index_box_to_world(ct.affine, [s.start for s in p.box], [s.stop - 1 for s in p.box])
         lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
     ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
-    return Grid.covering(np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi), params.spacing_mm)
+    return Grid.covering(
+        np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi), params.spacing_mm
+    )
 
 
 def _resample_labels(src_affine: np.ndarray, parts: list[_Part], grid: Grid, params: ImportParams) -> np.ndarray:

@@ -148,14 +148,18 @@ def _no_isthmus() -> dict:
 def _row(subject: SubjectInput, level: str, inputs: dict, key: str, rmse: float, sp: SidePlan) -> dict:
     c = sp.corridor
     ist = sp.isthmus
-    isthmus = _no_isthmus() if ist is None else {
-        "isthmus_found": True,
-        "isthmus_centre_mm": [float(v) for v in ist.centre],
-        "isthmus_normal": [float(v) for v in ist.normal],
-        "isthmus_width_mm": ist.width_mm,
-        "isthmus_height_mm": ist.height_mm,
-        "isthmus_area_mm2": ist.area_mm2,
-    }
+    isthmus = (
+        _no_isthmus()
+        if ist is None
+        else {
+            "isthmus_found": True,
+            "isthmus_centre_mm": [float(v) for v in ist.centre],
+            "isthmus_normal": [float(v) for v in ist.normal],
+            "isthmus_width_mm": ist.width_mm,
+            "isthmus_height_mm": ist.height_mm,
+            "isthmus_area_mm2": ist.area_mm2,
+        }
+    )
     return {
         **_ids(subject, level, sp.side, inputs, key),
         "accepted": sp.accepted,

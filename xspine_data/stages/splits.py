@@ -44,12 +44,35 @@ def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: Sp
             for r in rows:
                 if "split" in r:
                     r["split"] = by_subject.get(r.get("subject", ""), "")
-        return [{"unit": s, "subject": s, "dataset": d, "split": by_subject[s], "draw": draw(s, p.salt), "by": p.by, "salt": p.salt, "stale": False} for s, d in sorted(subjects)]
+        return [
+            {
+                "unit": s,
+                "subject": s,
+                "dataset": d,
+                "split": by_subject[s],
+                "draw": draw(s, p.salt),
+                "by": p.by,
+                "salt": p.salt,
+                "stale": False,
+            }
+            for s, d in sorted(subjects)
+        ]
     out = []
     for name, rows in tables.items():
         for r in rows:
             if "split" in r:
                 r["split"] = split_of(r["episode"], p) if name == "episodes" else ""
             if name == "episodes":
-                out.append({"unit": r["episode"], "subject": r["subject"], "dataset": r["dataset"], "split": r["split"], "draw": draw(r["episode"], p.salt), "by": p.by, "salt": p.salt, "stale": False})
+                out.append(
+                    {
+                        "unit": r["episode"],
+                        "subject": r["subject"],
+                        "dataset": r["dataset"],
+                        "split": r["split"],
+                        "draw": draw(r["episode"], p.salt),
+                        "by": p.by,
+                        "salt": p.salt,
+                        "stale": False,
+                    }
+                )
     return sorted(out, key=lambda r: r["unit"])

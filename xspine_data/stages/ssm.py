@@ -40,18 +40,34 @@ def run(level: str, params: SsmParams, inputs: dict, key: str, store) -> dict[st
     members, notes = atlas.members_for(params, inputs)
     if len(members) < params.min_members:
         why = f"{len(members)} usable atlas member(s) for {level}, need {params.min_members}"
-        raise InputError(why + (f" ({'; '.join(notes)})" if notes else ""), subject=f"atlas {level}", file=None if params.is_phantom else params.atlas)
+        raise InputError(
+            why + (f" ({'; '.join(notes)})" if notes else ""),
+            subject=f"atlas {level}",
+            file=None if params.is_phantom else params.atlas,
+        )
     model = build_ssm(level, members, params.template_spacing_mm, params.variance_kept)
-    frame = "vertebra frame: x right, y anterior, z superior, mm" if params.is_phantom else "frame of the first atlas member, world RAS+ mm"
+    frame = (
+        "vertebra frame: x right, y anterior, z superior, mm"
+        if params.is_phantom
+        else "frame of the first atlas member, world RAS+ mm"
+    )
     attrs = {"level": level, "members": model.members, "landmarks": list(LANDMARKS), "frame": frame, "notes": notes}
     rows = [_row(level, key, params, model, notes)]
-    store.write_object(NAME, key, {k: (v, None) for k, v in model.to_arrays().items()}, attrs, {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": {"ssm": rows}})
+    store.write_object(
+        NAME,
+        key,
+        {k: (v, None) for k, v in model.to_arrays().items()},
+        attrs,
+        {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": {"ssm": rows}},
+    )
     return {"ssm": rows}
 
 
 def load(store, key: str) -> ShapeModel:
     g = store.open_object(NAME, key)
-    arrays = {k: np.asarray(g[k][...]) for k in ("mean", "faces", "mean_landmarks", "modes", "stdev", "registration_rmse")}
+    arrays = {
+        k: np.asarray(g[k][...]) for k in ("mean", "faces", "mean_landmarks", "modes", "stdev", "registration_rmse")
+    }
     return ShapeModel.from_arrays(g.attrs["level"], list(g.attrs["members"]), arrays)
 
 

@@ -13,8 +13,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -92,7 +93,7 @@ def little_endian(arr) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
 
 
-def array_digest_update(h: "hashlib._Hash", name: str, arr: np.ndarray) -> None:
+def array_digest_update(h: hashlib._Hash, name: str, arr: np.ndarray) -> None:
     a = little_endian(arr)
     h.update(canonical_json({"name": name, "dtype": a.dtype.str, "shape": list(a.shape)}).encode())
     h.update(memoryview(a).cast("B"))
@@ -107,5 +108,3 @@ def content_digest(arrays: Iterable[tuple[str, Any]], attrs: dict) -> str:
         array_digest_update(h, name, np.asarray(arr[...]))
     h.update(canonical_json(attrs).encode())
     return h.hexdigest()
-
-

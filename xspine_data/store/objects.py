@@ -33,8 +33,8 @@ import tempfile
 import time
 import uuid
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 import fsspec
 import numpy as np
@@ -71,17 +71,26 @@ class Store:
         try:
             self.fs, self.base = fsspec.core.url_to_fs(self.root)
         except (ValueError, ImportError) as e:
-            raise StoreError(f"Expected a local path or an fsspec URL for the store. Got {self.root!r} ({e}).") from None
+            raise StoreError(
+                f"Expected a local path or an fsspec URL for the store. Got {self.root!r} ({e})."
+            ) from None
         self.local = "file" in (self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
         if not self.local:
             protocols = set(self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,))
             if not protocols & EXCLUSIVE_CREATE:
                 raise StoreError(
-                    f"Store {self.root}: {'/'.join(sorted(protocols))}:// has no atomic exclusive create, which publishing and the "
-                    f"build lock need. Use a local path, a shared file system, or one of {', '.join(sorted(EXCLUSIVE_CREATE))}://."
+                    f"Store {self.root}: {'/'.join(sorted(protocols))}:// has no atomic exclusive create, "
+                    "which publishing and the build lock need. Use a local path, a shared file system, "
+                    f"or one of {', '.join(sorted(EXCLUSIVE_CREATE))}://."
                 )
-            if "mode" not in inspect.signature(getattr(type(self.fs), "_pipe_file", type(self.fs).pipe_file)).parameters:
-                raise StoreError(f"Store {self.root} needs exclusive create (pipe_file mode='create'): upgrade fsspec and s3fs to 2024.12 or later.")
+            if (
+                "mode"
+                not in inspect.signature(getattr(type(self.fs), "_pipe_file", type(self.fs).pipe_file)).parameters
+            ):
+                raise StoreError(
+                    f"Store {self.root} needs exclusive create (pipe_file mode='create'): "
+                    "upgrade fsspec and s3fs to 2024.12 or later."
+                )
         if self.local:
             self.base = os.path.abspath(self.base)
             if os.path.exists(self.base) and not os.path.isdir(self.base):
@@ -120,10 +129,14 @@ class Store:
         try:
             marker = json.loads(self.fs.cat_file(final + MARKER))
         except FileNotFoundError:
-            raise StoreError(f"Expected object {stage}/{key[:12]} in store {self.root}. It is missing or incomplete.") from None
+            raise StoreError(
+                f"Expected object {stage}/{key[:12]} in store {self.root}. It is missing or incomplete."
+            ) from None
         return f"{os.path.dirname(final)}/{marker['attempt']}"
 
-    def write_object(self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict) -> str:
+    def write_object(
+        self, stage: str, key: str, arrays: dict[str, tuple[np.ndarray, tuple | None]], attrs: dict, meta: dict
+    ) -> str:
         """Publish an object holding ``arrays`` (name -> (array, chunks) or
         (array, chunks, options) with options ``shards`` (zarr v3 sharding) and
         ``compressor`` (instead of the default Blosc zstd)),
@@ -137,7 +150,9 @@ class Store:
         if self.has(stage, key):
             return self.read_meta(stage, key)["digest"]
         attempt = f"{int(time.time())}-{uuid.uuid4().hex[:8]}"
-        target = f"{os.path.dirname(final)}/" + (f"{TMP_PREFIX}{key}-{attempt}.zarr" if self.local else f"{key}.{attempt}.zarr")
+        target = f"{os.path.dirname(final)}/" + (
+            f"{TMP_PREFIX}{key}-{attempt}.zarr" if self.local else f"{key}.{attempt}.zarr"
+        )
         if self.local:
             os.makedirs(os.path.dirname(final), exist_ok=True)
         try:
@@ -149,7 +164,12 @@ class Store:
                 grp = root.require_group(parent) if parent else root
                 opts = shards[0] if shards else {}
                 z = grp.create_array(
-                    leaf, shape=arr.shape, dtype=arr.dtype, chunks=chunks or _default_chunks(arr), shards=opts.get("shards"), compressors=opts.get("compressor", COMPRESSOR)
+                    leaf,
+                    shape=arr.shape,
+                    dtype=arr.dtype,
+                    chunks=chunks or _default_chunks(arr),
+                    shards=opts.get("shards"),
+                    compressors=opts.get("compressor", COMPRESSOR),
                 )
                 if arr.size:
                     z[...] = arr
@@ -169,7 +189,9 @@ class Store:
                     raise
         else:
             if not self._exists(f"{target}/zarr.json"):  # gc took it (a writer slower than the grace): publish nothing
-                raise StoreError(f"Copy {self._url(target)} of {stage}/{key[:12]} vanished before it was published (removed by gc?).")
+                raise StoreError(
+                    f"Copy {self._url(target)} of {stage}/{key[:12]} vanished before it was published (removed by gc?)."
+                )
             marker = json.dumps({"attempt": os.path.basename(target), "digest": digest}).encode()
             try:
                 self.fs.pipe_file(final + MARKER, marker, mode="create")
@@ -182,7 +204,9 @@ class Store:
                 winner = json.loads(self.fs.cat_file(final + MARKER))["attempt"]
             except (OSError, ValueError, KeyError):
                 self._rm_tree(target)
-                raise StoreError(f"Could not publish {stage}/{key[:12]} in {self.root}: its marker was not created.") from None
+                raise StoreError(
+                    f"Could not publish {stage}/{key[:12]} in {self.root}: its marker was not created."
+                ) from None
             if winner != os.path.basename(target):  # a concurrent writer published the same key (same content) first
                 self._rm_tree(target)
                 return self.read_meta(stage, key)["digest"]
@@ -215,7 +239,12 @@ class Store:
     def iter_objects(self) -> Iterator[ObjectRef]:
         """Every published object (sorted by stage and key)."""
         for stage, name, _ in self._object_entries():
-            if self.local and name.endswith(".zarr") and not name.startswith(TMP_PREFIX) and self.has(stage, name[: -len(".zarr")]):
+            if (
+                self.local
+                and name.endswith(".zarr")
+                and not name.startswith(TMP_PREFIX)
+                and self.has(stage, name[: -len(".zarr")])
+            ):
                 yield ObjectRef(stage, name[: -len(".zarr")])
             elif not self.local and name.endswith(".zarr" + MARKER):
                 yield ObjectRef(stage, name[: -len(".zarr" + MARKER)])
@@ -296,7 +325,9 @@ class Store:
         d = self._path("manifests")
         if not self._exists(d):
             return []
-        return sorted(n[: -len(".parquet")] for n in _names(self.fs, d) if n.endswith(".parquet") and not n.startswith(TMP_PREFIX))
+        return sorted(
+            n[: -len(".parquet")] for n in _names(self.fs, d) if n.endswith(".parquet") and not n.startswith(TMP_PREFIX)
+        )
 
     # ---------- build records, caches ----------
     @staticmethod
@@ -315,7 +346,9 @@ class Store:
         d = self._path("builds")
         if not self._exists(d):
             return []
-        return sorted(self._path("builds", n) for n in _names(self.fs, d) if n.endswith(".json") and not n.startswith(TMP_PREFIX))
+        return sorted(
+            self._path("builds", n) for n in _names(self.fs, d) if n.endswith(".json") and not n.startswith(TMP_PREFIX)
+        )
 
     def read_json(self, path: str) -> dict:
         with self.fs.open(path, "rb") as f:
@@ -369,7 +402,10 @@ class Store:
             info = {}
             with contextlib.suppress(OSError, ValueError):
                 info = json.load(open(owner))
-            raise StoreLockedError(f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it.") from None
+            raise StoreLockedError(
+                f"Store {self.root} is locked{_by(info)}. "
+                "Wait for that build, or pass --wait SECONDS to queue behind it."
+            ) from None
         try:
             with open(owner, "w") as f:
                 json.dump(_owner(), f)
@@ -390,7 +426,9 @@ class Store:
             except FileExistsError:
                 pass  # held, or our own create went through and a retried request was refused: read it
             except OSError as e:
-                if "onflict" not in str(e):  # S3 answers racing conditional puts with 409 ConditionalRequestConflict: wait
+                if "onflict" not in str(
+                    e
+                ):  # S3 answers racing conditional puts with 409 ConditionalRequestConflict: wait
                     raise
             info = self._lock_owner(path, retries=3)
             if info is None:
@@ -402,7 +440,8 @@ class Store:
                 continue
             if time.monotonic() >= deadline:  # held (also by an owner we cannot read: never spin on it)
                 raise StoreLockedError(
-                    f"Store {self.root} is locked{_by(info)}. Wait for that build, or pass --wait SECONDS to queue behind it; "
+                    f"Store {self.root} is locked{_by(info)}. "
+                    "Wait for that build, or pass --wait SECONDS to queue behind it; "
                     f"if that build is gone, remove {self._url(path)}."
                 ) from None
             time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
@@ -419,7 +458,9 @@ class Store:
                     break
                 except (OSError, ValueError):
                     if attempt == 3:
-                        warnings.warn(f"could not release the build lock {self._url(path)}: remove it by hand", stacklevel=2)
+                        warnings.warn(
+                            f"could not release the build lock {self._url(path)}: remove it by hand", stacklevel=2
+                        )
                     time.sleep(0.2 * (attempt + 1))
 
     def _lock_owner(self, path: str, retries: int = 0) -> dict | None:
@@ -441,7 +482,9 @@ class Store:
         two of them cannot both remove it (and one the other's new lock)."""
         local = os.path.join(tempfile.gettempdir(), f"xspine-takeover-{sha256_text(self.root)[:16]}.lock")
         with FileLock(local):
-            if (self._lock_owner(path) or {}).get("token") == dead.get("token"):  # else taken over or released meanwhile
+            if (self._lock_owner(path) or {}).get("token") == dead.get(
+                "token"
+            ):  # else taken over or released meanwhile
                 self.fs.rm_file(path)
 
 
@@ -477,7 +520,11 @@ def _same_machine(info: dict, me: dict) -> bool:
 
 
 def _by(info: dict) -> str:
-    return f" by pid {info['pid']} on {info['host']} since {info['since']}" if {"pid", "host", "since"} <= set(info) else ""
+    return (
+        f" by pid {info['pid']} on {info['host']} since {info['since']}"
+        if {"pid", "host", "since"} <= set(info)
+        else ""
+    )
 
 
 def _alive(pid: int) -> bool:

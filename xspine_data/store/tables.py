@@ -16,7 +16,9 @@ _xyz = pa.list_(pa.float64(), 3)
 
 
 def _schema(name: str, fields: list[tuple[str, pa.DataType]], doc: str) -> pa.Schema:
-    return pa.schema(fields, metadata={"xspine.table": name, "xspine.schema_version": SCHEMA_VERSION, "xspine.doc": doc})
+    return pa.schema(
+        fields, metadata={"xspine.table": name, "xspine.schema_version": SCHEMA_VERSION, "xspine.doc": doc}
+    )
 
 
 SCHEMAS: dict[str, pa.Schema] = {
@@ -176,7 +178,11 @@ SCHEMAS: dict[str, pa.Schema] = {
     ),
 }
 for _name in ("subjects", "vertebrae", "trajectories"):  # every per-subject table carries the split
-    SCHEMAS[_name] = _schema(_name, [*zip(SCHEMAS[_name].names, SCHEMAS[_name].types)][:-1] + [("split", _cat), ("stale", pa.bool_())], SCHEMAS[_name].metadata[b"xspine.doc"].decode())
+    SCHEMAS[_name] = _schema(
+        _name,
+        [*zip(SCHEMAS[_name].names, SCHEMAS[_name].types)][:-1] + [("split", _cat), ("stale", pa.bool_())],
+        SCHEMAS[_name].metadata[b"xspine.doc"].decode(),
+    )
 
 
 def to_table(name: str, rows: list[dict]) -> pa.Table:
@@ -186,6 +192,8 @@ def to_table(name: str, rows: list[dict]) -> pa.Table:
         extra = set(r) - set(schema.names)
         missing = set(schema.names) - set(r)
         if extra or missing:
-            raise ValueError(f"Expected the columns of table {name!r}. Got extra {sorted(extra)}, missing {sorted(missing)} instead.")
+            raise ValueError(
+                f"Expected the columns of table {name!r}. Got extra {sorted(extra)}, missing {sorted(missing)} instead."
+            )
     cols = {f.name: pa.array([r[f.name] for r in rows], type=f.type) for f in schema}
     return pa.table(cols, schema=schema)
