@@ -28,15 +28,14 @@ import numpy as np
 import torch
 
 from xspine_data.dataset import Episodes
-from xspine_data.scenes import cameras, load_volume, vertebra_frame
-from xspine_data.sim.carm import random_offsets
-from xspine_data.sim.scene import Scene
+from xspine_data.episode_scene import Target, draw_start, episode_scene
+from xspine_data.scenes import load_volume, vertebra_frame
 from xspine_data.store import Store
 from xspine_data.threads import cap_threads
 from xspine_model.config import load_config
 from xspine_model.evaluate import store_settings
 from xspine_model.policy import build, kind_module
-from xspine_model.rollout import ExpertPolicy, Target, initial_pose, rollout
+from xspine_model.rollout import ExpertPolicy, rollout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,15 +88,7 @@ def main() -> None:
     }
     vf = vertebra_frame(st, r["subject"], r["level"], sides)
     vol = load_volume(st, r["subject"], r["import_key"])
-    tgt = Target(
-        r["trajectory"],
-        r["side"],
-        np.array(r["entry_mm"]),
-        np.array(r["target_mm"]),
-        vf.right,
-        vf.isocentre,
-        vf.ap_beam,
-    )
+    tgt = Target.of(r, vf)
     out = {
         "threads_per_process": threads,
         "torch_threads": torch.get_num_threads(),
@@ -113,14 +104,13 @@ def main() -> None:
         policies[cfg.name] = (model, rate)
     for name, (pol, rate) in policies.items():
         rng = np.random.default_rng(0)
-        offsets = random_offsets(rng, sim.carm)
-        start = initial_pose(rng, tgt, ep, ep.init)
+        start = draw_start(rng, tgt, sim, ep, ep.init)
         views = tuple(getattr(pol, "views", ep.views))
-        scene = Scene(vol, cameras(vf, sim, offsets, views), sim.spectrum(), sim.cannula, step_mm=sim.step_mm)
+        scene = episode_scene(vf, vol, sim, views, start.offsets)
         if hasattr(pol, "script"):
-            pol.script(start, tgt, ep, np.random.default_rng(1))
+            pol.script(start.pose, tgt, ep, np.random.default_rng(1))
         t = time.perf_counter()
-        res = rollout(scene, views, pol, start, tgt, ep.steps)
+        res = rollout(scene, views, pol, start.pose, tgt, ep.steps)
         step_ms = 1000 * (time.perf_counter() - t) / max(res.steps, 1)
         out[name] = {"train_samples_per_s": rate, "rollout_step_ms": step_ms, "rollout_steps": res.steps}
         print(name, out[name], flush=True)

@@ -23,15 +23,14 @@ import numpy as np
 import torch
 
 from xspine_data.config import load_pipeline
-from xspine_data.scenes import cameras, load_volume, vertebra_frame
-from xspine_data.sim.carm import random_offsets
-from xspine_data.sim.scene import Scene
+from xspine_data.episode_scene import Target, draw_start, episode_scene
+from xspine_data.scenes import load_volume, vertebra_frame
 from xspine_data.store import Store
 from xspine_model import checkpoint
 from xspine_model.act import ACT
 from xspine_model.config import load_config
 from xspine_model.data import Stats
-from xspine_model.rollout import ExpertPolicy, Target, initial_pose, rollout
+from xspine_model.rollout import ExpertPolicy, rollout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -49,15 +48,7 @@ def main() -> None:
     vf = vertebra_frame(st, r["subject"], r["level"], sides)
     vol = load_volume(st, r["subject"], r["import_key"])
     p = load_pipeline()
-    tgt = Target(
-        r["trajectory"],
-        r["side"],
-        np.array(r["entry_mm"]),
-        np.array(r["target_mm"]),
-        vf.right,
-        vf.isocentre,
-        vf.ap_beam,
-    )
+    tgt = Target.of(r, vf)
     out = {"threads": torch.get_num_threads(), "steps": p.episodes.steps}
     stats = Stats(tuple([0.0] * 11), tuple([1.0] * 11), 3.0, 1.5)
     with tempfile.TemporaryDirectory() as tmp:
@@ -71,15 +62,14 @@ def main() -> None:
             sim = dataclasses.replace(p.sim, image_px=px, crop_px=px)
             for name, pol in policies.items():
                 rng = np.random.default_rng(0)
-                offsets = random_offsets(rng, sim.carm)
-                start = initial_pose(rng, tgt, p.episodes, "random")
+                start = draw_start(rng, tgt, sim, p.episodes, "random")
                 t = time.perf_counter()
-                scene = Scene(vol, cameras(vf, sim, offsets), sim.spectrum(), sim.cannula, step_mm=sim.step_mm)
+                scene = episode_scene(vf, vol, sim, p.episodes.views, start.offsets)
                 setup = time.perf_counter() - t
                 if hasattr(pol, "script"):  # the expert is scripted from the plan
-                    pol.script(start, tgt, p.episodes, np.random.default_rng(1))
+                    pol.script(start.pose, tgt, p.episodes, np.random.default_rng(1))
                 t = time.perf_counter()
-                res = rollout(scene, p.episodes.views, pol, start, tgt, p.episodes.steps)
+                res = rollout(scene, p.episodes.views, pol, start.pose, tgt, p.episodes.steps)
                 dt = time.perf_counter() - t
                 step_ms = 1000 * dt / res.steps
                 out[f"{name}@{px}"] = {

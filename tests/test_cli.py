@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import pytest
 from helpers import TINY_MANIFEST, TINY_PIPELINE
 from typer.testing import CliRunner
 
@@ -120,5 +121,41 @@ def test_a_bad_scheduler_is_one_line_and_exit_1(tmp_path):
     r = runner.invoke(
         app, ["build", *TINY, "--store", str(tmp_path / "s"), "--scheduler", "local:two", "--until", "import"]
     )
-    assert r.exit_code == 1 and "Expected --scheduler local:N" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 1 and "Expected a scheduler local:N" in r.output and "Traceback" not in r.output
+    assert r.output.strip().endswith("[--scheduler]")  # the library names the option, the CLI its flag
     assert not (tmp_path / "s").exists()  # refused before the lock (which would create the store folder)
+
+
+def test_a_typo_names_the_closest_stage_and_the_flag(tmp_path):
+    r = runner.invoke(app, ["build", *TINY, "--store", str(tmp_path / "s"), "--until", "splitz"])
+    assert r.exit_code == 1 and "Did you mean 'splits'?" in r.output and "[--until]" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+
+
+def test_typod_config_keys_suggest_the_closest_valid_one(tmp_path):
+    from xspine_data.config import parse_pipeline
+    from xspine_data.errors import ConfigError
+    from xspine_model.config import RunConfig
+
+    with pytest.raises(ConfigError, match="Did you mean 'spacing_mm'"):
+        parse_pipeline("[import]\nspacing_m = 1.0\n", "p.toml")
+    with pytest.raises(ConfigError, match="Did you mean 'episodes'"):
+        parse_pipeline("[episode]\nsteps = 10\n", "p.toml")
+    with pytest.raises(ConfigError, match="Did you mean 'epochs'"):
+        RunConfig.from_dict({"train": {"epoch": 3}}, "r.toml")
+
+
+def test_a_misspelt_manifest_column_suggests_the_right_one(tmp_path):
+    from xspine_data.errors import ManifestError
+    from xspine_data.manifest import read_manifest
+
+    p = tmp_path / "m.csv"
+    p.write_text("subject,ct,sge\na,phantom:seed=1,\n")
+    with pytest.raises(ManifestError, match="Did you mean 'seg'"):
+        read_manifest(p)
+
+
+def test_an_unknown_episode_id_is_unquoted_and_suggests_one(tiny_store, tmp_path):
+    r = runner.invoke(app, ["show", "tiny-01/L1/left/9", "--store", str(tiny_store), "--out", str(tmp_path / "e.png")])
+    assert r.exit_code == 1 and "Got 'tiny-01/L1/left/9' instead. Did you mean 'tiny-01/L1/left/0'?" in r.output
+    assert not r.output.startswith("error: '")

@@ -13,7 +13,7 @@ from xspine_data.pipeline import build
 from xspine_data.scenes import cameras, load_volume, vertebra_frame
 from xspine_data.sim.scene import Scene
 from xspine_data.stages.episodes import IMAGE_SCALE
-from xspine_data.stages.splits import split_of
+from xspine_data.stages.splits import split_all, split_of
 from xspine_data.store import Store
 
 TINY = [
@@ -124,3 +124,28 @@ def test_split_assignment_is_a_stable_hash_with_the_requested_shares():
     assert abs(shares["train"] - 0.7) < 0.03 and abs(shares["val"] - 0.2) < 0.03 and abs(shares["test"] - 0.1) < 0.02
     other = [split_of(i, SplitParams(salt="other")) for i in ids]
     assert sum(a != b for a, b in zip(got, other)) > 1000  # the salt reshuffles
+
+
+def test_small_cohorts_leave_no_split_empty():
+    """Hashing puts demo-01 and demo-03 in val (draws 0.757, 0.742) and demo-02 in train (0.189):
+    the draw nearest test's interval [0.9, 1) moves there. A cohort that hashing fills is left as it is."""
+    p = SplitParams()
+    assert [split_of(s, p) for s in ("demo-01", "demo-02", "demo-03")] == ["val", "train", "val"]
+    assert split_all(["demo-01", "demo-02", "demo-03"], p) == {"demo-01": "test", "demo-02": "train", "demo-03": "val"}
+    assert split_all(["demo-01", "demo-03"], p) == {"demo-01": "val", "demo-03": "val"}  # under 3: hashed only
+    no_test = SplitParams(train=0.8, val=0.2, test=0.0)
+    assert set(split_all(["demo-01", "demo-02", "demo-03"], no_test).values()) == {"train", "val"}
+    ids = [f"s{i:03d}" for i in range(60)]
+    assert split_all(ids, p) == {i: split_of(i, p) for i in ids}
+    for n in range(3, 12):  # any small cohort: every split filled
+        assert set(split_all([f"x{i}" for i in range(n)], p).values()) == {"train", "val", "test"}, n
+
+
+def test_a_subject_whose_import_failed_gets_no_split(tiny_store, tmp_path):
+    store = tmp_path / "s"
+    shutil.copytree(tiny_store, store)
+    rows = TINY + [{"subject": "broken", "ct": str(tmp_path / "none.nii.gz"), "seg": str(tmp_path / "none.nii.gz")}]
+    res = build(str(write_manifest(tmp_path / "m.csv", rows)), str(TINY_PIPELINE), str(store), workers=1)
+    assert not res.ok
+    splits = Store(store).read_table("splits").to_pylist()
+    assert {r["subject"] for r in splits} == {r["subject"] for r in TINY}

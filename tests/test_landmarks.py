@@ -143,11 +143,12 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
 
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     """Scrambling the plan and the pose fields handed to the rollout changes nothing it does."""
+    from xspine_data.episode_scene import Target
     from xspine_data.motion import frame
     from xspine_data.scenes import open_scene, vertebra_frame
     from xspine_data.store import Store
     from xspine_model.evaluate import store_settings
-    from xspine_model.rollout import Target, rollout
+    from xspine_model.rollout import rollout
 
     store = Store(tiny_store)
     sim, ep = store_settings(store)

@@ -215,7 +215,7 @@ def test_dry_run_writes_nothing(files, tmp_path):
 
 def test_until_must_name_a_stage(files, tmp_path):
     root, good, _ = files
-    with pytest.raises(ConfigError, match="--until"):
+    with pytest.raises(ConfigError, match="to build until"):
         _build(root, good, tmp_path / "store", until="episodes-typo")
     assert _build(root, good, tmp_path / "store", until="import").ok
 
@@ -315,3 +315,29 @@ def test_a_worker_running_other_code_refuses_the_unit(tmp_path):
 
     out = _run_unit("import", None, None, {}, "ab" * 32, str(tmp_path / "s"), ("0.0.0", _code("import")[1]))
     assert "install the same code on both" in out["error"] and not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("where", [0.25, 0.5, 0.9, -4096])
+def test_a_corrupted_gzip_input_fails_its_subject(files, tmp_path, where):
+    """4 KB of random bytes inside a .nii.gz: nibabel may read wrong voxels without error
+    (it stops before the CRC), so every .gz input is checked whole before it is keyed."""
+    root, good, _ = files
+    work = tmp_path / "in"
+    shutil.copytree(root / "good-a", work / "bad")
+    p = work / "bad" / "ct.nii.gz"
+    raw = bytearray(p.read_bytes())
+    at = int(len(raw) * where) if where > 0 else len(raw) + where
+    raw[at : at + 4096] = np.random.default_rng(at).bytes(len(raw[at : at + 4096]))
+    p.write_bytes(bytes(raw))
+    res = _build(work, [{"subject": "bad", "ct": "bad/ct.nii.gz", "seg": "bad/seg.nii.gz"}], tmp_path / "s")
+    assert not res.ok
+    (f,) = res.record["stages"]["import"]["failed"]
+    assert "corrupt" in f["cause"] and "ct column" in f["cause"] and f["file"].endswith("bad/ct.nii.gz"), f
+    assert "\n" not in f["cause"]
+
+
+def test_a_missing_input_names_its_manifest_column(files, tmp_path):
+    root, good, _ = files
+    rows = [{"subject": "s", "ct": good[0]["ct"], "seg": "nowhere/seg.nii.gz"}]
+    (f,) = _build(root, rows, tmp_path / "s").record["stages"]["import"]["failed"]
+    assert "does not exist (seg column)" in f["cause"] and f["file"].endswith("nowhere/seg.nii.gz"), f

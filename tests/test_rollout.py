@@ -31,7 +31,8 @@ def test_chunks_longer_than_the_horizon_are_cut_alike():
 
 
 def test_a_rollout_of_zero_steps_takes_none():
-    from xspine_model.rollout import Target, rollout
+    from xspine_data.episode_scene import Target
+    from xspine_model.rollout import rollout
 
     class Never:
         horizon = 4
@@ -134,7 +135,7 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
         app,
         ["eval", "--store", str(tiny_store), "--policy", "act", "--split", "all", "--out", str(tmp_path / "x.parquet")],
     )
-    assert r.exit_code == 1 and "needs a RUN" in r.output
+    assert r.exit_code == 1 and "needs a run folder or checkpoint" in r.output and "[RUN]" not in r.output
     r = runner.invoke(
         app,
         [
@@ -275,3 +276,15 @@ def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
         )
     short = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=1, max_steps=5)
     assert short[0]["steps"] == 5 and short[0]["max_steps"] == 5 and short[0]["phase_reached"] == "navigation"
+
+
+def test_an_empty_selection_says_what_the_store_holds():
+    from xspine_model.evaluate import _no_trajectories
+
+    rows = [{"accepted": True, "dataset": "demo", "split": s} for s in ("train", "train", "val")]
+    rows.append({"accepted": False, "dataset": "demo", "split": "test"})
+    msg = _no_trajectories(rows, "test", None)
+    assert "train 2, val 1" in msg and "splits stage" not in msg
+    unsplit = [dict(r, split="") for r in rows]
+    assert "before the splits stage" in _no_trajectories(unsplit, "test", None)
+    assert "none accepted" in _no_trajectories(rows, "test", "other")

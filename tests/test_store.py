@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from xspine_data.errors import StoreLockedError
+from xspine_data.stages import schemas
 from xspine_data.store import Store
 from xspine_data.store.tables import SCHEMA_VERSION, to_table
 
@@ -126,16 +127,16 @@ def test_table_roundtrip_keeps_schema_version_and_categoricals(tmp_path):
         split="train",
         stale=False,
     )
-    st.write_table("vertebrae", to_table("vertebrae", [row]))
+    st.write_table("vertebrae", to_table(schemas()["vertebrae"], [row]))
     first = Path(st.table_path("vertebrae")).read_bytes()
-    st.write_table("vertebrae", to_table("vertebrae", [row]))
+    st.write_table("vertebrae", to_table(schemas()["vertebrae"], [row]))
     assert Path(st.table_path("vertebrae")).read_bytes() == first  # identical bytes on rewrite
     t = pq.read_table(st.table_path("vertebrae"))
     assert t.schema.metadata[b"xspine.schema_version"].decode() == SCHEMA_VERSION
     df = t.to_pandas()
     assert str(df["level"].dtype) == "category" and df["centroid_mm"][0].tolist() == [1.0, 2.0, 3.0]
     with pytest.raises(ValueError):
-        to_table("vertebrae", [{**row, "extra": 1}])
+        to_table(schemas()["vertebrae"], [{**row, "extra": 1}])
 
 
 def test_second_lock_holder_is_refused(tmp_path):

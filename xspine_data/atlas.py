@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 import trimesh
 
+from . import ctmesh
 from .anatomy import totalseg
 from .anatomy.levels import PROCEDURE_LEVELS
 from .anatomy.markups import read_trajectories
@@ -104,14 +105,12 @@ def atlas_levels(params: SsmParams) -> set[str]:
 def inputs_for(params: SsmParams, import_params: ImportParams, level: str, cache: DigestCache) -> dict:
     """What identifies a level's atlas besides the SSM params (no paths: digests and seeds)."""
     if params.is_phantom:
-        from .stages.import_ct import VERSION as import_version  # the atlas meshes are made by the import code
-
         return {
             "level": level,
             "atlas": "phantom",
             "seeds": [s.seed for s in phantom_specs(params, level)],
             "phantom_version": PHANTOM_VERSION,
-            "import_version": import_version,
+            "import_version": ctmesh.VERSION,  # the atlas meshes are made as the import stage makes them
             "import": import_params.to_dict(),
         }
     members = [  # a list in CSV order: the first member is the template
@@ -153,13 +152,11 @@ def members_for(params: SsmParams, inputs: dict) -> tuple[list[AtlasShape], list
 
 def phantom_member(spec: PhantomSpec, level: str, import_params: ImportParams) -> AtlasShape:
     """One phantom vertebra, imported like a dataset subject, in its own frame."""
-    from .stages.import_ct import process  # the import stage's own processing, so atlas meshes match dataset meshes
-
     ph = make_phantom(spec)
     ct = totalseg.Volume(ph.ct, ph.affine, spec.to_uri())
     seg = totalseg.Segmentation(ph.labels, "v2", "phantom")
     params = ImportParams(**{**import_params.to_dict(), "levels": level})
-    mesh = process(f"atlas-{spec.seed}", ct, seg, "phantom", params)["meshes"][level]
+    mesh = ctmesh.process(f"atlas-{spec.seed}", ct, seg, "phantom", params)["meshes"][level]
     truth = ph.truth["levels"][level]
     centre, axes = np.asarray(truth["centre"]), np.asarray(truth["axes"])
     local = lambda p: (np.asarray(p) - centre) @ axes  # noqa: E731 - world -> vertebra frame

@@ -6,38 +6,20 @@ imported inside the commands so ``--help`` is instant.
 
 from __future__ import annotations
 
-import functools
 import json
 import sys
 from pathlib import Path
 
 import typer
 
+from .cli_errors import fail as _fail
+from .cli_errors import friendly as _friendly
+
 app = typer.Typer(
     add_completion=False, no_args_is_help=False, help="Build reproducible bi-plane X-ray datasets from CTs."
 )
 
 STORE_OPT = typer.Option("xspine-store", "--store", "-s", help="Store root: a local path or an s3:// URL.")
-
-
-def _fail(msg: str) -> None:
-    typer.secho(f"error: {msg}", fg="red", err=True)
-    raise typer.Exit(1)
-
-
-def _friendly(fn):
-    """Turn xspine's own errors into one red line and exit status 1 (no traceback)."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from .errors import XspineError
-
-        try:
-            return fn(*args, **kwargs)
-        except XspineError as e:
-            _fail(str(e))
-
-    return wrapper
 
 
 def _open_store(root: str):
@@ -263,14 +245,11 @@ def show(
     elif len(parts) == 4:
         if suffix not in (".png", ".gif"):
             _fail(f"expected a .png or .gif output for an episode. Got {out} instead")
-        try:
-            path = (
-                episode_figure(st, item.strip("/"), str(out))
-                if suffix == ".png"
-                else episode_gif(st, item.strip("/"), str(out), every=every)
-            )
-        except KeyError as e:
-            _fail(str(e).strip("'\""))
+        path = (
+            episode_figure(st, item.strip("/"), str(out))
+            if suffix == ".png"
+            else episode_gif(st, item.strip("/"), str(out), every=every)
+        )
         typer.echo(f"wrote {path}")
     else:
         _fail(

@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 
 from .anatomy.levels import parse_levels
-from .errors import ConfigError
+from .errors import ConfigError, closest
 from .sim.cannula import CannulaSpec
 from .sim.carm import CarmParams
 
@@ -435,7 +435,7 @@ def parse_pipeline(text: str, source: str) -> Pipeline:
             kwargs[attr] = _build(cls, value, f"{source}: [{key}]")
         else:
             known = ["name", "description", *_STAGES]
-            raise ConfigError(f"{source}: unknown pipeline key {key!r}. Expected one of {known}.")
+            raise ConfigError(f"{source}: unknown pipeline key {key!r}. Expected one of {known}.{closest(key, known)}")
     ssm = kwargs.get("ssm")
     try:
         Pipeline(**{**kwargs, "ssm": ssm or SsmParams()})
@@ -453,7 +453,7 @@ def _build(cls, table, where: str):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for k, v in table.items():
         if k not in fields:
-            raise ConfigError(f"{where}: unknown key {k!r}. Expected one of {sorted(fields)}.")
+            raise ConfigError(f"{where}: unknown key {k!r}. Expected one of {sorted(fields)}.{closest(k, fields)}")
         if fields[k].type == "str" and not isinstance(v, str):
             raise ConfigError(f"{where}: expected a string for {k!r}. Got {v!r} instead.")
     try:

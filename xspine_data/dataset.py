@@ -20,7 +20,7 @@ from functools import cached_property
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, NotFoundError, closest
 from .sim.quantise import dequantise
 from .store import Store
 
@@ -141,9 +141,9 @@ class Episodes:
 
     def open(self, episode_id: str) -> Episode:
         if episode_id not in self.rows:
-            raise KeyError(
+            raise NotFoundError(
                 f"Expected an episode id of this store (e.g. {self.ids[0] if self.ids else 'none built'}). "
-                f"Got {episode_id!r} instead."
+                f"Got {episode_id!r} instead.{closest(episode_id, self.ids)}"
             )
         ep = self._open.pop(episode_id, None) or Episode(self.store, self.rows[episode_id]["key"], episode_id)
         self._open[episode_id] = ep  # most recently used last

@@ -138,16 +138,20 @@ def check_scheduler(address: str | None, workers: int | None = None) -> None:
     if address is None:
         return
     if workers is not None:
-        raise SchedulerError("Expected --workers or --scheduler, not both (a cluster has its own workers).")
+        raise SchedulerError(
+            "Expected a worker count or a scheduler, not both (a cluster has its own workers).", option="scheduler"
+        )
     if address.startswith("local:"):
         n = address.split(":", 1)[1]
         if not n.isdigit() or int(n) < 1:
-            raise SchedulerError(f"Expected --scheduler local:N with N >= 1 workers. Got {address!r}.")
+            raise SchedulerError(
+                f"Expected a scheduler local:N with N >= 1 workers. Got {address!r}.", option="scheduler"
+            )
         return
     scheme, _, rest = address.partition("://")
     host, _, port = rest.rpartition(":")
     if scheme not in ("tcp", "tls", "ucx") or not host or not port.isdigit():
-        raise SchedulerError(f"Expected --scheduler tcp://HOST:PORT or local:N. Got {address!r}.")
+        raise SchedulerError(f"Expected a scheduler tcp://HOST:PORT or local:N. Got {address!r}.", option="scheduler")
 
 
 class DaskExecutor:
@@ -172,7 +176,9 @@ class DaskExecutor:
         try:
             from distributed import Client, LocalCluster
         except ImportError:
-            raise SchedulerError(f"--scheduler {address} needs Dask: pip install 'xspine[dask]'") from None
+            raise SchedulerError(
+                f"Scheduler {address} needs Dask: pip install 'xspine[dask]'", option="scheduler"
+            ) from None
         self.address, self._cluster, self.client = address, None, None
         try:
             if address.startswith("local:"):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .errors import InputError, ManifestError
+from .errors import InputError, ManifestError, closest
 
 REQUIRED = ("subject", "ct", "seg")
 OPTIONAL = ("dataset", "label_map", "tags")
@@ -73,6 +73,7 @@ def read_manifest(path: str | Path | None = None) -> Manifest:
     if unknown:
         raise ManifestError(
             f"{path}: unknown column(s) {unknown}. Expected {list(REQUIRED)} and optionally {list(OPTIONAL)}."
+            + "".join(closest(c, REQUIRED + OPTIONAL) for c in unknown)
         )
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:

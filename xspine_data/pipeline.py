@@ -15,231 +15,58 @@ from __future__ import annotations
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import pyarrow as pa
 
-from . import __version__, atlas
+from . import __version__, stages
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
-from .errors import ConfigError, InputError, StoreError, XspineError
+from .errors import ConfigError, InputError, StoreError, XspineError, closest
 from .executor import Executor, check_scheduler, executors
 from .manifest import Manifest, SubjectInput, read_manifest
-from .stages import episodes as episodes_stage
-from .stages import import_ct
-from .stages import plan as plan_stage
-from .stages import splits as splits_stage
-from .stages import ssm as ssm_stage
+from .stages.base import BuildPlan, Unit
 from .store import Store
 from .store.hashing import DigestCache, canonical_json, sha256_text
 from .store.objects import GRACE_S
-from .store.tables import SCHEMAS, to_table
-
-#: Stages in dependency order. Each module has NAME, VERSION, TABLES, key_for and
-#: run(payload, params, inputs, key, store).
-STAGES = (import_ct, ssm_stage, plan_stage, episodes_stage, splits_stage)
-STAGE_NAMES = tuple(s.NAME for s in STAGES)
-
-
-@dataclass
-class Unit:
-    """One unit of work: a stage applied to a subject (import), a level (ssm), a vertebra (plan)
-    or a trajectory and repeat (episodes: ``part`` = side/repeat).
-
-    status: cached | build | built | failed | skipped (nothing to build: rows written as they are)."""
-
-    stage: str
-    subject: str = ""
-    level: str = ""
-    part: str = ""
-    key: str = ""
-    status: str = "build"
-    inputs: dict = field(default_factory=dict)
-    payload: SubjectInput | str | None = None
-    rows: dict | None = None
-    error: str | None = None
-    file: str | None = None
-    traceback: str | None = None
-    seconds: float = 0.0  # wall time of the build (built and failed units)
-
-    @property
-    def name(self) -> str:
-        return "/".join(p for p in (self.subject, self.level, self.part) if p)
-
-
-@dataclass
-class BuildPlan:
-    manifest: Manifest
-    pipeline: Pipeline
-    stages: tuple[str, ...]
-    units: list[Unit]
-    #: stage -> subjects whose units of that stage wait on an earlier stage still to build (dry runs)
-    pending: dict[str, int] = field(default_factory=dict)
-
-    def count(self, stage: str, status: str) -> int:
-        return sum(1 for u in self.units if u.stage == stage and u.status == status)
-
-    def of(self, stage: str) -> list[Unit]:
-        return [u for u in self.units if u.stage == stage]
+from .store.tables import to_table
 
 
 def stage_params(pipeline: Pipeline, stage: str):
-    return {
-        "import": pipeline.import_,
-        "ssm": pipeline.ssm,
-        "plan": pipeline.plan,
-        "episodes": pipeline.episode_stage,
-        "splits": pipeline.splits,
-    }[stage]
+    return stages.get(stage).params(pipeline)
 
 
 def stages_until(until: str | None) -> tuple[str, ...]:
     if until is None:
-        return STAGE_NAMES
-    if until not in STAGE_NAMES:
-        raise ConfigError(f"Expected --until to name a stage in {list(STAGE_NAMES)}. Got {until!r} instead.")
-    return STAGE_NAMES[: STAGE_NAMES.index(until) + 1]
-
-
-def _cached(u: Unit, store: Store) -> None:
-    """Mark ``u`` cached if its object exists (reading its rows), else leave it to build."""
-    if not store.has(u.stage, u.key):
-        return
-    try:
-        u.rows = store.read_meta(u.stage, u.key)["rows"]
-        u.status = "cached"
-    except Exception as e:  # damaged metadata: the object cannot be rewritten, only removed
-        u.status, u.file = "failed", store.object_path(u.stage, u.key)
-        u.error = f"cached object is damaged ({type(e).__name__}); run xspine-data verify, delete it, rebuild"
-
-
-def _plan_import(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
-    for err in plan.manifest.errors:
-        plan.units.append(Unit("import", err.subject or "?", status="failed", error=err.cause, file=err.file))
-    params = plan.pipeline.import_
-    for s in sorted(plan.manifest.subjects, key=lambda s: s.subject):
-        u = Unit("import", s.subject, payload=s)
-        plan.units.append(u)
-        try:
-            u.inputs = import_ct.unit_inputs(s, cache)
-        except InputError as e:
-            u.status, u.error, u.file = "failed", e.cause, e.file
-            continue
-        u.key = import_ct.key_for(params, u.inputs)
-        _cached(u, store)
-
-
-def _imported_levels(plan: BuildPlan) -> list[tuple[Unit, list[str]]]:
-    """Import units with known outputs and the vertebra levels they hold; counts the others as pending."""
-    out, waiting = [], 0
-    for u in plan.of("import"):
-        if u.rows is not None:
-            out.append((u, [r["level"] for r in u.rows["vertebrae"]]))
-        elif u.status == "build":
-            waiting += 1
-    for stage in ("ssm", "plan", "episodes"):
-        if waiting and stage in plan.stages:
-            plan.pending[stage] = waiting
-    return out
-
-
-def _plan_ssm(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
-    params = plan.pipeline.ssm
-    covered = atlas.atlas_levels(params)
-    wanted = {lv for _, lvs in _imported_levels(plan) for lv in lvs if lv in covered}
-    for lv in sorted(wanted, key=ALL_LEVELS.index):
-        u = Unit("ssm", level=lv, payload=lv, inputs=atlas.inputs_for(params, plan.pipeline.import_, lv, cache))
-        u.key = ssm_stage.key_for(params, u.inputs)
-        _cached(u, store)
-        plan.units.append(u)
-
-
-def _plan_plan(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
-    params = plan.pipeline.plan
-    models = {u.level: u for u in plan.of("ssm")}
-    for imp, levels in _imported_levels(plan):
-        for lv in levels:
-            u = Unit("plan", imp.subject, lv, payload=imp.payload)
-            plan.units.append(u)
-            model = models.get(lv)
-            u.inputs = {"subject": imp.subject, "level": lv, "import": imp.key, "ssm": model.key if model else ""}
-            if model is None:
-                u.status = "skipped"
-                u.rows = {
-                    "trajectories": plan_stage.rejected_rows(
-                        imp.payload, lv, u.inputs, "", f"no atlas members for level {lv}"
-                    )
-                }
-                continue
-            if model.status == "failed":
-                u.status, u.error = "failed", f"the shape model of {lv} failed to build: {model.error}"
-                # rejected rows stand in for the pedicles unless an earlier build's rows are kept
-                u.rows = {"trajectories": plan_stage.rejected_rows(imp.payload, lv, u.inputs, "", u.error)}
-                continue
-            u.key = plan_stage.key_for(params, u.inputs)
-            _cached(u, store)
-
-
-def _plan_episodes(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
-    params = plan.pipeline.episode_stage
-    waiting = 0
-    for pu in plan.of("plan"):
-        if pu.rows is None or pu.status == "failed":
-            waiting += pu.status == "build"
-            continue
-        sides = {
-            r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in pu.rows["trajectories"]
-        }
-        for row in pu.rows["trajectories"]:
-            if not row["accepted"]:
-                continue
-            payload = {
-                k: row[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction")
-            }
-            payload["dataset"] = pu.payload.dataset if isinstance(pu.payload, SubjectInput) else row["dataset"]
-            payload["sides"] = sides  # both pedicles' axes aim the views
-            for r in range(params.episodes.repeats):
-                u = Unit("episodes", pu.subject, pu.level, f"{row['side']}/{r}", payload=payload)
-                u.inputs = {"trajectory": row["trajectory"], "plan": pu.key, "import": row["import_key"], "repeat": r}
-                u.key = episodes_stage.key_for(params, u.inputs)
-                _cached(u, store)
-                plan.units.append(u)
-    if waiting:
-        plan.pending["episodes"] = plan.pending.get("episodes", 0) + waiting
-
-
-def _plan_splits(plan: BuildPlan, store: Store, cache: DigestCache) -> None:
-    """No units: splits are assigned to the rows when the tables are written."""
-
-
-_PLANNERS = {
-    "import": _plan_import,
-    "ssm": _plan_ssm,
-    "plan": _plan_plan,
-    "episodes": _plan_episodes,
-    "splits": _plan_splits,
-}
+        return stages.NAMES
+    if until not in stages.NAMES:
+        raise ConfigError(
+            f"Expected a stage in {list(stages.NAMES)} to build until. Got {until!r} instead."
+            + closest(until, stages.NAMES),
+            option="until",
+        )
+    return stages.NAMES[: stages.NAMES.index(until) + 1]
 
 
 def plan_stage_units(plan: BuildPlan, stage: str, store: Store, cache: DigestCache) -> None:
     """Add the units of ``stage`` (with keys and cache status) to ``plan``."""
-    _PLANNERS[stage](plan, store, cache)
+    stages.get(stage).plan_units(plan, store, cache)
 
 
 def plan_build(
-    manifest: Manifest, pipeline: Pipeline, store: Store, stages: tuple[str, ...], cache: DigestCache
+    manifest: Manifest, pipeline: Pipeline, store: Store, names: tuple[str, ...], cache: DigestCache
 ) -> BuildPlan:
     """Keys and cache status of every unit that can be known without building
     (a dry run): later stages see only the outputs of units already cached."""
-    plan = BuildPlan(manifest, pipeline, stages, [])
-    for stage in stages:
+    plan = BuildPlan(manifest, pipeline, names, [])
+    for stage in names:
         plan_stage_units(plan, stage, store, cache)
     return plan
 
 
 def _code(stage: str) -> tuple[str, str]:
     """What a unit's key assumes of the code that builds it."""
-    return __version__, STAGES[STAGE_NAMES.index(stage)].VERSION
+    return __version__, stages.get(stage).VERSION
 
 
 def _run_unit(
@@ -266,8 +93,7 @@ def _run_unit(
 def _run_stage(stage: str, payload, params, inputs: dict, key: str, store_root: str) -> dict:
     try:
         store = Store(store_root)
-        mod = STAGES[STAGE_NAMES.index(stage)]
-        return {"rows": mod.run(payload, params, inputs, key, store)}
+        return {"rows": stages.get(stage).run(payload, params, inputs, key, store)}
     except InputError as e:
         return {"error": e.cause, "file": e.file}
     except XspineError as e:
@@ -308,12 +134,9 @@ def execute(
             u.status, u.rows = "built", out["rows"]
         else:
             u.status, u.error, u.file, u.traceback = "failed", out["error"], out.get("file"), out.get("traceback")
-            if u.stage == "plan":  # every pedicle gets a row: a stand-in naming the failure, unless older rows survive
-                u.rows = {
-                    "trajectories": plan_stage.rejected_rows(
-                        u.payload, u.level, u.inputs, "", f"planning failed: {u.error}"
-                    )
-                }
+            failed_rows = getattr(stages.get(u.stage), "failed_rows", None)
+            if failed_rows is not None:  # stand-in rows naming the failure, unless older rows survive
+                u.rows = failed_rows(u)
         if on_done:
             on_done(u)
 
@@ -337,12 +160,13 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
     failed = [(u.subject or None, u.level or None) for u in plan.units if u.status == "failed"]
     # stale rows only for what this build still covers: manifest subjects (or ones that failed) and levels
     keep = {s.subject for s in plan.manifest.subjects} | {u.subject for u in plan.units if u.status == "failed"} | {""}
-    tables, all_rows = {}, {}
+    schemas = stages.schemas()
+    all_rows: dict[str, list[dict]] = {}
     for stage in plan.stages:
-        mod = STAGES[STAGE_NAMES.index(stage)]
-        if mod is splits_stage:
+        mod = stages.get(stage)
+        if hasattr(mod, "fill"):  # its tables come from the others' rows, below
             continue
-        for table in mod.TABLES:
+        for table in mod.SCHEMAS:
             rows = []
             for u in plan.of(stage):
                 if u.rows is not None and u.status != "failed":
@@ -359,15 +183,17 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
                     rows.extend(_decorate(r, u.payload) for r in u.rows[table] if _identity(r) not in fresh)
             rows.sort(key=_sort_key)
             all_rows[table] = rows
-    for table, rows in all_rows.items():
-        if "split" in SCHEMAS[table].names:
-            for r in rows:
-                r["split"] = ""  # unassigned unless the splits stage runs
-    if "splits" in plan.stages:
-        subjects = [(s.subject, s.dataset) for s in plan.manifest.subjects]
-        all_rows["splits"] = splits_stage.assign(all_rows, subjects, plan.pipeline.splits)
-    for table, rows in all_rows.items():
-        tables[table] = to_table(table, rows)
+    for mod in stages.STAGES:  # columns a later stage fills: unset unless it runs
+        for column, default in getattr(mod, "FILLS", {}).items():
+            for table, rows in all_rows.items():
+                if column in schemas[table].names:
+                    for r in rows:
+                        r[column] = default
+    for stage in plan.stages:
+        mod = stages.get(stage)
+        if hasattr(mod, "fill"):
+            all_rows.update(mod.fill(all_rows, plan))
+    tables = {table: to_table(schemas[table], rows) for table, rows in all_rows.items()}
     generation = sha256_text(canonical_json(all_rows)).encode()
     for name, t in tables.items():
         store.write_table(name, t.replace_schema_metadata({**t.schema.metadata, b"xspine.generation": generation}))
@@ -408,10 +234,10 @@ def _previous_rows(store: Store, stage: str, table: str, failed: list[tuple[str 
 
 
 def build_record(plan: BuildPlan, store: Store, started: float, until: str | None) -> dict:
-    stages = {}
+    per_stage = {}
     for stage in plan.stages:
         us = plan.of(stage)
-        stages[stage] = {
+        per_stage[stage] = {
             "planned": len(us),
             "reused": [_entry(u) for u in us if u.status == "cached"],
             "built": [{**_entry(u), "seconds": u.seconds} for u in us if u.status == "built"],
@@ -447,7 +273,7 @@ def build_record(plan: BuildPlan, store: Store, started: float, until: str | Non
             "digest": sha256_text(canonical_json(params)),
         },
         "until": until,
-        "stages": stages,
+        "stages": per_stage,
         "ok": not any(u.status == "failed" for u in plan.units),
     }
 
@@ -486,25 +312,27 @@ def build(
     ``scheduler`` (``tcp://HOST:PORT`` or ``local:N``). ``on_plan(plan, stage)``
     is called once a stage is planned."""
     started = time.time()
-    stages = stages_until(until)
+    names = stages_until(until)
     pipe = load_pipeline(pipeline)
     man = read_manifest(manifest)
-    if "ssm" in stages and not pipe.ssm.is_phantom:
-        atlas.read_atlas_csv(pipe.ssm.atlas)  # a broken atlas stops the build before any work
+    for stage in names:  # a broken input outside the manifest (an atlas) stops the build before any work
+        check = getattr(stages.get(stage), "check", None)
+        if check is not None:
+            check(pipe)
     check_scheduler(scheduler, workers)
     store = Store(store_root)
     if dry_run:
-        plan = BuildPlan(man, pipe, stages, [])
+        plan = BuildPlan(man, pipe, names, [])
         cache = DigestCache(store.read_cache("file-digests"))
-        for stage in stages:
+        for stage in names:
             plan_stage_units(plan, stage, store, cache)
             if on_plan:
                 on_plan(plan, stage)
         return BuildResult(plan, None, {})
     with store.lock(wait_s), executors(workers, scheduler) as executor:
         cache = DigestCache(store.read_cache("file-digests"))
-        plan = BuildPlan(man, pipe, stages, [])
-        for stage in stages:
+        plan = BuildPlan(man, pipe, names, [])
+        for stage in names:
             plan_stage_units(plan, stage, store, cache)
             if cache.dirty:
                 store.write_cache("file-digests", cache.entries)
@@ -560,7 +388,7 @@ def verify(store: Store) -> list[str]:
         t = store.read_table(name)
         if t is None or "key" not in t.column_names:
             continue
-        stage = _table_stage(name)
+        stage = stages.stage_of_table(name)
         for k in sorted(set(t.column("key").to_pylist())):
             if k and not store.has(stage, k):  # "" = a row with no object (e.g. a level without atlas)
                 problems.append(f"table {name}: rows point at missing object {stage}/{k}")
@@ -581,7 +409,7 @@ def gc(
         for name in names:
             t = store.read_table(name)
             if t is not None and "key" in t.column_names:
-                stage = _table_stage(name)
+                stage = stages.stage_of_table(name)
                 referenced.update((stage, k) for k in t.column("key").to_pylist())
         records = store.build_records()
         if records:
@@ -589,7 +417,8 @@ def gc(
                 referenced.update((stage, e["key"]) for e in s["reused"] + s["built"])
         if not names and not force and any(True for _ in store.iter_objects()):
             raise StoreError(
-                f"Store {store.root} has objects but no manifests; refusing to collect everything (pass --force)."
+                f"Store {store.root} has objects but no manifests; refusing to collect everything unless forced.",
+                option="force",
             )
         removed = {"objects": [], "temporaries": []}
         for ref in list(store.iter_objects()):
@@ -602,10 +431,3 @@ def gc(
             if not dry_run:
                 store.remove(path)
     return removed
-
-
-def _table_stage(table: str) -> str:
-    for mod in STAGES:
-        if table in mod.TABLES:
-            return mod.NAME
-    return table

@@ -6,6 +6,8 @@ import os
 
 import typer
 
+from xspine_data.cli_errors import fail, friendly
+
 app = typer.Typer(add_completion=False, help="Train, roll out and grade policies on xspine stores.")
 
 
@@ -15,20 +17,15 @@ def _root() -> None:
 
 
 @app.command()
+@friendly
 def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store root.")):
     """Vertebrae per dataset and level in a store (what the policy can be trained on)."""
     from xspine_data.anatomy.levels import PROCEDURE_LEVELS
-    from xspine_data.errors import XspineError
     from xspine_data.store import Store
 
-    try:
-        table = Store(store).read_table("vertebrae")
-    except XspineError as e:
-        typer.secho(f"error: {e}", fg="red", err=True)
-        raise typer.Exit(1) from None
+    table = Store(store).read_table("vertebrae")
     if table is None:
-        typer.secho(f"error: store {store} has no vertebrae table; run xspine-data build first", fg="red", err=True)
-        raise typer.Exit(1)
+        fail(f"store {store} has no vertebrae table; run xspine-data build first")
     df = table.to_pandas()
     counts = df.groupby(["dataset", "level"], observed=True).size().unstack(fill_value=0)
     counts = counts[[lv for lv in PROCEDURE_LEVELS if lv in counts.columns]]  # cranial to caudal
@@ -37,6 +34,7 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
 
 
 @app.command()
+@friendly
 def train(
     store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),
     out: str = typer.Option(..., "--out", "-o", help="Run folder (config, logs, checkpoints, loss plot)."),
@@ -53,19 +51,14 @@ def train(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ):
     """Train a policy (ACT or landmarks) on the store's train split, validating on val each epoch."""
-    from xspine_data.errors import XspineError
     from xspine_data.threads import cap_threads
 
     from .config import load_config
     from .train import train as run_training
 
-    try:
-        cap_threads()
-        cfg = load_config(config)
-        summary = run_training(store, out, cfg, resume=resume, progress=progress)
-    except (XspineError, KeyError) as e:
-        typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
-        raise typer.Exit(1) from None
+    cap_threads()
+    cfg = load_config(config)
+    summary = run_training(store, out, cfg, resume=resume, progress=progress)
     if os.environ.get("RANK", "0") != "0":
         return  # under torchrun only rank 0 reports
     typer.echo(
@@ -76,6 +69,7 @@ def train(
 
 
 @app.command("eval")
+@friendly
 def eval_(
     run: str = typer.Argument(
         None, help="Run folder (its best checkpoint) or a checkpoint file; needed for --policy act."
@@ -127,17 +121,10 @@ def eval_(
     The table is rewritten after every rollout, so an interrupted eval keeps what it finished."""
     import pandas as pd
 
-    from xspine_data.errors import XspineError
     from xspine_data.threads import cap_threads
 
     from .evaluate import evaluate
 
-    if init is not None and init not in ("random", "center"):
-        typer.secho(f"error: expected --init random or center. Got {init!r} instead", fg="red", err=True)
-        raise typer.Exit(1)
-    if init is not None and replay:
-        typer.secho("error: --replay starts from the stored episodes; leave out --init", fg="red", err=True)
-        raise typer.Exit(1)
     params = {
         "policy": policy,
         "split": split,
@@ -153,31 +140,27 @@ def eval_(
         "max_steps": max_steps,
         "replay": replay,
     }
-    try:
-        cap_threads()
-        rows = evaluate(
-            store,
-            policy,
-            split,
-            init,
-            run,
-            seed,
-            repeats,
-            query_every,
-            m,
-            lock_insertion,
-            limit,
-            progress,
-            dataset,
-            max_steps=max_steps,
-            replay=replay,
-            out=out,
-            resume=resume,
-            params=params,
-        )
-    except (XspineError, KeyError, FileNotFoundError) as e:
-        typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
-        raise typer.Exit(1) from None
+    cap_threads()
+    rows = evaluate(
+        store,
+        policy,
+        split,
+        init,
+        run,
+        seed,
+        repeats,
+        query_every,
+        m,
+        lock_insertion,
+        limit,
+        progress,
+        dataset,
+        max_steps=max_steps,
+        replay=replay,
+        out=out,
+        resume=resume,
+        params=params,
+    )
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)
     ok = df[df.inserted]
@@ -192,6 +175,7 @@ def eval_(
 
 
 @app.command()
+@friendly
 def diagnose(
     run: str = typer.Argument(..., help="Run folder (its best checkpoint) or a checkpoint file."),
     store: str = typer.Option(..., "--store", "-s", help="Store with episodes and splits."),
@@ -203,24 +187,20 @@ def diagnose(
     """Open-loop errors of a trained policy on a split.
 
     Per action dimension and phase against predicting the mean; for the landmark policy, its pixel and 3-D errors."""
-    from xspine_data.errors import XspineError
     from xspine_data.threads import cap_threads
 
     from .diagnose import diagnose as run_diagnose
     from .diagnose import summaries
 
-    try:
-        cap_threads()
-        tables = run_diagnose(run, store, split, out, frames, seed)
-    except (XspineError, KeyError, FileNotFoundError) as e:
-        typer.secho(f"error: {str(e).strip(chr(39))}", fg="red", err=True)
-        raise typer.Exit(1) from None
+    cap_threads()
+    tables = run_diagnose(run, store, split, out, frames, seed)
     for name, df in summaries(tables).items():
         typer.echo(f"{name}:\n{df.round(3).to_string()}\n")
     typer.echo(f"wrote {out}")
 
 
 @app.command()
+@friendly
 def report(
     evals: list[str] = typer.Argument(
         ..., help="Evaluation tables (.parquet) from xspine-model eval; several are compared side by side."
@@ -234,8 +214,7 @@ def report(
 
     missing = [e for e in evals if not os.path.exists(e)]
     if missing:
-        typer.secho(f"error: no such evaluation table: {', '.join(missing)}", fg="red", err=True)
-        raise typer.Exit(1)
+        fail(f"no such evaluation table: {', '.join(missing)}")
     typer.echo(f"wrote {write_report(list(evals), out)}")
 
 

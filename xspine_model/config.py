@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from xspine_data.config import VIEW_NAMES, canonical_views
-from xspine_data.errors import ConfigError
+from xspine_data.errors import ConfigError, closest
 from xspine_data.motion import ACTION_DIM
 
 
@@ -140,7 +140,8 @@ class RunConfig:
         known = {"name", "model", "train"}
         extra = set(d) - known
         if extra:
-            raise ConfigError(f"{source}: unknown key(s) {sorted(extra)}. Expected {sorted(known)}.")
+            hint = "".join(closest(k, known) for k in sorted(extra))
+            raise ConfigError(f"{source}: unknown key(s) {sorted(extra)}. Expected {sorted(known)}.{hint}")
         parts = {}
         try:
             model_kind = kind_module(d.get("model", {}).get("kind", "act")).Config
@@ -151,7 +152,10 @@ class RunConfig:
             names = {f.name for f in dataclasses.fields(kind)}
             bad = set(table) - names
             if bad:
-                raise ConfigError(f"{source}: [{key}] unknown key(s) {sorted(bad)}. Expected some of {sorted(names)}.")
+                hint = "".join(closest(k, names) for k in sorted(bad))
+                raise ConfigError(
+                    f"{source}: [{key}] unknown key(s) {sorted(bad)}. Expected some of {sorted(names)}.{hint}"
+                )
             try:
                 parts[key] = kind(**table)
             except (ConfigError, TypeError) as e:

@@ -31,16 +31,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from xspine_data.config import EpisodeParams, SimParams, load_pipeline
-from xspine_data.errors import InputError
+from xspine_data.episode_scene import Target, Volumes, draw_start, episode_scene
+from xspine_data.errors import ConfigError, InputError, closest
 from xspine_data.geometry.corridor import BoneSurface
-from xspine_data.scenes import cameras, load_volume, photons_per_view, vertebra_frame
-from xspine_data.sim.carm import random_offsets
-from xspine_data.sim.scene import Scene
+from xspine_data.scenes import vertebra_frame
 from xspine_data.store import Store
 
 from .grading import grade
 from .policy import KINDS
-from .rollout import ExpertPolicy, NoisyExpert, Target, initial_pose, rollout
+from .rollout import ExpertPolicy, NoisyExpert, rollout
 
 
 def make_policy(spec: str | None, run: str | None):
@@ -53,15 +52,22 @@ def make_policy(spec: str | None, run: str | None):
         try:
             k = float(spec.split(":", 1)[1])
         except ValueError:
-            raise InputError(f"expected noisy-expert:K with K in mm. Got {spec!r}") from None
+            raise ConfigError(f"Expected noisy-expert:K with K in mm. Got {spec!r} instead.", option="policy") from None
         return NoisyExpert(k)
     if spec is not None and spec not in KINDS:
-        raise InputError(f"expected a policy kind ({', '.join(KINDS)}), expert or noisy-expert:K. Got {spec!r}")
+        known = [*KINDS, "expert", "noisy-expert:K"]
+        raise ConfigError(
+            f"Expected a policy kind ({', '.join(KINDS)}), expert or noisy-expert:K. Got {spec!r} instead."
+            + closest(spec, known),
+            option="policy",
+        )
     if not run:
-        raise InputError(f"policy {spec or 'trained'} needs a RUN folder or checkpoint")
+        raise ConfigError(f"Policy {spec or 'trained'} needs a run folder or checkpoint.", option="run")
     from .checkpoint import CheckpointError, load
 
     p = Path(run)
+    if not p.exists():
+        raise ConfigError(f"Expected a run folder or checkpoint. Got {p}, which does not exist.", option="run")
     path = p / "checkpoints" / "best.safetensors" if p.is_dir() else p
     policy, _, meta = load(path)
     if spec is not None and policy.cfg.kind != spec:
@@ -105,9 +111,8 @@ def cases(
     for r in rows:
         for rep in range(repeats):
             s = _seed(seed, r["trajectory"], rep)
-            rng = np.random.default_rng(s)
-            offsets = random_offsets(rng, sim.carm)
-            out.append(Case(r, rep, s, offsets, initial_pose(rng, targets(r), ep, init), [s, 2]))
+            start = draw_start(np.random.default_rng(s), targets(r), sim, ep, init)
+            out.append(Case(r, rep, s, start.offsets, start.pose, [s, 2]))
     return out
 
 
@@ -155,11 +160,15 @@ def evaluate(
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
     table already holds, if it was written with the same ``params``."""
+    if init is not None and init not in ("random", "center"):
+        raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
+    if init is not None and replay:
+        raise ConfigError("A replay starts from the stored episodes: give no init.", option="init")
+    policy = make_policy(policy_spec, run)  # a bad run fails before the store is read
     store = Store(store_root)
     sim, ep = store_settings(store)
     init = "replay" if replay else (init or ep.init)  # the start the store's episodes used, unless asked otherwise
     steps = max_steps if max_steps is not None else (3 * ep.steps) // 2
-    policy = make_policy(policy_spec, run)
     views = tuple(policy.views) if hasattr(policy, "views") else ep.views
     table = store.read_table("trajectories")
     if table is None:
@@ -172,10 +181,8 @@ def evaluate(
         and (dataset is None or r["dataset"] == dataset)
     ]
     if not rows:
-        what = f"split {split!r}" + (f" of dataset {dataset!r}" if dataset else "")
         raise InputError(
-            f"no accepted trajectories in {what} (build the splits stage, or pick another split)",
-            file=store.table_path("trajectories"),
+            _no_trajectories(table.to_pylist(), split, dataset), file=store.table_path("trajectories"), option="split"
         )
     rows = rows[:limit] if limit else rows
     by_vertebra: dict = {}
@@ -190,16 +197,7 @@ def evaluate(
         return frames[key]
 
     def target_of(r):
-        vf = frame_of(r)
-        return Target(
-            r["trajectory"],
-            r["side"],
-            np.array(r["entry_mm"]),
-            np.array(r["target_mm"]),
-            vf.right,
-            vf.isocentre,
-            vf.ap_beam,
-        )
+        return Target.of(r, frame_of(r))
 
     todo = replay_cases(store, rows, split) if replay else cases(store, rows, repeats, seed, init, sim, ep, target_of)
     params = params or {}
@@ -208,7 +206,7 @@ def evaluate(
     todo = [c for c in todo if (c.row["trajectory"], c.repeat) not in finished]
     run_name = Path(run).name if run else policy.name
     digest = getattr(policy, "meta", {}).get("dataset_digest", "")
-    result, volumes, surfaces = list(done_rows), {}, {}
+    result, volumes, surfaces = list(done_rows), Volumes(), {}
     bar = None
     if progress:
         from tqdm import tqdm
@@ -217,9 +215,6 @@ def evaluate(
     for case in todo:
         r = case.row
         vf = frame_of(r)
-        if r["import_key"] not in volumes:
-            volumes.clear()
-            volumes[r["import_key"]] = load_volume(store, r["subject"], r["import_key"])
         key = (r["subject"], r["level"])
         if key not in surfaces:
             g = store.open_object("import", r["import_key"])
@@ -243,15 +238,7 @@ def evaluate(
                 np.array(r["isthmus_centre_mm"]),
                 np.array(r["isthmus_normal"]),
             )
-        cams = cameras(vf, sim, case.offsets, views)
-        scene = Scene(
-            volumes[r["import_key"]],
-            cams,
-            sim.spectrum(),
-            sim.cannula,
-            step_mm=sim.step_mm,
-            photons=photons_per_view(cams, sim),
-        )
+        scene = episode_scene(vf, volumes.get(store, r["subject"], r["import_key"]), sim, views, case.offsets)
         if hasattr(policy, "script"):  # a reference policy: scripted from the plan
             policy.script(case.start, tgt, ep, np.random.default_rng([case.seed, 1]))
         t0 = time.perf_counter()
@@ -369,3 +356,20 @@ def write_table(rows: list[dict], path: str, params: dict) -> None:
     tmp = p.with_name(p.name + ".tmp")
     pq.write_table(t, tmp)
     os.replace(tmp, p)
+
+
+def _no_trajectories(rows: list[dict], split: str, dataset: str | None) -> str:
+    """Why a selection holds no accepted trajectory: what the table does hold."""
+    what = f"split {split!r}" + (f" of dataset {dataset!r}" if dataset else "")
+    accepted = [r for r in rows if r["accepted"] and (dataset is None or r["dataset"] == dataset)]
+    if not accepted:
+        return f"no accepted trajectories in {what}: the store has {len(rows)} trajectories, none accepted there"
+    if all(not r.get("split") for r in accepted):
+        return (
+            f"no accepted trajectories in {what}: the store has no splits (its build stopped before the splits stage)"
+        )
+    counts = {}
+    for r in accepted:
+        counts[r["split"]] = counts.get(r["split"], 0) + 1
+    held = ", ".join(f"{s} {n}" for s, n in sorted(counts.items()))
+    return f"no accepted trajectories in {what}; accepted trajectories per split: {held}"

@@ -28,78 +28,21 @@ scripted from the plan, which ``script`` hands them before the rollout:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from xspine_data.config import EpisodeParams
+from xspine_data.episode_scene import Target, expert_actions
 from xspine_data.motion import (
     INSERTION,
     PHASES,
     apply_action,
-    center_initial_pose,
-    encode_actions,
-    expert_poses,
-    frame,
-    phase_steps,
-    random_initial_pose,
 )
 from xspine_data.scenes import observe
 
 from .ensemble import TemporalEnsembler, harden
 from .policy import Observation
-
-
-@dataclass
-class Target:
-    """A planned trajectory to roll out: world RAS+ mm."""
-
-    trajectory: str
-    side: str
-    entry: np.ndarray
-    target: np.ndarray
-    right: np.ndarray  # vertebra frame x axis
-    isocentre: np.ndarray
-    ap_beam: np.ndarray
-
-    @property
-    def axis(self) -> np.ndarray:
-        d = self.target - self.entry
-        return d / np.linalg.norm(d)
-
-
-def initial_pose(rng: np.random.Generator, tgt: Target, ep: EpisodeParams, init: str) -> np.ndarray:
-    if init == "center":
-        return center_initial_pose(tgt.isocentre, tgt.ap_beam, tgt.right, ep.center_distance_mm)
-    pose, _, _ = random_initial_pose(
-        rng,
-        tgt.entry,
-        tgt.axis,
-        tgt.right,
-        (ep.init_distance_min_mm, ep.init_distance_max_mm),
-        (ep.init_angle_min_deg, ep.init_angle_max_deg),
-        ep.init_cone_deg,
-    )
-    return pose
-
-
-def expert_actions(
-    start: np.ndarray, entry: np.ndarray, target: np.ndarray, right: np.ndarray, side: str, ep: EpisodeParams
-) -> np.ndarray:
-    """(T, 11) the expert's actions from ``start`` to the plan (entry, target)."""
-    axis = (target - entry) / np.linalg.norm(target - entry)
-    final = frame(target, axis, right)
-    pivot = float(np.arccos(np.clip(start[:3, 2] @ axis, -1.0, 1.0)))
-    counts = phase_steps(
-        float(np.linalg.norm(entry - start[:3, 3])),
-        pivot,
-        float(np.linalg.norm(target - entry)),
-        ep.steps,
-        ep.min_phase_steps,
-        ep.mm_per_rad,
-    )
-    poses, phase = expert_poses(start, entry, final, counts)
-    return encode_actions(poses, phase, side)
 
 
 class ExpertPolicy:
@@ -112,7 +55,7 @@ class ExpertPolicy:
         self.actions: np.ndarray | None = None
 
     def script(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
-        self.actions = expert_actions(start, tgt.entry, tgt.target, tgt.right, tgt.side, ep)
+        self.actions = expert_actions(start, tgt, ep)
 
     def reset(self) -> None:
         pass
@@ -140,7 +83,7 @@ class NoisyExpert(ExpertPolicy):
         v = np.cross(a, u)
         phi = rng.uniform(0, 2 * np.pi)
         shift = self.offset_mm * (np.cos(phi) * u + np.sin(phi) * v)
-        self.actions = expert_actions(start, tgt.entry + shift, tgt.target + shift, tgt.right, tgt.side, ep)
+        self.actions = expert_actions(start, replace(tgt, entry=tgt.entry + shift, target=tgt.target + shift), ep)
 
 
 @dataclass

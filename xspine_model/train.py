@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from xspine_data.dataset import Episodes
+from xspine_data.errors import NotFoundError
 from xspine_data.store import Store
 
 from . import checkpoint
@@ -115,7 +116,7 @@ def train(
     if episodes is not None:
         unknown = sorted(set(episodes) - set(train_eps.ids))
         if unknown:
-            raise KeyError(f"Expected episode ids of this store. Got {unknown} instead.")
+            raise NotFoundError(f"Expected episode ids of this store. Got {unknown} instead.")
         train_eps.ids = sorted(episodes)
     digest = dataset_digest(store, "train") if episodes is None else "episodes:" + ",".join(sorted(episodes))
     resuming = resume and (ckpt_dir / "state.pt").exists()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import NotFoundError, closest
 from .levels import PROCEDURE_LEVELS
 
 # level: (pedicle width mm, pedicle height mm, transverse angle deg, sagittal angle deg)
@@ -72,7 +73,7 @@ class LevelMorphometry:
 def morphometry(level: str) -> LevelMorphometry:
     """Morphometry of one procedure level (T1-L5)."""
     if level not in _PEDICLE:
-        raise KeyError(f"Expected a level within T1-L5. Got {level!r} instead.")
+        raise NotFoundError(f"Expected a level within T1-L5. Got {level!r} instead.{closest(level, _PEDICLE)}")
     idx = PROCEDURE_LEVELS.index(level)
     knots_x = [PROCEDURE_LEVELS.index(k) for k in _BODY_KNOTS]
     knots_y = np.array(list(_BODY_KNOTS.values()))

@@ -49,7 +49,7 @@ def write_phantoms(
     """Generate and write each spec; return the manifest path. ``on_subject(id)`` is
     called after each subject (progress)."""
     if fmt not in FORMATS:
-        raise ConfigError(f"Expected --format in {FORMATS}. Got {fmt!r} instead.")
+        raise ConfigError(f"Expected a format in {FORMATS}. Got {fmt!r} instead.", option="format")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

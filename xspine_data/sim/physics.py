@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from ..errors import NotFoundError, closest
+
 #: Material name -> NIST compound (xraylib) or None for an element mixture below.
 NIST = {
     "air": "Air, Dry (near sea level)",
@@ -77,7 +79,8 @@ def mass_attenuation(material: str, energies_kev: np.ndarray) -> np.ndarray:
             ]
         )
     if material not in NIST:
-        raise KeyError(f"Expected a material in {sorted(NIST) + ['steel']}. Got {material!r} instead.")
+        known = sorted(NIST) + ["steel"]
+        raise NotFoundError(f"Expected a material in {known}. Got {material!r} instead.{closest(material, known)}")
     return np.array([xraylib.CS_Total_CP(NIST[material], float(x)) for x in e])
 
 

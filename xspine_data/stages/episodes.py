@@ -31,59 +31,113 @@ its chunk (2 ms). The small arrays use Blosc zstd::
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
+import pyarrow as pa
 
-from ..config import EpisodeStageParams
+from ..config import EpisodeStageParams, Pipeline
 from ..errors import InputError
+from ..manifest import SubjectInput
 from ..motion import (
     ACTION_NAMES,
     PHASES,
-    center_initial_pose,
     encode_actions,
-    expert_poses,
-    frame,
-    phase_steps,
-    random_initial_pose,
 )
-from ..sim.carm import random_offsets
 from ..sim.quantise import IMAGE_SCALE, quantise
-from ..store.hashing import artifact_key
+from ..store.hashing import DigestCache, artifact_key
+from ..store.tables import CAT, XYZ, table_schema
+from .base import BuildPlan, Unit, mark_cached
 
 NAME = "episodes"
 VERSION = "1"
-TABLES = ("episodes",)
+
+SCHEMAS = {
+    "episodes": table_schema(
+        "episodes",
+        [
+            ("episode", pa.string()),  # id: subject/level/side/repeat
+            ("subject", CAT),
+            ("dataset", CAT),
+            ("level", CAT),
+            ("side", CAT),
+            ("trajectory", pa.string()),
+            ("repeat", pa.int32()),
+            ("seed", pa.uint64()),  # of the episode's generator (from its key)
+            ("steps", pa.int32()),  # T
+            ("image_px", pa.int32()),
+            ("views", pa.string()),  # comma-separated, the order of images' second axis
+            ("key", pa.string()),  # the episode object
+            ("plan_key", pa.string()),
+            ("import_key", pa.string()),
+            ("split", CAT),
+            ("init", CAT),  # random | center
+            ("init_distance_mm", pa.float64()),  # start tip -> planned entry
+            ("init_angle_deg", pa.float64()),  # start shaft vs planned axis
+            ("n_navigation", pa.int32()),  # moves per phase
+            ("n_orientation", pa.int32()),
+            ("n_insertion", pa.int32()),
+            ("ap_axis", XYZ),  # view offsets: rotation axis (unit), angle, isocentre shift (mm)
+            ("ap_angle_deg", pa.float64()),
+            ("ap_shift_mm", XYZ),
+            ("lat_axis", XYZ),
+            ("lat_angle_deg", pa.float64()),
+            ("lat_shift_mm", XYZ),
+            ("stale", pa.bool_()),
+        ],
+        "one row per episode (stage episodes)",
+    ),
+}
+
 CHUNK_STEPS = 16  # time steps per images chunk (see the module docstring)
 
-_VOLUME: dict = {}  # one subject's laid-out CT per worker process: consecutive units of a subject reuse it
-_VOLUME_LOCK = threading.Lock()
+_VOLUMES = []  # [episode_scene.Volumes]: one subject's CT per worker process, reused by its consecutive units
 
 
 def key_for(params: EpisodeStageParams, inputs: dict) -> str:
     return artifact_key(NAME, VERSION, params.to_dict(), inputs)
 
 
+def params(pipeline: Pipeline) -> EpisodeStageParams:
+    return pipeline.episode_stage
+
+
+def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
+    """``repeats`` units per accepted trajectory of the vertebrae planned so far."""
+    p = params(plan.pipeline)
+    waiting = plan.pending.get(NAME, 0)
+    for pu in plan.of("plan"):
+        if pu.rows is None or pu.status == "failed":
+            waiting += pu.status == "build"
+            continue
+        sides = {
+            r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in pu.rows["trajectories"]
+        }
+        for row in pu.rows["trajectories"]:
+            if not row["accepted"]:
+                continue
+            payload = {
+                k: row[k] for k in ("subject", "level", "side", "trajectory", "entry_mm", "target_mm", "direction")
+            }
+            payload["dataset"] = pu.payload.dataset if isinstance(pu.payload, SubjectInput) else row["dataset"]
+            payload["sides"] = sides  # both pedicles' axes aim the views
+            for r in range(p.episodes.repeats):
+                u = Unit(NAME, pu.subject, pu.level, f"{row['side']}/{r}", payload=payload)
+                u.inputs = {"trajectory": row["trajectory"], "plan": pu.key, "import": row["import_key"], "repeat": r}
+                u.key = key_for(p, u.inputs)
+                mark_cached(u, store)
+                plan.units.append(u)
+    if waiting:
+        plan.pending[NAME] = waiting
+
+
 def episode_id(trajectory: str, repeat: int) -> str:
     return f"{trajectory}/{repeat}"
-
-
-def _volume(store, subject: str, import_key: str):
-    from ..scenes import load_volume
-
-    with _VOLUME_LOCK:  # a Dask worker may run several tasks on threads of one process
-        volume = _VOLUME.get(import_key)
-        if volume is None:
-            _VOLUME.clear()  # one subject's layout at a time (about 0.5 GiB for a real CT)
-            volume = _VOLUME[import_key] = load_volume(store, subject, import_key)
-    return volume
 
 
 def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
     """payload: the trajectory's row (subject, dataset, level, side, trajectory, entry_mm,
     target_mm, direction) and ``sides``: side -> key, import_key, reason, direction of both pedicles."""
-    from ..scenes import cameras, photons_per_view, vertebra_frame
-    from ..sim.scene import Scene
+    from ..episode_scene import Target, Volumes, draw_start, episode_scene, expert_motion  # imports numba: lazily
+    from ..scenes import vertebra_frame
 
     ep, sim = params.episodes, params.sim
     subject, level, side = payload["subject"], payload["level"], payload["side"]
@@ -95,46 +149,18 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
             file=store.table_path("trajectories"),
         )
     seed = int(key[:16], 16)
-    rng = np.random.default_rng(seed)
-    offsets = random_offsets(rng, sim.carm)
     vf = vertebra_frame(store, subject, level, payload.get("sides"))
-    axis = (target - entry) / np.linalg.norm(target - entry)
-    final = frame(target, axis, vf.right)
-    if ep.init == "random":
-        initial, dist, angle = random_initial_pose(
-            rng,
-            entry,
-            axis,
-            vf.right,
-            (ep.init_distance_min_mm, ep.init_distance_max_mm),
-            (ep.init_angle_min_deg, ep.init_angle_max_deg),
-            ep.init_cone_deg,
-        )
-    else:
-        initial = center_initial_pose(vf.isocentre, vf.ap_beam, vf.right, ep.center_distance_mm)
-        dist = float(np.linalg.norm(initial[:3, 3] - entry))
-        angle = float(np.rad2deg(np.arccos(np.clip(initial[:3, 2] @ axis, -1.0, 1.0))))
-    pivot = float(np.arccos(np.clip(initial[:3, 2] @ axis, -1.0, 1.0)))
-    counts = phase_steps(
-        float(np.linalg.norm(entry - initial[:3, 3])),
-        pivot,
-        float(np.linalg.norm(target - entry)),
-        ep.steps,
-        ep.min_phase_steps,
-        ep.mm_per_rad,
-    )
-    poses, phase = expert_poses(initial, entry, final, counts)
+    tgt = Target.of(payload, vf)
+    start = draw_start(np.random.default_rng(seed), tgt, sim, ep, ep.init)
+    offsets, dist, angle = start.offsets, start.distance_mm, start.angle_deg
+    motion = expert_motion(start.pose, tgt, ep)
+    poses, phase, counts, final = motion.poses, motion.phase, motion.counts, motion.final
     actions = encode_actions(poses, phase, side)
-
-    cams = cameras(vf, sim, offsets, ep.views)
-    scene = Scene(
-        _volume(store, subject, inputs["import"]),
-        cams,
-        sim.spectrum(),
-        sim.cannula,
-        step_mm=sim.step_mm,
-        photons=photons_per_view(cams, sim),
-    )
+    if not _VOLUMES:
+        _VOLUMES.append(Volumes())
+    volumes = _VOLUMES[0]
+    scene = episode_scene(vf, volumes.get(store, subject, inputs["import"]), sim, ep.views, offsets)
+    cams = scene.cameras
     noise = np.random.default_rng([seed, 1])  # its own stream: noise on or off leaves the motion unchanged
     h = w = sim.image_px if ep.views[0] in ("ap", "lat") else sim.crop_px
     images = np.empty((ep.steps, len(ep.views), h, w), np.uint16)

@@ -19,33 +19,86 @@ Subject store (one Zarr group)::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 from nibabel.orientations import aff2axcodes
-from scipy import ndimage
 
+from .. import ctmesh
 from ..anatomy import totalseg
-from ..anatomy.levels import LABEL_MAPS, PROCEDURE_LEVELS
 from ..anatomy.phantom import PHANTOM_VERSION, PhantomSpec, make_phantom
-from ..config import ImportParams
+from ..config import ImportParams, Pipeline
 from ..errors import InputError
-from ..geometry.mesh import largest_component, mask_to_mesh
-from ..geometry.resample import Grid, index_box_to_world, resample
+from ..geometry.resample import Grid
 from ..manifest import SubjectInput
-from ..sim.materials import MATERIALS, assign_materials
-from ..store.hashing import DigestCache, artifact_key
+from ..sim.materials import MATERIALS
+from ..store.hashing import CorruptFile, DigestCache, artifact_key
+from ..store.tables import CAT, XYZ, table_schema
+from .base import BuildPlan, Unit, mark_cached
 
 NAME = "import"
-VERSION = "1"  # bump when the outputs for the same inputs change
-TABLES = ("subjects", "vertebrae")
+VERSION = ctmesh.VERSION  # its outputs are ctmesh's: bump that one (a change of its own: f"{ctmesh.VERSION}.1")
+
+SCHEMAS = {
+    "subjects": table_schema(
+        "subjects",
+        [
+            ("subject", CAT),
+            ("dataset", CAT),
+            ("key", pa.string()),
+            ("source", pa.string()),  # "phantom:..." URI or "file"
+            ("ct_digest", pa.string()),
+            ("seg_digest", pa.string()),
+            ("label_map", CAT),
+            ("label_map_source", pa.string()),
+            ("source_shape", pa.list_(pa.int32(), 3)),
+            ("source_spacing_mm", XYZ),
+            ("source_orientation", pa.string()),  # axis codes of the input, e.g. "LPS"
+            ("shape", pa.list_(pa.int32(), 3)),
+            ("spacing_mm", pa.float64()),
+            ("origin_mm", XYZ),
+            ("levels", pa.list_(pa.string())),
+            ("n_vertebrae", pa.int32()),
+            ("tags", pa.string()),
+            ("notes", pa.string()),  # levels skipped and why
+            ("split", CAT),  # train | val | test, set by the splits stage ("" before it)
+            ("stale", pa.bool_()),  # kept from an earlier build because this one failed for the subject
+        ],
+        "one row per imported subject (stage import)",
+    ),
+    "vertebrae": table_schema(
+        "vertebrae",
+        [
+            ("subject", CAT),
+            ("dataset", CAT),
+            ("level", CAT),
+            ("label", pa.int32()),  # TotalSegmentator v2 id
+            ("key", pa.string()),  # the subject store holding its mesh
+            ("centroid_mm", XYZ),
+            ("bbox_min_mm", XYZ),
+            ("bbox_max_mm", XYZ),
+            ("volume_ml", pa.float64()),  # mask voxels x voxel volume
+            ("mesh_volume_ml", pa.float64()),
+            ("mesh_area_mm2", pa.float64()),
+            ("n_vertices", pa.int32()),
+            ("n_faces", pa.int32()),
+            ("watertight", pa.bool_()),
+            ("truncated", pa.bool_()),  # mask touches the input image's border
+            ("dropped_fragment_ml", pa.float64()),  # mask outside its largest component
+            ("split", CAT),  # train | val | test, set by the splits stage ("" before it)
+            ("stale", pa.bool_()),  # kept from an earlier build because this one failed for the subject
+        ],
+        "one row per imported vertebra, T1-L5 (stage import)",
+    ),
+}
 
 
 def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
     """What identifies a subject's import besides the params: ids and file digests.
 
-    Raises InputError (naming the file) when an input does not exist."""
+    Raises InputError (naming the file and its manifest column) when an input does not exist
+    or cannot be read, or a ``.gz`` input fails its CRC or length check."""
     if subject.is_phantom:
         try:
             spec = PhantomSpec.from_uri(subject.ct)
@@ -56,13 +109,15 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
     for role, path in (("ct", subject.ct), ("seg", subject.seg)):
         p = Path(path)
         if not p.exists():
-            raise InputError("file does not exist", subject=subject.subject, file=path)
+            raise InputError(f"file does not exist ({role} column)", subject=subject.subject, file=path)
         try:
             if p.is_dir():
                 names = [f.name for f in p.iterdir() if f.name.endswith(totalseg.NIFTI_SUFFIXES)]
                 out[role] = "tree:" + cache.tree_digest(p, names)
             else:
                 out[role] = cache.digest(p)
+        except CorruptFile as e:
+            raise InputError(f"{e} ({role} column)", subject=subject.subject, file=e.path) from None
         except OSError as e:
             raise InputError(
                 f"cannot read ({type(e).__name__}: {e.strerror or e})", subject=subject.subject, file=e.filename or path
@@ -72,6 +127,38 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
 
 def key_for(params: ImportParams, inputs: dict) -> str:
     return artifact_key(NAME, VERSION, params.to_dict(), inputs)
+
+
+def params(pipeline: Pipeline) -> ImportParams:
+    return pipeline.import_
+
+
+def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
+    """One unit per manifest subject (a bad manifest row: a failed unit naming its cause)."""
+    for err in plan.manifest.errors:
+        plan.units.append(Unit(NAME, err.subject or "?", status="failed", error=err.cause, file=err.file))
+    p = params(plan.pipeline)
+    for s in sorted(plan.manifest.subjects, key=lambda s: s.subject):
+        u = Unit(NAME, s.subject, payload=s)
+        plan.units.append(u)
+        try:
+            u.inputs = unit_inputs(s, cache)
+        except InputError as e:
+            u.status, u.error, u.file = "failed", e.cause, e.file
+            continue
+        u.key = key_for(p, u.inputs)
+        mark_cached(u, store)
+
+
+def imported_levels(plan: BuildPlan) -> tuple[list[tuple[Unit, list[str]]], int]:
+    """Import units with known outputs and the vertebra levels they hold, and how many still wait to be built."""
+    out, waiting = [], 0
+    for u in plan.of(NAME):
+        if u.rows is not None:
+            out.append((u, [r["level"] for r in u.rows["vertebrae"]]))
+        elif u.status == "build":
+            waiting += 1
+    return out, waiting
 
 
 def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
@@ -84,7 +171,7 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
     else:
         ct = totalseg.load_volume(subject.ct, sid)
         seg = totalseg.read_segmentation(subject.seg, ct, sid, subject.label_map)
-    out = process(sid, ct, seg, "phantom" if subject.is_phantom else subject.seg, params)
+    out = ctmesh.process(sid, ct, seg, "phantom" if subject.is_phantom else subject.seg, params)
     rows = _rows(subject, inputs, key, ct, seg, out)
     meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": rows}
     attrs = {
@@ -109,132 +196,6 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
         arrays[f"meshes/{lv}/faces"] = (m.faces, None)
     store.write_object(NAME, key, arrays, attrs, meta)
     return rows
-
-
-#: Below this a vertebra is a sliver at the scan or crop edge, not one to plan on.
-MIN_VERTEBRA_ML = 0.5
-
-
-@dataclass
-class _Part:
-    """One vertebra on the source grid: its largest connected component.
-
-    box : tight index box (slices) of the component; mask : (bool) within it.
-    """
-
-    level: str
-    label: int
-    box: tuple
-    mask: np.ndarray
-    dropped_voxels: int
-    truncated: bool  # touches the border of the input image
-
-
-def process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> dict:
-    parts = _source_parts(sid, seg, seg_file, params)
-    grid = _crop_grid(ct, parts, params)
-    hu = resample(ct.data, ct.affine, grid, order=1, cval=-1000.0)
-    if params.ct_smooth_sigma_mm > 0:
-        hu = ndimage.gaussian_filter(hu, params.ct_smooth_sigma_mm / params.spacing_mm)
-    hu = np.clip(np.rint(hu), -1024, 3071).astype(np.int16)
-    labels = _resample_labels(ct.affine, parts, grid, params)
-    materials = assign_materials(hu, labels > 0, params.air_below_hu, params.bone_above_hu)
-
-    meshes, boxes, notes = {}, {}, []
-    out_boxes = ndimage.find_objects(labels)
-    for p in parts:
-        box = out_boxes[p.label - 1] if p.label <= len(out_boxes) else None
-        mask = labels[box] == p.label if box is not None else None
-        if mask is None or mask.sum() * grid.spacing**3 / 1000.0 < MIN_VERTEBRA_ML:
-            notes.append(f"{p.level} skipped: under {MIN_VERTEBRA_ML} ml on the output grid")
-            continue
-        aff = grid.affine.copy()
-        aff[:3, 3] += grid.spacing * np.array([s.start for s in box])
-        meshes[p.level] = mask_to_mesh(mask, aff, params.mesh_smooth_sigma_vox)
-        boxes[p.level] = aff
-    if not meshes:
-        raise InputError(
-            f"no vertebra of levels {params.levels} large enough to mesh ({'; '.join(notes)})",
-            subject=sid,
-            file=seg_file,
-        )
-    return {
-        "grid": grid,
-        "ct": hu,
-        "labels": labels,
-        "materials": materials,
-        "meshes": meshes,
-        "levels": [lv for lv in PROCEDURE_LEVELS if lv in meshes],
-        "box_affines": boxes,
-        "parts": {p.level: p for p in parts},
-        "notes": notes,
-        "src_voxel_ml": abs(np.linalg.det(ct.affine[:3, :3])) / 1000.0,
-    }
-
-
-def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> list[_Part]:
-    """The largest component of each wanted vertebra (stray voxels would blow up the crop)."""
-    v2 = LABEL_MAPS["v2"]
-    boxes = ndimage.find_objects(seg.labels)
-    parts = []
-    for lv in params.level_list:
-        k = v2[lv]
-        if k > len(boxes) or boxes[k - 1] is None:
-            continue
-        b = boxes[k - 1]
-        keep, dropped = largest_component(seg.labels[b] == k)
-        idx = np.argwhere(keep)
-        lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
-        tight = tuple(slice(s.start + a, s.start + z) for s, a, z in zip(b, lo, hi))
-        truncated = any(s.start == 0 or s.stop == n for s, n in zip(tight, seg.labels.shape))
-        parts.append(_Part(lv, k, tight, keep[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dropped, truncated))
-    if not parts:
-        found = sorted({int(v) for v in np.unique(seg.labels)} - {0})
-        raise InputError(
-            f"no vertebra of levels {params.levels} in the segmentation "
-            f"(read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
-            subject=sid,
-            file=seg_file,
-        )
-    return parts
-
-
-def _crop_grid(ct: totalseg.Volume, parts: list[_Part], params: ImportParams) -> Grid:
-    """Output grid: world box of the kept vertebrae + margin, within the image."""
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for p in parts:
-        wlo, whi = index_box_to_world(ct.affine, [s.start for s in p.box], [s.stop - 1 for s in p.box])
-        lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
-    ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
-    return Grid.covering(
-        np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi), params.spacing_mm
-    )
-
-
-def _resample_labels(src_affine: np.ndarray, parts: list[_Part], grid: Grid, params: ImportParams) -> np.ndarray:
-    """Label-preserving resampling: each vertebra's indicator is interpolated,
-    smoothed and cut at 0.5; where two overlap, the larger value wins."""
-    labels = np.zeros(grid.shape, np.uint8)
-    best = np.zeros(grid.shape, np.float32)
-    inv = np.linalg.inv(grid.affine)
-    for p in parts:
-        pad = 2
-        indicator = np.pad(p.mask.astype(np.float32), pad)
-        sub_aff = src_affine.copy()
-        sub_aff[:3, 3] = src_affine[:3, :3] @ (np.array([s.start for s in p.box]) - pad) + src_affine[:3, 3]
-        wlo, whi = index_box_to_world(sub_aff, [0, 0, 0], np.array(indicator.shape) - 1)
-        olo = np.maximum(np.floor(inv[:3, :3] @ wlo + inv[:3, 3]).astype(int) - 1, 0)
-        ohi = np.minimum(np.ceil(inv[:3, :3] @ whi + inv[:3, 3]).astype(int) + 2, grid.shape)
-        if np.any(ohi <= olo):
-            continue
-        osl = tuple(slice(a, b) for a, b in zip(olo, ohi))
-        val = resample(indicator, sub_aff, grid, osl, order=1, cval=0.0)
-        if params.mask_smooth_sigma_mm > 0:
-            val = ndimage.gaussian_filter(val, params.mask_smooth_sigma_mm / params.spacing_mm)
-        win = (val > 0.5) & (val > best[osl])
-        best[osl] = np.where(win, val, best[osl])
-        labels[osl] = np.where(win, np.uint8(p.label), labels[osl])
-    return labels
 
 
 def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[str, list[dict]]:

@@ -17,23 +17,108 @@ Plan store (one Zarr group)::
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 
-from ..config import PlanParams
+from ..config import Pipeline, PlanParams
 from ..errors import InputError
 from ..manifest import SubjectInput
 from ..planning import SIDES, SidePlan, plan_vertebra
-from ..store.hashing import artifact_key
+from ..store.hashing import DigestCache, artifact_key
+from ..store.tables import CAT, XYZ, table_schema
+from . import import_ct
 from . import ssm as ssm_stage
+from .base import BuildPlan, Unit, mark_cached
 
 NAME = "plan"
 VERSION = "1"
-TABLES = ("trajectories",)
+
+SCHEMAS = {
+    "trajectories": table_schema(
+        "trajectories",
+        [
+            ("subject", CAT),
+            ("dataset", CAT),
+            ("level", CAT),
+            ("side", CAT),  # left | right (patient)
+            ("trajectory", pa.string()),  # id: subject/level/side
+            ("key", pa.string()),  # the plan object
+            ("import_key", pa.string()),
+            ("ssm_key", pa.string()),
+            ("accepted", pa.bool_()),
+            ("reason", pa.string()),  # why not accepted ("" when accepted)
+            ("entry_mm", XYZ),  # on the bone surface
+            ("target_mm", XYZ),
+            ("direction", XYZ),  # unit, entry -> target
+            ("length_mm", pa.float64()),
+            ("mean_wall_mm", pa.float64()),  # clearance of the axis, from full docking to the target
+            ("min_wall_mm", pa.float64()),
+            ("dock_depth_mm", pa.float64()),  # entry -> where the 2 mm cylinder is fully in the bone
+            ("breach", pa.bool_()),  # the cylinder touches the surface after docking (python-fcl)
+            ("ssm_rmse_mm", pa.float64()),  # surface fit error of the level's SSM
+            ("n_candidates", pa.int32()),
+            ("n_valid", pa.int32()),  # candidates that passed the screen
+            ("offset_mm", pa.float64()),  # chosen entry offset from the propagated one
+            ("tilt_deg", pa.float64()),
+            ("transverse_deg", pa.float64()),  # medial angle in the vertebra frame
+            ("sagittal_deg", pa.float64()),  # caudal angle in the vertebra frame
+            ("reference_entry_mm", XYZ),  # propagated from the atlas, before the search
+            ("reference_target_mm", XYZ),
+            ("isthmus_found", pa.bool_()),
+            ("isthmus_centre_mm", XYZ),
+            ("isthmus_normal", XYZ),  # plane normal (the trajectory direction)
+            ("isthmus_width_mm", pa.float64()),  # mediolateral
+            ("isthmus_height_mm", pa.float64()),
+            ("isthmus_area_mm2", pa.float64()),
+            ("split", CAT),  # train | val | test, set by the splits stage ("" before it)
+            ("stale", pa.bool_()),
+        ],
+        "one row per pedicle, accepted or not (stage plan)",
+    ),
+}
+
 #: a mesh smaller than this is a fragment, not a vertebra to plan on
 MIN_MESH_FACES = 500
 
 
 def key_for(params: PlanParams, inputs: dict) -> str:
     return artifact_key(NAME, VERSION, params.to_dict(), inputs)
+
+
+def params(pipeline: Pipeline) -> PlanParams:
+    return pipeline.plan
+
+
+def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
+    """One unit per imported vertebra; a level without a shape model gets rejected rows saying so."""
+    p = params(plan.pipeline)
+    models = {u.level: u for u in plan.of(ssm_stage.NAME)}
+    imported, waiting = import_ct.imported_levels(plan)
+    if waiting:
+        plan.pending[NAME] = waiting
+    for imp, levels in imported:
+        for lv in levels:
+            u = Unit(NAME, imp.subject, lv, payload=imp.payload)
+            plan.units.append(u)
+            model = models.get(lv)
+            u.inputs = {"subject": imp.subject, "level": lv, "import": imp.key, "ssm": model.key if model else ""}
+            if model is None:
+                u.status = "skipped"
+                u.rows = {
+                    "trajectories": rejected_rows(imp.payload, lv, u.inputs, "", f"no atlas members for level {lv}")
+                }
+                continue
+            if model.status == "failed":
+                u.status, u.error = "failed", f"the shape model of {lv} failed to build: {model.error}"
+                # rejected rows stand in for the pedicles unless an earlier build's rows are kept
+                u.rows = {"trajectories": rejected_rows(imp.payload, lv, u.inputs, "", u.error)}
+                continue
+            u.key = key_for(p, u.inputs)
+            mark_cached(u, store)
+
+
+def failed_rows(u: Unit) -> dict[str, list[dict]]:
+    """A unit that failed to build: every pedicle gets a stand-in row naming the failure (unless older rows survive)."""
+    return {"trajectories": rejected_rows(u.payload, u.level, u.inputs, "", f"planning failed: {u.error}")}
 
 
 def run(subject: SubjectInput, params: PlanParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:

@@ -7,20 +7,49 @@ removing other subjects never moves it (the shares hold in expectation, not
 exactly, for small datasets). ``by = "episode"`` hashes each episode's id
 instead (the study's random split over episodes).
 
-No objects: the split is written into the ``split`` column of every table
-(subject-level tables get "" when splitting by episode) and into
-``splits.parquet``, one row per subject (or episode).
+Small cohorts: with 3 or more units (subjects, or episodes), no split whose
+share is above 0 is left empty. If hashing leaves one empty (val first,
+then test, then train), the unit whose draw lies nearest to that split's
+interval moves into it, taken from a split that keeps at least one unit
+(ties: the smaller id). Only then does a unit's split depend on the others;
+where hashing fills every split, nothing moves.
+
+Only subjects that were imported (with rows in ``subjects``, stale ones
+included) are split. No objects: the split is written into the ``split``
+column of every table (subject-level tables get "" when splitting by
+episode) and into ``splits.parquet``, one row per subject (or episode).
 """
 
 from __future__ import annotations
 
 import hashlib
 
-from ..config import SplitParams
+import pyarrow as pa
+
+from ..config import Pipeline, SplitParams
+from ..store.tables import CAT, table_schema
+from .base import BuildPlan
 
 NAME = "splits"
 VERSION = "1"
-TABLES = ("splits",)
+
+SCHEMAS = {
+    "splits": table_schema(
+        "splits",
+        [
+            ("unit", pa.string()),  # what is split: a subject, or an episode id
+            ("subject", CAT),
+            ("dataset", CAT),
+            ("split", CAT),  # train | val | test
+            ("draw", pa.float64()),  # u in [0, 1) from sha256(salt/unit)
+            ("by", CAT),  # subject | episode
+            ("salt", pa.string()),
+            ("stale", pa.bool_()),
+        ],
+        "one row per subject (or episode): its split (stage splits)",
+    ),
+}
+
 SPLITS = ("train", "val", "test")
 
 
@@ -30,16 +59,52 @@ def draw(ident: str, salt: str) -> float:
 
 
 def split_of(ident: str, p: SplitParams) -> str:
+    """The split hashing gives ``ident`` (before the small-cohort rule)."""
     u = draw(ident, p.salt)
     return "train" if u < p.train else "val" if u < p.train + p.val else "test"
+
+
+def split_all(idents: list[str], p: SplitParams) -> dict[str, str]:
+    """The split of every unit: hashed, then no split with a share left empty for 3 or more units."""
+    out = {i: split_of(i, p) for i in idents}
+    if len(out) < 3:
+        return out
+    bounds = {"train": (0.0, p.train), "val": (p.train, p.train + p.val), "test": (p.train + p.val, 1.0)}
+    for s in ("val", "test", "train"):
+        if getattr(p, s) <= 0 or s in out.values():
+            continue
+        counts = {k: list(out.values()).count(k) for k in SPLITS}
+        lo, hi = bounds[s]
+        donors = [i for i in sorted(out) if counts[out[i]] >= 2]
+        moved = min(donors, key=lambda i: max(lo - draw(i, p.salt), draw(i, p.salt) - hi, 0.0))
+        out[moved] = s
+    return out
+
+
+def params(pipeline: Pipeline) -> SplitParams:
+    return pipeline.splits
+
+
+def plan_units(plan: BuildPlan, store, cache) -> None:
+    """No units: the splits are assigned to the rows when the tables are written (``fill``)."""
+
+
+#: the column this stage fills in the other stages' tables, and its value before it runs
+FILLS = {"split": ""}
+
+
+def fill(tables: dict[str, list[dict]], plan: BuildPlan) -> dict[str, list[dict]]:
+    """Set ``split`` on the rows of ``tables`` (in place); return this stage's table."""
+    seen = {r["subject"]: r["dataset"] for r in tables.get("subjects", [])}
+    return {"splits": assign(tables, sorted(seen.items()), params(plan.pipeline))}
 
 
 def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: SplitParams) -> list[dict]:
     """Set ``split`` on every row of ``tables`` (in place); return the rows of splits.parquet.
 
-    subjects: (subject, dataset) of the manifest."""
+    subjects: (subject, dataset) of the imported subjects."""
     if p.by == "subject":
-        by_subject = {s: split_of(s, p) for s, _ in subjects}
+        by_subject = split_all([s for s, _ in subjects], p)
         for rows in tables.values():
             for r in rows:
                 if "split" in r:
@@ -57,11 +122,12 @@ def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: Sp
             }
             for s, d in sorted(subjects)
         ]
+    by_episode = split_all([r["episode"] for r in tables.get("episodes", [])], p)
     out = []
     for name, rows in tables.items():
         for r in rows:
             if "split" in r:
-                r["split"] = split_of(r["episode"], p) if name == "episodes" else ""
+                r["split"] = by_episode[r["episode"]] if name == "episodes" else ""
             if name == "episodes":
                 out.append(
                     {

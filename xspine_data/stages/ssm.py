@@ -18,22 +18,72 @@ SSM store (one Zarr group)::
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 
 from .. import atlas
-from ..config import SsmParams
+from ..anatomy.levels import ALL_LEVELS
+from ..config import Pipeline, SsmParams
 from ..errors import InputError
 from ..geometry.ssm import LANDMARKS, ShapeModel, build_ssm
-from ..store.hashing import artifact_key
+from ..store.hashing import DigestCache, artifact_key
+from ..store.tables import CAT, table_schema
+from . import import_ct
+from .base import BuildPlan, Unit, mark_cached
 
 NAME = "ssm"
 VERSION = "1"
-TABLES = ("ssm",)
+
+SCHEMAS = {
+    "ssm": table_schema(
+        "ssm",
+        [
+            ("level", CAT),
+            ("key", pa.string()),
+            ("atlas", pa.string()),  # "phantom" or the atlas CSV
+            ("n_members", pa.int32()),
+            ("members", pa.list_(pa.string())),
+            ("n_modes", pa.int32()),
+            ("mode_stdev_mm", pa.list_(pa.float64())),  # RMS vertex displacement at 1 sd, per mode
+            ("template_vertices", pa.int32()),
+            ("registration_rmse_mm", pa.float64()),  # template -> member, mean over members
+            ("registration_rmse_max_mm", pa.float64()),
+            ("notes", pa.string()),  # atlas members left out and why
+            ("stale", pa.bool_()),
+        ],
+        "one row per level's statistical shape model (stage ssm)",
+    ),
+}
 
 
 def key_for(params: SsmParams, inputs: dict) -> str:
     # the atlas's path is not content: its files' digests are in ``inputs``
     p = dict(params.to_dict(), atlas="phantom" if params.is_phantom else "csv")
     return artifact_key(NAME, VERSION, p, inputs)
+
+
+def params(pipeline: Pipeline) -> SsmParams:
+    return pipeline.ssm
+
+
+def check(pipeline: Pipeline) -> None:
+    """A user atlas that cannot be read stops the build before any work (``ConfigError``)."""
+    if not params(pipeline).is_phantom:
+        atlas.read_atlas_csv(params(pipeline).atlas)
+
+
+def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
+    """One unit per level that an imported subject holds and the atlas covers."""
+    p = params(plan.pipeline)
+    covered = atlas.atlas_levels(p)
+    imported, waiting = import_ct.imported_levels(plan)
+    if waiting:
+        plan.pending[NAME] = waiting
+    wanted = {lv for _, lvs in imported for lv in lvs if lv in covered}
+    for lv in sorted(wanted, key=ALL_LEVELS.index):
+        u = Unit(NAME, level=lv, payload=lv, inputs=atlas.inputs_for(p, plan.pipeline.import_, lv, cache))
+        u.key = key_for(p, u.inputs)
+        mark_cached(u, store)
+        plan.units.append(u)
 
 
 def run(level: str, params: SsmParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import zlib
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -49,11 +50,59 @@ def artifact_key(stage: str, version: str, params: dict, inputs: dict) -> str:
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
+    """sha256 of a file's bytes. A ``.gz`` file is also checked whole in the same pass: every
+    member's CRC-32 and length (``CorruptFile`` if they fail or the stream ends early).
+
+    Readers such as nibabel stop inflating once they have the image, before the
+    trailer that holds the CRC, so without this a corrupted block of a
+    ``.nii.gz`` could be read as wrong voxels without any error."""
     h = hashlib.sha256()
+    gz = _GzipCheck(path) if str(path).endswith(".gz") else None
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
+            if gz:
+                gz.feed(block)
+    if gz:
+        gz.finish()
     return h.hexdigest()
+
+
+class CorruptFile(ValueError):
+    """An input file whose own integrity check fails (a gzip CRC or length)."""
+
+    def __init__(self, message: str, path):
+        super().__init__(message)
+        self.path = str(path)
+
+
+class _GzipCheck:
+    """Inflates a gzip stream block by block, only to check it (zlib checks each member's CRC-32 and length)."""
+
+    def __init__(self, path):
+        self.path = path
+        self.inflate = zlib.decompressobj(16 + zlib.MAX_WBITS)
+        self.members = 0  # complete members seen
+        self.open = False  # bytes fed to a member whose end is not yet seen
+
+    def feed(self, block: bytes) -> None:
+        try:
+            while block:
+                self.open = True
+                self.inflate.decompress(block, 1 << 16)
+                while self.inflate.unconsumed_tail and not self.inflate.eof:  # bounded memory, output dropped
+                    self.inflate.decompress(self.inflate.unconsumed_tail, 1 << 16)
+                if not self.inflate.eof:
+                    return
+                self.members, self.open = self.members + 1, False  # its CRC and length were right
+                block = self.inflate.unused_data  # another member may follow
+                self.inflate = zlib.decompressobj(16 + zlib.MAX_WBITS)
+        except zlib.error as e:
+            raise CorruptFile(f"gzip stream is corrupt ({e}): truncated or corrupt file", self.path) from None
+
+    def finish(self) -> None:
+        if self.open or self.members == 0:
+            raise CorruptFile("gzip stream ends before its checksum: truncated or corrupt file", self.path)
 
 
 class DigestCache:

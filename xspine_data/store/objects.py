@@ -404,7 +404,8 @@ class Store:
                 info = json.load(open(owner))
             raise StoreLockedError(
                 f"Store {self.root} is locked{_by(info)}. "
-                "Wait for that build, or pass --wait SECONDS to queue behind it."
+                "Wait for that build, or give a wait in seconds to queue behind it.",
+                option="wait",
             ) from None
         try:
             with open(owner, "w") as f:
@@ -426,9 +427,8 @@ class Store:
             except FileExistsError:
                 pass  # held, or our own create went through and a retried request was refused: read it
             except OSError as e:
-                if "onflict" not in str(
-                    e
-                ):  # S3 answers racing conditional puts with 409 ConditionalRequestConflict: wait
+                # S3 answers racing conditional puts with 409 ConditionalRequestConflict: wait
+                if "onflict" not in str(e):
                     raise
             info = self._lock_owner(path, retries=3)
             if info is None:
@@ -441,8 +441,9 @@ class Store:
             if time.monotonic() >= deadline:  # held (also by an owner we cannot read: never spin on it)
                 raise StoreLockedError(
                     f"Store {self.root} is locked{_by(info)}. "
-                    "Wait for that build, or pass --wait SECONDS to queue behind it; "
-                    f"if that build is gone, remove {self._url(path)}."
+                    "Wait for that build, or give a wait in seconds to queue behind it; "
+                    f"if that build is gone, remove {self._url(path)}.",
+                    option="wait",
                 ) from None
             time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
         try:
