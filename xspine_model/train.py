@@ -329,20 +329,47 @@ def evaluate(model, ds: ChunkDataset, cfg: RunConfig, device: torch.device) -> d
 
 
 def plot_losses(log_csv: Path, out: Path) -> None:
+    """Write ``loss_figure`` of the run log ``log_csv`` to ``out`` (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import pandas as pd
 
-    df = pd.read_csv(log_csv)
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
-    for col in [c for c in df.columns if c.startswith(("train_", "val_"))]:
-        if df[col].notna().any() and (df[col] > 0).any():
-            ax.plot(df["step"], df[col], label=col.replace("_", " "), alpha=1.0 if col.endswith("loss") else 0.6)
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.legend()
-    fig.tight_layout()
+    fig = loss_figure(pd.read_csv(log_csv))
     fig.savefig(out)
     plt.close(fig)
+
+
+def loss_figure(log):
+    """The training curves of a run log (``log.csv`` as a DataFrame): the loss and each of its
+    unweighted parts per epoch against the optimizer step, train solid and val dashed in one
+    colour per quantity, on a log scale; the legend right of the axes."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 3.8), dpi=100)
+    cols = [c for c in log.columns if c.startswith(("train_", "val_"))]
+    names = list(dict.fromkeys(c.split("_", 1)[1] for c in cols))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, name in enumerate(names):
+        for split, ls in (("train", "-"), ("val", "--")):
+            col = f"{split}_{name}"
+            if col in log and log[col].notna().any() and (log[col] > 0).any():
+                ax.plot(
+                    log["step"],
+                    log[col],
+                    ls,
+                    marker="o" if len(log) < 3 else None,
+                    ms=3,
+                    color=colours[i % len(colours)],
+                    lw=2.0 if name == "loss" else 1.2,
+                    label=f"{split} {name}",
+                )
+    ax.set_yscale("log")
+    ax.set_xlabel("optimizer step (one point per epoch)")
+    ax.set_ylabel("loss and its parts (log scale)")
+    ax.set_title("Training and validation loss")
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8)
+    fig.tight_layout()
+    return fig
