@@ -4,10 +4,16 @@ Every number is a pandas group-by a user can repeat on the Parquet files
 (``summary``, ``grades_by_level``); the figures are PNGs beside a Markdown
 report:
 
-- ``grades.png``: grade distribution per evaluation (grouped bars);
-- ``levels-<name>.png``: grades per vertebral level (stacked bars);
+- ``grades.png``: grade distribution per evaluation (grouped bars; n per
+  evaluation under its name);
+- ``levels-<name>.png``: grades per vertebral level (stacked bars; n over
+  each bar; the table has an ``n`` column);
 - ``entry_angle.png``: entry distance and angular offset by level and by
-  side (box plots; inserted rollouts only, as the study excludes the others).
+  side (box plots, one colour per evaluation, n over each box; inserted
+  rollouts only, as the study excludes the others).
+
+Legends sit outside the axes (right of them), so they cover no bar or box;
+crowded tick labels are slanted.
 """
 
 from __future__ import annotations
@@ -60,14 +66,11 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
-    """Grade shares (%) per vertebral level (cranial to caudal) for one evaluation."""
-    t = (
-        df.groupby("level")
-        .grade.value_counts(normalize=True)
-        .unstack(fill_value=0.0)
-        .reindex(columns=GRADES, fill_value=0.0)
-        * 100
-    )
+    """Per vertebral level (cranial to caudal) for one evaluation: ``n`` rollouts and the grade
+    shares (%) A-E."""
+    g = df.groupby("level")
+    t = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
+    t.insert(0, "n", g.size())
     return t.reindex([lv for lv in PROCEDURE_LEVELS if lv in t.index])
 
 
@@ -84,7 +87,157 @@ def markdown(df: pd.DataFrame, digits: int = 2) -> str:
     )
 
 
+GRADE_COLOURS = {"A": "#2ca02c", "B": "#98df8a", "C": "#ffbb78", "D": "#ff7f0e", "E": "#d62728"}
+EVAL_COLOURS = ("#1f77b4", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf", "#393b79")
+BOX_METRICS = {"entry_mm": "entry distance (mm)", "angle_deg": "angular offset (deg)"}
+
+
+def _legend_outside(ax, **kw):
+    """A legend right of ``ax``, outside it (so it covers no bar)."""
+    return ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8, **kw)
+
+
+def _spread_tick_labels(fig, ax) -> None:
+    """Slant the x tick labels of ``ax`` if any two overlap (after a draw)."""
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    boxes = [t.get_window_extent(r) for t in ax.get_xticklabels() if t.get_text()]
+    if any(a.x1 > b.x0 for a, b in zip(boxes, boxes[1:])):
+        for t in ax.get_xticklabels():
+            t.set_rotation(35)
+            t.set_horizontalalignment("right")
+            t.set_rotation_mode("anchor")
+        fig.tight_layout()
+
+
+def grades_figure(summ: pd.DataFrame):
+    """Grade shares per evaluation (grouped bars; ``summary``'s rows), n in the tick labels."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(2.4 + 1.4 * len(summ), 3.4), dpi=110)
+    x = range(len(summ))
+    w = 0.8 / len(GRADES)
+    for j, g in enumerate(GRADES):
+        ax.bar([i + (j - 2) * w for i in x], summ[f"% {g}"], w, color=GRADE_COLOURS[g], label=g)
+    ax.set_xticks(list(x), [f"{name}\nn={int(n)}" for name, n in zip(summ.index, summ["n"])], fontsize=8)
+    ax.set_xlabel("evaluation (n rollouts)")
+    ax.set_ylabel("% of rollouts")
+    ax.set_ylim(0, 105)
+    ax.set_title("Gertzbein-Robbins grades")
+    _legend_outside(ax, title="grade")
+    fig.tight_layout()
+    _spread_tick_labels(fig, ax)
+    return fig
+
+
+def levels_figure(name: str, lv: pd.DataFrame):
+    """Grade shares per level for one evaluation (stacked bars; ``grades_by_level``), n above each bar."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.5 * len(lv) + 1.5) + 1.0, 3.4), dpi=110)
+    x = list(range(len(lv)))
+    bottom = [0.0] * len(lv)
+    for g in GRADES:
+        ax.bar(x, lv[g], 0.8, bottom=bottom, color=GRADE_COLOURS[g], label=g)
+        bottom = [b + h for b, h in zip(bottom, lv[g])]
+    for i, n in zip(x, lv["n"]):
+        ax.text(i, 101.5, f"n={int(n)}", ha="center", va="bottom", fontsize=7, gid="bar-n")
+    ax.set_xticks(x, list(lv.index))
+    ax.set_xlim(-0.6, len(lv) - 0.4)
+    ax.set_ylim(0, 112)
+    ax.set_yticks(range(0, 101, 20))
+    ax.set_xlabel("vertebral level")
+    ax.set_ylabel("% of rollouts")
+    ax.set_title(f"{name}: grades per level", pad=4)
+    _legend_outside(ax, title="grade")
+    fig.tight_layout()
+    _spread_tick_labels(fig, ax)
+    return fig
+
+
+def entry_angle_figure(ins: pd.DataFrame):
+    """Entry distance and angular offset of inserted rollouts (box plots) by level (top two
+    rows) and by side (bottom row), one colour per evaluation, n printed over each box."""
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    evals = list(dict.fromkeys(ins["eval"]))
+    levels = [k for k in PROCEDURE_LEVELS if k in set(ins["level"])]
+    sides = [k for k in ("left", "right") if k in set(ins["side"])]
+    width = min(30.0, max(8.0, 3.0 + 0.3 * len(levels) * len(evals)))
+    fig = plt.figure(figsize=(width, 10.5), dpi=100)
+    grid = fig.add_gridspec(3, 2)
+    panels = [
+        (fig.add_subplot(grid[0, :]), "entry_mm", "level", levels),
+        (fig.add_subplot(grid[1, :]), "angle_deg", "level", levels),
+        (fig.add_subplot(grid[2, 0]), "entry_mm", "side", sides),
+        (fig.add_subplot(grid[2, 1]), "angle_deg", "side", sides),
+    ]
+    for ax, col, by, keys in panels:
+        _box_panel(ax, ins, col, by, keys, evals)
+    handles = [Patch(facecolor=EVAL_COLOURS[j % len(EVAL_COLOURS)], label=e) for j, e in enumerate(evals)]
+    handles += [
+        Line2D([], [], color="black", lw=1.5, label="median"),
+        Line2D([], [], ls="none", marker="o", ms=4, mfc="none", mec="black", label="beyond 1.5 IQR"),
+    ]
+    _legend_outside(panels[0][0], handles=handles, title="evaluation")
+    fig.tight_layout()
+    for ax, *_ in panels:
+        _spread_tick_labels(fig, ax)
+    return fig
+
+
+def _box_panel(ax, ins: pd.DataFrame, col: str, by: str, keys: list[str], evals: list[str]) -> None:
+    """Boxes of ``col`` per key of ``by`` (grouped, one per evaluation), n over each box."""
+    from matplotlib.transforms import blended_transform_factory
+
+    w = 0.8 / len(evals)
+    top = blended_transform_factory(ax.transData, ax.transAxes)
+    values = ins[col].dropna()
+    hi = float(values.max()) if len(values) else 1.0
+    for j, e in enumerate(evals):
+        colour = EVAL_COLOURS[j % len(EVAL_COLOURS)]
+        part = ins[ins["eval"] == e]
+        pos, data = [], []
+        for i, key in enumerate(keys):
+            x = part.loc[part[by] == key, col].dropna().to_numpy()
+            p = i + (j - (len(evals) - 1) / 2) * w
+            ax.text(
+                p,
+                0.985,
+                f"n={len(x)}",
+                transform=top,
+                rotation=90 if len(evals) > 1 else 0,
+                ha="center",
+                va="top",
+                fontsize=7,
+                gid="box-n",
+            )
+            if len(x):
+                pos.append(p)
+                data.append(x)
+        if data:
+            ax.boxplot(
+                data,
+                positions=pos,
+                widths=0.8 * w,
+                patch_artist=True,
+                manage_ticks=False,
+                boxprops={"facecolor": colour},
+                medianprops={"color": "black", "lw": 1.5},
+                flierprops={"marker": "o", "markersize": 3, "markerfacecolor": "none", "markeredgecolor": colour},
+            )
+    ax.set_xticks(range(len(keys)), keys, fontsize=9)
+    ax.set_xlim(-0.5, len(keys) - 0.5)
+    ax.set_ylim(min(0.0, float(values.min()) if len(values) else 0.0), hi * (1.45 if len(evals) > 1 else 1.2) + 0.1)
+    ax.set_xlabel("vertebral level" if by == "level" else "side")
+    ax.set_ylabel(BOX_METRICS[col])
+    ax.set_title(f"{BOX_METRICS[col]} by {by}", fontsize=10)
+
+
 def write_report(paths: list[str], out_dir: str) -> Path:
+    """``report.md`` and its PNGs in ``out_dir`` from the evaluation tables ``paths``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -94,14 +247,7 @@ def write_report(paths: list[str], out_dir: str) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     df = load(paths)
     summ = summary(df)
-    colours = {"A": "#2ca02c", "B": "#98df8a", "C": "#ffbb78", "D": "#ff7f0e", "E": "#d62728"}
-    fig, ax = plt.subplots(figsize=(1.2 + 1.4 * len(summ), 3.2), dpi=110)
-    summ[[f"% {g}" for g in GRADES]].rename(columns=lambda c: c[2:]).plot.bar(
-        ax=ax, color=[colours[g] for g in GRADES], rot=0
-    )
-    ax.set_ylabel("% of rollouts")
-    ax.set_title("Gertzbein-Robbins grades")
-    fig.tight_layout()
+    fig = grades_figure(summ)
     fig.savefig(out / "grades.png")
     plt.close(fig)
     lines = [
@@ -118,31 +264,20 @@ def write_report(paths: list[str], out_dir: str) -> Path:
     ]
     for name, part in df.groupby("eval", sort=False):
         lv = grades_by_level(part)
-        fig, ax = plt.subplots(figsize=(max(4, 0.5 * len(lv) + 1.5), 3.2), dpi=110)
-        lv.plot.bar(stacked=True, ax=ax, color=[colours[g] for g in GRADES], rot=0, width=0.8)
-        ax.set_ylabel("% of rollouts")
-        ax.set_title(f"{name}: grades per level")
-        ax.legend(ncol=5, fontsize=7)
-        fig.tight_layout()
+        fig = levels_figure(name, lv)
         fig.savefig(out / f"levels-{name}.png")
         plt.close(fig)
-        lines += [f"## {name}: grades per level (%)", "", markdown(lv, 1), "", f"![levels](levels-{name}.png)", ""]
+        lines += [
+            f"## {name}: grades per level (n rollouts, %)",
+            "",
+            markdown(lv, 1),
+            "",
+            f"![levels](levels-{name}.png)",
+            "",
+        ]
     ins = df[df.inserted]
     if len(ins):
-        fig, axs = plt.subplots(2, 2, figsize=(10, 6), dpi=110)
-        for j, col in enumerate(("entry_mm", "angle_deg")):
-            for i, by in enumerate(("level", "side")):
-                ax = axs[i, j]
-                keys = [k for k in (PROCEDURE_LEVELS if by == "level" else ("left", "right")) if k in set(ins[by])]
-                evals = list(dict.fromkeys(ins["eval"]))
-                data = [
-                    ins.loc[(ins[by] == k) & (ins["eval"] == e), col].dropna().to_numpy() for k in keys for e in evals
-                ]
-                labels = [k if len(evals) == 1 else f"{k}\n{e}" for k in keys for e in evals]
-                ax.boxplot(data, tick_labels=labels)
-                ax.tick_params(axis="x", labelsize=6 if len(evals) > 1 else 9)
-                ax.set_title(f"{col} by {by}")
-        fig.tight_layout()
+        fig = entry_angle_figure(ins)
         fig.savefig(out / "entry_angle.png")
         plt.close(fig)
         lines += [
