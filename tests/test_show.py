@@ -161,7 +161,7 @@ def test_episode_figure_letters_scale_and_legend(tiny_episode):
             to_hex(rgba) for h in fig.legends[0].legend_handles for rgba in (*h.get_facecolors(), *h.get_edgecolors())
         }
         assert colours == legend_colours, f"Expected the legend's colours {legend_colours}. Got {colours} drawn."
-        assert "isocentre" in fig._suptitle.get_text()
+        assert "isocentre" in fig.get_suptitle()
         _legend_clear_of_axes(fig)
     finally:
         plt.close(fig)
