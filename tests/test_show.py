@@ -185,9 +185,9 @@ def test_plan_figure_letters_scale_and_legend(tiny_store):
             (image,) = ax.images
             x0, x1, _, _ = image.get_extent()
             mm_per_px = (x1 - x0) / image.get_array().shape[1]
-            assert mm_per_px == pytest.approx(PIXEL_MM, rel=0.01)
+            assert mm_per_px == pytest.approx(PIXEL_MM)
             assert text.get_text() == "20 mm" and np.ptp(bar.get_xdata()) / mm_per_px == pytest.approx(
-                scale_bar_px(20.0, mm_per_px)
+                80.0  # 20 mm / 0.25 mm per pixel
             )
         texts = _legend_texts(fig)
         lines = [ln for ax in fig.axes for ln in ax.get_lines() if ln.get_gid() != "scale-bar"]

@@ -317,12 +317,14 @@ def plan_plot(store, subject: str, level: str):
     if not any(r["length_mm"] > 0 for r in rows):
         raise XspineError(f"{subject}/{level}: nothing to draw ({rows[0]['reason']}).")
     fig, axes = plt.subplots(1, 3, figsize=(15, 6.2), dpi=110)
-    ext = [-HALF_MM, HALF_MM, -HALF_MM, HALF_MM]
+    ext = [-HALF_MM, HALF_MM, -HALF_MM, HALF_MM]  # the outer samples' centres (contour's extent)
+    edge = HALF_MM + PIXEL_MM / 2
+    pixels = [-edge, edge, -edge, edge]  # their outer edges (imshow's extent): PIXEL_MM per image pixel
     seen: set = set()
     bar_mm = nice_length_mm(2 * HALF_MM)
     for ax, (title, c, u, v, en_face) in zip(axes, plan_views(rows, pose)):
         img = _plane_sample(ct, affine, c, u, v, order=1)
-        ax.imshow(img, cmap="gray", vmin=-300, vmax=1300, extent=ext)
+        ax.imshow(img, cmap="gray", vmin=-300, vmax=1300, extent=pixels)
         ax.contour(
             np.flipud(_plane_sample(mask, affine, c, u, v, order=1)),
             levels=[0.5],
