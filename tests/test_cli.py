@@ -159,3 +159,17 @@ def test_an_unknown_episode_id_is_unquoted_and_suggests_one(tiny_store, tmp_path
     r = runner.invoke(app, ["show", "tiny-01/L1/left/9", "--store", str(tiny_store), "--out", str(tmp_path / "e.png")])
     assert r.exit_code == 1 and "Got 'tiny-01/L1/left/9' instead. Did you mean 'tiny-01/L1/left/0'?" in r.output
     assert not r.output.startswith("error: '")
+
+
+def test_status_lists_stages_in_order_and_the_splits_rows(tiny_store):
+    r = runner.invoke(app, ["status", "--store", str(tiny_store)])
+    assert r.exit_code == 0, r.output
+    firsts = [line.split(":")[0] for line in r.output.splitlines() if not line.startswith((" ", "last", "objects"))]
+    assert firsts[:5] == ["import", "ssm", "plan", "episodes", "splits"], r.output
+    assert "splits: 2 rows in splits (train" in r.output and "0 planned" not in r.output.split("splits:")[1]
+
+
+def test_a_build_without_a_terminal_prints_a_line_per_unit(tmp_path):
+    r = runner.invoke(app, ["build", *TINY, "--store", str(tmp_path / "s"), "--workers", "1", "--until", "import"])
+    assert r.exit_code == 0, r.output
+    assert "  import 1/2 built tiny-01" in r.output and "  import 2/2 built tiny-02" in r.output

@@ -64,6 +64,8 @@ def build(
     from .pipeline import build as run_build
 
     bar = {}
+    lines = not sys.stderr.isatty()  # no progress bar: one line per finished unit instead, with a running count
+    counts: dict[str, list[int]] = {}
 
     def on_plan(plan, stage):
         units = plan.of(stage)
@@ -83,14 +85,21 @@ def build(
         if "bar" in bar:
             bar.pop("bar").close()
         todo = plan.count(stage, "build")
-        if todo and not dry_run:
+        counts[stage] = [0, todo]
+        if todo and not dry_run and not lines:
             bar["bar"] = tqdm(total=todo, desc=f"building {stage}", unit="unit", file=sys.stderr, disable=None)
 
     def on_done(u):
         if "bar" in bar:
             bar["bar"].update(1)
+        if lines:
+            c = counts.setdefault(u.stage, [0, 0])
+            c[0] += 1
+            typer.echo(f"  {u.stage} {c[0]}/{c[1]} {u.status} {u.name} ({u.seconds:.1f} s)")
         if u.status == "failed":
             _report_failure(u)
+
+    from .executor import Interrupted
 
     try:
         res = run_build(
@@ -105,6 +114,14 @@ def build(
             on_plan=on_plan,
             on_done=on_done,
         )
+    except Interrupted as e:
+        typer.secho(
+            f"error: build interrupted ({e}): the units finished so far are published and kept; "
+            "tables were not rewritten. Run the build again to continue.",
+            fg="red",
+            err=True,
+        )
+        raise typer.Exit(128 + e.signum) from None
     finally:
         if "bar" in bar:
             bar["bar"].close()
@@ -140,6 +157,11 @@ def status(store: str = STORE_OPT):
             f"manifest {last['manifest']}, pipeline {last['pipeline']}"
         )
     for stage, v in s["stages"].items():
+        if "rows" in v:  # a stage without units (splits)
+            rows = ", ".join(f"{n} rows in {t}" for t, n in v["rows"].items())
+            shares = ", ".join(f"{k} {n}" for k, n in v.get("splits", {}).items())
+            typer.echo(f"{stage}: {rows}" + (f" ({shares})" if shares else ""))
+            continue
         typer.echo(f"{stage}: {v['planned']} planned, {v['built']} built, {v['missing']} missing, {v['failed']} failed")
         for f in v["failures"]:
             typer.echo(
@@ -147,6 +169,11 @@ def status(store: str = STORE_OPT):
             )
     typer.echo("objects: " + (", ".join(f"{k} {n}" for k, n in s["objects"].items()) or "none"))
     typer.echo("tables: " + (", ".join(f"{k} {n} rows" for k, n in s["tables"].items()) or "none"))
+    if s["untabled"]:
+        typer.echo(
+            "published but in no table yet (an interrupted build; the next build takes them up): "
+            + ", ".join(f"{k} {n}" for k, n in s["untabled"].items())
+        )
 
 
 @app.command()

@@ -18,6 +18,8 @@ import concurrent.futures as cf
 import contextlib
 import multiprocessing as mp
 import os
+import signal
+import threading
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol
@@ -90,8 +92,56 @@ class LocalPoolExecutor:
                 except cf.process.BrokenProcessPool:
                     return
                 yield futures[fut], result
+        except BaseException:  # interrupted (a signal, Ctrl-C): stop the workers rather than wait for their tasks
+            _terminate_workers(pool)
+            raise
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _terminate_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Terminate a pool's worker processes, so that an interrupted build leaves none computing.
+
+    concurrent.futures has no public way to do this before Python 3.14
+    (``terminate_workers``); its ``_processes`` map is what that method uses.
+    A task that dies this way has published nothing: objects appear by rename
+    or marker only once complete."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        with contextlib.suppress(Exception):
+            proc.join(timeout=5)
+
+
+class Interrupted(KeyboardInterrupt):
+    """A build stopped by a signal (SIGINT, SIGTERM, SIGHUP); ``signum`` names it."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def interruptible() -> Iterator[None]:
+    """While inside, SIGTERM and SIGHUP (and SIGINT) raise ``Interrupted`` in the main thread, as
+    Ctrl-C raises KeyboardInterrupt: the build unwinds, its pool's workers are terminated, its lock
+    is released and the process exits. Without this SIGTERM kills the driver at once and leaves its
+    workers and multiprocessing's resource tracker running. Elsewhere than the main thread: no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    names = [s for s in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, s)]
+    old = {s: signal.signal(getattr(signal, s), handler) for s in names}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(getattr(signal, s), h)
 
 
 def make_executor(workers: int | None, n_tasks: int) -> Executor:

@@ -23,7 +23,7 @@ from . import __version__, stages
 from .anatomy.levels import ALL_LEVELS
 from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, StoreError, XspineError, closest
-from .executor import Executor, check_scheduler, executors
+from .executor import Executor, check_scheduler, executors, interruptible
 from .manifest import Manifest, SubjectInput, read_manifest
 from .stages.base import BuildPlan, Unit
 from .store import Store
@@ -329,7 +329,7 @@ def build(
             if on_plan:
                 on_plan(plan, stage)
         return BuildResult(plan, None, {})
-    with store.lock(wait_s), executors(workers, scheduler) as executor:
+    with interruptible(), store.lock(wait_s), executors(workers, scheduler) as executor:
         cache = DigestCache(store.read_cache("file-digests"))
         plan = BuildPlan(man, pipe, names, [])
         for stage in names:
@@ -346,16 +346,30 @@ def build(
     return BuildResult(plan, record, tables)
 
 
+def _in_stage_order(d: dict) -> dict:
+    """``d`` (keyed by stage) in pipeline order; names no stage has last, sorted."""
+    order = {name: i for i, name in enumerate(stages.NAMES)}
+    return dict(sorted(d.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])))
+
+
 def store_status(store: Store) -> dict:
-    """Per stage: what the last build planned, what is present now, what failed."""
+    """Per stage, in pipeline order: what the last build planned, what is present now, what failed;
+    for a stage without units (splits), its tables' rows; and the published objects that no table
+    names yet (left by an interrupted build: the next build takes them up)."""
     records = store.build_records()
     last = store.read_json(records[-1]) if records else None
-    out = {"builds": len(records), "last": None, "stages": {}, "tables": {}, "objects": {}}
+    out = {"builds": len(records), "last": None, "stages": {}, "tables": {}, "objects": {}, "untabled": {}}
+    tables = {name: store.read_table(name) for name in store.table_names()}
+    in_tables: set[tuple[str, str]] = set()
+    for name, t in tables.items():
+        out["tables"][name] = t.num_rows if isinstance(t, pa.Table) else 0
+        if isinstance(t, pa.Table) and "key" in t.column_names:
+            in_tables.update((stages.stage_of_table(name), k) for k in t.column("key").to_pylist())
     for ref in store.iter_objects():
         out["objects"][ref.stage] = out["objects"].get(ref.stage, 0) + 1
-    for name in store.table_names():
-        t = store.read_table(name)
-        out["tables"][name] = t.num_rows if isinstance(t, pa.Table) else 0
+        if (ref.stage, ref.key) not in in_tables:
+            out["untabled"][ref.stage] = out["untabled"].get(ref.stage, 0) + 1
+    out["objects"], out["untabled"] = _in_stage_order(out["objects"]), _in_stage_order(out["untabled"])
     if last:
         out["last"] = {
             "started": last["started"],
@@ -363,16 +377,24 @@ def store_status(store: Store) -> dict:
             "manifest": last["manifest"],
             "pipeline": last["pipeline"]["source"],
         }
-        for stage, s in last["stages"].items():
+        for stage, s in _in_stage_order(last["stages"]).items():
             keys = [e["key"] for e in s["reused"] + s["built"]]
             present = sum(1 for k in keys if store.has(stage, k))
-            out["stages"][stage] = {
+            entry = {
                 "planned": s["planned"],
                 "built": present,
                 "missing": len(keys) - present,
                 "failed": len(s["failed"]),
                 "failures": s["failed"],
             }
+            mod = stages.get(stage) if stage in stages.NAMES else None
+            if mod is not None and hasattr(mod, "fill"):  # no units: what it wrote
+                entry["rows"] = {name: out["tables"].get(name, 0) for name in mod.SCHEMAS}
+                split = tables.get("splits")
+                if isinstance(split, pa.Table) and "split" in split.column_names:
+                    values = split.column("split").to_pylist()
+                    entry["splits"] = {k: values.count(k) for k in ("train", "val", "test")}
+            out["stages"][stage] = entry
     return out
 
 
