@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import zarr
 
 from xspine_data.errors import StoreLockedError
 from xspine_data.stages import schemas
@@ -196,3 +197,33 @@ def test_store_root_that_is_a_file_is_refused(tmp_path):
         Store(tmp_path / "f")
     with pytest.raises(StoreError, match="fsspec URL"):
         Store("nosuchproto://bucket/x")
+
+
+@pytest.mark.parametrize("where", ["local", "memory"])
+def test_both_backends_keep_one_publishing_protocol(tmp_path, where):
+    """Two attempts at one key: the first commit publishes, the second loses and leaves nothing behind;
+    the capability flags say which mechanism each uses (rename, or an exclusive-create marker)."""
+    import uuid
+
+    from xspine_data.store.backends import LocalFS, ObjectFS, open_backend
+
+    root = str(tmp_path / "s") if where == "local" else f"memory://xspine-{uuid.uuid4().hex[:8]}"
+    b = open_backend(root)
+    assert isinstance(b, LocalFS if where == "local" else ObjectFS)
+    assert (b.atomic_rename, b.file_locks) == ((True, True) if where == "local" else (False, False))
+    assert b.exclusive_create
+    st = Store(root)
+    final = st.object_path("import", KEY)
+    copies = []
+    for value in (1, 2):
+        target = b.attempt_path(final, KEY)
+        zarr.open_group(b.url(target), mode="w", zarr_format=3).attrs["v"] = value
+        copies.append(b.commit(final, target, "digest"))
+    assert copies == [True, False] and b.published(final)
+    assert zarr.open_group(b.url(b.data_path(final)), mode="r").attrs["v"] == 1  # the first attempt won
+    names = b.names(str(Path(final).parent) if where == "local" else final.rsplit("/", 1)[0])
+    assert [b.published_key(n, lambda k: final) for n in names if b.published_key(n, lambda k: final)] == [KEY]
+    attempts = [n for n in names if b.attempt_of(n)]  # the loser's copy is gone; an object store keeps the winner's
+    assert len(attempts) == (0 if where == "local" else 1)
+    b.unpublish(final)
+    assert not b.published(final)

@@ -122,7 +122,7 @@ def execute(
     todo = [u for u in plan.units if u.status == "build" and (stage is None or u.stage == stage)]
     if not todo:
         return
-    root = store.base if store.local else store.root  # absolute: workers need not share the driver's cwd
+    root = store.address  # absolute or a URL: workers need not share the driver's cwd
     tasks = [
         (u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root, _code(u.stage)) for u in todo
     ]

@@ -196,11 +196,9 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
         "n_insertion": counts[2],
         **{f"{v}_{k}": _offset(offsets[v], k) for v in ("ap", "lat") for k in ("axis", "angle_deg", "shift_mm")},
     }
-    import zarr
-
     chunk = (min(CHUNK_STEPS, ep.steps), len(names), h, w)
     arrays = {
-        "images": (images, chunk, {"compressor": zarr.codecs.ZstdCodec(level=5)}),
+        "images": (images, chunk, {"codec": "frames"}),  # store.codecs: zstd whose window spans frames
         "actions": (actions, None),
         "poses": (poses, None),
         "phase": (phase, None),
