@@ -9,7 +9,7 @@ Builds, with the default pipeline (0.5 mm import, 8-member phantom atlas),
    accepted trajectory's 2 mm cylinder is checked densely against the voxel
    mask (``geometry.voxels``), independently of the mesh and of fcl;
 2. the real example CT (T1-L3): share accepted, wall distances and the
-   planned transverse / sagittal angles per level beside REFERENCE.md.
+   planned transverse / sagittal angles per level beside the published morphometry (anatomy/morphometry.py).
 
 Timings (SSM build per level, planning per vertebra) come from the build
 records. Writes benchmarks/out/plan.json and prints Markdown tables.

@@ -55,7 +55,7 @@ def test_import_real_ct(example_ct, tmp_path):
 def test_plan_a_real_vertebra(example_ct, tmp_path):
     """T8 of the real CT, planned with a small phantom atlas at the CI resolution:
     both pedicles accepted, angles in the range of adult morphometry
-    (REFERENCE.md: T8 transverse 9 deg, sagittal 12 deg), isthmus width of a
+    (published T8 morphometry: transverse 9 deg, sagittal 12 deg), isthmus width of a
     mid-thoracic pedicle (4-9 mm)."""
     manifest = write_manifest(
         tmp_path / "m.csv",

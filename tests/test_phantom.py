@@ -81,7 +81,8 @@ def _run_length(values, step):
 
 
 def test_body_sizes_match_morphometry(fine_phantom):
-    """Body width, depth and height measured on the mask against REFERENCE.md's table
+    """Body width, depth and height measured on the mask against the published morphometry
+    (xspine_data/anatomy/morphometry.py)
     (phantoms vary each size by about +-10 % per subject)."""
     q, lv = _local(fine_phantom, "L2")
     m = morphometry("L2")
@@ -106,7 +107,7 @@ def test_pedicle_truth_matches_the_mask(levels):
     """Measured on the voxel mask, independently of how the phantom was built:
     the recorded isthmus width is the bone's width across the axis there, and
     the narrowest nearby; the entry lies on the posterior cortex; the target
-    is inside the body; widths and angles are near REFERENCE.md's table."""
+    is inside the body; widths and angles are near the published morphometry."""
     ph = make_phantom(PhantomSpec(seed=5, levels=levels, inplane_mm=0.5, slice_mm=0.5, fov_mm=100.0))
     for level in levels:
         label = LABEL_MAPS["v2"][level]

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from xspine_model.ensemble import TemporalEnsembler, harden, offline
@@ -131,6 +132,11 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
         "post_insertion_updates",
     }
     assert cols <= set(df.columns) and len(df) == 2 and str(df["grade"].dtype) == "category"
+    assert list(df.grade.cat.categories) == list("ABCDE") and df.level.cat.ordered
+    meta = pq.read_schema(out).metadata
+    store_generation = pq.read_schema(Path(tiny_store) / "manifests" / "trajectories.parquet").metadata
+    assert meta[b"xspine.store"].decode() == str(tiny_store)
+    assert meta[b"xspine.generation"] == store_generation[b"xspine.generation"]
     r = runner.invoke(
         app,
         ["eval", "--store", str(tiny_store), "--policy", "act", "--split", "all", "--out", str(tmp_path / "x.parquet")],

@@ -227,3 +227,37 @@ def test_both_backends_keep_one_publishing_protocol(tmp_path, where):
     assert len(attempts) == (0 if where == "local" else 1)
     b.unpublish(final)
     assert not b.published(final)
+
+
+def test_every_column_is_documented_and_the_docs_hold_them_all():
+    from xspine_data.store.tables import columns_markdown
+    from xspine_model.evaluate import EVAL_SCHEMA
+
+    every = {**schemas(), "eval": EVAL_SCHEMA}
+    for name, schema in every.items():
+        for f in schema:
+            assert (f.metadata or {}).get(b"doc"), (name, f.name)
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "tables.md").read_text()
+    assert columns_markdown(every) in docs  # regenerate the Column reference when a schema changes
+
+
+def test_levels_and_grades_are_categoricals_with_every_value_in_order(tmp_path):
+    import pandas as pd
+
+    from xspine_data.anatomy.levels import ALL_LEVELS
+    from xspine_model.evaluate import EVAL_SCHEMA
+
+    row = {f.name: None for f in schemas()["vertebrae"]}
+    row.update(subject="s", dataset="d", level="L1", label=31, key="k", stale=False, split="")
+    rows = [row, dict(row, level="T4")]
+    pq.write_table(to_table(schemas()["vertebrae"], rows), tmp_path / "v.parquet")
+    v = pd.read_parquet(tmp_path / "v.parquet")
+    assert list(v.level.cat.categories) == list(ALL_LEVELS) and v.level.cat.ordered
+    assert list(v.sort_values("level").level) == ["T4", "L1"]  # anatomical, not alphabetical
+    e = {f.name: None for f in EVAL_SCHEMA}
+    pq.write_table(to_table(EVAL_SCHEMA, [dict(e, grade="B", level="L2")]), tmp_path / "e.parquet")
+    g = pd.read_parquet(tmp_path / "e.parquet").grade
+    assert list(g.cat.categories) == ["A", "B", "C", "D", "E"]
+    assert g.value_counts().to_dict() == {"A": 0, "B": 1, "C": 0, "D": 0, "E": 0}
+    with pytest.raises(ValueError, match="Expected grade in"):
+        to_table(EVAL_SCHEMA, [dict(e, grade="F")])

@@ -1,6 +1,6 @@
 """Expert cannula motion and the study's 11-D actions.
 
-Frames and units: poses are (4, 4) cannula -> world RAS+ mm (DESIGN.md:
+Frames and units: poses are (4, 4) cannula -> world RAS+ mm (docs/episodes.md:
 origin at the tip, +z along the shaft in the insertion direction).
 
 Motion (one episode, T poses): from an initial pose near the vertebra,
@@ -17,7 +17,7 @@ The T - 1 moves are shared among the phases in proportion to their path
 s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 (zero velocity and acceleration at
 both ends). ``poses[T - 1]`` is the planned final pose (tip at the target).
 
-Actions (PAPER.md), one per pose; action t moves ``poses[t]`` to
+Actions (as in the study), one per pose; action t moves ``poses[t]`` to
 ``poses[t + 1]`` and the last one is a stop (no motion):
 
     [dp (3) mm, dw (3) rad, dd (1) mm, phase one-hot (3), side (1)]

@@ -9,7 +9,7 @@ in the world it was trained in. Each rollout's generator is seeded from
 (seed, trajectory, repeat): its view offsets and start do not depend on the
 policy, so policies are compared on identical cases.
 
-The table (DESIGN.md "Evaluation table"), one row per rollout: run,
+The table (docs/tables.md, "Evaluation table"), one row per rollout: run,
 checkpoint digest, policy, split, subject, dataset, level, side,
 trajectory, repeat, init, inputs (views), seed, grade, acceptable,
 breach_mm, breach direction, extra_pedicular, inserted, entry_mm,
@@ -36,8 +36,9 @@ from xspine_data.errors import ConfigError, InputError, closest
 from xspine_data.geometry.corridor import BoneSurface
 from xspine_data.scenes import vertebra_frame
 from xspine_data.store import Store
+from xspine_data.store.tables import CAT, LEVEL, Categories, table_schema, to_table
 
-from .grading import grade
+from .grading import GRADES, grade
 from .policy import KINDS
 from .rollout import ExpertPolicy, NoisyExpert, rollout
 
@@ -288,7 +289,7 @@ def evaluate(
             }
         )
         if out:
-            write_table(result, out, params)
+            write_table(result, out, params, store)
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -312,45 +313,57 @@ def _resumed(path: str, params: dict) -> list[dict]:
     return t.to_pylist()
 
 
-_cat = pa.dictionary(pa.int32(), pa.string())
-EVAL_SCHEMA = pa.schema(
+_cat = CAT
+EVAL_SCHEMA = table_schema(
+    "eval",
     [
-        ("run", _cat),
-        ("checkpoint_digest", pa.string()),
-        ("policy", _cat),
-        ("split", _cat),
-        ("subject", _cat),
-        ("dataset", _cat),
-        ("level", _cat),
-        ("side", _cat),
-        ("trajectory", pa.string()),
-        ("repeat", pa.int32()),
-        ("init", _cat),
-        ("inputs", _cat),
-        ("seed", pa.uint64()),
-        ("grade", _cat),
-        ("acceptable", pa.bool_()),
-        ("breach_mm", pa.float64()),
-        ("breach_direction", _cat),
-        ("extra_pedicular", pa.bool_()),
-        ("inserted", pa.bool_()),
-        ("entry_mm", pa.float64()),
-        ("angle_deg", pa.float64()),
-        ("depth_mm", pa.float64()),
-        ("steps", pa.int32()),
-        ("max_steps", pa.int32()),
-        ("phase_reached", _cat),
-        ("post_insertion_updates", pa.int32()),
-        ("reached_depth", pa.bool_()),
-        ("seconds", pa.float64()),
-    ]
+        ("run", _cat, "run folder name (or the reference policy's name)"),
+        ("checkpoint_digest", pa.string(), 'digest of the training data of the checkpoint ("" for reference policies)'),
+        ("policy", _cat, "act | landmarks | expert | noisy-expert:K"),
+        ("split", _cat, "split the trajectory belongs to"),
+        ("subject", _cat, "subject id (the manifest's)"),
+        ("dataset", _cat, "dataset name (the manifest's)"),
+        ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+        ("side", _cat, "left | right (patient)"),
+        ("trajectory", pa.string(), "trajectory id: subject/level/side"),
+        ("repeat", pa.int32(), "case index of the trajectory (or the stored episode's repeat, with replay)"),
+        ("init", _cat, "start: random | center | replay"),
+        ("inputs", _cat, "views the policy saw, comma-separated"),
+        ("seed", pa.uint64(), "seed of the case's generator (view offsets, start)"),
+        ("grade", Categories(GRADES), "Gertzbein-Robbins grade A-E, a categorical with all five"),
+        ("acceptable", pa.bool_(), "grade A or B"),
+        ("breach_mm", pa.float64(), "how far the cannula leaves the bone (Gertzbein-Robbins distance), mm"),
+        (
+            "breach_direction",
+            _cat,
+            'of the worst breach: medial | lateral | anterior | posterior | superior | inferior ("" without one)',
+        ),
+        ("extra_pedicular", pa.bool_(), "the cannula left the pedicle (passed outside it)"),
+        ("inserted", pa.bool_(), "the cannula entered the bone"),
+        ("entry_mm", pa.float64(), "entry on the bone surface vs the planned entry, mm (nan if never entered)"),
+        ("angle_deg", pa.float64(), "angle between the final shaft and the planned axis, degrees"),
+        ("depth_mm", pa.float64(), "tip depth past the entry, mm"),
+        ("steps", pa.int32(), "steps the rollout used"),
+        ("max_steps", pa.int32(), "its step budget"),
+        ("phase_reached", _cat, "furthest phase the executed actions reached: navigation | orientation | insertion"),
+        ("post_insertion_updates", pa.int32(), "translation or rotation updates after insertion began"),
+        ("reached_depth", pa.bool_(), "the insertion reached the planned depth"),
+        ("seconds", pa.float64(), "wall time of the rollout and its grading, seconds"),
+    ],
+    "one row per graded rollout (xspine-model eval)",
 )
 
 
-def write_table(rows: list[dict], path: str, params: dict) -> None:
-    """The evaluation table (``EVAL_SCHEMA``; the eval's params in the metadata), replaced atomically."""
-    t = pa.Table.from_pylist(rows, schema=EVAL_SCHEMA)
-    t = t.replace_schema_metadata({b"xspine.table": b"eval", b"xspine.params": json.dumps(params).encode()})
+def write_table(rows: list[dict], path: str, params: dict, store: Store | None = None) -> None:
+    """The evaluation table (``EVAL_SCHEMA``), replaced atomically. Its metadata holds the eval's
+    params and, with ``store``, the store's root and the generation of the manifests it read."""
+    t = to_table(EVAL_SCHEMA, rows)
+    meta = {**t.schema.metadata, b"xspine.params": json.dumps(params).encode()}
+    if store is not None:
+        trajectories = store.read_table("trajectories")
+        generation = (trajectories.schema.metadata or {}).get(b"xspine.generation", b"") if trajectories else b""
+        meta.update({b"xspine.store": store.root.encode(), b"xspine.generation": generation})
+    t = t.replace_schema_metadata(meta)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp")

@@ -1,6 +1,6 @@
 """The cannula as an exact solid cylinder: chord length of each ray through it.
 
-Cannula frame (DESIGN.md): origin at the tip, +z along the shaft in the
+Cannula frame (docs/episodes.md): origin at the tip, +z along the shaft in the
 insertion direction; the shaft runs from the tip back to z = -length.
 For a ray x(t) = s + t d (unit d), the chord is the length of
 {t : |x_perp(t)| <= r and -length <= x_z(t) <= 0}: the intersection of the
@@ -17,7 +17,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class CannulaSpec:
-    """outer_diameter_mm : 11G = 3.05 mm (REFERENCE.md); length_mm : 140 (the study)."""
+    """outer_diameter_mm : 11G = 3.05 mm (the Stubs gauge); length_mm : 140 (the study)."""
 
     outer_diameter_mm: float = 3.05
     length_mm: float = 140.0

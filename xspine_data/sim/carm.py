@@ -8,7 +8,7 @@ have the isocentre at the vertebra, the head at the top (rows run
 caudally) and show the scene as seen from the source: on AP the patient's
 right on the image's right (the view of a prone patient's back, as the
 C-arm monitor shows it), on LAT anterior on the left.
-Geometry follows a clinical C-arm (REFERENCE.md): 1020 mm source to
+Geometry follows a clinical C-arm (docs/simulator.md): 1020 mm source to
 detector, 530 mm source to isocentre. Per-episode offsets rotate each view
 about a random axis by up to ``max_rotation_deg`` and move its isocentre by
 up to ``max_shift_mm`` per axis.

@@ -44,7 +44,7 @@ from ..motion import (
 )
 from ..sim.quantise import IMAGE_SCALE, quantise
 from ..store.hashing import DigestCache, artifact_key
-from ..store.tables import CAT, XYZ, table_schema
+from ..store.tables import CAT, LEVEL, XYZ, table_schema
 from .base import BuildPlan, Unit, mark_cached
 
 NAME = "episodes"
@@ -54,34 +54,34 @@ SCHEMAS = {
     "episodes": table_schema(
         "episodes",
         [
-            ("episode", pa.string()),  # id: subject/level/side/repeat
-            ("subject", CAT),
-            ("dataset", CAT),
-            ("level", CAT),
-            ("side", CAT),
-            ("trajectory", pa.string()),
-            ("repeat", pa.int32()),
-            ("seed", pa.uint64()),  # of the episode's generator (from its key)
-            ("steps", pa.int32()),  # T
-            ("image_px", pa.int32()),
-            ("views", pa.string()),  # comma-separated, the order of images' second axis
-            ("key", pa.string()),  # the episode object
-            ("plan_key", pa.string()),
-            ("import_key", pa.string()),
-            ("split", CAT),
-            ("init", CAT),  # random | center
-            ("init_distance_mm", pa.float64()),  # start tip -> planned entry
-            ("init_angle_deg", pa.float64()),  # start shaft vs planned axis
-            ("n_navigation", pa.int32()),  # moves per phase
-            ("n_orientation", pa.int32()),
-            ("n_insertion", pa.int32()),
-            ("ap_axis", XYZ),  # view offsets: rotation axis (unit), angle, isocentre shift (mm)
-            ("ap_angle_deg", pa.float64()),
-            ("ap_shift_mm", XYZ),
-            ("lat_axis", XYZ),
-            ("lat_angle_deg", pa.float64()),
-            ("lat_shift_mm", XYZ),
-            ("stale", pa.bool_()),
+            ("episode", pa.string(), "id: subject/level/side/repeat"),
+            ("subject", CAT, "subject id (the manifest's)"),
+            ("dataset", CAT, "dataset name (the manifest's)"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("side", CAT, "left | right (patient)"),
+            ("trajectory", pa.string(), "trajectory id: subject/level/side"),
+            ("repeat", pa.int32(), "episode repeat index of the trajectory (0, 1, ...)"),
+            ("seed", pa.uint64(), "of the episode's generator (from its key)"),
+            ("steps", pa.int32(), "T"),
+            ("image_px", pa.int32(), "image size, pixels (square)"),
+            ("views", pa.string(), "comma-separated, the order of images' second axis"),
+            ("key", pa.string(), "the episode object"),
+            ("plan_key", pa.string(), "key of the vertebra's plan object"),
+            ("import_key", pa.string(), "key of the subject's import object"),
+            ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
+            ("init", CAT, "random | center"),
+            ("init_distance_mm", pa.float64(), "start tip -> planned entry"),
+            ("init_angle_deg", pa.float64(), "start shaft vs planned axis"),
+            ("n_navigation", pa.int32(), "moves per phase"),
+            ("n_orientation", pa.int32(), "moves of the orientation phase"),
+            ("n_insertion", pa.int32(), "moves of the insertion phase"),
+            ("ap_axis", XYZ, "view offsets: rotation axis (unit), angle, isocentre shift (mm)"),
+            ("ap_angle_deg", pa.float64(), "AP view rotation offset, degrees"),
+            ("ap_shift_mm", XYZ, "AP view isocentre shift, mm"),
+            ("lat_axis", XYZ, "LAT view rotation axis (unit)"),
+            ("lat_angle_deg", pa.float64(), "LAT view rotation offset, degrees"),
+            ("lat_shift_mm", XYZ, "LAT view isocentre shift, mm"),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
         "one row per episode (stage episodes)",
     ),

@@ -34,7 +34,7 @@ from ..geometry.resample import Grid
 from ..manifest import SubjectInput
 from ..sim.materials import MATERIALS
 from ..store.hashing import CorruptFile, DigestCache, artifact_key
-from ..store.tables import CAT, XYZ, table_schema
+from ..store.tables import CAT, LEVEL, XYZ, table_schema
 from .base import BuildPlan, Unit, mark_cached
 
 NAME = "import"
@@ -44,50 +44,50 @@ SCHEMAS = {
     "subjects": table_schema(
         "subjects",
         [
-            ("subject", CAT),
-            ("dataset", CAT),
-            ("key", pa.string()),
-            ("source", pa.string()),  # "phantom:..." URI or "file"
-            ("ct_digest", pa.string()),
-            ("seg_digest", pa.string()),
-            ("label_map", CAT),
-            ("label_map_source", pa.string()),
-            ("source_shape", pa.list_(pa.int32(), 3)),
-            ("source_spacing_mm", XYZ),
-            ("source_orientation", pa.string()),  # axis codes of the input, e.g. "LPS"
-            ("shape", pa.list_(pa.int32(), 3)),
-            ("spacing_mm", pa.float64()),
-            ("origin_mm", XYZ),
-            ("levels", pa.list_(pa.string())),
-            ("n_vertebrae", pa.int32()),
-            ("tags", pa.string()),
-            ("notes", pa.string()),  # levels skipped and why
-            ("split", CAT),  # train | val | test, set by the splits stage ("" before it)
-            ("stale", pa.bool_()),  # kept from an earlier build because this one failed for the subject
+            ("subject", CAT, "subject id (the manifest's)"),
+            ("dataset", CAT, "dataset name (the manifest's)"),
+            ("key", pa.string(), "key of the subject's import object"),
+            ("source", pa.string(), '"phantom:..." URI or "file"'),
+            ("ct_digest", pa.string(), "sha256 of the CT file (or the phantom spec)"),
+            ("seg_digest", pa.string(), "sha256 of the segmentation file or folder"),
+            ("label_map", CAT, "label map the segmentation was read with: v2 | v1"),
+            ("label_map_source", pa.string(), "how the label map was decided: header, manifest or inferred"),
+            ("source_shape", pa.list_(pa.int32(), 3), "voxel grid of the input CT"),
+            ("source_spacing_mm", XYZ, "voxel spacing of the input CT, mm"),
+            ("source_orientation", pa.string(), 'axis codes of the input, e.g. "LPS"'),
+            ("shape", pa.list_(pa.int32(), 3), "voxel grid of the stored (cropped, isotropic) CT"),
+            ("spacing_mm", pa.float64(), "isotropic voxel spacing of the stored CT, mm"),
+            ("origin_mm", XYZ, "world RAS+ position of the stored CT's first voxel, mm"),
+            ("levels", pa.list_(pa.string()), "levels imported, cranial to caudal"),
+            ("n_vertebrae", pa.int32(), "number of vertebrae imported"),
+            ("tags", pa.string(), "the manifest's tags (e.g. fracture)"),
+            ("notes", pa.string(), "levels skipped and why"),
+            ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for the subject"),
         ],
         "one row per imported subject (stage import)",
     ),
     "vertebrae": table_schema(
         "vertebrae",
         [
-            ("subject", CAT),
-            ("dataset", CAT),
-            ("level", CAT),
-            ("label", pa.int32()),  # TotalSegmentator v2 id
-            ("key", pa.string()),  # the subject store holding its mesh
-            ("centroid_mm", XYZ),
-            ("bbox_min_mm", XYZ),
-            ("bbox_max_mm", XYZ),
-            ("volume_ml", pa.float64()),  # mask voxels x voxel volume
-            ("mesh_volume_ml", pa.float64()),
-            ("mesh_area_mm2", pa.float64()),
-            ("n_vertices", pa.int32()),
-            ("n_faces", pa.int32()),
-            ("watertight", pa.bool_()),
-            ("truncated", pa.bool_()),  # mask touches the input image's border
-            ("dropped_fragment_ml", pa.float64()),  # mask outside its largest component
-            ("split", CAT),  # train | val | test, set by the splits stage ("" before it)
-            ("stale", pa.bool_()),  # kept from an earlier build because this one failed for the subject
+            ("subject", CAT, "subject id (the manifest's)"),
+            ("dataset", CAT, "dataset name (the manifest's)"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("label", pa.int32(), "TotalSegmentator v2 id"),
+            ("key", pa.string(), "the subject store holding its mesh"),
+            ("centroid_mm", XYZ, "mask centroid, world RAS+ mm"),
+            ("bbox_min_mm", XYZ, "mask bounding box, lower corner, world RAS+ mm"),
+            ("bbox_max_mm", XYZ, "mask bounding box, upper corner, world RAS+ mm"),
+            ("volume_ml", pa.float64(), "mask voxels x voxel volume"),
+            ("mesh_volume_ml", pa.float64(), "volume enclosed by the mesh, ml"),
+            ("mesh_area_mm2", pa.float64(), "mesh surface area, mm^2"),
+            ("n_vertices", pa.int32(), "mesh vertices"),
+            ("n_faces", pa.int32(), "mesh triangles"),
+            ("watertight", pa.bool_(), "the mesh is closed"),
+            ("truncated", pa.bool_(), "mask touches the input image's border"),
+            ("dropped_fragment_ml", pa.float64(), "mask outside its largest component"),
+            ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for the subject"),
         ],
         "one row per imported vertebra, T1-L5 (stage import)",
     ),

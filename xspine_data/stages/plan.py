@@ -24,7 +24,7 @@ from ..errors import InputError
 from ..manifest import SubjectInput
 from ..planning import SIDES, SidePlan, plan_vertebra
 from ..store.hashing import DigestCache, artifact_key
-from ..store.tables import CAT, XYZ, table_schema
+from ..store.tables import CAT, LEVEL, XYZ, table_schema
 from . import import_ct
 from . import ssm as ssm_stage
 from .base import BuildPlan, Unit, mark_cached
@@ -36,41 +36,41 @@ SCHEMAS = {
     "trajectories": table_schema(
         "trajectories",
         [
-            ("subject", CAT),
-            ("dataset", CAT),
-            ("level", CAT),
-            ("side", CAT),  # left | right (patient)
-            ("trajectory", pa.string()),  # id: subject/level/side
-            ("key", pa.string()),  # the plan object
-            ("import_key", pa.string()),
-            ("ssm_key", pa.string()),
-            ("accepted", pa.bool_()),
-            ("reason", pa.string()),  # why not accepted ("" when accepted)
-            ("entry_mm", XYZ),  # on the bone surface
-            ("target_mm", XYZ),
-            ("direction", XYZ),  # unit, entry -> target
-            ("length_mm", pa.float64()),
-            ("mean_wall_mm", pa.float64()),  # clearance of the axis, from full docking to the target
-            ("min_wall_mm", pa.float64()),
-            ("dock_depth_mm", pa.float64()),  # entry -> where the 2 mm cylinder is fully in the bone
-            ("breach", pa.bool_()),  # the cylinder touches the surface after docking (python-fcl)
-            ("ssm_rmse_mm", pa.float64()),  # surface fit error of the level's SSM
-            ("n_candidates", pa.int32()),
-            ("n_valid", pa.int32()),  # candidates that passed the screen
-            ("offset_mm", pa.float64()),  # chosen entry offset from the propagated one
-            ("tilt_deg", pa.float64()),
-            ("transverse_deg", pa.float64()),  # medial angle in the vertebra frame
-            ("sagittal_deg", pa.float64()),  # caudal angle in the vertebra frame
-            ("reference_entry_mm", XYZ),  # propagated from the atlas, before the search
-            ("reference_target_mm", XYZ),
-            ("isthmus_found", pa.bool_()),
-            ("isthmus_centre_mm", XYZ),
-            ("isthmus_normal", XYZ),  # plane normal (the trajectory direction)
-            ("isthmus_width_mm", pa.float64()),  # mediolateral
-            ("isthmus_height_mm", pa.float64()),
-            ("isthmus_area_mm2", pa.float64()),
-            ("split", CAT),  # train | val | test, set by the splits stage ("" before it)
-            ("stale", pa.bool_()),
+            ("subject", CAT, "subject id (the manifest's)"),
+            ("dataset", CAT, "dataset name (the manifest's)"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("side", CAT, "left | right (patient)"),
+            ("trajectory", pa.string(), "id: subject/level/side"),
+            ("key", pa.string(), "the plan object"),
+            ("import_key", pa.string(), "key of the subject's import object"),
+            ("ssm_key", pa.string(), "key of the level's shape-model object"),
+            ("accepted", pa.bool_(), "the trajectory passed every check and has episodes"),
+            ("reason", pa.string(), 'why not accepted ("" when accepted)'),
+            ("entry_mm", XYZ, "on the bone surface"),
+            ("target_mm", XYZ, "planned tip position at full depth, world RAS+ mm"),
+            ("direction", XYZ, "unit, entry -> target"),
+            ("length_mm", pa.float64(), "entry to target, mm"),
+            ("mean_wall_mm", pa.float64(), "clearance of the axis, from full docking to the target"),
+            ("min_wall_mm", pa.float64(), "smallest clearance of the axis to the bone surface, mm"),
+            ("dock_depth_mm", pa.float64(), "entry -> where the 2 mm cylinder is fully in the bone"),
+            ("breach", pa.bool_(), "the cylinder touches the surface after docking (python-fcl)"),
+            ("ssm_rmse_mm", pa.float64(), "surface fit error of the level's SSM"),
+            ("n_candidates", pa.int32(), "parallel candidate lines searched"),
+            ("n_valid", pa.int32(), "candidates that passed the screen"),
+            ("offset_mm", pa.float64(), "chosen entry offset from the propagated one"),
+            ("tilt_deg", pa.float64(), "chosen tilt from the propagated axis, degrees"),
+            ("transverse_deg", pa.float64(), "medial angle in the vertebra frame"),
+            ("sagittal_deg", pa.float64(), "caudal angle in the vertebra frame"),
+            ("reference_entry_mm", XYZ, "propagated from the atlas, before the search"),
+            ("reference_target_mm", XYZ, "propagated from the atlas, before the search"),
+            ("isthmus_found", pa.bool_(), "the pedicle isthmus was measured"),
+            ("isthmus_centre_mm", XYZ, "centre of the isthmus cross-section, world RAS+ mm"),
+            ("isthmus_normal", XYZ, "plane normal (the trajectory direction)"),
+            ("isthmus_width_mm", pa.float64(), "mediolateral"),
+            ("isthmus_height_mm", pa.float64(), "craniocaudal extent of the isthmus, mm"),
+            ("isthmus_area_mm2", pa.float64(), "isthmus cross-section area, mm^2"),
+            ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
         "one row per pedicle, accepted or not (stage plan)",
     ),

@@ -37,14 +37,14 @@ SCHEMAS = {
     "splits": table_schema(
         "splits",
         [
-            ("unit", pa.string()),  # what is split: a subject, or an episode id
-            ("subject", CAT),
-            ("dataset", CAT),
-            ("split", CAT),  # train | val | test
-            ("draw", pa.float64()),  # u in [0, 1) from sha256(salt/unit)
-            ("by", CAT),  # subject | episode
-            ("salt", pa.string()),
-            ("stale", pa.bool_()),
+            ("unit", pa.string(), "what is split: a subject, or an episode id"),
+            ("subject", CAT, "subject id (the manifest's)"),
+            ("dataset", CAT, "dataset name (the manifest's)"),
+            ("split", CAT, "train | val | test"),
+            ("draw", pa.float64(), "u in [0, 1) from sha256(salt/unit)"),
+            ("by", CAT, "subject | episode"),
+            ("salt", pa.string(), "salt of the hash"),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
         "one row per subject (or episode): its split (stage splits)",
     ),

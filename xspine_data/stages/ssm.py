@@ -26,7 +26,7 @@ from ..config import Pipeline, SsmParams
 from ..errors import InputError
 from ..geometry.ssm import LANDMARKS, ShapeModel, build_ssm
 from ..store.hashing import DigestCache, artifact_key
-from ..store.tables import CAT, table_schema
+from ..store.tables import LEVEL, table_schema
 from . import import_ct
 from .base import BuildPlan, Unit, mark_cached
 
@@ -37,18 +37,18 @@ SCHEMAS = {
     "ssm": table_schema(
         "ssm",
         [
-            ("level", CAT),
-            ("key", pa.string()),
-            ("atlas", pa.string()),  # "phantom" or the atlas CSV
-            ("n_members", pa.int32()),
-            ("members", pa.list_(pa.string())),
-            ("n_modes", pa.int32()),
-            ("mode_stdev_mm", pa.list_(pa.float64())),  # RMS vertex displacement at 1 sd, per mode
-            ("template_vertices", pa.int32()),
-            ("registration_rmse_mm", pa.float64()),  # template -> member, mean over members
-            ("registration_rmse_max_mm", pa.float64()),
-            ("notes", pa.string()),  # atlas members left out and why
-            ("stale", pa.bool_()),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("key", pa.string(), "key of the level's shape-model object"),
+            ("atlas", pa.string(), '"phantom" or the atlas CSV'),
+            ("n_members", pa.int32(), "atlas members the model was built from"),
+            ("members", pa.list_(pa.string()), "their ids"),
+            ("n_modes", pa.int32(), "PCA modes kept"),
+            ("mode_stdev_mm", pa.list_(pa.float64()), "RMS vertex displacement at 1 sd, per mode"),
+            ("template_vertices", pa.int32(), "vertices of the template mesh"),
+            ("registration_rmse_mm", pa.float64(), "template -> member, mean over members"),
+            ("registration_rmse_max_mm", pa.float64(), "template -> member, worst member"),
+            ("notes", pa.string(), "atlas members left out and why"),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
         "one row per level's statistical shape model (stage ssm)",
     ),
