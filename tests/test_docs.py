@@ -1,0 +1,40 @@
+"""What the README and docs name exists: manifests, pipelines, docs, commands' files."""
+
+import re
+import subprocess
+
+from helpers import REPO
+
+
+def _docs() -> dict[str, str]:
+    files = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    return {str(p.relative_to(REPO)): p.read_text() for p in files}
+
+
+def test_every_repository_file_the_docs_name_exists():
+    pattern = re.compile(
+        r"(?<![\w/.-])((?:manifests|pipelines|benchmarks|docs|xspine_data/recipes)/[\w./-]+\.(?:csv|toml|py|md|png))"
+    )
+    missing = {}
+    for name, text in _docs().items():
+        for path in set(pattern.findall(text)):
+            if not (REPO / path).exists():
+                missing.setdefault(name, []).append(path)
+    assert not missing, missing
+
+
+def test_no_file_refers_outside_the_repository():
+    tracked = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True).stdout.split()
+    outside = re.compile(r"\.\./shared|\b(?:DESIGN|PAPER|REFERENCE|STYLE)\.md\b")
+    hits = []
+    for f in tracked:
+        if f.endswith((".py", ".md", ".toml", ".csv", ".txt")) and f != "tests/test_docs.py":
+            if outside.search((REPO / f).read_text(errors="replace")):
+                hits.append(f)
+    assert not hits, hits
+
+
+def test_the_generated_files_are_ignored():
+    ignored = (REPO / ".gitignore").read_text().split()
+    for entry in ("/runs/", "/eval/", "/report/", "/xspine-store*/"):
+        assert entry in ignored
