@@ -13,7 +13,7 @@ from xspine_data.anatomy.levels import LABEL_MAPS
 from xspine_data.stages import import_ct
 from xspine_data.stages.base import BuildPlan, Unit, mark_cached
 from xspine_data.store.hashing import artifact_key
-from xspine_data.store.tables import CAT, table_schema
+from xspine_data.store.tables import CAT, LEVEL, table_schema
 
 NAME = "density"
 VERSION = "1"
@@ -21,13 +21,13 @@ SCHEMAS = {
     "density": table_schema(
         "density",
         [
-            ("subject", CAT),
-            ("dataset", CAT),
-            ("level", CAT),
-            ("key", pa.string()),
-            ("mean_hu", pa.float64()),
-            ("p10_hu", pa.float64()),
-            ("stale", pa.bool_()),
+            ("subject", CAT, "subject id"),
+            ("dataset", CAT, "dataset name"),
+            ("level", LEVEL, "vertebral level, in anatomical order"),
+            ("key", pa.string(), "key of the density object"),
+            ("mean_hu", pa.float64(), "mean HU inside the vertebra mask"),
+            ("p10_hu", pa.float64(), "10th percentile HU inside the mask"),
+            ("stale", pa.bool_(), "kept from an earlier build because this one failed for the subject"),
         ],
         "one row per imported vertebra: HU inside its mask (stage density)",
     )
