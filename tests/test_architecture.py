@@ -46,3 +46,22 @@ def test_the_worked_example_stage_builds_caches_and_is_known_everywhere(tmp_path
     )
     assert store_status(st)["stages"]["density"]["built"] == len(rows)
     assert verify(st) == []
+
+
+def test_every_registered_stage_carries_the_whole_contract():
+    import pyarrow as pa
+
+    from xspine_data.config import load_pipeline
+
+    pipeline = load_pipeline()
+    assert len(set(stages.NAMES)) == len(stages.NAMES) == len(stages.STAGES)
+    for mod in stages.STAGES:
+        assert isinstance(mod.NAME, str) and isinstance(mod.VERSION, str), mod
+        assert all(
+            isinstance(s, pa.Schema) and s.metadata[b"xspine.table"].decode() == t for t, s in mod.SCHEMAS.items()
+        )
+        assert callable(mod.plan_units) and hasattr(mod.params(pipeline), "to_dict"), mod
+        assert callable(getattr(mod, "run", None)) or hasattr(mod, "fill"), mod  # splits: no units, no run
+        assert hasattr(mod, "fill") == hasattr(mod, "FILLS"), mod
+    tables = [t for mod in stages.STAGES for t in mod.SCHEMAS]
+    assert len(tables) == len(set(tables))  # a table has one writer

@@ -141,7 +141,7 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
         app,
         ["eval", "--store", str(tiny_store), "--policy", "act", "--split", "all", "--out", str(tmp_path / "x.parquet")],
     )
-    assert r.exit_code == 1 and "needs a run folder or checkpoint" in r.output and "[RUN]" not in r.output
+    assert r.exit_code == 1 and "needs a run folder or checkpoint. [RUN]" in r.output
     r = runner.invoke(
         app,
         [
@@ -294,3 +294,16 @@ def test_an_empty_selection_says_what_the_store_holds():
     unsplit = [dict(r, split="") for r in rows]
     assert "before the splits stage" in _no_trajectories(unsplit, "test", None)
     assert "none accepted" in _no_trajectories(rows, "test", "other")
+
+
+def test_eval_with_a_missing_run_fails_before_it_reads_the_store(tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_model.cli import app
+
+    nowhere = tmp_path / "no-store"  # were the store read first, the error would name it
+    r = CliRunner().invoke(
+        app, ["eval", str(tmp_path / "no-run"), "--store", str(nowhere), "--out", str(tmp_path / "e.parquet")]
+    )
+    assert r.exit_code == 1 and "no-run, which does not exist" in r.output and "[RUN]" in r.output
+    assert "no-store" not in r.output and not nowhere.exists()

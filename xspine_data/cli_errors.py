@@ -23,13 +23,16 @@ def fail(msg: str) -> None:
 
 
 def flag_of(fn, option: str | None) -> str | None:
-    """The flag of ``fn``'s typer parameter for ``option`` (named so, or declared as ``--option``), if any."""
+    """The flag of ``fn``'s typer parameter for ``option`` (named so, or declared as ``--option``), if any;
+    for a positional argument, its metavar (``RUN``)."""
     if not option:
         return None
     wanted = f"--{option.replace('_', '-')}"
     for name, param in inspect.signature(fn).parameters.items():
         decls = [d for d in getattr(param.default, "param_decls", None) or () if d.startswith("--")]
         if name == option or wanted in decls:
+            if isinstance(param.default, typer.models.ArgumentInfo):
+                return name.upper()  # a positional argument: its metavar, as --help shows it
             return decls[0] if decls else wanted
     return None
 
