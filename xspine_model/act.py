@@ -44,10 +44,19 @@ def train_stats(eps, cfg) -> Stats:
 
 
 def dataset(
-    store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]
+    store_root: str,
+    split: str | None,
+    cfg,
+    stats: Stats,
+    samples: int,
+    seed: int,
+    ids: list[str],
+    augment: bool = False,
 ) -> ChunkDataset:
-    """Training windows: images, the action chunk and its mask, the side."""
-    return ChunkDataset(store_root, split, cfg.model.views, cfg.model.chunk, stats, samples, seed, ids)
+    """Training windows: images, the action chunk and its mask, the side; ``augment``: with the
+    run config's ``[augment]`` (training only)."""
+    views, chunk = cfg.model.views, cfg.model.chunk
+    return ChunkDataset(store_root, split, views, chunk, stats, samples, seed, ids, cfg.augment if augment else None)
 
 
 def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:

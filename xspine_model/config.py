@@ -19,6 +19,8 @@ from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.errors import ConfigError, closest
 from xspine_data.motion import ACTION_DIM
 
+from .augment import AugmentConfig
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -119,15 +121,18 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """name; model : the policy kind's config (``ModelConfig`` for ACT); train."""
+    """name; model : the policy kind's config (``ModelConfig`` for ACT); train; augment : the training
+    images' augmentation (``augment.AugmentConfig``, off unless the config has an ``[augment]`` table)."""
 
     name: str = "act"
     model: object = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["model"]["views"] = list(self.model.views)
+        d["augment"] = self.augment.to_dict()
         return d
 
     def to_json(self) -> str:
@@ -137,7 +142,7 @@ class RunConfig:
     def from_dict(cls, d: dict, source: str = "<dict>") -> RunConfig:
         from .policy import kind_module
 
-        known = {"name", "model", "train"}
+        known = {"name", "model", "train", "augment"}
         extra = set(d) - known
         if extra:
             hint = "".join(closest(k, known) for k in sorted(extra))
@@ -147,8 +152,10 @@ class RunConfig:
             model_kind = kind_module(d.get("model", {}).get("kind", "act")).Config
         except ConfigError as e:
             raise ConfigError(f"{source}: [model] {e}") from None
-        for key, kind in (("model", model_kind), ("train", TrainConfig)):
+        for key, kind in (("model", model_kind), ("train", TrainConfig), ("augment", AugmentConfig)):
             table = d.get(key, {})
+            if key == "augment":  # TOML arrays -> the config's (lo, hi) pairs
+                table = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
             names = {f.name for f in dataclasses.fields(kind)}
             bad = set(table) - names
             if bad:

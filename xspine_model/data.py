@@ -28,6 +28,8 @@ from xspine_data.dataset import Episodes
 from xspine_data.errors import InputError
 from xspine_data.store import Store
 
+from .augment import AugmentConfig, augment_views
+
 
 @dataclass(frozen=True)
 class Stats:
@@ -102,9 +104,11 @@ class ChunkDataset(torch.utils.data.Dataset):
         samples: int,
         seed: int = 0,
         episodes: list[str] | None = None,
+        augment: AugmentConfig | None = None,
     ):
         self.store_root, self.split, self.views, self.chunk = store_root, split, tuple(views), chunk
         self.stats, self.samples, self.seed = stats, samples, seed
+        self.augment = augment if augment is not None and augment.on else None
         eps = Episodes(store_root, split=split)
         self.ids = list(episodes) if episodes is not None else eps.ids
         if not self.ids:
@@ -119,6 +123,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.view_index = [first.views.index(v) for v in self.views]
         self.steps = {i: int(eps.rows[i]["steps"]) for i in self.ids}
         self._eps: Episodes | None = None  # opened in each worker
+        self._augment_rng = np.random.default_rng([seed, 1])  # replaced per sample by __getitem__
 
     def __len__(self) -> int:
         return self.samples
@@ -128,6 +133,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         rng = np.random.default_rng([self.seed, epoch, i])
         eid = self.ids[int(rng.integers(len(self.ids)))]
         t = int(rng.integers(self.steps[eid]))
+        self._augment_rng = np.random.default_rng([self.seed, epoch, i, 1])  # its own stream: windows unchanged
         return self.item(eid, t)
 
     def open(self, eid: str):
@@ -137,17 +143,22 @@ class ChunkDataset(torch.utils.data.Dataset):
         return self._eps.open(eid)
 
     def observation(self, ep, t: int) -> dict:
-        """The inputs at step t: the model's views, normalised, and the side."""
+        """The inputs at step t: the model's views (augmented when training with ``[augment]``),
+        normalised, and the side; ``shifts`` (V, 2): each view's in-plane shift (du, dv) in pixels."""
+        images, shifts = augment_views(ep.images_at(t)[self.view_index], self.augment, self._augment_rng)
         return {
-            "images": torch.from_numpy(self.stats.normalise_images(ep.images_at(t)[self.view_index])),
+            "images": torch.from_numpy(self.stats.normalise_images(images)),
             "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
+            "shifts": shifts,
         }
 
     def item(self, eid: str, t: int) -> dict:
         ep = self.open(eid)
         acts, mask = ep.window(t, self.chunk)
+        obs = self.observation(ep, t)
+        obs.pop("shifts")  # the actions do not depend on where a view sits
         return {
-            **self.observation(ep, t),
+            **obs,
             "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
             "mask": torch.from_numpy(mask),
         }

@@ -57,6 +57,7 @@ from xspine_data.errors import ConfigError, InputError
 from xspine_data.geometry.triangulate import baseline_deg, camera_centres, triangulate
 from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
 
+from .augment import move_labels
 from .data import ChunkDataset
 
 K = len(LANDMARKS)  # tip, shaft, entry, target
@@ -218,24 +219,23 @@ class LandmarkDataset(ChunkDataset):
     """Random (episode, t) frames: normalised images of the model's views, the side,
     and each view's landmark pixels (V, K, 2) with their visibility (V, K)."""
 
-    def __init__(self, store_root, split, cfg, stats: Stats, samples: int, seed: int, ids):
-        super().__init__(store_root, split, cfg.model.views, 1, stats, samples, seed, ids)
+    def __init__(self, store_root, split, cfg, stats: Stats, samples: int, seed: int, ids, augment=None):
+        super().__init__(store_root, split, cfg.model.views, 1, stats, samples, seed, ids, augment)
         self.shaft_mm = cfg.model.shaft_mm
 
     def item(self, eid: str, t: int) -> dict:
         ep = self.open(eid)
         uv, vis = ep.landmarks(t, self.shaft_mm)
-        return {
-            **self.observation(ep, t),
-            "uv": torch.from_numpy(uv[self.view_index].astype(np.float32)),
-            "visible": torch.from_numpy(vis[self.view_index]),
-        }
+        obs = self.observation(ep, t)
+        size = tuple(obs["images"].shape[-2:])
+        uv, vis = move_labels(uv[self.view_index], vis[self.view_index], obs.pop("shifts"), size)
+        return {**obs, "uv": torch.from_numpy(uv.astype(np.float32)), "visible": torch.from_numpy(vis)}
 
 
-def dataset(
-    store_root: str, split: str | None, cfg, stats: Stats, samples: int, seed: int, ids: list[str]
-) -> LandmarkDataset:
-    return LandmarkDataset(store_root, split, cfg, stats, samples, seed, ids)
+def dataset(store_root, split, cfg, stats: Stats, samples, seed, ids, augment: bool = False) -> LandmarkDataset:
+    """Frames and their landmark labels (the kind interface: as ``act.dataset``); ``augment``: with the
+    run config's ``[augment]`` (training only)."""
+    return LandmarkDataset(store_root, split, cfg, stats, samples, seed, ids, cfg.augment if augment else None)
 
 
 # -- the detector ---------------------------------------------------------------------------------

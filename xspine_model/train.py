@@ -137,6 +137,7 @@ def train(
         cfg.train.samples_per_epoch,
         cfg.train.seed,
         train_eps.ids,
+        augment=True,  # the run config's [augment], if any; validation data never is
     )
     val_ids = Episodes(store, split="val").ids if episodes is None else train_eps.ids
     val_ds = (

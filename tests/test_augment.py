@@ -1,0 +1,110 @@
+"""Training augmentation, checked against hand-computed values and the loaders' seeding."""
+
+import numpy as np
+import pytest
+
+from xspine_data.errors import ConfigError
+from xspine_model.augment import AugmentConfig, augment_view, augment_views, move_labels, shift
+
+
+def _rng(k=0):
+    return np.random.default_rng(k)
+
+
+def test_off_changes_nothing():
+    x = _rng().uniform(0, 5, (3, 16, 16)).astype(np.float32)
+    out, shifts = augment_views(x, AugmentConfig(), _rng())
+    assert out is x and not shifts.any() and not AugmentConfig().on
+
+
+def test_gain_and_gamma_against_hand_values():
+    x = np.array([[0.0, 1.0, 4.0, 12.0]])
+    y, _ = augment_view(x, AugmentConfig(gain=(2.0, 2.0)), _rng())
+    assert np.allclose(y, [[0.0, 2.0, 8.0, 16.0]])  # 24 clips at the stored maximum, 16
+    y, _ = augment_view(x, AugmentConfig(gamma=(2.0, 2.0)), _rng())
+    assert np.allclose(y, [[0.0, 1 / 16, 1.0, 9.0]])  # 16 (x / 16)^2
+
+
+def test_quantum_noise_keeps_the_mean_intensity_and_vanishes_at_high_dose():
+    x = np.full((200, 200), 1.0)
+    y, _ = augment_view(x, AugmentConfig(photons=(1000.0, 1000.0)), _rng(1))
+    intensity = np.exp(-y.astype(np.float64))
+    assert abs(intensity.mean() - np.exp(-1)) < 3 * np.sqrt(np.exp(-1) / 1000 / x.size)
+    assert abs(intensity.std() - np.sqrt(np.exp(-1) / 1000)) < 0.002  # Poisson: var = N I / N^2
+    y, _ = augment_view(x, AugmentConfig(photons=(1e9, 1e9)), _rng(1))
+    assert np.abs(y - 1.0).max() < 1e-3
+
+
+def test_blur_keeps_the_sum_and_spreads_by_sigma():
+    x = np.zeros((41, 41))
+    x[20, 20] = 10.0
+    y, _ = augment_view(x, AugmentConfig(blur_px=(2.0, 2.0)), _rng())
+    assert y.sum() == pytest.approx(10.0, rel=1e-4)
+    r2 = ((np.arange(41) - 20.0)[:, None] ** 2 + (np.arange(41) - 20.0)[None, :] ** 2) * y / y.sum()
+    assert r2.sum() == pytest.approx(2 * 2.0**2, rel=0.02)  # second moment of a 2-D Gaussian: 2 sigma^2
+
+
+def test_shifts_move_the_image_and_the_labels_together():
+    img = np.zeros((10, 12))
+    img[3, 4] = 7.0
+    moved = shift(img, 2, -1)  # two columns right, one row up
+    assert moved[2, 6] == 7.0 and moved.sum() == 7.0 and not moved[-1:].any()
+    images = np.stack([img, img])
+    out, shifts = augment_views(images, AugmentConfig(shift_px=3), _rng(5))
+    for v in range(2):
+        (r, c) = np.argwhere(out[v] == 7.0)[0]
+        assert (c - 4, r - 3) == tuple(shifts[v])
+    uv = np.array([[[4.0, 3.0], [11.0, 9.0]]] * 2)
+    vis = np.ones((2, 2), bool)
+    uv2, vis2 = move_labels(uv, vis, np.array([[2, -1], [1, 0]]), (10, 12))
+    assert np.allclose(uv2[0, 0], [6.0, 2.0]) and vis2[0, 0]
+    assert not vis2[1, 1]  # column 12 is outside a 12-wide view
+
+
+@pytest.mark.parametrize(
+    "bad", [{"gain": [2.0, 1.0]}, {"photons": [0.5, 10.0]}, {"shift_px": -1}, {"blur_px": [0, float("nan")]}]
+)
+def test_bad_ranges_are_config_errors(bad):
+    with pytest.raises(ConfigError, match="augment"):
+        AugmentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in bad.items()})
+
+
+def test_the_run_config_reads_augment_and_suggests_typos():
+    from xspine_model.config import RunConfig
+
+    cfg = RunConfig.from_dict({"augment": {"gain": [0.8, 1.2], "shift_px": 4}}, "r.toml")
+    assert cfg.augment.gain == (0.8, 1.2) and cfg.augment.shift_px == 4 and cfg.augment.on
+    assert not RunConfig.from_dict({}, "r.toml").augment.on  # off unless asked
+    with pytest.raises(ConfigError, match="Did you mean 'shift_px'"):
+        RunConfig.from_dict({"augment": {"shift": 4}}, "r.toml")
+
+
+def test_loaders_augment_deterministically_and_keep_the_windows(tiny_store):
+    from xspine_model import landmarks
+    from xspine_model.config import RunConfig
+
+    base = RunConfig.from_dict({"model": {"kind": "landmarks", "width": 4}}, "r.toml")
+    aug = RunConfig.from_dict(
+        {"model": {"kind": "landmarks", "width": 4}, "augment": {"shift_px": 6, "gain": [0.5, 1.5]}}, "r.toml"
+    )
+    stats = landmarks.train_stats(_episodes(tiny_store), base)
+
+    def make(cfg, augment):
+        return landmarks.dataset(str(tiny_store), "train", cfg, stats, 8, 3, None, augment=augment)
+
+    plain, a, b = make(base, True), make(aug, True), make(aug, True)
+    off = make(aug, False)  # validation data: never augmented
+    for i in range(8):
+        p, x, y, o = plain[i], a[i], b[i], off[i]
+        assert all(np.array_equal(x[k], y[k]) for k in x)  # the same sample, every time
+        assert np.array_equal(o["images"], p["images"]) and np.array_equal(o["uv"], p["uv"])
+        assert int(x["side"]) == int(p["side"])  # the same (episode, t)
+        moved = x["uv"] - p["uv"]
+        assert np.allclose(moved, moved[:, :1])  # one shift per view moves every landmark of it
+        assert np.abs(moved.numpy()).max() <= 6 + 1e-4  # float32 pixels
+
+
+def _episodes(root):
+    from xspine_data.dataset import Episodes
+
+    return Episodes(root, split="train")
