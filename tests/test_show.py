@@ -143,7 +143,7 @@ def test_episode_figure_letters_scale_and_legend(tiny_episode):
             "lat": {"left": "A", "right": "P", "top": "S", "bottom": "I"},  # seen from the patient's left
         }
         sid = ep.attrs["xspine"]["params"]["sim"]["sid_mm"]
-        intrinsics = np.asarray(ep._group["intrinsics"][...])
+        intrinsics = ep.intrinsics
         for v, name in enumerate(ep.views):
             for a in axs[v]:
                 letters = _letters(a)

@@ -59,6 +59,11 @@ class Episode:
         """(V, 3, 4) world mm -> homogeneous pixels."""
         return np.asarray(self._group["projections"][...])
 
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """(V, 3, 3) K per view (pixels)."""
+        return np.asarray(self._group["intrinsics"][...])
+
     def images_at(self, t: int) -> np.ndarray:
         """(V, H, W) float32 -ln(I/I0) at step t."""
         if not 0 <= t < self.steps:
