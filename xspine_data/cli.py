@@ -159,7 +159,7 @@ def status(store: str = STORE_OPT):
     for stage, v in s["stages"].items():
         if "rows" in v:  # a stage without units (splits)
             rows = ", ".join(f"{n} rows in {t}" for t, n in v["rows"].items())
-            shares = ", ".join(f"{k} {n}" for k, n in v.get("splits", {}).items())
+            shares = ", ".join(f"{k} {n}" for k, n in v.get("summary", {}).items())
             typer.echo(f"{stage}: {rows}" + (f" ({shares})" if shares else ""))
             continue
         typer.echo(f"{stage}: {v['planned']} planned, {v['built']} built, {v['missing']} missing, {v['failed']} failed")

@@ -102,7 +102,8 @@ def _run_stage(stage: str, payload, params, inputs: dict, key: str, store_root: 
         return {"error": "out of memory"}
     except Exception as e:  # a bug or an unforeseen input: record it, keep building the others
         first_line = str(e).splitlines()[0] if str(e) else ""
-        file = payload.ct if isinstance(payload, SubjectInput) and stage == "import" else None
+        blame = getattr(stages.get(stage), "input_file", None)  # the input an unforeseen failure blames
+        file = blame(payload) if blame is not None else None
         return {
             "error": f"unexpected {type(e).__name__}: {first_line}",
             "file": file,
@@ -390,10 +391,8 @@ def store_status(store: Store) -> dict:
             mod = stages.get(stage) if stage in stages.NAMES else None
             if mod is not None and hasattr(mod, "fill"):  # no units: what it wrote
                 entry["rows"] = {name: out["tables"].get(name, 0) for name in mod.SCHEMAS}
-                split = tables.get("splits")
-                if isinstance(split, pa.Table) and "split" in split.column_names:
-                    values = split.column("split").to_pylist()
-                    entry["splits"] = {k: values.count(k) for k in ("train", "val", "test")}
+                if hasattr(mod, "summary"):
+                    entry["summary"] = mod.summary({n: t for n, t in tables.items() if n in mod.SCHEMAS})
             out["stages"][stage] = entry
     return out
 

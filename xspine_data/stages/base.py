@@ -32,6 +32,10 @@ And optionally:
 ``failed_rows(unit)``
     Stand-in rows for a unit that failed (the plan stage gives every pedicle
     a row naming the failure).
+``input_file(payload)``
+    The input file that an unforeseen failure (a crash) of a unit blames.
+``summary(tables)``
+    A few counts of its tables for ``status`` (the splits stage: units per split).
 ``FILLS`` and ``fill(tables, plan)``
     Columns the stage writes into other stages' tables (``{column:
     default}``), reset to the default on every build and then, when the

@@ -125,6 +125,11 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
     return out
 
 
+def input_file(subject: SubjectInput) -> str | None:
+    """The file an unforeseen failure of a subject's import blames: its CT."""
+    return None if subject.is_phantom else subject.ct
+
+
 def key_for(params: ImportParams, inputs: dict) -> str:
     return artifact_key(NAME, VERSION, params.to_dict(), inputs)
 

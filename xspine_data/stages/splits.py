@@ -99,6 +99,13 @@ def fill(tables: dict[str, list[dict]], plan: BuildPlan) -> dict[str, list[dict]
     return {"splits": assign(tables, sorted(seen.items()), params(plan.pipeline))}
 
 
+def summary(tables: dict) -> dict[str, int]:
+    """Units per split in a written ``splits`` table (for ``status``)."""
+    t = tables.get("splits")
+    values = t.column("split").to_pylist() if t is not None and "split" in t.column_names else []
+    return {s: values.count(s) for s in SPLITS}
+
+
 def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: SplitParams) -> list[dict]:
     """Set ``split`` on every row of ``tables`` (in place); return the rows of splits.parquet.
 
