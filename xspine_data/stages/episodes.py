@@ -89,7 +89,7 @@ SCHEMAS = {
 
 CHUNK_STEPS = 16  # time steps per images chunk (see the module docstring)
 
-_VOLUMES = []  # [episode_scene.Volumes]: one subject's CT per worker process, reused by its consecutive units
+_VOLUMES = None  # episode_scene.Volumes, made on first use: one subject's CT per worker process
 
 
 def key_for(params: EpisodeStageParams, inputs: dict) -> str:
@@ -156,10 +156,9 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
     motion = expert_motion(start.pose, tgt, ep)
     poses, phase, counts, final = motion.poses, motion.phase, motion.counts, motion.final
     actions = encode_actions(poses, phase, side)
-    if not _VOLUMES:
-        _VOLUMES.append(Volumes())
-    volumes = _VOLUMES[0]
-    scene = episode_scene(vf, volumes.get(store, subject, inputs["import"]), sim, ep.views, offsets)
+    global _VOLUMES
+    _VOLUMES = _VOLUMES or Volumes()
+    scene = episode_scene(vf, _VOLUMES.get(store, subject, inputs["import"]), sim, ep.views, offsets)
     cams = scene.cameras
     noise = np.random.default_rng([seed, 1])  # its own stream: noise on or off leaves the motion unchanged
     h = w = sim.image_px if ep.views[0] in ("ap", "lat") else sim.crop_px
