@@ -90,7 +90,7 @@ def test_loaders_augment_deterministically_and_keep_the_windows(tiny_store):
     stats = landmarks.train_stats(_episodes(tiny_store), base)
 
     def make(cfg, augment):
-        return landmarks.dataset(str(tiny_store), "train", cfg, stats, 8, 3, None, augment=augment)
+        return landmarks.dataset(str(tiny_store), "train", cfg, stats, 8, 3, None, training=augment)
 
     plain, a, b = make(base, True), make(aug, True), make(aug, True)
     off = make(aug, False)  # validation data: never augmented

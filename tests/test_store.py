@@ -231,9 +231,11 @@ def test_both_backends_keep_one_publishing_protocol(tmp_path, where):
 
 def test_every_column_is_documented_and_the_docs_hold_them_all():
     from xspine_data.store.tables import columns_markdown
+    from xspine_model import corrections
+    from xspine_model.dagger import ROUNDS_SCHEMA
     from xspine_model.evaluate import EVAL_SCHEMA
 
-    every = {**schemas(), "eval": EVAL_SCHEMA}
+    every = {**schemas(), **corrections.SCHEMAS, "eval": EVAL_SCHEMA, "dagger_rounds": ROUNDS_SCHEMA}
     for name, schema in every.items():
         for f in schema:
             assert (f.metadata or {}).get(b"doc"), (name, f.name)

@@ -11,6 +11,14 @@ Images are stored as uint16 (``sim.quantise.IMAGE_SCALE`` units per unit
 of -ln(I/I0)) in chunks of 16 steps, so a window decodes one chunk (2 ms at
 256 px), never a whole episode. Actions, poses and
 phases are small and read once per opened episode.
+
+Correction episodes (DAgger, the ``corrections`` stage of ``xspine_model``)
+have the same layout; their poses are where a policy went, and at each of
+them the expert's corrective chunk (``chunks``) is the label. Ask for them
+with ``corrections=``: the policy digests whose corrections join the split
+(only those of subjects the split holds now)::
+
+    eps = Episodes("xspine-store", split="train", corrections=["3f9c..."])
 """
 
 from __future__ import annotations
@@ -30,9 +38,9 @@ LANDMARKS: tuple[str, ...] = ("tip", "shaft", "entry", "target")
 class Episode:
     """One episode store, opened lazily."""
 
-    def __init__(self, store: Store, key: str, episode_id: str = ""):
-        self.store, self.key = store, key
-        self._group = store.open_object("episodes", key)
+    def __init__(self, store: Store, key: str, episode_id: str = "", stage: str = "episodes"):
+        self.store, self.key, self.stage = store, key, stage
+        self._group = store.open_object(stage, key)
         self.attrs = dict(self._group.attrs)
         self.id = episode_id or self.attrs.get("episode", key)
         self.views: list[str] = list(self.attrs["views"])
@@ -74,9 +82,23 @@ class Episode:
         """(n, V, H, W) float32 for steps start..stop-1."""
         return dequantise(self._images[start:stop], self.scale)
 
+    @cached_property
+    def chunks(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """A correction episode's labels: (T, H, 11) the expert's chunk from each visited pose and
+        (T,) its real steps; None for an expert episode (its own actions are the chunk)."""
+        if "chunks" not in self._group:
+            return None
+        return np.asarray(self._group["chunks"][...]), np.asarray(self._group["chunk_steps"][...])
+
     def window(self, t: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-        """Actions t..t+horizon-1 (horizon, 11), zero past the end, and the mask of real steps."""
+        """Actions t..t+horizon-1 (horizon, 11), zero past the end, and the mask of real steps.
+        For a correction episode: the expert's chunk from the pose at t (zero past its end)."""
         acts = np.zeros((horizon, self.actions.shape[1]))
+        if self.chunks is not None:
+            chunks, steps = self.chunks
+            n = max(0, min(horizon, int(steps[t]), chunks.shape[1]))
+            acts[:n] = chunks[t, :n]
+            return acts, np.arange(horizon) < n
         n = max(0, min(horizon, self.steps - t))
         acts[:n] = self.actions[t : t + n]
         mask = np.arange(horizon) < n
@@ -126,16 +148,22 @@ class Sample:
 
 
 class Episodes:
-    """The episodes of a store (optionally one split), from ``episodes.parquet``."""
+    """The episodes of a store (optionally one split), from ``episodes.parquet``, and with
+    ``corrections`` (policy digests) those policies' correction episodes of the same subjects,
+    from ``corrections.parquet`` (their rows carry ``stage = "corrections"``)."""
 
-    def __init__(self, store: Store | str, split: str | None = None, cache: int = 16):
+    def __init__(
+        self, store: Store | str, split: str | None = None, cache: int = 16, corrections: list[str] | None = None
+    ):
         self.store = store if isinstance(store, Store) else Store(store)
         table = self.store.read_table("episodes")
         if table is None:
             raise InputError(
                 "no episodes table (build the episodes stage first)", file=self.store.table_path("episodes")
             )
-        rows = [r for r in table.to_pylist() if split is None or r["split"] == split]
+        rows = [dict(r, stage="episodes") for r in table.to_pylist() if split is None or r["split"] == split]
+        if corrections:
+            rows += self._corrections(set(corrections), {r["subject"] for r in rows})
         self.rows = {r["episode"]: r for r in rows}
         self.ids = sorted(self.rows)
         self._open: dict[str, Episode] = {}
@@ -150,11 +178,25 @@ class Episodes:
                 f"Expected an episode id of this store (e.g. {self.ids[0] if self.ids else 'none built'}). "
                 f"Got {episode_id!r} instead.{closest(episode_id, self.ids)}"
             )
-        ep = self._open.pop(episode_id, None) or Episode(self.store, self.rows[episode_id]["key"], episode_id)
+        row = self.rows[episode_id]
+        ep = self._open.pop(episode_id, None) or Episode(self.store, row["key"], episode_id, row["stage"])
         self._open[episode_id] = ep  # most recently used last
         while len(self._open) > self._cache:
             self._open.pop(next(iter(self._open)))
         return ep
+
+    def _corrections(self, digests: set[str], subjects: set[str]) -> list[dict]:
+        """Rows of the correction episodes of policies ``digests`` on ``subjects``: every digest
+        must have some (a digest without any is a typo or a round never built)."""
+        table = self.store.read_table("corrections")
+        rows = [r for r in (table.to_pylist() if table is not None else []) if r["policy_digest"] in digests]
+        missing = sorted(digests - {r["policy_digest"] for r in rows})
+        if missing:
+            raise NotFoundError(
+                f"Expected corrections of every policy asked for. Got none of {[d[:12] for d in missing]} "
+                f"in {self.store.table_path('corrections')} (build them with xspine-model corrections)"
+            )
+        return [dict(r, stage="corrections") for r in rows if r["subject"] in subjects]
 
     def sample(self, rng: np.random.Generator, horizon: int) -> Sample:
         """A uniformly random (episode, step) window."""

@@ -14,6 +14,7 @@ All points and vectors are world RAS+ mm.
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 
@@ -21,6 +22,7 @@ import numpy as np
 
 from .config import EpisodeParams, SimParams
 from .motion import (
+    INSERTION,
     center_initial_pose,
     encode_actions,
     expert_poses,
@@ -125,6 +127,57 @@ def expert_actions(start: np.ndarray, tgt: Target, ep: EpisodeParams) -> np.ndar
     """(T, 11) the expert's actions from the pose ``start`` to the plan (``motion.ACTION_NAMES``)."""
     m = expert_motion(start, tgt, ep)
     return encode_actions(m.poses, m.phase, tgt.side)
+
+
+def path_mm(pose: np.ndarray, tgt: Target, ep: EpisodeParams) -> float:
+    """The expert's path from ``pose`` to the target: tip to entry, pivot onto the planned axis
+    (``ep.mm_per_rad`` mm per radian, as ``motion.phase_steps`` weighs it) and the insertion."""
+    pivot = float(np.arccos(np.clip(pose[:3, 2] @ tgt.axis, -1.0, 1.0)))
+    nav = float(np.linalg.norm(tgt.entry - pose[:3, 3]))
+    return nav + pivot * ep.mm_per_rad + float(np.linalg.norm(tgt.target - tgt.entry))
+
+
+#: a pose within these of the planned axis, past the entry, is inserting: the expert goes on inserting
+ON_AXIS_MM, ON_AXIS_DEG = 0.5, 0.5
+
+
+def corrective_actions(pose: np.ndarray, tgt: Target, ep: EpisodeParams, pace_mm: float) -> np.ndarray:
+    """(n, 11) the expert's actions from any pose (the label of a correction, DAgger), at
+    ``pace_mm`` of ``path_mm`` per move (a rollout keeps the pace its start gave the expert:
+    ``path_mm(start) / (ep.steps - 1)``); the last action is the stop.
+
+    The expert is taken as under way, not starting from rest (a label that starts from rest
+    would teach a policy to creep at every step): the phases left to do are those with work
+    left (more than 0.1 mm or 0.1 deg), the first of them at constant speed, the later ones as
+    in episodes (minimum jerk, at least ``ep.min_phase_steps`` moves). A pose on the planned
+    axis past the entry (within ``ON_AXIS_MM`` and ``ON_AXIS_DEG``) goes on inserting, straight
+    to the target, its small tilt and offset taken out in the first move; a tip that entered the
+    bone off the plan is taken back to the entry first."""
+    tip, z, axis = pose[:3, 3], pose[:3, 2], tgt.axis
+    length = float(np.linalg.norm(tgt.target - tgt.entry))
+    depth = float((tip - tgt.entry) @ axis)
+    off = float(np.linalg.norm((tip - tgt.entry) - depth * axis))
+    angle = math.acos(float(np.clip(z @ axis, -1.0, 1.0)))
+    if off <= ON_AXIS_MM and math.degrees(angle) <= ON_AXIS_DEG and depth >= 0.0:
+        moves = max(0, math.ceil(float(np.linalg.norm(tgt.target - tip)) / pace_mm - 1e-9))
+        poses = np.repeat(pose[None], moves + 1, axis=0)
+        final = tgt.final_pose
+        for k in range(1, moves + 1):  # the residual tilt and offset taken out on the way
+            poses[k, :3, :3] = final[:3, :3]
+            poses[k, :3, 3] = tip + (k / moves) * (tgt.target - tip)
+        return encode_actions(poses, np.full(moves + 1, INSERTION), tgt.side)
+    work = (
+        float(np.linalg.norm(tgt.entry - tip)) if np.linalg.norm(tgt.entry - tip) > 0.1 else 0.0,
+        angle * ep.mm_per_rad if math.degrees(angle) > 0.1 else 0.0,
+        length,
+    )
+    first = next(i for i, w in enumerate(work) if w > 0)
+    counts = tuple(
+        0 if w == 0 else max(1 if i == first else ep.min_phase_steps, math.ceil(w / pace_mm - 1e-9))
+        for i, w in enumerate(work)
+    )
+    poses, phase = expert_poses(pose, tgt.entry, tgt.final_pose, counts, first_linear=True)
+    return encode_actions(poses, phase, tgt.side)
 
 
 def episode_scene(

@@ -76,24 +76,31 @@ def phase_steps(
 
 
 def expert_poses(
-    initial: np.ndarray, entry: np.ndarray, final: np.ndarray, counts: tuple[int, int, int]
+    initial: np.ndarray, entry: np.ndarray, final: np.ndarray, counts: tuple[int, int, int], first_linear: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 4, 4) poses and (T,) phase codes of the three phases (T = sum(counts) + 1)."""
+    """(T, 4, 4) poses and (T,) phase codes of the three phases (T = sum(counts) + 1), each a
+    minimum-jerk profile from rest to rest; with ``first_linear`` the first phase that moves
+    goes at constant speed instead (a motion already under way: corrections)."""
     n_nav, n_or, n_ins = counts
+    first = next((i for i, n in enumerate(counts) if n), -1) if first_linear else -1
+
+    def profile(i: int, k: int, n: int) -> float:
+        return k / n if i == first else min_jerk(k / n)
+
     poses, phase = [], []
     p0, r0 = initial[:3, 3], initial[:3, :3]
     for k in range(n_nav):
-        s = min_jerk(k / n_nav)
+        s = profile(0, k, n_nav)
         poses.append(_pose(r0, p0 + s * (entry - p0)))
         phase.append(NAVIGATION)
     pivot = Rotation.from_matrix(r0.T @ final[:3, :3]).as_rotvec()  # in the cannula frame
     for k in range(n_or):
-        s = min_jerk(k / n_or)
+        s = profile(1, k, n_or)
         poses.append(_pose(r0 @ Rotation.from_rotvec(s * pivot).as_matrix(), entry))
         phase.append(ORIENTATION)
     target = final[:3, 3]
     for k in range(n_ins):
-        s = min_jerk(k / n_ins)
+        s = profile(2, k, n_ins)
         poses.append(_pose(final[:3, :3], entry + s * (target - entry)))
         phase.append(INSERTION)
     poses.append(final.copy())

@@ -124,9 +124,7 @@ def execute(
     if not todo:
         return
     root = store.address  # absolute or a URL: workers need not share the driver's cwd
-    tasks = [
-        (u.stage, u.payload, stage_params(plan.pipeline, u.stage), u.inputs, u.key, root, _code(u.stage)) for u in todo
-    ]
+    tasks = [(u.stage, u.payload, plan.params_of(u.stage), u.inputs, u.key, root, _code(u.stage)) for u in todo]
     executor = executor(len(tasks))
     for i, out in executor.map_unordered(_run_unit, tasks, groups=[u.subject or u.name for u in todo]):
         u = todo[i]
@@ -234,31 +232,34 @@ def _previous_rows(store: Store, stage: str, table: str, failed: list[tuple[str 
     return [dict(r, stale=True) for r in old.to_pylist() if hit(r) and r["key"] and store.has(stage, r["key"])]
 
 
+def stage_record(plan: BuildPlan, stage: str) -> dict:
+    """What a build did with a stage's units: planned, reused, built, skipped, failed (with causes)."""
+    us = plan.of(stage)
+    return {
+        "planned": len(us),
+        "reused": [_entry(u) for u in us if u.status == "cached"],
+        "built": [{**_entry(u), "seconds": u.seconds} for u in us if u.status == "built"],
+        "skipped": [
+            {**_entry(u), "why": u.rows and next(iter(u.rows.values()))[0].get("reason", "")}
+            for u in us
+            if u.status == "skipped"
+        ],
+        "failed": [
+            {
+                **_entry(u),
+                "file": u.file,
+                "cause": u.error,
+                "seconds": u.seconds,
+                **({"traceback": u.traceback} if u.traceback else {}),
+            }
+            for u in us
+            if u.status == "failed"
+        ],
+    }
+
+
 def build_record(plan: BuildPlan, store: Store, started: float, until: str | None) -> dict:
-    per_stage = {}
-    for stage in plan.stages:
-        us = plan.of(stage)
-        per_stage[stage] = {
-            "planned": len(us),
-            "reused": [_entry(u) for u in us if u.status == "cached"],
-            "built": [{**_entry(u), "seconds": u.seconds} for u in us if u.status == "built"],
-            "skipped": [
-                {**_entry(u), "why": u.rows and next(iter(u.rows.values()))[0].get("reason", "")}
-                for u in us
-                if u.status == "skipped"
-            ],
-            "failed": [
-                {
-                    **_entry(u),
-                    "file": u.file,
-                    "cause": u.error,
-                    "seconds": u.seconds,
-                    **({"traceback": u.traceback} if u.traceback else {}),
-                }
-                for u in us
-                if u.status == "failed"
-            ],
-        }
+    per_stage = {stage: stage_record(plan, stage) for stage in plan.stages}
     p = plan.pipeline
     params = {s: stage_params(p, s).to_dict() for s in plan.stages}
     return {
@@ -344,6 +345,52 @@ def build(
         tables = write_tables(plan, store)
         record = build_record(plan, store, started, until)
         store.write_build_record(record)
+    return BuildResult(plan, record, tables)
+
+
+def build_stage(
+    store_root: str,
+    name: str,
+    params,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    wait_s: float = 0.0,
+    on_plan: Callable[[BuildPlan, str], None] | None = None,
+    on_done: Callable[[Unit], None] | None = None,
+) -> BuildResult:
+    """Build the plugin stage ``name`` (``stages.plugins()``) on a built store, with ``params``
+    given by the caller (they are the stage's ``params_of``, and in its keys as ever).
+
+    Its units are planned, cached or built and published as in ``build``, under the store's
+    lock. Its tables are merged, not rewritten: rows of its other builds (other params, other
+    inputs) stay, this build's rows replace those with the same key, and the table is sorted,
+    so the same builds in any order give the same bytes. ``record`` holds the stage's entry
+    of a build record (it is not added to the store's build records, which describe the
+    manifest's builds)."""
+    if name in stages.NAMES:
+        raise ConfigError(f"Stage {name!r} is a pipeline stage: build it with xspine-data build.")
+    mod = stages.get(name)
+    store = Store(store_root)
+    check_scheduler(scheduler, workers)
+    with interruptible(), store.lock(wait_s), executors(workers, scheduler) as executor:
+        plan = BuildPlan(None, None, (name,), [], params={name: params})
+        mod.plan_units(plan, store, DigestCache(store.read_cache("file-digests")))
+        if on_plan:
+            on_plan(plan, name)
+        execute(plan, store, executor, on_done, name)
+        tables = {}
+        for table, schema in mod.SCHEMAS.items():
+            rows = [r for u in plan.of(name) if u.rows is not None and u.status != "failed" for r in u.rows[table]]
+            keys = {r["key"] for r in rows}
+            old = store.read_table(table)
+            rows += [r for r in (old.to_pylist() if old is not None else []) if r["key"] not in keys]
+            rows.sort(key=lambda r: (_sort_key(r), r["key"]))
+            t = to_table(schema, rows)
+            generation = sha256_text(canonical_json(rows)).encode()
+            store.write_table(table, t.replace_schema_metadata({**t.schema.metadata, b"xspine.generation": generation}))
+            tables[table] = t.num_rows
+    record = {"stages": {name: stage_record(plan, name)}, "ok": not any(u.status == "failed" for u in plan.units)}
     return BuildResult(plan, record, tables)
 
 

@@ -51,12 +51,23 @@ def dataset(
     samples: int,
     seed: int,
     ids: list[str],
-    augment: bool = False,
+    training: bool = False,
 ) -> ChunkDataset:
-    """Training windows: images, the action chunk and its mask, the side; ``augment``: with the
-    run config's ``[augment]`` (training only)."""
+    """Training windows: images, the action chunk and its mask, the side; ``training``: the
+    training set, with the run config's ``[augment]`` and ``[train] corrections``."""
     views, chunk = cfg.model.views, cfg.model.chunk
-    return ChunkDataset(store_root, split, views, chunk, stats, samples, seed, ids, cfg.augment if augment else None)
+    return ChunkDataset(
+        store_root,
+        split,
+        views,
+        chunk,
+        stats,
+        samples,
+        seed,
+        ids,
+        cfg.augment if training else None,
+        cfg.train.corrections if training else None,
+    )
 
 
 def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:

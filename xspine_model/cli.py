@@ -68,6 +68,69 @@ def train(
     )
 
 
+@app.command()
+@friendly
+def corrections(
+    run: str = typer.Argument(..., metavar="RUN", help="Run folder (its best checkpoint) or checkpoint file."),
+    store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),
+    round_: int = typer.Option(1, "--round", min=0, help="The DAgger round these corrections are for."),
+    beta: float = typer.Option(0.0, "--beta", help="Probability that a step executes the expert's action."),
+    repeats: int = typer.Option(1, "--repeats", min=1, help="Rollouts per train trajectory."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the starts and view offsets."),
+    workers: int = typer.Option(None, "--workers", "-j", min=1, help="Worker processes (default: the cores)."),
+):
+    """Roll a policy out on the train subjects and store the expert's corrections (DAgger's data)."""
+    from xspine_data.threads import cap_threads
+
+    from .corrections import build
+
+    cap_threads()
+    res = build(store, run, workers=workers, round=round_, beta=beta, repeats=repeats, seed=seed)
+    s = res.record["stages"]["corrections"]
+    typer.echo(
+        f"corrections: {s['planned']} rollouts, {len(s['built'])} built, {len(s['reused'])} reused, "
+        f"{len(s['failed'])} failed; {res.tables.get('corrections', 0)} rows in the corrections table"
+    )
+    for f in s["failed"]:
+        typer.echo(f"  failed {f['unit']}: {f['cause']}", err=True)
+    if not res.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+@friendly
+def dagger(
+    store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),
+    config: str = typer.Option(..., "--config", "-c", help="Run config TOML of the policy (e.g. landmarks.toml)."),
+    out: str = typer.Option(..., "--out", "-o", help="DAgger run folder (a run folder per round, rounds.parquet)."),
+    rounds: int = typer.Option(3, "--rounds", min=0, help="Correction rounds after round 0."),
+    repeats: int = typer.Option(1, "--repeats", min=1, help="Correction rollouts per train trajectory and round."),
+    beta: float = typer.Option(0.0, "--beta", help="Probability that a correction step executes the expert's action."),
+    round_epochs: int = typer.Option(5, "--round-epochs", min=1, help="Epochs per round after round 0."),
+    warm: bool = typer.Option(True, "--warm/--cold", help="Start each round from the last one's weights."),
+    eval_repeats: int = typer.Option(1, "--eval-repeats", min=1, help="Val rollouts per trajectory and round."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the corrections' starts and the val cases."),
+    start: str = typer.Option("", "--start", help="A trained run or checkpoint to take as round 0."),
+    workers: int = typer.Option(None, "--workers", "-j", min=1, help="Correction worker processes."),
+    progress: bool = typer.Option(False, "--progress/--no-progress"),
+):
+    """DAgger: train, roll out, correct, retrain on the union; resumable, each round graded on val."""
+    from xspine_data.threads import cap_threads
+
+    from .config import load_config
+    from .dagger import DaggerSettings
+    from .dagger import dagger as run_dagger
+
+    cap_threads()
+    settings = DaggerSettings(rounds, repeats, beta, round_epochs, warm, eval_repeats, seed, start)
+    rows = run_dagger(store, load_config(config), out, settings, workers=workers, progress=progress, log=typer.echo)
+    for r in rows:
+        typer.echo(
+            f"round {r['round']}: val {r['val_acceptable_pct']:.1f} % acceptable, "
+            f"{r['val_not_inserted_pct']:.1f} % not inserted ({r['corrections']} corrections)"
+        )
+
+
 @app.command("eval")
 @friendly
 def eval_(

@@ -81,7 +81,10 @@ class TrainConfig:
     kl_weight (beta; the study: 5), grad_clip (max gradient norm),
     schedule (cosine | constant) with warmup_steps; std_floor of the action
     normalisation; workers (data-loading processes), seed, device (auto:
-    CUDA when present, else CPU)."""
+    CUDA when present, else CPU); corrections : policy digests whose
+    correction episodes (``xspine_model.corrections``) join the train split;
+    init_from : a checkpoint whose weights and statistics the run starts from
+    (DAgger's warm start; "" for a fresh network)."""
 
     batch: int = 8
     epochs: int = 2000
@@ -98,8 +101,16 @@ class TrainConfig:
     workers: int = 2
     seed: int = 0
     device: str = "auto"
+    corrections: tuple = ()
+    init_from: str = ""
 
     def __post_init__(self):
+        object.__setattr__(self, "corrections", tuple(self.corrections))
+        for d in self.corrections:
+            if not (isinstance(d, str) and len(d) == 64 and all(c in "0123456789abcdef" for c in d)):
+                raise ConfigError(f"Expected train corrections as sha256 policy digests. Got {d!r} instead.")
+        if not isinstance(self.init_from, str):
+            raise ConfigError(f"Expected train init_from as a checkpoint path. Got {self.init_from!r} instead.")
         for name in ("batch", "epochs", "samples_per_epoch", "val_samples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -132,6 +143,7 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["model"]["views"] = list(self.model.views)
+        d["train"]["corrections"] = list(self.train.corrections)
         d["augment"] = self.augment.to_dict()
         return d
 

@@ -82,9 +82,9 @@ def compute_stats(
     return Stats(tuple(acts.mean(axis=0).tolist()), tuple(std.tolist()), float(px.mean()), float(max(px.std(), 1e-3)))
 
 
-def dataset_digest(store: Store, split: str) -> str:
-    """sha256 of the episodes (id, key) of a split: what a checkpoint was trained on."""
-    eps = Episodes(store, split=split)
+def dataset_digest(store: Store, split: str, corrections: tuple[str, ...] = ()) -> str:
+    """sha256 of the episodes (id, key) of a split, corrections included: what a checkpoint was trained on."""
+    eps = Episodes(store, split=split, corrections=list(corrections))
     text = json.dumps([[i, eps.rows[i]["key"]] for i in eps.ids])
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -105,11 +105,13 @@ class ChunkDataset(torch.utils.data.Dataset):
         seed: int = 0,
         episodes: list[str] | None = None,
         augment: AugmentConfig | None = None,
+        corrections: tuple[str, ...] | None = None,
     ):
         self.store_root, self.split, self.views, self.chunk = store_root, split, tuple(views), chunk
         self.stats, self.samples, self.seed = stats, samples, seed
         self.augment = augment if augment is not None and augment.on else None
-        eps = Episodes(store_root, split=split)
+        self.corrections = list(corrections or ())
+        eps = Episodes(store_root, split=split, corrections=self.corrections)
         self.ids = list(episodes) if episodes is not None else eps.ids
         if not self.ids:
             raise InputError(f"no episodes in split {split!r}", file=eps.store.table_path("episodes"))
@@ -139,7 +141,7 @@ class ChunkDataset(torch.utils.data.Dataset):
     def open(self, eid: str):
         """The episode, from this worker's own lazily opened ``Episodes``."""
         if self._eps is None:
-            self._eps = Episodes(self.store_root, split=self.split)
+            self._eps = Episodes(self.store_root, split=self.split, corrections=self.corrections)
         return self._eps.open(eid)
 
     def observation(self, ep, t: int) -> dict:

@@ -219,8 +219,10 @@ class LandmarkDataset(ChunkDataset):
     """Random (episode, t) frames: normalised images of the model's views, the side,
     and each view's landmark pixels (V, K, 2) with their visibility (V, K)."""
 
-    def __init__(self, store_root, split, cfg, stats: Stats, samples: int, seed: int, ids, augment=None):
-        super().__init__(store_root, split, cfg.model.views, 1, stats, samples, seed, ids, augment)
+    def __init__(
+        self, store_root, split, cfg, stats: Stats, samples: int, seed: int, ids, augment=None, corrections=None
+    ):
+        super().__init__(store_root, split, cfg.model.views, 1, stats, samples, seed, ids, augment, corrections)
         self.shaft_mm = cfg.model.shaft_mm
 
     def item(self, eid: str, t: int) -> dict:
@@ -232,10 +234,20 @@ class LandmarkDataset(ChunkDataset):
         return {**obs, "uv": torch.from_numpy(uv.astype(np.float32)), "visible": torch.from_numpy(vis)}
 
 
-def dataset(store_root, split, cfg, stats: Stats, samples, seed, ids, augment: bool = False) -> LandmarkDataset:
-    """Frames and their landmark labels (the kind interface: as ``act.dataset``); ``augment``: with the
-    run config's ``[augment]`` (training only)."""
-    return LandmarkDataset(store_root, split, cfg, stats, samples, seed, ids, cfg.augment if augment else None)
+def dataset(store_root, split, cfg, stats: Stats, samples, seed, ids, training: bool = False) -> LandmarkDataset:
+    """Frames and their landmark labels (the kind interface: as ``act.dataset``); ``training``: the
+    training set, with the run config's ``[augment]`` and ``[train] corrections``."""
+    return LandmarkDataset(
+        store_root,
+        split,
+        cfg,
+        stats,
+        samples,
+        seed,
+        ids,
+        cfg.augment if training else None,
+        cfg.train.corrections if training else None,
+    )
 
 
 # -- the detector ---------------------------------------------------------------------------------

@@ -112,14 +112,20 @@ def train(
     torch.manual_seed(cfg.train.seed)
     kind = kind_module(cfg.model.kind)
     store = Store(store_root)
-    train_eps = Episodes(store, split="train" if episodes is None else None)
+    corrections = list(cfg.train.corrections)
+    expert_eps = Episodes(store, split="train" if episodes is None else None)
+    train_eps = Episodes(store, split="train" if episodes is None else None, corrections=corrections)
     if episodes is not None:
         unknown = sorted(set(episodes) - set(train_eps.ids))
         if unknown:
             raise NotFoundError(f"Expected episode ids of this store. Got {unknown} instead.")
-        train_eps.ids = sorted(episodes)
-    digest = dataset_digest(store, "train") if episodes is None else "episodes:" + ",".join(sorted(episodes))
+        train_eps.ids = expert_eps.ids = sorted(episodes)
+    if episodes is None:
+        digest = dataset_digest(store, "train", cfg.train.corrections)
+    else:
+        digest = "episodes:" + ",".join(sorted(episodes))
     resuming = resume and (ckpt_dir / "state.pt").exists()
+    start = None  # a warm start: the weights and statistics of cfg.train.init_from
     if resuming:  # the run's own statistics, and only on the data it started on
         _, stats, meta = checkpoint.load(ckpt_dir / "last.safetensors", views=cfg.model.views)
         if meta.get("dataset_digest") != digest:
@@ -127,8 +133,12 @@ def train(
                 f"{ckpt_dir / 'last.safetensors'}: trained on dataset {meta.get('dataset_digest', '?')[:12]}, "
                 f"the store's train split is now {digest[:12]}; start a new run"
             )
-    else:
-        stats = kind.train_stats(train_eps, cfg)
+    elif cfg.train.init_from:
+        start, stats, _ = checkpoint.load(cfg.train.init_from, views=cfg.model.views)
+        if start.cfg != cfg.model:
+            raise checkpoint.CheckpointError(f"{cfg.train.init_from}: another model than this run's [model]")
+    else:  # from the expert episodes only: every DAgger round normalises alike
+        stats = kind.train_stats(expert_eps, cfg)
     train_ds = kind.dataset(
         store_root,
         "train" if episodes is None else None,
@@ -137,7 +147,7 @@ def train(
         cfg.train.samples_per_epoch,
         cfg.train.seed,
         train_eps.ids,
-        augment=True,  # the run config's [augment], if any; validation data never is
+        training=True,  # the run config's [augment] and corrections, if any; validation data never has them
     )
     val_ids = Episodes(store, split="val").ids if episodes is None else train_eps.ids
     val_ds = (
@@ -154,7 +164,10 @@ def train(
         else None
     )
 
-    model = build(cfg.model, stats).to(device)
+    model = build(cfg.model, stats)
+    if start is not None:
+        model.load_state_dict(start.state_dict())
+    model = model.to(device)
     opt = torch.optim.AdamW(model.parameter_groups(cfg.train), weight_decay=cfg.train.weight_decay)
     steps_per_epoch = math.ceil(cfg.train.samples_per_epoch / (cfg.train.batch * world))
     total = steps_per_epoch * cfg.train.epochs

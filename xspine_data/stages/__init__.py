@@ -3,10 +3,18 @@
 Each module carries its whole contract (``stages.base``): name, code
 version, table schemas, params, unit planner and ``run``. Adding a stage is
 a module here plus its line in ``STAGES``.
+
+Another package may add stages whose inputs lie outside the manifest (a
+policy checkpoint: ``xspine_model.corrections``). It names their modules
+under the entry-point group ``xspine.stages``; ``get`` finds them, so that
+a worker process can too, and ``xspine_data.pipeline.build_stage`` builds
+one with params its caller gives. ``xspine-data build`` never runs them
+and never rewrites their tables. So this package imports nothing of theirs.
 """
 
 from __future__ import annotations
 
+from importlib import import_module, metadata
 from types import ModuleType
 
 import pyarrow as pa
@@ -18,8 +26,25 @@ STAGES: tuple[ModuleType, ...] = (import_ct, ssm, plan, episodes, splits)
 NAMES: tuple[str, ...] = tuple(s.NAME for s in STAGES)
 
 
+PLUGIN_GROUP = "xspine.stages"
+
+
+def plugins() -> dict[str, str]:
+    """Stages other installed packages add: name -> module (entry points of ``PLUGIN_GROUP``)."""
+    return {e.name: e.value for e in metadata.entry_points(group=PLUGIN_GROUP) if e.name not in NAMES}
+
+
 def get(name: str) -> ModuleType:
-    return STAGES[NAMES.index(name)]
+    """A pipeline stage's module, or a plugin stage's (imported on first use)."""
+    if name in NAMES:
+        return STAGES[NAMES.index(name)]
+    found = plugins()
+    if name not in found:
+        from ..errors import NotFoundError, closest
+
+        known = [*NAMES, *found]
+        raise NotFoundError(f"Expected a stage in {known}. Got {name!r} instead.{closest(name, known)}")
+    return import_module(found[name])
 
 
 def schemas() -> dict[str, pa.Schema]:

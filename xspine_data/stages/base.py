@@ -79,12 +79,24 @@ class Unit:
 
 @dataclass
 class BuildPlan:
-    manifest: Manifest
-    pipeline: Pipeline
+    """What a build does. A plugin stage's build (``pipeline.build_stage``) has no manifest or
+    pipeline: its caller gives its params, in ``params``."""
+
+    manifest: Manifest | None
+    pipeline: Pipeline | None
     stages: tuple[str, ...]
     units: list[Unit]
     #: stage -> subjects whose units of that stage wait on an earlier stage still to build (dry runs)
     pending: dict[str, int] = field(default_factory=dict)
+    #: stage -> its params, where they do not come from the pipeline (plugin stages)
+    params: dict = field(default_factory=dict)
+
+    def params_of(self, stage: str):
+        if stage in self.params:
+            return self.params[stage]
+        from . import get
+
+        return get(stage).params(self.pipeline)
 
     def count(self, stage: str, status: str) -> int:
         return sum(1 for u in self.units if u.stage == stage and u.status == status)

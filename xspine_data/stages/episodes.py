@@ -152,7 +152,7 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
     vf = vertebra_frame(store, subject, level, payload.get("sides"))
     tgt = Target.of(payload, vf)
     start = draw_start(np.random.default_rng(seed), tgt, sim, ep, ep.init)
-    offsets, dist, angle = start.offsets, start.distance_mm, start.angle_deg
+    offsets = start.offsets
     motion = expert_motion(start.pose, tgt, ep)
     poses, phase, counts, final = motion.poses, motion.phase, motion.counts, motion.final
     actions = encode_actions(poses, phase, side)
@@ -177,24 +177,7 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
         "repeat": int(inputs["repeat"]),
         "seed": seed,
     }
-    row = {
-        **ids,
-        "dataset": payload.get("dataset", ""),
-        "steps": ep.steps,
-        "image_px": int(h),
-        "views": ",".join(names),
-        "key": key,
-        "plan_key": inputs["plan"],
-        "import_key": inputs["import"],
-        "split": "",
-        "init": ep.init,
-        "init_distance_mm": dist,
-        "init_angle_deg": angle,
-        "n_navigation": counts[0],
-        "n_orientation": counts[1],
-        "n_insertion": counts[2],
-        **{f"{v}_{k}": _offset(offsets[v], k) for v in ("ap", "lat") for k in ("axis", "angle_deg", "shift_mm")},
-    }
+    row = episode_row(ids, payload, key, inputs, names, ep.steps, int(h), ep.init, start, **dict(zip(_COUNTS, counts)))
     chunk = (min(CHUNK_STEPS, ep.steps), len(names), h, w)
     arrays = {
         "images": (images, chunk, {"codec": "frames"}),  # store.codecs: zstd whose window spans frames
@@ -202,17 +185,57 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
         "poses": (poses, None),
         "phase": (phase, None),
         "final_pose": (final, None),
+        **camera_arrays(cams, names),
+    }
+    attrs = episode_attrs(ids, entry, target, start, ep.init, names, phase_steps=dict(zip(PHASES, counts)))
+    meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": {"episodes": [row]}}
+    store.write_object(NAME, key, arrays, attrs, meta)
+    return {"episodes": [row]}
+
+
+_COUNTS = ("n_navigation", "n_orientation", "n_insertion")
+
+
+def episode_row(ids: dict, payload: dict, key: str, inputs: dict, names: list, steps: int, image_px: int, init: str,
+                start, **middle) -> dict:  # fmt: skip
+    """The table row every episode object has, expert or correction (``middle``: a stage's own
+    columns, between the start and the view offsets)."""
+    return {
+        **ids,
+        "dataset": payload.get("dataset", ""),
+        "steps": steps,
+        "image_px": image_px,
+        "views": ",".join(names),
+        "key": key,
+        "plan_key": inputs["plan"],
+        "import_key": inputs["import"],
+        "split": payload.get("split") or "",
+        "init": init,
+        "init_distance_mm": start.distance_mm,
+        "init_angle_deg": start.angle_deg,
+        **middle,
+        **{f"{v}_{k}": _offset(start.offsets[v], k) for v in ("ap", "lat") for k in ("axis", "angle_deg", "shift_mm")},
+    }
+
+
+def camera_arrays(cams: dict, names: list) -> dict:
+    """Each view's projection matrix, intrinsics and extrinsics, in ``names`` order."""
+    return {
         "projections": (np.stack([cams[n].P for n in names]), None),
         "intrinsics": (np.stack([cams[n].K for n in names]), None),
         "extrinsics": (np.stack([cams[n].world_to_camera for n in names]), None),
     }
-    attrs = {
+
+
+def episode_attrs(ids: dict, entry, target, start, init: str, names: list, **middle) -> dict:
+    """The attrs every episode object has (``middle``: a stage's own, after the start)."""
+    return {
         **ids,
-        "entry_mm": entry.tolist(),
-        "target_mm": target.tolist(),
-        "offsets": offsets,
-        "init": {"mode": ep.init, "distance_mm": dist, "angle_deg": angle},
-        "phase_steps": dict(zip(PHASES, counts)),
+        "entry_mm": np.asarray(entry, float).tolist(),
+        "target_mm": np.asarray(target, float).tolist(),
+        "offsets": start.offsets,
+        "init": {"mode": init, "distance_mm": start.distance_mm, "angle_deg": start.angle_deg},
+        **middle,
         "phases": list(PHASES),
         "action_names": list(ACTION_NAMES),
         "views": names,
@@ -220,9 +243,6 @@ def run(payload: dict, params: EpisodeStageParams, inputs: dict, key: str, store
         "image_units": "-ln(I/I0) = images / image_scale",
         "frame": "world RAS+ mm",
     }
-    meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": {"episodes": [row]}}
-    store.write_object(NAME, key, arrays, attrs, meta)
-    return {"episodes": [row]}
 
 
 def _offset(o: dict, k: str):

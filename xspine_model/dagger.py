@@ -1,0 +1,236 @@
+"""``xspine-model dagger``: train, roll out, correct, retrain on the union, round after round.
+
+Round 0 is a policy trained on the expert episodes of the train split (or
+a given checkpoint, ``start``). Round k >= 1 builds the corrections of
+round k-1's best checkpoint (the ``corrections`` stage: the policy's own
+rollouts on the train subjects from fresh starts, each visited pose
+labelled with the expert's chunk), then trains on the expert episodes plus
+the corrections of every earlier round, starting from round k-1's weights
+(``round_epochs`` epochs; ``warm = False`` trains each round from scratch
+for the config's epochs). Every round is evaluated on the val split.
+
+    RUN/dagger.json       the settings (a resumed run must be given the same)
+    RUN/round-K/          round K's run folder (``train``), its val eval (val.parquet)
+    RUN/rounds.parquet    one row per finished round (docs/tables.md, "DAgger rounds")
+
+Resumable at any point: a finished round is reused, a killed training
+resumes from its last epoch, built corrections are store objects (reused
+by key), and an interrupted eval continues its table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from xspine_data.errors import ConfigError, XspineError
+from xspine_data.store.tables import table_schema, to_table
+
+from .config import RunConfig
+
+ROUNDS_SCHEMA = table_schema(
+    "dagger_rounds",
+    [
+        ("round", pa.int32(), "0: trained on the expert episodes; k: plus the corrections of rounds 0..k-1"),
+        ("policy_digest", pa.string(), "sha256 of the round's best checkpoint"),
+        ("corrections", pa.int32(), "correction episodes it trained on (all earlier rounds)"),
+        ("correction_steps", pa.int32(), "their labelled poses"),
+        ("beta", pa.float64(), "the expert's share in the rollouts of the corrections this round added"),
+        ("epochs", pa.int32(), "epochs trained this round"),
+        ("samples", pa.int64(), "training samples drawn this round"),
+        ("train_seconds", pa.float64(), "wall time of the round's training (0 for a given start)"),
+        ("corrections_seconds", pa.float64(), "wall time of building the corrections it added"),
+        ("val_rollouts", pa.int32(), "rollouts of its val evaluation"),
+        ("val_acceptable_pct", pa.float64(), "acceptable (grade A or B) on val, %"),
+        ("val_entry_mm", pa.float64(), "mean entry error on val, mm (rollouts that entered)"),
+        ("val_angle_deg", pa.float64(), "mean angle error on val, degrees"),
+        ("val_not_inserted_pct", pa.float64(), "val rollouts that never entered the bone, %"),
+    ],
+    "one row per finished DAgger round (xspine-model dagger)",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class DaggerSettings:
+    """rounds : the last round (0..rounds); repeats : correction rollouts per train trajectory
+    and round; beta : the expert's share in those rollouts; round_epochs : epochs per round
+    after the first (warm start); warm : start each round from the last one's weights;
+    eval_repeats : val rollouts per trajectory; seed : of the corrections' and eval's cases;
+    start : a checkpoint to take as round 0 instead of training it ("")."""
+
+    rounds: int = 3
+    repeats: int = 1
+    beta: float = 0.0
+    round_epochs: int = 5
+    warm: bool = True
+    eval_repeats: int = 1
+    seed: int = 0
+    start: str = ""
+
+    def __post_init__(self):
+        for name, lo in (("rounds", 0), ("repeats", 1), ("round_epochs", 1), ("eval_repeats", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"Expected a whole number >= {lo} for {name}. Got {v!r} instead.", option=name)
+        if not 0.0 <= float(self.beta) <= 1.0:
+            raise ConfigError(f"Expected beta in [0, 1]. Got {self.beta!r} instead.", option="beta")
+
+
+def round_config(cfg: RunConfig, s: DaggerSettings, k: int, digests: list[str], previous: Path | None) -> RunConfig:
+    """Round k's run config: the corrections of ``digests``, warm-started from ``previous``."""
+    train = dataclasses.replace(cfg.train, corrections=tuple(digests))
+    if k > 0 and s.warm:
+        train = dataclasses.replace(train, init_from=str(previous), epochs=s.round_epochs)
+    return dataclasses.replace(cfg, name=f"{cfg.name}-round-{k}", train=train)
+
+
+def dagger(
+    store_root: str,
+    cfg: RunConfig,
+    out: str,
+    settings: DaggerSettings,
+    workers: int | None = None,
+    progress: bool = False,
+    log=print,
+) -> list[dict]:
+    """Run (or resume) the rounds; returns the rounds table's rows."""
+    from . import corrections as corr
+    from .evaluate import evaluate
+    from .train import train
+
+    run = Path(out)
+    run.mkdir(parents=True, exist_ok=True)
+    _check_settings(run / "dagger.json", cfg, settings)
+    rows = _read_rows(run / "rounds.parquet")
+    done = {r["round"] for r in rows}
+    digests: list[str] = []
+    previous: Path | None = None
+    for k in range(settings.rounds + 1):
+        folder = run / f"round-{k}"
+        best = folder / "checkpoints" / "best.safetensors"
+        added_seconds, beta = 0.0, settings.beta if k else 1.0
+        if k > 0:  # the corrections of the last round's policy
+            t0 = time.perf_counter()
+            res = corr.build(
+                store_root, previous, workers=workers, round=k, beta=settings.beta, repeats=settings.repeats,
+                seed=settings.seed,
+            )  # fmt: skip
+            added_seconds = time.perf_counter() - t0
+            failed = [u for u in res.plan.units if u.status == "failed"]
+            if failed:
+                raise XspineError(
+                    f"round {k}: {len(failed)} correction rollouts failed, e.g. {failed[0].name}: {failed[0].error}"
+                )
+            digests.append(res.plan.params_of(corr.NAME).policy_digest)
+            log(
+                f"round {k}: corrections of round {k - 1}: {len(res.plan.units)} rollouts "
+                f"({sum(u.status == 'cached' for u in res.plan.units)} reused) in {added_seconds:.0f} s"
+            )
+        rcfg = round_config(cfg, settings, k, digests, previous)
+        if k == 0 and settings.start:
+            _adopt(Path(settings.start), folder)
+        elif not (folder / "summary.json").exists():
+            log(f"round {k}: training {rcfg.train.epochs} epochs" + (f" from round {k - 1}" if previous else ""))
+            train(store_root, str(folder), rcfg, resume=True, progress=progress)
+        train_seconds = _train_seconds(folder)
+        if k not in done:
+            evals = evaluate(
+                store_root, None, split="val", run=str(folder), seed=settings.seed, repeats=settings.eval_repeats,
+                out=str(folder / "val.parquet"), resume=True, progress=progress,
+                params={"split": "val", "repeats": settings.eval_repeats, "seed": settings.seed},
+            )  # fmt: skip
+            rows.append(_round_row(k, best, digests, store_root, beta, rcfg, train_seconds, added_seconds, evals))
+            rows.sort(key=lambda r: r["round"])
+            _write_rows(rows, run / "rounds.parquet")
+            r = rows[-1]
+            log(
+                f"round {k}: val {r['val_acceptable_pct']:.1f} % acceptable of {r['val_rollouts']} "
+                f"(not inserted {r['val_not_inserted_pct']:.1f} %)"
+            )
+        previous = best
+    return rows
+
+
+def _adopt(start: Path, folder: Path) -> None:
+    """Take a trained checkpoint (or run folder) as round 0."""
+    path = start / "checkpoints" / "best.safetensors" if start.is_dir() else start
+    if not path.is_file():
+        raise ConfigError(f"Expected a checkpoint or run folder to start from. Got {start}.", option="start")
+    best = folder / "checkpoints" / "best.safetensors"
+    if not best.exists():
+        best.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, best)
+        (folder / "summary.json").write_text(json.dumps({"adopted": str(path.resolve())}))
+
+
+def _train_seconds(folder: Path) -> float:
+    log = folder / "log.csv"
+    if not log.exists():
+        return 0.0
+    import pandas as pd
+
+    return float(pd.read_csv(log)["seconds"].sum())
+
+
+def _round_row(k, best, digests, store_root, beta, rcfg, train_seconds, corr_seconds, evals) -> dict:
+    from xspine_data.dataset import Episodes
+
+    from .corrections import file_digest
+
+    eps = Episodes(store_root, split="train", corrections=digests) if digests else None
+    corr_rows = [r for r in eps.rows.values() if r["stage"] == "corrections"] if eps else []
+    n = len(evals)
+    entered = [e for e in evals if e["inserted"]]
+    adopted = k == 0 and train_seconds == 0.0
+    return {
+        "round": k,
+        "policy_digest": file_digest(best),
+        "corrections": len(corr_rows),
+        "correction_steps": sum(int(r["steps"]) for r in corr_rows),
+        "beta": beta,
+        "epochs": 0 if adopted else rcfg.train.epochs,
+        "samples": 0 if adopted else rcfg.train.epochs * rcfg.train.samples_per_epoch,
+        "train_seconds": train_seconds,
+        "corrections_seconds": corr_seconds,
+        "val_rollouts": n,
+        "val_acceptable_pct": 100.0 * sum(e["acceptable"] for e in evals) / max(n, 1),
+        "val_entry_mm": sum(e["entry_mm"] for e in entered) / max(len(entered), 1) if entered else float("nan"),
+        "val_angle_deg": sum(e["angle_deg"] for e in entered) / max(len(entered), 1) if entered else float("nan"),
+        "val_not_inserted_pct": 100.0 * (n - len(entered)) / max(n, 1),
+    }
+
+
+def _check_settings(path: Path, cfg: RunConfig, s: DaggerSettings) -> None:
+    record = {"config": cfg.to_dict(), "settings": dataclasses.asdict(s)}
+    text = json.dumps(record, indent=1, sort_keys=True)
+    if path.exists():
+        earlier = json.loads(path.read_text())
+        if earlier != json.loads(text):
+            changed = sorted(
+                k
+                for part in ("config", "settings")
+                for k in set(earlier[part]) | set(record[part])
+                if earlier[part].get(k) != record[part].get(k)
+            )
+            raise ConfigError(
+                f"{path}: this DAgger run was started with other settings ({', '.join(changed)}); "
+                "give the same ones to resume, or a new --out"
+            )
+        return
+    path.write_text(text)
+
+
+def _read_rows(path: Path) -> list[dict]:
+    return pq.read_table(path).to_pylist() if path.exists() else []
+
+
+def _write_rows(rows: list[dict], path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    pq.write_table(to_table(ROUNDS_SCHEMA, rows), tmp)
+    tmp.replace(path)
