@@ -234,3 +234,20 @@ def test_dagger_runs_rounds_resumes_and_refuses_other_settings(checkpoints, stor
     assert pd.read_parquet(out / "rounds.parquet")[same].equals(rounds[same])
     r = CliRunner().invoke(app, [*args[:-4], "--round-epochs", "2", *args[-2:]])
     assert r.exit_code == 1 and "other settings" in r.output
+
+
+def test_the_corrections_stage_is_a_plugin_the_runner_finds_but_build_never_runs(tiny_store):
+    from xspine_data import stages
+    from xspine_data.errors import ConfigError, NotFoundError
+    from xspine_data.pipeline import build_stage
+    from xspine_model import corrections
+
+    assert stages.plugins()["corrections"] == "xspine_model.corrections" and "corrections" not in stages.NAMES
+    assert stages.get("corrections") is corrections
+    with pytest.raises(NotFoundError, match="Did you mean 'corrections'"):
+        stages.get("correction")
+    with pytest.raises(ConfigError, match="pipeline stage"):
+        build_stage(str(tiny_store), "episodes", None)
+    with pytest.raises(ConfigError, match="from xspine-model corrections"):
+        corrections.params(None)
+    assert stages.stage_of_table("corrections") == "corrections"

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from xspine_data.dataset import Episodes
-from xspine_data.geometry.triangulate import camera_centres, dlt, project, triangulate
+from xspine_data.geometry.triangulate import DegenerateViews, camera_centres, dlt, project, triangulate
 from xspine_data.sim.carm import CarmParams, crop_camera, view_camera
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,6 +42,18 @@ def test_triangulation_recovers_a_point_and_says_when_it_cannot():
     assert triangulate(P, bad).residual_mm < 0.05
     # a view and its own crop share the source: no depth
     assert triangulate(P[[0, 2]], uv[[0, 2]]).baseline_deg < 1e-3
+    # views that fix only a ray: a point on it (no depth) or DegenerateViews, never a crash or a
+    # non-finite point (the linear estimate may land on the source itself, where nothing projects)
+    rng, outcomes = np.random.default_rng(0), set()
+    for _ in range(40):
+        p = rng.normal(0, 30, 3)
+        try:
+            tri = triangulate(P[[0, 0]], project(P[[0, 0]], p))
+            assert np.all(np.isfinite(tri.point)) and tri.baseline_deg < 1e-2
+            outcomes.add("ray")
+        except DegenerateViews:
+            outcomes.add("degenerate")
+    assert outcomes == {"ray", "degenerate"}
     with pytest.raises(ValueError, match="at least two views"):
         triangulate(P[:1], uv[:1])
 

@@ -107,6 +107,7 @@ def dagger(
     repeats: int = typer.Option(1, "--repeats", min=1, help="Correction rollouts per train trajectory and round."),
     beta: float = typer.Option(0.0, "--beta", help="Probability that a correction step executes the expert's action."),
     round_epochs: int = typer.Option(5, "--round-epochs", min=1, help="Epochs per round after round 0."),
+    round_lr: float = typer.Option(0.0, "--round-lr", min=0.0, help="Their learning rate (0: the config's)."),
     warm: bool = typer.Option(True, "--warm/--cold", help="Start each round from the last one's weights."),
     eval_repeats: int = typer.Option(1, "--eval-repeats", min=1, help="Val rollouts per trajectory and round."),
     seed: int = typer.Option(0, "--seed", help="Seeds the corrections' starts and the val cases."),
@@ -122,7 +123,7 @@ def dagger(
     from .dagger import dagger as run_dagger
 
     cap_threads()
-    settings = DaggerSettings(rounds, repeats, beta, round_epochs, warm, eval_repeats, seed, start)
+    settings = DaggerSettings(rounds, repeats, beta, round_epochs, round_lr, warm, eval_repeats, seed, start)
     rows = run_dagger(store, load_config(config), out, settings, workers=workers, progress=progress, log=typer.echo)
     for r in rows:
         typer.echo(

@@ -84,7 +84,10 @@ class TrainConfig:
     CUDA when present, else CPU); corrections : policy digests whose
     correction episodes (``xspine_model.corrections``) join the train split;
     init_from : a checkpoint whose weights and statistics the run starts from
-    (DAgger's warm start; "" for a fresh network)."""
+    (DAgger's warm start; "" for a fresh network); subjects : the share of the
+    train split's subjects trained on (1: all; less: a learning curve's point,
+    the subjects with the lowest sha256(seed/subject) draws, so a smaller
+    share is a subset of a larger one)."""
 
     batch: int = 8
     epochs: int = 2000
@@ -103,12 +106,16 @@ class TrainConfig:
     device: str = "auto"
     corrections: tuple = ()
     init_from: str = ""
+    subjects: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "corrections", tuple(self.corrections))
         for d in self.corrections:
             if not (isinstance(d, str) and len(d) == 64 and all(c in "0123456789abcdef" for c in d)):
                 raise ConfigError(f"Expected train corrections as sha256 policy digests. Got {d!r} instead.")
+        if isinstance(self.subjects, bool) or not isinstance(self.subjects, (int, float)) or not 0 < self.subjects <= 1:
+            raise ConfigError(f"Expected train subjects as a share in (0, 1]. Got {self.subjects!r} instead.")
+        object.__setattr__(self, "subjects", float(self.subjects))
         if not isinstance(self.init_from, str):
             raise ConfigError(f"Expected train init_from as a checkpoint path. Got {self.init_from!r} instead.")
         for name in ("batch", "epochs", "samples_per_epoch", "val_samples"):

@@ -60,7 +60,8 @@ ROUNDS_SCHEMA = table_schema(
 class DaggerSettings:
     """rounds : the last round (0..rounds); repeats : correction rollouts per train trajectory
     and round; beta : the expert's share in those rollouts; round_epochs : epochs per round
-    after the first (warm start); warm : start each round from the last one's weights;
+    after the first (warm start); round_lr : their learning rate (0: the config's; a trained
+    policy is fine-tuned, so lower is safer); warm : start each round from the last one's weights;
     eval_repeats : val rollouts per trajectory; seed : of the corrections' and eval's cases;
     start : a checkpoint to take as round 0 instead of training it ("")."""
 
@@ -68,6 +69,7 @@ class DaggerSettings:
     repeats: int = 1
     beta: float = 0.0
     round_epochs: int = 5
+    round_lr: float = 0.0
     warm: bool = True
     eval_repeats: int = 1
     seed: int = 0
@@ -80,6 +82,8 @@ class DaggerSettings:
                 raise ConfigError(f"Expected a whole number >= {lo} for {name}. Got {v!r} instead.", option=name)
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ConfigError(f"Expected beta in [0, 1]. Got {self.beta!r} instead.", option="beta")
+        if isinstance(self.round_lr, bool) or not isinstance(self.round_lr, (int, float)) or self.round_lr < 0:
+            raise ConfigError(f"Expected round_lr >= 0. Got {self.round_lr!r} instead.", option="round_lr")
 
 
 def round_config(cfg: RunConfig, s: DaggerSettings, k: int, digests: list[str], previous: Path | None) -> RunConfig:
@@ -87,6 +91,8 @@ def round_config(cfg: RunConfig, s: DaggerSettings, k: int, digests: list[str], 
     train = dataclasses.replace(cfg.train, corrections=tuple(digests))
     if k > 0 and s.warm:
         train = dataclasses.replace(train, init_from=str(previous), epochs=s.round_epochs)
+        if s.round_lr:
+            train = dataclasses.replace(train, lr=float(s.round_lr), backbone_lr=float(s.round_lr))
     return dataclasses.replace(cfg, name=f"{cfg.name}-round-{k}", train=train)
 
 

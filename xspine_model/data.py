@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,11 +83,23 @@ def compute_stats(
     return Stats(tuple(acts.mean(axis=0).tolist()), tuple(std.tolist()), float(px.mean()), float(max(px.std(), 1e-3)))
 
 
-def dataset_digest(store: Store, split: str, corrections: tuple[str, ...] = ()) -> str:
-    """sha256 of the episodes (id, key) of a split, corrections included: what a checkpoint was trained on."""
+def dataset_digest(store: Store, split: str, corrections: tuple[str, ...] = (), ids: list[str] | None = None) -> str:
+    """sha256 of the episodes (id, key) of a split (or of its episodes ``ids``), corrections
+    included: what a checkpoint was trained on."""
     eps = Episodes(store, split=split, corrections=list(corrections))
-    text = json.dumps([[i, eps.rows[i]["key"]] for i in eps.ids])
+    text = json.dumps([[i, eps.rows[i]["key"]] for i in (eps.ids if ids is None else sorted(ids))])
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def subject_share(eps: Episodes, share: float, seed: int) -> list[str]:
+    """The ids of ``eps`` whose subjects are the ``share`` of its subjects (at least one) with the
+    lowest sha256(seed/subject) draws: nested, a smaller share is a subset of a larger one."""
+    if share >= 1.0:
+        return list(eps.ids)
+    subjects = sorted({r["subject"] for r in eps.rows.values()})
+    ranked = sorted(subjects, key=lambda s: hashlib.sha256(f"{seed}/{s}".encode()).hexdigest())
+    keep = set(ranked[: max(1, math.ceil(share * len(subjects)))])
+    return [i for i in eps.ids if eps.rows[i]["subject"] in keep]
 
 
 class ChunkDataset(torch.utils.data.Dataset):

@@ -54,7 +54,7 @@ from torch.nn import functional as F
 from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.dataset import LANDMARKS, Episodes
 from xspine_data.errors import ConfigError, InputError
-from xspine_data.geometry.triangulate import baseline_deg, camera_centres, triangulate
+from xspine_data.geometry.triangulate import DegenerateViews, baseline_deg, camera_centres, triangulate
 from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
 
 from .augment import move_labels
@@ -432,7 +432,10 @@ class LandmarkPolicy(nn.Module):
         use = list(np.flatnonzero(seen))
         tri = None
         while len(use) >= 2:
-            tri = triangulate(P[use], uv[use])
+            try:
+                tri = triangulate(P[use], uv[use])
+            except DegenerateViews:  # the views left fix no point
+                return None, use
             if tri.baseline_deg < self.cfg.min_baseline_deg:
                 return None, use
             worst = int(np.argmax(tri.residual_px))

@@ -37,7 +37,7 @@ from xspine_data.store import Store
 from . import checkpoint
 from .act import parameter_count
 from .config import RunConfig
-from .data import ChunkDataset, dataset_digest
+from .data import ChunkDataset, dataset_digest, subject_share
 from .policy import build, kind_module
 
 
@@ -120,8 +120,12 @@ def train(
         if unknown:
             raise NotFoundError(f"Expected episode ids of this store. Got {unknown} instead.")
         train_eps.ids = expert_eps.ids = sorted(episodes)
+    if episodes is None and cfg.train.subjects < 1.0:  # a learning curve's share of the subjects
+        train_eps.ids = subject_share(train_eps, cfg.train.subjects, cfg.train.seed)
+        expert_eps.ids = [i for i in train_eps.ids if i in expert_eps.rows]
     if episodes is None:
-        digest = dataset_digest(store, "train", cfg.train.corrections)
+        ids = train_eps.ids if cfg.train.subjects < 1.0 else None
+        digest = dataset_digest(store, "train", cfg.train.corrections, ids)
     else:
         digest = "episodes:" + ",".join(sorted(episodes))
     resuming = resume and (ckpt_dir / "state.pt").exists()

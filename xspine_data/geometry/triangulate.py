@@ -63,8 +63,14 @@ def dlt(P: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return x[:3] / x[3]
 
 
+class DegenerateViews(ValueError):
+    """The views fix no point: the linear estimate lies at infinity or at a source (views
+    sharing a source whose pixels agree constrain only a ray)."""
+
+
 def triangulate(P: np.ndarray, uv: np.ndarray) -> Triangulation:
-    """The point seen at ``uv`` (n, 2) in views ``P`` (n, 3, 4), n >= 2, refined by reprojection."""
+    """The point seen at ``uv`` (n, 2) in views ``P`` (n, 3, 4), n >= 2, refined by reprojection;
+    ``DegenerateViews`` when the linear estimate is not in front of every view."""
     from scipy.optimize import least_squares
 
     P, uv = np.asarray(P, float), np.asarray(uv, float)
@@ -72,8 +78,18 @@ def triangulate(P: np.ndarray, uv: np.ndarray) -> Triangulation:
         raise ValueError(
             f"Expected at least two views with one pixel each. Got {len(P)} views and {len(uv)} pixels instead."
         )
-    x0 = dlt(P, uv)
-    fit = least_squares(lambda x: (project(P, x) - uv).ravel(), x0, method="lm", x_scale=1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x0 = dlt(P, uv)
+    if not np.all(np.isfinite(x0)) or np.min(P[:, 2] @ np.append(x0, 1.0)) <= 1.0:
+        raise DegenerateViews(f"no point in front of all {len(P)} views fits these pixels")
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        h = P @ np.append(x, 1.0)
+        if np.min(h[:, 2]) <= 1e-6:  # a step of the solver behind a source: as far off as can be
+            return np.full(uv.size, 1e9)
+        return (h[:, :2] / h[:, 2:3] - uv).ravel()
+
+    fit = least_squares(residuals, x0, method="lm", x_scale=1.0)
     x = fit.x
     res = np.linalg.norm(project(P, x) - uv, axis=1)
     depth = P[:, 2] @ np.append(x, 1.0)  # mm (K's last row is (0, 0, 1))
