@@ -22,6 +22,7 @@ every point, from the points finished so far.
         --policy landmarks=pipelines/landmarks.toml --samples 4096,16384 --full landmarks=runs/landmarks \\
         --subjects 0.25,0.5 --subjects-samples 16384 --dagger landmarks=runs/dagger-landmarks \\
         --figure docs/learning-curve.png
+    python benchmarks/bench_learning.py --replot bench-learning/learning.parquet docs/learning-curve.png
 """
 
 from __future__ import annotations
@@ -92,6 +93,7 @@ def main() -> None:
     ap.add_argument("--full", action="append", help="KIND=RUN trained with the config as it is")
     ap.add_argument("--subjects", default="", help="comma-separated shares of the train subjects")
     ap.add_argument("--subjects-samples", type=int, default=16384, help="training samples of the episodes points")
+    ap.add_argument("--subjects-for", default="", help="comma-separated kinds that get episodes points (default all)")
     ap.add_argument("--dagger", action="append", help="KIND=RUN of xspine-model dagger")
     ap.add_argument("--repeats", type=int, default=1, help="test cases per trajectory")
     ap.add_argument("--figure", default=None, help="PNG (default OUT/learning-curve.png)")
@@ -125,7 +127,9 @@ def main() -> None:
                 figures = grade(a.store, out, f"{kind}-dagger-{r.round}", a.repeats, run=str(folder))
                 row = {**base, "axis": "dagger", "x": r.round, "round": r.round, "run": str(folder)}
                 record({**row, "samples": int(r.samples), "train_seconds": float(r.train_seconds), **figures})
-        points = [(n, 1.0) for n in samples] + [(a.subjects_samples, f) for f in shares if f < 1.0]
+        episodes_points = not a.subjects_for or kind in a.subjects_for.split(",")
+        points = [(n, 1.0) for n in samples]
+        points += [(a.subjects_samples, f) for f in shares if f < 1.0 and episodes_points]
         for n, share in points:
             rcfg = run_config(cfg, n, share)
             name = f"{kind}-samples-{n}" + (f"-subjects-{share:g}" if share < 1.0 else "")
@@ -139,7 +143,9 @@ def main() -> None:
             axis = "episodes" if share < 1.0 else "samples"
             record({**row, "axis": axis, "x": n_samples if axis == "samples" else len(ids), "train_seconds": seconds,
                     **figures})  # fmt: skip
-            if share == 1.0 and n == a.subjects_samples and shares:  # the whole split: also an episodes point
+            if (
+                share == 1.0 and n == a.subjects_samples and shares and episodes_points
+            ):  # the whole split: also an episodes point
                 record({**row, "axis": "episodes", "x": len(ids), "train_seconds": seconds, **figures})
         if kind in full:
             run = Path(full[kind])
@@ -160,6 +166,9 @@ def plot(df: pd.DataFrame, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), dpi=100, sharey=True)
     refs = df[df["axis"] == "reference"]
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    kinds = sorted(df.loc[df["axis"] != "reference", "policy"].unique())
+    colours = {k: cycle[i % len(cycle)] for i, k in enumerate(kinds)}  # one colour per policy in every panel
     n = int(df["rollouts"].max()) if len(df) else 0
     for ax, axis, label in zip(
         axes,
@@ -169,7 +178,13 @@ def plot(df: pd.DataFrame, path: Path) -> None:
         part = df[df["axis"] == axis]
         for kind, g in part.groupby("policy", sort=True):
             g = g.sort_values("x")
-            ax.plot(g["x"], g["acceptable_pct"], "o-", label=f"{kind} (n = {int(g['rollouts'].max())} per point)")
+            ax.plot(
+                g["x"],
+                g["acceptable_pct"],
+                "o-",
+                color=colours[kind],
+                label=f"{kind} (n = {int(g['rollouts'].max())} per point)",
+            )
         for (_, r), style in zip(refs.iterrows(), ("--", ":")):
             ax.axhline(r["acceptable_pct"], color="grey", ls=style, lw=1, label=f"{r['policy']}")
         if axis == "samples" and len(part):
@@ -194,5 +209,15 @@ def plot(df: pd.DataFrame, path: Path) -> None:
     plt.close(fig)
 
 
+def replot(table: str, figure: str) -> None:
+    """Redraw the figure from a finished or partial table (``python bench_learning.py --replot T F``)."""
+    plot(pd.read_parquet(table), Path(figure))
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if sys.argv[1:2] == ["--replot"]:
+        replot(sys.argv[2], sys.argv[3])
+    else:
+        main()
