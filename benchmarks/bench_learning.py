@@ -150,7 +150,8 @@ def main() -> None:
         if kind in full:
             run = Path(full[kind])
             recorded = json.loads((run / "config.json").read_text())["train"]
-            n_samples = int(recorded["epochs"]) * int(recorded["samples_per_epoch"])
+            epochs = len(pd.read_csv(run / "log.csv"))  # those trained: a run may stop before its schedule ends
+            n_samples = epochs * int(recorded["samples_per_epoch"])
             figures = grade(a.store, out, f"{kind}-full", a.repeats, run=str(run))
             seconds = float(pd.read_csv(run / "log.csv")["seconds"].sum())
             row = {**base, "axis": "samples", "x": n_samples, "samples": n_samples, "run": str(run)}
@@ -189,12 +190,21 @@ def plot(df: pd.DataFrame, path: Path) -> None:
             ax.axhline(r["acceptable_pct"], color="grey", ls=style, lw=1, label=f"{r['policy']}")
         if axis == "samples" and len(part):
             ax.set_xscale("log")
+            ticks = sorted(part["x"].unique())
+            ax.set_xticks(ticks, [f"{t / 1000:.0f}k" for t in ticks])
+            ax.minorticks_off()
         if axis == "dagger":
             ax.set_xticks(sorted(part["x"].unique()) if len(part) else [0, 1, 2, 3])
         ax.set_xlabel(label)
         ax.set_ylim(-2, 102)
         ax.grid(True, alpha=0.3)
-        ax.set_title({"samples": "Samples", "episodes": "Episodes", "dagger": "Corrections (DAgger)"}[axis])
+        budget = sorted(part["samples"].unique()) if axis == "episodes" and len(part) else []
+        titles = {
+            "samples": "Samples (all train episodes)",
+            "episodes": "Episodes" + (f" ({budget[0] / 1000:.0f}k samples each)" if len(budget) == 1 else ""),
+            "dagger": "Corrections (DAgger)",
+        }
+        ax.set_title(titles[axis])
     axes[0].set_ylabel("acceptable on test subjects, %")
     handles, labels = axes[0].get_legend_handles_labels()
     for ax in axes[1:]:
