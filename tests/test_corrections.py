@@ -233,7 +233,13 @@ def test_dagger_runs_rounds_resumes_and_refuses_other_settings(checkpoints, stor
     same = ["round", "policy_digest", "corrections", "correction_steps", "val_rollouts", "val_acceptable_pct"]
     assert pd.read_parquet(out / "rounds.parquet")[same].equals(rounds[same])
     r = CliRunner().invoke(app, [*args[:-4], "--round-epochs", "2", *args[-2:]])
-    assert r.exit_code == 1 and "other settings" in r.output
+    assert r.exit_code == 1 and "other settings (settings.round_epochs" in r.output
+    import json
+
+    record = json.loads((out / "dagger.json").read_text())
+    del record["config"]["train"]["subjects"]  # a run recorded before that option existed resumes
+    (out / "dagger.json").write_text(json.dumps(record))
+    assert CliRunner().invoke(app, args).exit_code == 0
 
 
 def test_the_corrections_stage_is_a_plugin_the_runner_finds_but_build_never_runs(tiny_store):

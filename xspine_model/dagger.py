@@ -213,23 +213,30 @@ def _round_row(k, best, digests, store_root, beta, rcfg, train_seconds, corr_sec
 
 
 def _check_settings(path: Path, cfg: RunConfig, s: DaggerSettings) -> None:
+    """Record the run's settings, or refuse other ones than those recorded (naming them, dotted).
+    A setting the record lacks (one a newer xspine added) is taken as given."""
     record = {"config": cfg.to_dict(), "settings": dataclasses.asdict(s)}
     text = json.dumps(record, indent=1, sort_keys=True)
     if path.exists():
-        earlier = json.loads(path.read_text())
-        if earlier != json.loads(text):
-            changed = sorted(
-                k
-                for part in ("config", "settings")
-                for k in set(earlier[part]) | set(record[part])
-                if earlier[part].get(k) != record[part].get(k)
-            )
+        earlier, now = _flat(json.loads(path.read_text())), _flat(json.loads(text))
+        changed = sorted(k for k in earlier if earlier[k] != now.get(k, earlier[k]) or k not in now)
+        if changed:
             raise ConfigError(
                 f"{path}: this DAgger run was started with other settings ({', '.join(changed)}); "
                 "give the same ones to resume, or a new --out"
             )
         return
     path.write_text(text)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def _read_rows(path: Path) -> list[dict]:
