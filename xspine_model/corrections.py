@@ -168,9 +168,7 @@ def plan_units(plan: BuildPlan, store: Store, cache) -> None:
     rows = table.to_pylist()
     by_vertebra: dict = {}
     for r in rows:
-        by_vertebra.setdefault((r["subject"], r["level"]), {})[r["side"]] = {
-            k: r[k] for k in ("key", "import_key", "reason", "direction")
-        }
+        by_vertebra.setdefault((r["subject"], r["level"]), []).append(r)
     train = [r for r in rows if r["accepted"] and r.get("split") == "train"]
     if not train:
         raise InputError(
@@ -181,7 +179,7 @@ def plan_units(plan: BuildPlan, store: Store, cache) -> None:
         payload = {
             k: r[k] for k in ("subject", "dataset", "level", "side", "trajectory", "entry_mm", "target_mm", "split")
         }
-        payload["sides"] = by_vertebra[(r["subject"], r["level"])]
+        payload["sides"] = episodes_stage.pedicle_sides(by_vertebra[(r["subject"], r["level"])])
         for rep in range(p.repeats):
             u = Unit(NAME, r["subject"], r["level"], f"{r['side']}/{rep}", payload=payload)
             u.inputs = {"trajectory": r["trajectory"], "plan": r["key"], "import": r["import_key"], "repeat": rep}

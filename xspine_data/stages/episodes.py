@@ -108,9 +108,7 @@ def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
         if pu.rows is None or pu.status == "failed":
             waiting += pu.status == "build"
             continue
-        sides = {
-            r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in pu.rows["trajectories"]
-        }
+        sides = pedicle_sides(pu.rows["trajectories"])
         for row in pu.rows["trajectories"]:
             if not row["accepted"]:
                 continue
@@ -127,6 +125,12 @@ def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
                 plan.units.append(u)
     if waiting:
         plan.pending[NAME] = waiting
+
+
+def pedicle_sides(rows: list[dict]) -> dict:
+    """side -> key, import_key, reason, direction of a vertebra's ``trajectories`` rows: what
+    ``scenes.vertebra_frame`` aims the views with (both pedicles' axes)."""
+    return {r["side"]: {k: r[k] for k in ("key", "import_key", "reason", "direction")} for r in rows}
 
 
 def episode_id(trajectory: str, repeat: int) -> str:
