@@ -125,6 +125,7 @@ def test_table_roundtrip_keeps_schema_version_and_categoricals(tmp_path):
         watertight=True,
         truncated=False,
         dropped_fragment_ml=0.0,
+        planned_as="L1",
         split="train",
         stale=False,
     )

@@ -226,16 +226,21 @@ def phantom(
     out: Path = typer.Argument(..., help="Output folder."),
     subjects: int = typer.Option(1, "--subjects", "-n", min=1),
     seed: int = typer.Option(0, "--seed", min=0),
-    fmt: str = typer.Option("ml", "--format", help="ml (multilabel + label table) or folder (segmentations/)."),
+    fmt: str = typer.Option(
+        "ml",
+        "--format",
+        help="ml (multilabel + label table), folder (segmentations/) or verse (VerSe's layout, mask and centroids).",
+    ),
     levels: str = typer.Option("T1-L5", "--levels", help="Contiguous level range, e.g. T11-L2."),
     fracture_rate: float = typer.Option(0.25, "--fracture-rate", min=0.0, max=1.0),
+    prefix: str = typer.Option("phantom", "--prefix", help="Subject ids are PREFIX-000, PREFIX-001, ..."),
 ):
-    """Write synthetic CTs with TotalSegmentator-format masks, pedicle ground truth and a manifest."""
+    """Write synthetic CTs with TotalSegmentator- or VerSe-format masks, pedicle ground truth and a manifest."""
     from .anatomy.phantom_io import phantom_specs, write_phantoms
 
     specs = phantom_specs(subjects, seed, levels, fracture_rate)
     with typer.progressbar(length=len(specs), label="writing phantoms", file=sys.stderr) as bar:
-        manifest = write_phantoms(out, specs, fmt, on_subject=lambda _: bar.update(1))
+        manifest = write_phantoms(out, specs, fmt, prefix=prefix, on_subject=lambda _: bar.update(1))
     for s in specs:
         typer.echo(s.to_uri())
     typer.echo(f"{len(specs)} subjects in {out}; manifest {manifest}")

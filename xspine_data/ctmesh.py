@@ -20,7 +20,7 @@ import numpy as np
 from scipy import ndimage
 
 from .anatomy import totalseg
-from .anatomy.levels import LABEL_MAPS, PROCEDURE_LEVELS
+from .anatomy.levels import SPINE_LEVELS, STORE_IDS, with_transitional
 from .config import ImportParams
 from .errors import InputError
 from .geometry.mesh import largest_component, mask_to_mesh
@@ -83,7 +83,7 @@ def process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file:
         "labels": labels,
         "materials": materials,
         "meshes": meshes,
-        "levels": [lv for lv in PROCEDURE_LEVELS if lv in meshes],
+        "levels": [lv for lv in SPINE_LEVELS if lv in meshes],
         "box_affines": boxes,
         "parts": {p.level: p for p in parts},
         "notes": notes,
@@ -92,12 +92,12 @@ def process(sid: str, ct: totalseg.Volume, seg: totalseg.Segmentation, seg_file:
 
 
 def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: ImportParams) -> list[_Part]:
-    """The largest component of each wanted vertebra (stray voxels would blow up the crop)."""
-    v2 = LABEL_MAPS["v2"]
+    """The largest component of each wanted vertebra (stray voxels would blow up the crop).
+    A transitional vertebra (T13, L6) is wanted with the level it is planned as."""
     boxes = ndimage.find_objects(seg.labels)
     parts = []
-    for lv in params.level_list:
-        k = v2[lv]
+    for lv in with_transitional(params.level_list):
+        k = STORE_IDS[lv]
         if k > len(boxes) or boxes[k - 1] is None:
             continue
         b = boxes[k - 1]
@@ -111,7 +111,7 @@ def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: I
         found = sorted({int(v) for v in np.unique(seg.labels)} - {0})
         raise InputError(
             f"no vertebra of levels {params.levels} in the segmentation "
-            f"(read as {seg.label_map}, {seg.map_source}; v2 ids found {found})",
+            f"(read as {seg.label_map}, {seg.map_source}; store ids found {found})",
             subject=sid,
             file=seg_file,
         )

@@ -2,8 +2,8 @@
 
 Columns: ``subject`` (id of [A-Za-z0-9._-]+, unique), ``ct`` (NIfTI path or a
 ``phantom:`` URI), ``seg`` (multilabel NIfTI or ``segmentations/`` folder;
-empty for phantoms), optional ``dataset``, ``label_map`` (v1, v2 or auto)
-and ``tags``. Relative paths resolve against the manifest's folder; ``~`` is
+empty for phantoms), optional ``dataset``, ``label_map`` (v1, v2, verse or
+auto) and ``tags``. Relative paths resolve against the manifest's folder; ``~`` is
 expanded.
 
 An unknown column or an unreadable manifest refuses the whole manifest
@@ -25,7 +25,7 @@ from .errors import InputError, ManifestError, closest
 REQUIRED = ("subject", "ct", "seg")
 OPTIONAL = ("dataset", "label_map", "tags")
 SAFE_ID = re.compile(r"[A-Za-z0-9._-]+")
-LABEL_MAPS = ("auto", "v1", "v2")
+LABEL_MAPS = ("auto", "v1", "v2", "verse")
 
 
 @dataclass(frozen=True)

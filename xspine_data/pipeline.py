@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import pyarrow as pa
 
 from . import __version__, stages
-from .anatomy.levels import ALL_LEVELS
+from .anatomy.levels import ALL_LEVELS, planned_as
 from .config import Pipeline, load_pipeline
 from .errors import ConfigError, InputError, StoreError, XspineError, closest
 from .executor import Executor, check_scheduler, executors, interruptible
@@ -188,6 +188,10 @@ def write_tables(plan: BuildPlan, store: Store) -> dict[str, int]:
                 if column in schemas[table].names:
                     for r in rows:
                         r[column] = default
+    for table, rows in all_rows.items():  # derived from the level alone: never cached, so old objects need no rebuild
+        if "planned_as" in schemas[table].names:
+            for r in rows:
+                r["planned_as"] = planned_as(r["level"])
     for stage in plan.stages:
         mod = stages.get(stage)
         if hasattr(mod, "fill"):

@@ -20,7 +20,7 @@ def _root() -> None:
 @friendly
 def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store root.")):
     """Vertebrae per dataset and level in a store (what the policy can be trained on)."""
-    from xspine_data.anatomy.levels import PROCEDURE_LEVELS
+    from xspine_data.anatomy.levels import SPINE_LEVELS
     from xspine_data.store import Store
 
     table = Store(store).read_table("vertebrae")
@@ -28,7 +28,7 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
         fail(f"store {store} has no vertebrae table; run xspine-data build first")
     df = table.to_pandas()
     counts = df.groupby(["dataset", "level"], observed=True).size().unstack(fill_value=0)
-    counts = counts[[lv for lv in PROCEDURE_LEVELS if lv in counts.columns]]  # cranial to caudal
+    counts = counts[[lv for lv in SPINE_LEVELS if lv in counts.columns]]  # cranial to caudal
     typer.echo(counts.to_string())
     typer.echo(f"{df['subject'].nunique()} subjects, {len(df)} vertebrae")
 

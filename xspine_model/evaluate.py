@@ -323,7 +323,7 @@ EVAL_SCHEMA = table_schema(
         ("split", _cat, "split the trajectory belongs to"),
         ("subject", _cat, "subject id (the manifest's)"),
         ("dataset", _cat, "dataset name (the manifest's)"),
-        ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+        ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, T13, L1-L5, L6, S1)"),
         ("side", _cat, "left | right (patient)"),
         ("trajectory", pa.string(), "trajectory id: subject/level/side"),
         ("repeat", pa.int32(), "case index of the trajectory (or the stored episode's repeat, with replay)"),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from xspine_data.anatomy.levels import PROCEDURE_LEVELS
+from xspine_data.anatomy.levels import SPINE_LEVELS
 
 GRADES = list("ABCDE")
 
@@ -71,7 +71,7 @@ def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
     g = df.groupby("level")
     t = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
     t.insert(0, "n", g.size())
-    return t.reindex([lv for lv in PROCEDURE_LEVELS if lv in t.index])
+    return t.reindex([lv for lv in SPINE_LEVELS if lv in t.index])
 
 
 def markdown(df: pd.DataFrame, digits: int = 2) -> str:
@@ -163,7 +163,7 @@ def entry_angle_figure(ins: pd.DataFrame):
     from matplotlib.patches import Patch
 
     evals = list(dict.fromkeys(ins["eval"]))
-    levels = [k for k in PROCEDURE_LEVELS if k in set(ins["level"])]
+    levels = [k for k in SPINE_LEVELS if k in set(ins["level"])]
     sides = [k for k in ("left", "right") if k in set(ins["side"])]
     width = min(30.0, max(8.0, 3.0 + 0.3 * len(levels) * len(evals)))
     fig = plt.figure(figsize=(width, 10.5), dpi=100)

@@ -1,10 +1,17 @@
-"""Write phantoms to disk as a clinical CT + TotalSegmentator output would be.
+"""Write phantoms to disk as a clinical CT + TotalSegmentator or VerSe output would be.
 
-Per subject ``OUT/<id>/``: ``ct.nii.gz`` (int16 HU), the masks as
-``seg.nii.gz`` (v2 multilabel with the label-table extension, ``ml``) or
-``segmentations/`` (one file per class, ``folder``), and ``truth.json``
-(pedicle ground truth, world RAS+ mm). ``OUT/manifest.csv`` lists them with
-paths relative to OUT, ready for ``xspine-data build --manifest``.
+TotalSegmentator formats, per subject ``OUT/<id>/``: ``ct.nii.gz`` (int16
+HU), the masks as ``seg.nii.gz`` (v2 multilabel with the label-table
+extension, ``ml``) or ``segmentations/`` (one file per class, ``folder``),
+and ``truth.json`` (pedicle ground truth, world RAS+ mm).
+
+VerSe's layout (``verse``): ``OUT/rawdata/sub-<id>/sub-<id>_ct.nii.gz`` and,
+under ``OUT/derivatives/sub-<id>/``, ``sub-<id>_seg-vert_msk.nii.gz`` (VerSe
+ids), ``sub-<id>_seg-subreg_ctd.json`` (the masks' centroids, axes P, I, R)
+and ``truth.json``.
+
+``OUT/manifest.csv`` lists the subjects with paths relative to OUT, ready for
+``xspine-data build --manifest``.
 """
 
 from __future__ import annotations
@@ -16,11 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from . import totalseg
+from . import totalseg, verse
 from .levels import parse_levels
 from .phantom import FRACTURE_HEIGHT_LOSS, FRACTURE_KINDS, Fracture, PhantomSpec, make_phantom
 
-FORMATS = ("ml", "folder")
+FORMATS = ("ml", "folder", "verse")
 
 
 def phantom_specs(n: int, seed: int, levels: str = "T1-L5", fracture_rate: float = 0.25) -> list[PhantomSpec]:
@@ -55,25 +62,19 @@ def write_phantoms(
     rows = []
     for i, spec in enumerate(specs):
         sid = f"{prefix}-{i:03d}"
-        d = out / sid
-        d.mkdir(exist_ok=True)
         ph = make_phantom(spec)
-        totalseg.write_ct(d / "ct.nii.gz", ph.ct, ph.affine)
-        if fmt == "ml":
-            totalseg.write_multilabel(d / "seg.nii.gz", ph.labels, ph.affine)
-            seg = f"{sid}/seg.nii.gz"
+        if fmt == "verse":
+            ct, seg = write_verse_subject(out, sid, ph.ct, ph.labels, ph.affine, ph.truth)
         else:
-            totalseg.write_folder(d / "segmentations", ph.labels, ph.affine)
-            seg = f"{sid}/segmentations"
-        (d / "truth.json").write_text(json.dumps(ph.truth, indent=1))
+            ct, seg = write_totalseg_subject(out, sid, ph.ct, ph.labels, ph.affine, ph.truth, fmt)
         tags = "fracture" if spec.fractures else ""
         rows.append(
             {
                 "subject": sid,
-                "ct": f"{sid}/ct.nii.gz",
+                "ct": ct,
                 "seg": seg,
                 "dataset": "phantom",
-                "label_map": "v2",
+                "label_map": "verse" if fmt == "verse" else "v2",
                 "tags": tags,
             }
         )
@@ -85,3 +86,35 @@ def write_phantoms(
         w.writeheader()
         w.writerows(rows)
     return manifest
+
+
+def write_totalseg_subject(out: Path, sid: str, ct, labels, affine, truth: dict, fmt: str) -> tuple[str, str]:
+    """One subject as CT + TotalSegmentator output under ``out/sid``; its (ct, seg) paths relative to ``out``."""
+    d = out / sid
+    d.mkdir(parents=True, exist_ok=True)
+    totalseg.write_ct(d / "ct.nii.gz", ct, affine)
+    if fmt == "ml":
+        totalseg.write_multilabel(d / "seg.nii.gz", labels, affine)
+        seg = f"{sid}/seg.nii.gz"
+    else:
+        totalseg.write_folder(d / "segmentations", labels, affine)
+        seg = f"{sid}/segmentations"
+    (d / "truth.json").write_text(json.dumps(truth, indent=1))
+    return f"{sid}/ct.nii.gz", seg
+
+
+def write_verse_subject(out: Path, sid: str, ct, labels, affine, truth: dict) -> tuple[str, str]:
+    """One subject in VerSe's layout under ``out``; its (ct, mask) paths relative to ``out``."""
+    raw, der = out / "rawdata" / f"sub-{sid}", out / "derivatives" / f"sub-{sid}"
+    raw.mkdir(parents=True, exist_ok=True)
+    der.mkdir(parents=True, exist_ok=True)
+    totalseg.write_ct(raw / f"sub-{sid}_ct.nii.gz", ct, affine)
+    verse.write_mask(der / f"sub-{sid}_seg-vert_msk.nii.gz", labels, affine)
+    verse.write_centroids(
+        der / f"sub-{sid}_seg-subreg_ctd.json", verse.mask_centroids(labels, affine), affine, labels.shape
+    )
+    (der / "truth.json").write_text(json.dumps(truth, indent=1))
+    return (
+        f"rawdata/sub-{sid}/sub-{sid}_ct.nii.gz",
+        f"derivatives/sub-{sid}/sub-{sid}{verse.MASK_SUFFIX}.nii.gz",
+    )

@@ -1,11 +1,14 @@
-"""Read and write CTs and TotalSegmentator segmentations (NIfTI, nibabel).
+"""Read and write CTs and vertebra segmentations (NIfTI, nibabel).
 
 Formats (TotalSegmentator's documented outputs):
 - multilabel (``--ml``): one uint8 NIfTI; label names, when present, are in a
   Caret XML header extension written with extension code 0.
 - folder: ``segmentations/vertebrae_L1.nii.gz`` etc., one 0/1 file per class.
+- VerSe (``label_map = "verse"``, or a ``*_seg-vert_msk.nii.gz`` file under
+  ``auto``): one multilabel file with VerSe's ids, see ``xspine_data.anatomy.verse``.
 
-Whatever the input map (v1 or v2), labels come back in v2 ids.
+Whatever the input map (v1, v2 or verse), labels come back in store ids
+(TotalSegmentator v2, plus the transitional vertebrae: ``levels.STORE_IDS``).
 """
 
 from __future__ import annotations
@@ -13,14 +16,14 @@ from __future__ import annotations
 import gzip
 import xml.etree.ElementTree as ET
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import nibabel as nib
 import numpy as np
 
 from ..errors import InputError
-from .levels import ALL_LEVELS, LABEL_MAPS, SPINAL_CORD_V2, level_from_structure, structure_name
+from .levels import ALL_LEVELS, LABEL_MAPS, SPINAL_CORD_V2, STORE_IDS, level_from_structure, structure_name
 from .morphometry import expected_vertebra_volume_ml
 
 NIFTI_SUFFIXES = (".nii.gz", ".nii")
@@ -40,14 +43,18 @@ class Volume:
 class Segmentation:
     """Vertebra labels on the CT grid.
 
-    labels : (X, Y, Z) uint8, TotalSegmentator v2 ids (0 = background).
-    label_map : "v1" or "v2", the map the input used.
-    map_source : how the map was decided: "header", "manifest", "folder" or "inferred (...)".
+    labels : (X, Y, Z) uint8, store ids (TotalSegmentator v2 and ``STORE_IDS``; 0 = background).
+    label_map : "v1", "v2" or "verse", the map the input used.
+    map_source : how the map was decided: "header", "manifest", "folder", "file name" or "inferred (...)".
+    centroids : annotated vertebra centroids (level -> world RAS+ mm), from VerSe's centroid file.
+    centroids_file : the file they came from ("" if none).
     """
 
     labels: np.ndarray
     label_map: str
     map_source: str
+    centroids: dict[str, np.ndarray] = field(default_factory=dict)
+    centroids_file: str = ""
 
 
 def load_volume(path: str | Path, subject: str, *, integer: bool = False) -> Volume:
@@ -186,9 +193,8 @@ def read_segmentation(seg_path: str | Path, ct: Volume, subject: str, label_map:
     if used == "v2" and source != "header":
         ids["spinal_cord"] = SPINAL_CORD_V2
     lut = np.zeros(256, np.uint8)
-    v2 = LABEL_MAPS["v2"]
     for name, key in ids.items():
-        lut[key] = SPINAL_CORD_V2 if name == "spinal_cord" else v2[name]
+        lut[key] = SPINAL_CORD_V2 if name == "spinal_cord" else STORE_IDS[name]
     return Segmentation(labels=np.take(lut, raw), label_map=used, map_source=source)
 
 

@@ -57,7 +57,7 @@ SCHEMAS = {
             ("episode", pa.string(), "id: subject/level/side/repeat"),
             ("subject", CAT, "subject id (the manifest's)"),
             ("dataset", CAT, "dataset name (the manifest's)"),
-            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, T13, L1-L5, L6, S1)"),
             ("side", CAT, "left | right (patient)"),
             ("trajectory", pa.string(), "trajectory id: subject/level/side"),
             ("repeat", pa.int32(), "episode repeat index of the trajectory (0, 1, ...)"),

@@ -1,7 +1,8 @@
 """Stage ``import`` (per subject): CT + TotalSegmentator masks -> subject store.
 
 Steps: load and validate (3-D, finite, same grid and affine), read the
-segmentation in either format and label map, crop to the configured levels
+segmentation in any format and label map (TotalSegmentator v1/v2
+multilabel or folder, VerSe's mask with its centroid file), crop to the configured levels
 plus a margin, resample onto an isotropic RAS grid (CT trilinear then
 smoothed; vertebra masks by per-label interpolation, smoothing and a 0.5 cut,
 which keeps labels exclusive), assign materials, mesh each vertebra.
@@ -9,12 +10,13 @@ which keeps labels exclusive), assign materials, mesh each vertebra.
 Subject store (one Zarr group)::
 
     ct          (X, Y, Z) int16   HU on the output grid
-    labels      (X, Y, Z) uint8   TotalSegmentator v2 ids of the kept levels
+    labels      (X, Y, Z) uint8   store ids of the kept levels (TotalSegmentator v2; T13 118, L6 119)
     materials   (X, Y, Z) uint8   0 air, 1 soft tissue, 2 bone
     meshes/<level>/vertices  (N, 3) float64  world RAS+ mm
     meshes/<level>/faces     (M, 3) int32    outward-facing triangles
     attrs: subject, affine (voxel index -> world RAS+ mm), spacing_mm,
-           levels, label_map, label_map_source, materials, source
+           levels, label_map, label_map_source, materials, source,
+           centroids (VerSe's annotated centroids, level -> world RAS+ mm; {} if none)
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ import pyarrow as pa
 from nibabel.orientations import aff2axcodes
 
 from .. import ctmesh
-from ..anatomy import totalseg
+from ..anatomy import totalseg, verse
+from ..anatomy.levels import with_transitional
 from ..anatomy.phantom import PHANTOM_VERSION, PhantomSpec, make_phantom
 from ..config import ImportParams, Pipeline
 from ..errors import InputError
@@ -50,8 +53,8 @@ SCHEMAS = {
             ("source", pa.string(), '"phantom:..." URI or "file"'),
             ("ct_digest", pa.string(), "sha256 of the CT file (or the phantom spec)"),
             ("seg_digest", pa.string(), "sha256 of the segmentation file or folder"),
-            ("label_map", CAT, "label map the segmentation was read with: v2 | v1"),
-            ("label_map_source", pa.string(), "how the label map was decided: header, manifest or inferred"),
+            ("label_map", CAT, "label map the segmentation was read with: v2 | v1 | verse"),
+            ("label_map_source", pa.string(), "how the label map was decided: header, manifest, file name or inferred"),
             ("source_shape", pa.list_(pa.int32(), 3), "voxel grid of the input CT"),
             ("source_spacing_mm", XYZ, "voxel spacing of the input CT, mm"),
             ("source_orientation", pa.string(), 'axis codes of the input, e.g. "LPS"'),
@@ -61,7 +64,7 @@ SCHEMAS = {
             ("levels", pa.list_(pa.string()), "levels imported, cranial to caudal"),
             ("n_vertebrae", pa.int32(), "number of vertebrae imported"),
             ("tags", pa.string(), "the manifest's tags (e.g. fracture)"),
-            ("notes", pa.string(), "levels skipped and why"),
+            ("notes", pa.string(), "levels skipped and why; annotated centroids far from their masks"),
             ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
             ("stale", pa.bool_(), "kept from an earlier build because this one failed for the subject"),
         ],
@@ -72,8 +75,8 @@ SCHEMAS = {
         [
             ("subject", CAT, "subject id (the manifest's)"),
             ("dataset", CAT, "dataset name (the manifest's)"),
-            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
-            ("label", pa.int32(), "TotalSegmentator v2 id"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, T13, L1-L5, L6, S1)"),
+            ("label", pa.int32(), "store id: TotalSegmentator v2 (T13 118, L6 119)"),
             ("key", pa.string(), "the subject store holding its mesh"),
             ("centroid_mm", XYZ, "mask centroid, world RAS+ mm"),
             ("bbox_min_mm", XYZ, "mask bounding box, lower corner, world RAS+ mm"),
@@ -86,10 +89,11 @@ SCHEMAS = {
             ("watertight", pa.bool_(), "the mesh is closed"),
             ("truncated", pa.bool_(), "mask touches the input image's border"),
             ("dropped_fragment_ml", pa.float64(), "mask outside its largest component"),
+            ("planned_as", LEVEL, "the level whose shape model plans it: itself, T12 for T13, L5 for L6"),
             ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
             ("stale", pa.bool_(), "kept from an earlier build because this one failed for the subject"),
         ],
-        "one row per imported vertebra, T1-L5 (stage import)",
+        "one row per imported vertebra, T1-L5 and the transitional T13 and L6 (stage import)",
     ),
 }
 
@@ -106,7 +110,12 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
             raise InputError(str(e), subject=subject.subject, file="ct column") from None
         return {"subject": subject.subject, "ct": spec.to_uri(), "phantom_version": PHANTOM_VERSION}
     out = {"subject": subject.subject, "label_map": subject.label_map}
-    for role, path in (("ct", subject.ct), ("seg", subject.seg)):
+    files = [("ct", subject.ct), ("seg", subject.seg)]
+    if uses_verse(subject):
+        ctd = verse.centroid_file(subject.seg)
+        if ctd is not None:  # the annotated centroids change the rows: part of the key
+            files.append(("centroids", str(ctd)))
+    for role, path in files:
         p = Path(path)
         if not p.exists():
             raise InputError(f"file does not exist ({role} column)", subject=subject.subject, file=path)
@@ -123,6 +132,13 @@ def unit_inputs(subject: SubjectInput, cache: DigestCache) -> dict:
                 f"cannot read ({type(e).__name__}: {e.strerror or e})", subject=subject.subject, file=e.filename or path
             ) from None
     return out
+
+
+def uses_verse(subject: SubjectInput) -> bool:
+    """The subject's mask is read as VerSe's: ``label_map = "verse"``, or ``auto`` and a ``*_seg-vert_msk`` file."""
+    return subject.label_map == "verse" or (
+        subject.label_map == "auto" and subject.seg is not None and verse.is_verse_mask(subject.seg)
+    )
 
 
 def input_file(subject: SubjectInput) -> str | None:
@@ -175,8 +191,12 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
         seg = totalseg.Segmentation(ph.labels, "v2", "phantom")
     else:
         ct = totalseg.load_volume(subject.ct, sid)
-        seg = totalseg.read_segmentation(subject.seg, ct, sid, subject.label_map)
+        if uses_verse(subject):
+            seg = verse.read_mask(subject.seg, ct, sid, "manifest" if subject.label_map == "verse" else "file name")
+        else:
+            seg = totalseg.read_segmentation(subject.seg, ct, sid, subject.label_map)
     out = ctmesh.process(sid, ct, seg, "phantom" if subject.is_phantom else subject.seg, params)
+    out["notes"].extend(_centroid_notes(seg, out, params))
     rows = _rows(subject, inputs, key, ct, seg, out)
     meta = {"version": VERSION, "params": params.to_dict(), "inputs": inputs, "rows": rows}
     attrs = {
@@ -187,7 +207,8 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
         "levels": out["levels"],
         "label_map": seg.label_map,
         "label_map_source": seg.map_source,
-        "labels": "TotalSegmentator v2 ids",
+        "labels": "store ids: TotalSegmentator v2, T13 118, L6 119",
+        "centroids": {lv: [float(v) for v in c] for lv, c in seg.centroids.items() if lv in out["levels"]},
         "materials": list(MATERIALS),
         "meshes": (
             "meshes/<level>/vertices (N, 3) float64 world RAS+ mm; "
@@ -201,6 +222,24 @@ def run(subject: SubjectInput, params: ImportParams, inputs: dict, key: str, sto
         arrays[f"meshes/{lv}/faces"] = (m.faces, None)
     store.write_object(NAME, key, arrays, attrs, meta)
     return rows
+
+
+def _centroid_notes(seg: totalseg.Segmentation, out: dict, params: ImportParams) -> list[str]:
+    """Annotated centroids that disagree with the masks: far from the vertebra's, or of a wanted level with no mask."""
+    notes = []
+    wanted = with_transitional(params.level_list)
+    for lv, c in seg.centroids.items():
+        if lv not in out["meshes"]:
+            if lv in wanted and lv not in out["parts"]:
+                notes.append(f"{lv} annotated in {Path(seg.centroids_file).name} but not in the mask")
+            continue
+        m = out["meshes"][lv]
+        aff = out["box_affines"][lv]
+        centre = np.argwhere(m.kept).mean(axis=0) @ aff[:3, :3].T + aff[:3, 3]
+        d = float(np.linalg.norm(centre - c))
+        if d > verse.CENTROID_TOL_MM:
+            notes.append(f"{lv}: annotated centroid {d:.1f} mm from its mask's (label off by a level?)")
+    return notes
 
 
 def _rows(subject: SubjectInput, inputs: dict, key: str, ct, seg, out) -> dict[str, list[dict]]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from ..anatomy.levels import planned_as
 from ..config import Pipeline, PlanParams
 from ..errors import InputError
 from ..manifest import SubjectInput
@@ -38,7 +39,7 @@ SCHEMAS = {
         [
             ("subject", CAT, "subject id (the manifest's)"),
             ("dataset", CAT, "dataset name (the manifest's)"),
-            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, T13, L1-L5, L6, S1)"),
             ("side", CAT, "left | right (patient)"),
             ("trajectory", pa.string(), "id: subject/level/side"),
             ("key", pa.string(), "the plan object"),
@@ -69,6 +70,7 @@ SCHEMAS = {
             ("isthmus_width_mm", pa.float64(), "mediolateral"),
             ("isthmus_height_mm", pa.float64(), "craniocaudal extent of the isthmus, mm"),
             ("isthmus_area_mm2", pa.float64(), "isthmus cross-section area, mm^2"),
+            ("planned_as", LEVEL, "the level whose shape model planned it: the level, T12 for T13, L5 for L6"),
             ("split", CAT, 'train | val | test, set by the splits stage ("" before it)'),
             ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
@@ -99,16 +101,18 @@ def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
         for lv in levels:
             u = Unit(NAME, imp.subject, lv, payload=imp.payload)
             plan.units.append(u)
-            model = models.get(lv)
+            model = models.get(planned_as(lv))  # a transitional vertebra: its neighbour's model
             u.inputs = {"subject": imp.subject, "level": lv, "import": imp.key, "ssm": model.key if model else ""}
             if model is None:
                 u.status = "skipped"
                 u.rows = {
-                    "trajectories": rejected_rows(imp.payload, lv, u.inputs, "", f"no atlas members for level {lv}")
+                    "trajectories": rejected_rows(
+                        imp.payload, lv, u.inputs, "", f"no atlas members for level {planned_as(lv)}"
+                    )
                 }
                 continue
             if model.status == "failed":
-                u.status, u.error = "failed", f"the shape model of {lv} failed to build: {model.error}"
+                u.status, u.error = "failed", f"the shape model of {planned_as(lv)} failed to build: {model.error}"
                 # rejected rows stand in for the pedicles unless an earlier build's rows are kept
                 u.rows = {"trajectories": rejected_rows(imp.payload, lv, u.inputs, "", u.error)}
                 continue

@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from .. import atlas
-from ..anatomy.levels import ALL_LEVELS
+from ..anatomy.levels import ALL_LEVELS, planned_as
 from ..config import Pipeline, SsmParams
 from ..errors import InputError
 from ..geometry.ssm import LANDMARKS, ShapeModel, build_ssm
@@ -37,7 +37,7 @@ SCHEMAS = {
     "ssm": table_schema(
         "ssm",
         [
-            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, L1-L5, S1)"),
+            ("level", LEVEL, "vertebral level, a categorical in anatomical order (C1-C7, T1-T12, T13, L1-L5, L6, S1)"),
             ("key", pa.string(), "key of the level's shape-model object"),
             ("atlas", pa.string(), '"phantom" or the atlas CSV'),
             ("n_members", pa.int32(), "atlas members the model was built from"),
@@ -72,13 +72,13 @@ def check(pipeline: Pipeline) -> None:
 
 
 def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
-    """One unit per level that an imported subject holds and the atlas covers."""
+    """One unit per level that an imported subject holds and the atlas covers (T12 for a T13, L5 for an L6)."""
     p = params(plan.pipeline)
     covered = atlas.atlas_levels(p)
     imported, waiting = import_ct.imported_levels(plan)
     if waiting:
         plan.pending[NAME] = waiting
-    wanted = {lv for _, lvs in imported for lv in lvs if lv in covered}
+    wanted = {planned_as(lv) for _, lvs in imported for lv in lvs if planned_as(lv) in covered}
     for lv in sorted(wanted, key=ALL_LEVELS.index):
         u = Unit(NAME, level=lv, payload=lv, inputs=atlas.inputs_for(p, plan.pipeline.import_, lv, cache))
         u.key = key_for(p, u.inputs)
