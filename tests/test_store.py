@@ -264,3 +264,18 @@ def test_levels_and_grades_are_categoricals_with_every_value_in_order(tmp_path):
     assert g.value_counts().to_dict() == {"A": 0, "B": 1, "C": 0, "D": 0, "E": 0}
     with pytest.raises(ValueError, match="Expected grade in"):
         to_table(EVAL_SCHEMA, [dict(e, grade="F")])
+
+
+def test_reading_a_table_lets_the_interpreter_exit_cleanly(tmp_path):
+    """pyarrow reading a Python file object on its thread pool aborted the interpreter at exit
+    (status 134, "terminate called without an active exception"), so every CLI command that read
+    a table failed after its work. Three fresh interpreters (the abort came 3 times in 4)."""
+    import subprocess
+    import sys
+
+    st = Store(tmp_path / "s")
+    st.write_table("splits", to_table(schemas()["splits"], []))
+    code = f"from xspine_data.store import Store; Store({str(tmp_path / 's')!r}).read_table('splits')"
+    for _ in range(3):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr

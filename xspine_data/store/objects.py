@@ -206,7 +206,10 @@ class Store:
         if not self.backend.exists(p):
             return None
         with self.fs.open(p, "rb") as f:
-            return pq.read_table(f)
+            # use_threads=False: reading a Python file object on pyarrow's thread pool aborts the
+            # interpreter at exit ("terminate called without an active exception", seen with
+            # pyarrow 25 and 26 here); manifest tables are small, one thread reads them as fast
+            return pq.read_table(f, use_threads=False)
 
     def table_names(self) -> list[str]:
         d = self._path("manifests")
