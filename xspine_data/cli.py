@@ -290,6 +290,41 @@ def show(
         )
 
 
+@app.command()
+@_friendly
+def export(
+    store: str = STORE_OPT,
+    fmt: str = typer.Option("lerobot", "--format", help="lerobot: a LeRobotDataset v3.0 folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (new or empty, unless --overwrite)."),
+    split: list[str] | None = typer.Option(None, "--split", help="train, val or test (repeatable; default all)."),
+    fps: int = typer.Option(10, "--fps", help="Frames per second written (one frame per simulator step)."),
+    codec: str = typer.Option("h264", "--codec", help="h264 (libx264, lossless qp 0) or av1 (libsvtav1, lossy)."),
+    window_percentile: float = typer.Option(
+        99.9, "--window-percentile", help="Tone-mapping window: this percentile of the line integrals maps to white."
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty output folder."),
+):
+    """Export the store's episodes for other tools: a LeRobotDataset v3.0 (parquet + MP4 per view)."""
+    from .lerobot import check_out, export_lerobot
+
+    if fmt != "lerobot":
+        _fail(f"expected --format lerobot. Got {fmt!r} instead")
+    st = _open_store(store)
+    check_out(out, overwrite)  # before any work
+    with typer.progressbar(length=0, label="exporting", file=sys.stderr) as bar:
+        res = export_lerobot(
+            st,
+            out,
+            split or None,
+            fps=fps,
+            codec=codec,
+            window_percentile=window_percentile,
+            overwrite=overwrite,
+            on_episode=lambda _: bar.update(1),
+        )
+    typer.echo(json.dumps({**res, "out": str(out)}))
+
+
 @app.command("fetch-example")
 @_friendly
 def fetch_example(

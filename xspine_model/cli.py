@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import typer
 
 from xspine_data.cli_errors import fail, friendly
+from xspine_data.errors import ConfigError
 
 app = typer.Typer(add_completion=False, help="Train, roll out and grade policies on xspine stores.")
 
@@ -130,6 +132,66 @@ def dagger(
             f"round {r['round']}: val {r['val_acceptable_pct']:.1f} % acceptable, "
             f"{r['val_not_inserted_pct']:.1f} % not inserted ({r['corrections']} corrections)"
         )
+
+
+@app.command("run-xray")
+@friendly
+def run_xray_cmd(
+    run: str = typer.Argument(None, help="Run folder (its best checkpoint) or checkpoint file."),
+    image: list[str] = typer.Option(
+        ..., "--image", "-i", help="An X-ray: DICOM, or 16-bit PNG/TIFF (repeat: AP, LAT)."
+    ),
+    matrix: list[str] = typer.Option(..., "--matrix", "-m", help="Its projection-matrix JSON (one per --image)."),
+    level: str = typer.Option(..., "--level", help="Target level, e.g. L1."),
+    side: str = typer.Option(..., "--side", help="left | right (patient)."),
+    out: str = typer.Option(..., "--out", "-o", help="Output folder: steps.parquet, poses.npy, result.json, overlays."),
+    store: str = typer.Option(..., "--store", "-s", help="The store the policy was trained on (its [sim] settings)."),
+    subject: str = typer.Option(None, "--subject", help="The subject's registered, planned CT in --store: grades."),
+    centre: str = typer.Option(None, "--centre", help="X,Y,Z: the level's centre (mm, the matrices' frame)."),
+    start_pose: str = typer.Option(None, "--start-pose", help="JSON 4 x 4 start pose (needed without --subject)."),
+    log: str = typer.Option("intensity", "--log", help="intensity (p = ln(I0/I)) | none (pixels hold p x --scale)."),
+    i0: float = typer.Option(None, "--i0", help="Open-beam intensity (default: the image's 99.9th percentile)."),
+    scale: float = typer.Option(4096.0, "--scale", help="With --log none: pixel units per unit of p."),
+    policy: str = typer.Option(None, "--policy", help="expert | noisy-expert:K (need --subject); default RUN's."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the start as eval does (with --subject)."),
+    repeat: int = typer.Option(0, "--repeat", min=0, help="Which of eval's repeats' start to take."),
+    max_steps: int = typer.Option(None, "--max-steps", min=1, help="Step budget (default 1.5 x the episodes' T)."),
+    gif: bool = typer.Option(True, "--gif/--no-gif", help="Write overlay.gif (every step)."),
+):
+    """Run a policy closed-loop on static calibrated X-rays, the cannula rendered in at every step."""
+    from xspine_data.threads import cap_threads
+
+    from .xray import run_xray
+
+    cap_threads()
+    xyz = None
+    if centre is not None:
+        try:
+            xyz = tuple(float(v) for v in centre.split(","))
+            assert len(xyz) == 3
+        except (ValueError, AssertionError):
+            raise ConfigError(f"Expected --centre X,Y,Z in mm. Got {centre!r} instead.", option="centre") from None
+    res = run_xray(
+        run,
+        image,
+        matrix,
+        level,
+        side,
+        out,
+        store=store,
+        subject=subject,
+        centre=xyz,
+        start_pose=start_pose,
+        log=log,
+        i0=i0,
+        scale=scale,
+        seed=seed,
+        repeat=repeat,
+        max_steps=max_steps,
+        policy_spec=policy,
+        gif=gif,
+    )
+    typer.echo(json.dumps(res, default=float))
 
 
 @app.command("eval")

@@ -218,27 +218,10 @@ def evaluate(
         vf = frame_of(r)
         key = (r["subject"], r["level"])
         if key not in surfaces:
-            g = store.open_object("import", r["import_key"])
-            plan = store.open_object("plan", r["key"])
-            surfaces = {
-                key: (
-                    BoneSurface(
-                        np.asarray(g[f"meshes/{r['level']}/vertices"][...]),
-                        np.asarray(g[f"meshes/{r['level']}/faces"][...]),
-                    ),
-                    np.asarray(plan["pose"][...]),
-                    plan,
-                )
-            }
+            surfaces = {key: vertebra_grading(store, r)}
         surface, vpose, plan = surfaces[key]
         tgt = target_of(r)
-        isthmus = None
-        if r["isthmus_found"] and f"isthmus/{r['side']}" in plan:
-            isthmus = (
-                np.asarray(plan[f"isthmus/{r['side']}"][...]),
-                np.array(r["isthmus_centre_mm"]),
-                np.array(r["isthmus_normal"]),
-            )
+        isthmus = isthmus_of(r, plan)
         scene = episode_scene(vf, volumes.get(store, r["subject"], r["import_key"]), sim, views, case.offsets)
         if hasattr(policy, "script"):  # a reference policy: scripted from the plan
             policy.script(case.start, tgt, ep, np.random.default_rng([case.seed, 1]))
@@ -295,6 +278,28 @@ def evaluate(
     if bar is not None:
         bar.close()
     return result
+
+
+def vertebra_grading(store: Store, r: dict):
+    """What grading a trajectory row's rollouts needs from its vertebra: the bone surface (the
+    import's mesh), the fitted SSM pose and the plan object (for the isthmus)."""
+    g = store.open_object("import", r["import_key"])
+    plan = store.open_object("plan", r["key"])
+    surface = BoneSurface(
+        np.asarray(g[f"meshes/{r['level']}/vertices"][...]), np.asarray(g[f"meshes/{r['level']}/faces"][...])
+    )
+    return surface, np.asarray(plan["pose"][...]), plan
+
+
+def isthmus_of(r: dict, plan) -> tuple | None:
+    """The side's isthmus (polygon, centre, normal) for grading, or None when it was not measured."""
+    if r["isthmus_found"] and f"isthmus/{r['side']}" in plan:
+        return (
+            np.asarray(plan[f"isthmus/{r['side']}"][...]),
+            np.array(r["isthmus_centre_mm"]),
+            np.array(r["isthmus_normal"]),
+        )
+    return None
 
 
 def _resumed(path: str, params: dict) -> list[dict]:

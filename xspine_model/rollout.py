@@ -101,26 +101,29 @@ def rollout(
     views: tuple[str, ...],
     policy,
     start: np.ndarray,
-    tgt: Target,
+    tgt: Target | None,
     steps: int,
     query_every: int = 1,
     m: float = 0.01,
     lock_insertion: bool = False,
     tol: float = 1e-6,
     noise: np.random.Generator | None = None,
+    side: str | None = None,
 ) -> RolloutResult:
     """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
     ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered).
     ``tgt`` ends the rollout at the planned depth for policies that do not stop themselves
-    and measures the depth reached; it never reaches the policy."""
-    side = 0 if tgt.side == "left" else 1
+    and measures the depth reached; it never reaches the policy. Without a plan (``tgt``
+    None, real X-rays with no registered CT) ``side`` names the side and only the policy
+    or the step budget ends the rollout."""
+    side = 0 if (tgt.side if tgt is not None else side) == "left" else 1
     stops_itself = hasattr(policy, "done")
     policy.reset()
     ens = TemporalEnsembler(policy.horizon, m)
     projections = np.stack([scene.cameras[v].P for v in views]) if scene is not None else None
     pose, poses = start.copy(), [start.copy()]
     inserting, updates, reached, furthest = False, 0, False, 0
-    length = float(np.linalg.norm(tgt.target - tgt.entry))
+    length = float(np.linalg.norm(tgt.target - tgt.entry)) if tgt is not None else np.inf
     taken = 0
     for t in range(steps):
         if t % query_every == 0:
@@ -140,7 +143,7 @@ def rollout(
         pose = apply_action(pose, a)
         poses.append(pose.copy())
         taken = t + 1
-        depth_reached = inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6
+        depth_reached = tgt is not None and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6
         reached = reached or bool(depth_reached)
         if depth_reached and not stops_itself:
             break

@@ -89,7 +89,7 @@ class Scene:
         for name, cam in self.cameras.items():
             img = self._base[name].copy()
             if pose is not None:
-                win = self._window(cam, pose)
+                win = cannula_window(cam, pose, self.cannula)
                 if win is not None:
                     chord = chord_lengths(pose, cam.source, self._dirs[name][win], self.cannula)  # mm
                     hit = chord > 0
@@ -102,25 +102,26 @@ class Scene:
             out[name] = img
         return out
 
-    def _window(self, cam: Camera, pose: np.ndarray):
-        """Pixel window (row slice, column slice) holding the cannula's projection, or None if off the image.
-
-        Both shaft ends are projected; the window is padded by the magnified
-        radius plus 2 pixels. Chords are computed only inside it."""
-        ends = np.array([pose[:3, 3], pose[:3, 3] - self.cannula.length_mm * pose[:3, 2]])
-        depth = (ends - cam.source) @ cam.world_to_camera[2, :3]
-        if np.any(depth <= 1.0):  # an end at or behind the source: fall back to the whole image
-            return (slice(0, cam.height), slice(0, cam.width))
-        uv = cam.project(ends)
-        r = self.cannula.outer_diameter_mm / 2
-        pad = r * cam.K[0, 0] / max(depth.min() - r, 1.0) + 2.0  # an end disc projects within this of its centre
-        u0, v0 = np.floor(uv.min(axis=0) - pad).astype(int)
-        u1, v1 = np.ceil(uv.max(axis=0) + pad).astype(int) + 1
-        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, cam.width), min(v1, cam.height)
-        if u1 <= u0 or v1 <= v0:
-            return None
-        return (slice(v0, v1), slice(u0, u1))
-
     def project(self, points: np.ndarray) -> dict[str, np.ndarray]:
         """name -> (n, 2) pixel coordinates (u, v) of world points (n, 3)."""
         return {name: cam.project(points) for name, cam in self.cameras.items()}
+
+
+def cannula_window(cam: Camera, pose: np.ndarray, cannula: CannulaSpec):
+    """Pixel window (row slice, column slice) holding the cannula's projection, or None if off the image.
+
+    Both shaft ends are projected; the window is padded by the magnified
+    radius plus 2 pixels. Chords are computed only inside it."""
+    ends = np.array([pose[:3, 3], pose[:3, 3] - cannula.length_mm * pose[:3, 2]])
+    depth = (ends - cam.source) @ cam.world_to_camera[2, :3]
+    if np.any(depth <= 1.0):  # an end at or behind the source: fall back to the whole image
+        return (slice(0, cam.height), slice(0, cam.width))
+    uv = cam.project(ends)
+    r = cannula.outer_diameter_mm / 2
+    pad = r * cam.K[0, 0] / max(depth.min() - r, 1.0) + 2.0  # an end disc projects within this of its centre
+    u0, v0 = np.floor(uv.min(axis=0) - pad).astype(int)
+    u1, v1 = np.ceil(uv.max(axis=0) + pad).astype(int) + 1
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, cam.width), min(v1, cam.height)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return (slice(v0, v1), slice(u0, u1))
