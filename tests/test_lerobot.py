@@ -161,3 +161,21 @@ def test_bad_options_are_one_line(tiny_store, tmp_path):
     with pytest.raises(ConfigError, match="codec"):
         lerobot.export_lerobot(tiny_store, tmp_path / "b", codec="mjpeg")
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_the_cli_exports_and_refuses_a_non_empty_folder(tiny_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_data.cli import app
+
+    out = tmp_path / "lr"
+    runner = CliRunner()
+    r = runner.invoke(
+        app, ["export", "--store", str(tiny_store), "--format", "lerobot", "--out", str(out), "--split", "val"]
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output.strip().splitlines()[-1])["episodes"] == len(Episodes(tiny_store, split="val"))
+    r = runner.invoke(app, ["export", "--store", str(tiny_store), "--out", str(out)])
+    assert r.exit_code == 1 and "--overwrite" in r.output
+    r = runner.invoke(app, ["export", "--store", str(tiny_store), "--format", "rlds", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 1 and "lerobot" in r.output
