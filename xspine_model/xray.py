@@ -477,17 +477,17 @@ def _sha256(path) -> str:
 
 
 def steps_table(poses: np.ndarray):
-    """One row per pose: step, tip (mm), rotation quaternion (qx, qy, qz, qw), the 4 x 4 pose."""
+    """One row per pose: step, tip (mm), rotation quaternion (qx, qy, qz, qw; qw >= 0), the 4 x 4 pose."""
     import pyarrow as pa
-    from scipy.spatial.transform import Rotation
 
-    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
-    q = np.where(q[:, 3:4] < 0, -q, q)
+    from xspine_data.lerobot import state_of  # the export's pose state: tip + quaternion
+
+    state = state_of(poses)
     return pa.table(
         {
             "step": pa.array(np.arange(len(poses)), pa.int32()),
-            "tip_mm": pa.FixedSizeListArray.from_arrays(pa.array(poses[:, :3, 3].ravel()), 3),
-            "quaternion": pa.FixedSizeListArray.from_arrays(pa.array(q.ravel()), 4),
+            "tip_mm": pa.FixedSizeListArray.from_arrays(pa.array(state[:, :3].ravel()), 3),
+            "quaternion": pa.FixedSizeListArray.from_arrays(pa.array(state[:, 3:].ravel()), 4),
             "pose": pa.FixedSizeListArray.from_arrays(pa.array(poses.reshape(-1)), 16),
         }
     )
