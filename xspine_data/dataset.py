@@ -78,6 +78,15 @@ class Episode:
             raise IndexError(f"Expected a step in 0-{self.steps - 1} of episode {self.id}. Got {t} instead.")
         return dequantise(self._images[t], self.scale)
 
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of every view's images."""
+        return tuple(int(n) for n in self._images.shape[-2:])
+
+    def stored_images(self) -> np.ndarray:
+        """(T, V, H, W) uint16 as stored (``image_scale`` units per unit of -ln(I/I0))."""
+        return np.asarray(self._images[...])
+
     def images(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(n, V, H, W) float32 for steps start..stop-1."""
         return dequantise(self._images[start:stop], self.scale)

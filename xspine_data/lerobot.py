@@ -173,7 +173,7 @@ def _write(
 ) -> dict:
     first = eps.open(rows[0]["episode"])
     views = first.views
-    height, width = first._images.shape[-2:]
+    height, width = first.image_shape
     if height % 2 or width % 2:
         raise InputError(f"expected even image sizes for yuv420p video. Got {width} x {height} instead")
     p_max, clipped = _window(eps, rows, window_percentile)
@@ -193,7 +193,7 @@ def _write(
     ep_rows, index, data_file, data_frames = [], 0, 0, 0
     for e, r in enumerate(rows):
         ep = eps.open(r["episode"])
-        if ep.views != views or tuple(ep._images.shape[-2:]) != (height, width):
+        if ep.views != views or ep.image_shape != (height, width):
             raise InputError(f"episode {r['episode']}: views or image size differ from the first episode's")
         n = ep.steps
         if data_frames and data_frames + n > FRAMES_PER_FILE:
@@ -295,7 +295,7 @@ def _window(eps: Episodes, rows: list[dict], percentile: float) -> tuple[float, 
     counts = np.zeros(65536, np.int64)
     for r in rows:
         ep = eps.open(r["episode"])
-        counts += np.bincount(np.asarray(ep._images[...]).ravel(), minlength=65536)
+        counts += np.bincount(ep.stored_images().ravel(), minlength=65536)
         scale = ep.scale
     cum = np.cumsum(counts)
     top = int(np.searchsorted(cum, percentile / 100.0 * cum[-1]))

@@ -508,7 +508,7 @@ def _write_outputs(out: Path, poses: np.ndarray, result: dict, xs: list[XrayImag
         with open(_tmp(out / "poses.npy"), "wb") as f:
             np.save(f, poses, allow_pickle=False)
         scene = overlay_scene(xs, sim.spectrum(), sim.cannula)
-        windows = {n: tuple(np.percentile(b, [1.0, 99.5])) for n, b in scene._base.items()}
+        windows = {n: tuple(np.percentile(scene.anatomy(n), [1.0, 99.5])) for n in scene.cameras}
 
         def frame(pose):
             imgs = scene.render(pose)
