@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from xspine_model.act import ACT, act_loss, parameter_count
 from xspine_model.config import load_config
+from xspine_model.policies import parameter_count
+from xspine_model.policies.act import ACT, act_loss
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,7 +62,7 @@ def model_figures(cfg, px: int, steps: int) -> dict:
 
 def data_figures(store: str, cfg, n: int) -> dict:
     from xspine_data.dataset import Episodes
-    from xspine_model.data import ChunkDataset, compute_stats
+    from xspine_model.datasets.windows import ChunkDataset, compute_stats
 
     eps = Episodes(store)
     stats = compute_stats(eps, 1e-2, frames=8)

@@ -35,9 +35,9 @@ from xspine_data.episode_scene import Target, Volumes, draw_start
 from xspine_data.scenes import vertebra_frame
 from xspine_data.store import Store
 from xspine_data.threads import cap_threads
-from xspine_model.evaluate import _seed, evaluate, store_settings
-from xspine_model.foreign import Physics, render_case
+from xspine_model.evaluation.evaluate import _seed, evaluate, store_settings
 from xspine_model.xray import run_xray
+from xspine_model.xray.foreign import Physics, render_case
 
 
 def variants(sim) -> dict[str, Physics]:

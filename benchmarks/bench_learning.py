@@ -39,9 +39,9 @@ import pandas as pd
 from xspine_data.dataset import Episodes
 from xspine_data.threads import cap_threads
 from xspine_model.config import load_config
-from xspine_model.data import subject_share
-from xspine_model.evaluate import evaluate
-from xspine_model.train import train
+from xspine_model.datasets.windows import subject_share
+from xspine_model.evaluation.evaluate import evaluate
+from xspine_model.training.train import train
 
 REFERENCES = ("noisy-expert:2", "noisy-expert:4")
 

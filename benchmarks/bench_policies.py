@@ -33,9 +33,9 @@ from xspine_data.scenes import load_volume, vertebra_frame
 from xspine_data.store import Store
 from xspine_data.threads import cap_threads
 from xspine_model.config import load_config
-from xspine_model.evaluate import store_settings
-from xspine_model.policy import build, kind_module
-from xspine_model.rollout import ExpertPolicy, rollout
+from xspine_model.evaluation.evaluate import store_settings
+from xspine_model.evaluation.rollout import ExpertPolicy, rollout
+from xspine_model.policies import build, kind_module
 
 REPO = Path(__file__).resolve().parents[1]
 

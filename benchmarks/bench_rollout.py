@@ -4,7 +4,7 @@ For 128 and 256 px views: one closed-loop rollout of the real CT's T8 left
 trajectory (T = 200, query every step, temporal ensembling) with the
 scripted expert (the simulator's share alone) and with untrained ACT
 models of both configs (the cost of a trained one is the same), through
-``xspine_model.rollout`` on the plan store ``bench_plan.py`` writes. Target:
+``xspine_model.evaluation.rollout`` on the plan store ``bench_plan.py`` writes. Target:
 <= 50 ms per step at 128 px (the study: ~150 ms per chunk on a GPU).
 
     python benchmarks/bench_rollout.py [--store benchmarks/out/plan-store]
@@ -26,11 +26,11 @@ from xspine_data.config import load_pipeline
 from xspine_data.episode_scene import Target, draw_start, episode_scene
 from xspine_data.scenes import load_volume, vertebra_frame
 from xspine_data.store import Store
-from xspine_model import checkpoint
-from xspine_model.act import ACT
 from xspine_model.config import load_config
-from xspine_model.data import Stats
-from xspine_model.rollout import ExpertPolicy, rollout
+from xspine_model.datasets.windows import Stats
+from xspine_model.evaluation.rollout import ExpertPolicy, rollout
+from xspine_model.policies.act import ACT
+from xspine_model.training import checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -15,10 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from xspine_model import checkpoint
-from xspine_model.act import ACT, act_loss, parameter_count, sine_2d
-from xspine_model.config import ModelConfig, RunConfig, load_config
-from xspine_model.data import Stats
+from xspine_model.config import RunConfig, load_config
+from xspine_model.datasets.windows import Stats
+from xspine_model.policies import parameter_count
+from xspine_model.policies.act import ACT, act_loss, sine_2d
+from xspine_model.policies.act import Config as ModelConfig
+from xspine_model.training import checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = load_config(REPO / "pipelines" / "act-tiny.toml")
@@ -152,7 +154,7 @@ def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
 def test_training_overfits_one_episode(tiny_store, tmp_path):
     """The tiny config on one episode (constant lr 1e-3, 320 steps of 8): the L1 of
     normalised actions falls from ~0.85 to below 0.25 (measured 0.18-0.20)."""
-    from xspine_model.train import train
+    from xspine_model.training.train import train
 
     cfg = dataclasses.replace(
         TINY,
@@ -276,7 +278,7 @@ def test_training_is_seeded_whatever_the_worker_layout(tiny_store, tmp_path):
     """Same config and seed: identical weights with 0 or 2 (spawned, persistent) loader workers."""
     from safetensors.torch import load_file
 
-    from xspine_model.train import train
+    from xspine_model.training.train import train
 
     outs = []
     for workers in (0, 2):
@@ -287,7 +289,7 @@ def test_training_is_seeded_whatever_the_worker_layout(tiny_store, tmp_path):
 
 
 def test_ddp_shards_are_even_and_cover_the_epoch():
-    from xspine_model.train import _Shard
+    from xspine_model.training.train import _Shard
 
     shards = [list(_Shard(65, r, 2)) for r in (0, 1)]
     assert len(shards[0]) == len(shards[1]) == 33  # equal step counts: DDP's all-reduces pair up
@@ -299,7 +301,7 @@ def test_resume_continues_exactly_and_refuses_other_data(tiny_store, tmp_path):
     onto a train split that changed since is refused."""
     from safetensors.torch import load_file
 
-    from xspine_model.train import train
+    from xspine_model.training.train import train
 
     one = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, epochs=1, schedule="constant"))
     two = dataclasses.replace(TINY, train=dataclasses.replace(TINY.train, epochs=2, schedule="constant"))

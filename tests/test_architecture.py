@@ -65,3 +65,47 @@ def test_every_registered_stage_carries_the_whole_contract():
         assert hasattr(mod, "fill") == hasattr(mod, "FILLS"), mod
     tables = [t for mod in stages.STAGES for t in mod.SCHEMAS]
     assert len(tables) == len(set(tables))  # a table has one writer
+
+
+# The model package's folders, lowest first: a module may import its own folder and those before it.
+MODEL_LAYERS = ("datasets", "policies", "config", "training", "evaluation", "dagger", "xray", "cli")
+
+
+def _imports(path):
+    """(module names imported anywhere in ``path``, lazily inside functions too), resolved to absolute names."""
+    import ast
+
+    package = ".".join(path.relative_to(REPO).with_suffix("").parts)
+    if path.name == "__init__.py":
+        package += ".__init__"
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: -node.level]
+                name = ".".join(base + ([node.module] if node.module else []))
+                out.update([name] if node.module else [f"{name}.{a.name}" for a in node.names])
+            else:
+                out.add(node.module)
+    return out
+
+
+def test_imports_run_one_way_between_and_inside_the_packages():
+    """xspine_data never imports xspine_model; inside xspine_model, no folder imports one above it."""
+    data = [(p, m) for p in (REPO / "xspine_data").rglob("*.py") for m in _imports(p)]
+    assert data and not [(p.name, m) for p, m in data if m.split(".")[0] == "xspine_model"]
+    rank = {name: i for i, name in enumerate(MODEL_LAYERS)}
+    files = sorted((REPO / "xspine_model").rglob("*.py"))
+    top = {p.relative_to(REPO / "xspine_model").parts[0].removesuffix(".py") for p in files} - {"__init__"}
+    assert top == set(MODEL_LAYERS)  # every folder has its place
+    upward = []
+    for p in files:
+        here = p.relative_to(REPO / "xspine_model").parts[0].removesuffix(".py")
+        for m in _imports(p):
+            parts = m.split(".")
+            if parts[0] == "xspine_model" and len(parts) > 1 and parts[1] in rank and here in rank:
+                if rank[parts[1]] > rank[here]:
+                    upward.append(f"{p.relative_to(REPO)} imports {m}")
+    assert not upward, upward

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from xspine_data.errors import ConfigError
-from xspine_model.augment import AugmentConfig, augment_view, augment_views, move_labels, shift
+from xspine_model.datasets.augment import AugmentConfig, augment_view, augment_views, move_labels, shift
 
 
 def _rng(k=0):
@@ -80,8 +80,8 @@ def test_the_run_config_reads_augment_and_suggests_typos():
 
 
 def test_loaders_augment_deterministically_and_keep_the_windows(tiny_store):
-    from xspine_model import landmarks
     from xspine_model.config import RunConfig
+    from xspine_model.policies import landmarks
 
     base = RunConfig.from_dict({"model": {"kind": "landmarks", "width": 4}}, "r.toml")
     aug = RunConfig.from_dict(

@@ -71,7 +71,7 @@ def test_a_pose_on_the_plan_past_the_entry_goes_on_inserting():
 def checkpoints(tiny_store, tmp_path_factory):
     """A tiny landmark run and a tiny ACT run on the tiny store (weights barely trained)."""
     from xspine_model.config import RunConfig, load_config
-    from xspine_model.train import train
+    from xspine_model.training.train import train
 
     root = tmp_path_factory.mktemp("corr")
     (root / "lm.toml").write_text(LM_CONFIG)
@@ -96,7 +96,7 @@ def _train_subjects(store: Store, split: str = "train") -> set[str]:
 def test_corrections_are_train_only_reproducible_byte_for_byte_and_keyed_by_the_checkpoint(
     checkpoints, store_copy, tmp_path
 ):
-    from xspine_model import corrections
+    from xspine_model.dagger import corrections
 
     twin = tmp_path / "twin"
     shutil.copytree(store_copy, twin)
@@ -153,7 +153,7 @@ def _perturbed_copy(src, dest):
 
 
 def test_with_beta_one_the_expert_drives_and_its_labels_reach_the_plan(checkpoints, store_copy):
-    from xspine_model import corrections
+    from xspine_model.dagger import corrections
 
     act = checkpoints / "act" / "checkpoints" / "best.safetensors"  # ACT does not stop itself
     res = corrections.build(str(store_copy), act, workers=1, beta=1.0)
@@ -187,10 +187,10 @@ def test_a_bad_checkpoint_fails_with_one_line_and_builds_nothing(store_copy, tmp
 
 
 def test_training_on_the_union_reads_the_expert_chunks_of_the_corrections(checkpoints, store_copy, tmp_path):
-    from xspine_model import corrections
     from xspine_model.config import load_config
-    from xspine_model.data import dataset_digest
-    from xspine_model.train import train
+    from xspine_model.dagger import corrections
+    from xspine_model.datasets.windows import dataset_digest
+    from xspine_model.training.train import train
 
     lm = checkpoints / "lm"
     corrections.build(str(store_copy), lm, workers=1)
@@ -206,7 +206,7 @@ def test_training_on_the_union_reads_the_expert_chunks_of_the_corrections(checkp
     summary = train(str(store_copy), str(tmp_path / "union"), cfg, progress=False)
     st = Store(store_copy)
     assert summary["dataset_digest"] == dataset_digest(st, "train", (digest,)) != dataset_digest(st, "train")
-    from xspine_model.landmarks import dataset
+    from xspine_model.policies.landmarks import dataset
 
     ds = dataset(str(store_copy), "train", cfg, None, 4, 0, None, training=True)
     assert any("/correction/" in i for i in ds.ids) and len(ds.ids) > len(Episodes(st, split="train"))
@@ -246,9 +246,9 @@ def test_the_corrections_stage_is_a_plugin_the_runner_finds_but_build_never_runs
     from xspine_data import stages
     from xspine_data.errors import ConfigError, NotFoundError
     from xspine_data.pipeline import build_stage
-    from xspine_model import corrections
+    from xspine_model.dagger import corrections
 
-    assert stages.plugins()["corrections"] == "xspine_model.corrections" and "corrections" not in stages.NAMES
+    assert stages.plugins()["corrections"] == "xspine_model.dagger.corrections" and "corrections" not in stages.NAMES
     assert stages.get("corrections") is corrections
     with pytest.raises(NotFoundError, match="Did you mean 'corrections'"):
         stages.get("correction")

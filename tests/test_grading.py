@@ -6,7 +6,7 @@ import trimesh
 
 from xspine_data.geometry.corridor import BoneSurface
 from xspine_data.motion import frame
-from xspine_model.grading import grade, grade_of
+from xspine_model.evaluation.grading import grade, grade_of
 
 BOX = BoneSurface(*(lambda m: (m.vertices, m.faces))(trimesh.creation.box(extents=[20.0, 40.0, 20.0])))
 EYE = np.eye(4)

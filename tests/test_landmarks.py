@@ -59,7 +59,7 @@ def test_triangulation_recovers_a_point_and_says_when_it_cannot():
 
 
 def test_soft_argmax_reads_gaussian_targets_back_at_sub_pixel_precision():
-    from xspine_model.landmarks import gaussian_targets, soft_argmax
+    from xspine_model.policies.landmarks import gaussian_targets, soft_argmax
 
     uv = torch.tensor(
         [[33.3, 27.8], [45.0, 21.2]]
@@ -112,7 +112,7 @@ class _Oracle:
 
 
 def _landmark_policy(tiny_store, **cfg):
-    from xspine_model.landmarks import Config, LandmarkPolicy, Stats
+    from xspine_model.policies.landmarks import Config, LandmarkPolicy, Stats
 
     stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
     torch.manual_seed(0)
@@ -121,8 +121,8 @@ def _landmark_policy(tiny_store, **cfg):
 
 def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch):
     """Triangulation + phase logic + step bounds, with the detector replaced by exact projections."""
-    import xspine_model.evaluate as evaluate
-    import xspine_model.rollout as rollout
+    import xspine_model.evaluation.evaluate as evaluate
+    import xspine_model.evaluation.rollout as rollout
 
     state = {}
     observe = rollout.observe
@@ -159,8 +159,8 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     from xspine_data.motion import frame
     from xspine_data.scenes import open_scene, vertebra_frame
     from xspine_data.store import Store
-    from xspine_model.evaluate import store_settings
-    from xspine_model.rollout import rollout
+    from xspine_model.evaluation.evaluate import store_settings
+    from xspine_model.evaluation.rollout import rollout
 
     store = Store(tiny_store)
     sim, ep = store_settings(store)
@@ -188,7 +188,7 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     assert not np.allclose(a.poses[-1], start)  # it did act
     from dataclasses import fields
 
-    from xspine_model.policy import Observation
+    from xspine_model.policies import Observation
 
     assert {f.name for f in fields(Observation)} == {"t", "images", "projections", "views", "side"}
 
@@ -196,8 +196,8 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
 def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
     from typer.testing import CliRunner
 
-    from xspine_model import checkpoint
     from xspine_model.cli import app
+    from xspine_model.training import checkpoint
 
     cfg = tmp_path / "lm.toml"
     cfg.write_text(

@@ -10,15 +10,15 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from xspine_data import lerobot
 from xspine_data.dataset import Episodes
 from xspine_data.errors import ConfigError
+from xspine_data.export import lerobot
 
 
 @pytest.fixture(scope="module")
 def export(tiny_store, tmp_path_factory):
     out = tmp_path_factory.mktemp("lr") / "tiny-lerobot"
-    summary = lerobot.export_lerobot(tiny_store, out)
+    summary = lerobot.export(tiny_store, out)
     return out, summary
 
 
@@ -138,17 +138,17 @@ def test_a_non_empty_folder_is_refused_and_a_failure_leaves_it_as_it_was(tiny_st
     out.mkdir()
     (out / "mine.txt").write_text("keep")
     with pytest.raises(ConfigError, match="--overwrite"):
-        lerobot.export_lerobot(tiny_store, out)
+        lerobot.export(tiny_store, out)
 
     def broken(*a, **k):
         raise OSError("disk full")
 
     monkeypatch.setattr(lerobot, "_write_data", broken)
     with pytest.raises(OSError, match="disk full"):
-        lerobot.export_lerobot(tiny_store, out, overwrite=True)
+        lerobot.export(tiny_store, out, overwrite=True)
     assert [p.name for p in tmp_path.iterdir()] == ["out"] and (out / "mine.txt").read_text() == "keep"
     monkeypatch.undo()
-    lerobot.export_lerobot(tiny_store, out, ["val"], overwrite=True)
+    lerobot.export(tiny_store, out, ["val"], overwrite=True)
     assert not (out / "mine.txt").exists()
     info = json.loads((out / "meta" / "info.json").read_text())
     assert list(info["splits"]) == ["val"]
@@ -157,9 +157,9 @@ def test_a_non_empty_folder_is_refused_and_a_failure_leaves_it_as_it_was(tiny_st
 
 def test_bad_options_are_one_line(tiny_store, tmp_path):
     with pytest.raises(ConfigError, match="splits among"):
-        lerobot.export_lerobot(tiny_store, tmp_path / "a", ["training"])
+        lerobot.export(tiny_store, tmp_path / "a", ["training"])
     with pytest.raises(ConfigError, match="codec"):
-        lerobot.export_lerobot(tiny_store, tmp_path / "b", codec="mjpeg")
+        lerobot.export(tiny_store, tmp_path / "b", codec="mjpeg")
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 

@@ -9,6 +9,7 @@ import pytest
 from helpers import REPO, TINY_MANIFEST, TINY_PIPELINE, write_manifest
 
 from xspine_data.anatomy import totalseg
+from xspine_data.config import SsmParams, load_pipeline
 from xspine_data.errors import ConfigError, ManifestError, StoreError, StoreLockedError
 from xspine_data.pipeline import build, gc, store_status, verify
 from xspine_data.store import Store
@@ -261,10 +262,17 @@ def test_parquet_manifest_and_embedded_demo_plan(tmp_path):
     m = tmp_path / "m.parquet"
     pd.DataFrame([{"subject": "p1", "ct": "phantom:seed=1,levels=L1,inplane=1.5", "seg": ""}]).to_parquet(m)
     assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "s"), workers=1, until="import").ok
-    # no arguments: the embedded demo manifest with the packaged default pipeline
+    # no arguments: the embedded demo manifest with the packaged demo pipeline (a small, coarse atlas)
     plan = build(None, None, str(tmp_path / "demo"), dry_run=True).plan
     assert [u.subject for u in plan.units] == ["demo-01", "demo-02", "demo-03"]
     assert plan.pipeline.import_.spacing_mm == 0.5 and all(u.status == "build" for u in plan.units)
+    assert plan.pipeline.name == "demo" and plan.pipeline.ssm.atlas_subjects == 4
+    # a manifest without --pipeline: the study-quality default (8 members, 1.5 mm), the same as the demo elsewhere
+    plan = build(str(m), None, str(tmp_path / "mine"), dry_run=True).plan
+    assert plan.pipeline.name == "default" and plan.pipeline.ssm == SsmParams()  # the study's atlas
+    assert (plan.pipeline.ssm.atlas_subjects, plan.pipeline.ssm.template_spacing_mm) == (8, 1.5)
+    demo = load_pipeline("demo")
+    assert (plan.pipeline.import_, plan.pipeline.sim, plan.pipeline.episodes) == (demo.import_, demo.sim, demo.episodes)
 
 
 def test_tables_of_one_build_share_a_generation(tmp_path):

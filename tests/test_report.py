@@ -7,8 +7,8 @@ import pandas as pd
 import pyarrow as pa
 import pytest
 
-from xspine_model.evaluate import EVAL_SCHEMA, write_table
-from xspine_model.report import (
+from xspine_model.evaluation.evaluate import EVAL_SCHEMA, write_table
+from xspine_model.evaluation.report import (
     entry_angle_figure,
     grades_by_level,
     grades_figure,
@@ -195,7 +195,7 @@ def test_box_plots_are_readable_with_n_per_box(tmp_path):
 
 
 def test_loss_plot_has_axis_labels_and_a_legend_of_every_curve():
-    from xspine_model.train import loss_figure
+    from xspine_model.training.train import loss_figure
 
     log = pd.DataFrame(
         {

@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from xspine_model.ensemble import TemporalEnsembler, harden, offline
+from xspine_model.policies.ensemble import TemporalEnsembler, harden, offline
 
 
 @pytest.mark.parametrize("every", [1, 3])
@@ -33,7 +33,7 @@ def test_chunks_longer_than_the_horizon_are_cut_alike():
 
 def test_a_rollout_of_zero_steps_takes_none():
     from xspine_data.episode_scene import Target
-    from xspine_model.rollout import rollout
+    from xspine_model.evaluation.rollout import rollout
 
     class Never:
         horizon = 4
@@ -68,7 +68,7 @@ def test_older_predictions_weigh_more_and_flags_are_hardened():
 def test_expert_rollouts_grade_a_and_noisy_experts_get_worse(tiny_store):
     """The scripted expert through the simulator and the grader: every rollout grade A,
     reaching the planned depth; entry offsets of k mm: acceptance falls with k."""
-    from xspine_model.evaluate import evaluate
+    from xspine_model.evaluation.evaluate import evaluate
 
     rows = evaluate(str(tiny_store), "expert", split="all")
     assert len(rows) >= 6 and all(r["grade"] == "A" and r["reached_depth"] and r["inserted"] for r in rows)
@@ -202,7 +202,7 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
 def test_rollout_frames_are_the_stored_frames_and_replay_starts_where_episodes_did(tiny_store, monkeypatch):
     """--replay rolls out from each stored episode's own start and views; the rollout's
     images (quantised and clipped as stored) equal the stored ones, frame for frame."""
-    import xspine_model.evaluate as evaluate
+    import xspine_model.evaluation.evaluate as evaluate
     from xspine_data.dataset import Episodes
 
     seen = {}
@@ -253,7 +253,7 @@ def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
     import pandas as pd
     import pyarrow.parquet as pq
 
-    import xspine_model.evaluate as evaluate
+    import xspine_model.evaluation.evaluate as evaluate
     from xspine_data.errors import InputError
 
     out = tmp_path / "e.parquet"
@@ -285,7 +285,7 @@ def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
 
 
 def test_an_empty_selection_says_what_the_store_holds():
-    from xspine_model.evaluate import _no_trajectories
+    from xspine_model.evaluation.evaluate import _no_trajectories
 
     rows = [{"accepted": True, "dataset": "demo", "split": s} for s in ("train", "train", "val")]
     rows.append({"accepted": False, "dataset": "demo", "split": "test"})

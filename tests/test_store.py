@@ -232,9 +232,9 @@ def test_both_backends_keep_one_publishing_protocol(tmp_path, where):
 
 def test_every_column_is_documented_and_the_docs_hold_them_all():
     from xspine_data.store.tables import columns_markdown
-    from xspine_model import corrections
-    from xspine_model.dagger import ROUNDS_SCHEMA
-    from xspine_model.evaluate import EVAL_SCHEMA
+    from xspine_model.dagger import corrections
+    from xspine_model.dagger.rounds import ROUNDS_SCHEMA
+    from xspine_model.evaluation.evaluate import EVAL_SCHEMA
 
     every = {**schemas(), **corrections.SCHEMAS, "eval": EVAL_SCHEMA, "dagger_rounds": ROUNDS_SCHEMA}
     for name, schema in every.items():
@@ -248,7 +248,7 @@ def test_levels_and_grades_are_categoricals_with_every_value_in_order(tmp_path):
     import pandas as pd
 
     from xspine_data.anatomy.levels import ALL_LEVELS
-    from xspine_model.evaluate import EVAL_SCHEMA
+    from xspine_model.evaluation.evaluate import EVAL_SCHEMA
 
     row = {f.name: None for f in schemas()["vertebrae"]}
     row.update(subject="s", dataset="d", level="L1", label=31, key="k", stale=False, split="")

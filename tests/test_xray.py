@@ -17,8 +17,8 @@ from xspine_data.sim.carm import CarmParams, view_camera
 from xspine_data.sim.scene import Scene
 from xspine_data.store import Store
 from xspine_model import xray
-from xspine_model.evaluate import _seed, store_settings
-from xspine_model.foreign import Physics, render_case
+from xspine_model.evaluation.evaluate import _seed, store_settings
+from xspine_model.xray.foreign import Physics, render_case
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_singular_and_mirrored_matrices_are_refused():
 
 
 def test_line_integrals_from_dicom_png_and_tiff(tmp_path):
-    from xspine_model.foreign import write_dicom
+    from xspine_model.xray.foreign import write_dicom
 
     p = np.linspace(0.0, 6.0, 64 * 48).reshape(48, 64)
     i0 = 50000.0

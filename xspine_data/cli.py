@@ -43,7 +43,12 @@ def build(
     manifest: str | None = typer.Option(
         None, "--manifest", "-m", help="Input manifest (CSV/Parquet). Default: the embedded demo."
     ),
-    pipeline: str | None = typer.Option(None, "--pipeline", "-p", help="Pipeline TOML. Default: the packaged default."),
+    pipeline: str | None = typer.Option(
+        None,
+        "--pipeline",
+        "-p",
+        help="Pipeline TOML, or a packaged one: default, demo. Default: demo for the embedded demo, else default.",
+    ),
     store: str = STORE_OPT,
     until: str | None = typer.Option(None, "--until", help="Stop after this stage."),
     workers: int | None = typer.Option(None, "--workers", "-j", min=1, help="Local worker processes (default: cores)."),
@@ -305,14 +310,13 @@ def export(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty output folder."),
 ):
     """Export the store's episodes for other tools: a LeRobotDataset v3.0 (parquet + MP4 per view)."""
-    from .lerobot import check_out, export_lerobot
+    from .export import format_module
 
-    if fmt != "lerobot":
-        _fail(f"expected --format lerobot. Got {fmt!r} instead")
+    module = format_module(fmt)
     st = _open_store(store)
-    check_out(out, overwrite)  # before any work
+    module.check_out(out, overwrite)  # before any work
     with typer.progressbar(length=0, label="exporting", file=sys.stderr) as bar:
-        res = export_lerobot(
+        res = module.export(
             st,
             out,
             split or None,

@@ -408,11 +408,17 @@ _STAGES = {
 }
 
 
+#: the pipelines packaged with xspine_data, by name (``--pipeline NAME``)
+PACKAGED_PIPELINES = ("default", "demo")
+
+
 def load_pipeline(path: str | Path | None = None) -> Pipeline:
-    """Read a pipeline TOML (``None`` or ``"default"``: the packaged default)."""
-    if path is None or str(path) == "default":
-        text = resources.files("xspine_data").joinpath("recipes/default.toml").read_text()
-        return parse_pipeline(text, "default")
+    """Read a pipeline TOML: a path, or a packaged recipe by name (``None`` or ``"default"``: the default,
+    study quality; ``"demo"``: the embedded demo's fast one)."""
+    if path is None or str(path) in PACKAGED_PIPELINES:
+        name = "default" if path is None else str(path)
+        text = resources.files("xspine_data").joinpath(f"recipes/{name}.toml").read_text()
+        return parse_pipeline(text, name)
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"Expected a pipeline file. Got {p}, which does not exist.")

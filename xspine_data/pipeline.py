@@ -316,9 +316,12 @@ def build(
     units are known once the stage before it has run); config errors raise
     before any work. Units run on ``workers`` local processes, or on the Dask
     ``scheduler`` (``tcp://HOST:PORT`` or ``local:N``). ``on_plan(plan, stage)``
-    is called once a stage is planned."""
+    is called once a stage is planned. Without ``pipeline``, the embedded demo (no ``manifest``) builds
+    with the packaged demo pipeline and a manifest with the default (study quality)."""
     started = time.time()
     names = stages_until(until)
+    if pipeline is None:  # the embedded demo builds fast with its own recipe; a user's manifest gets the default
+        pipeline = "demo" if manifest is None else "default"
     pipe = load_pipeline(pipeline)
     man = read_manifest(manifest)
     for stage in names:  # a broken input outside the manifest (an atlas) stops the build before any work

@@ -56,7 +56,7 @@ def train(
     from xspine_data.threads import cap_threads
 
     from .config import load_config
-    from .train import train as run_training
+    from .training.train import train as run_training
 
     cap_threads()
     cfg = load_config(config)
@@ -84,7 +84,7 @@ def corrections(
     """Roll a policy out on the train subjects and store the expert's corrections (DAgger's data)."""
     from xspine_data.threads import cap_threads
 
-    from .corrections import build
+    from .dagger.corrections import build
 
     cap_threads()
     res = build(store, run, workers=workers, round=round_, beta=beta, repeats=repeats, seed=seed)
@@ -121,8 +121,8 @@ def dagger(
     from xspine_data.threads import cap_threads
 
     from .config import load_config
-    from .dagger import DaggerSettings
-    from .dagger import dagger as run_dagger
+    from .dagger.rounds import DaggerSettings
+    from .dagger.rounds import dagger as run_dagger
 
     cap_threads()
     settings = DaggerSettings(rounds, repeats, beta, round_epochs, round_lr, warm, eval_repeats, seed, start)
@@ -161,7 +161,7 @@ def run_xray_cmd(
     """Run a policy closed-loop on static calibrated X-rays, the cannula rendered in at every step."""
     from xspine_data.threads import cap_threads
 
-    from .xray import run_xray
+    from .xray.run import run_xray
 
     cap_threads()
     xyz = None
@@ -249,7 +249,7 @@ def eval_(
 
     from xspine_data.threads import cap_threads
 
-    from .evaluate import evaluate
+    from .evaluation.evaluate import evaluate
 
     params = {
         "policy": policy,
@@ -315,8 +315,8 @@ def diagnose(
     Per action dimension and phase against predicting the mean; for the landmark policy, its pixel and 3-D errors."""
     from xspine_data.threads import cap_threads
 
-    from .diagnose import diagnose as run_diagnose
-    from .diagnose import summaries
+    from .evaluation.diagnose import diagnose as run_diagnose
+    from .evaluation.diagnose import summaries
 
     cap_threads()
     tables = run_diagnose(run, store, split, out, frames, seed)
@@ -336,7 +336,7 @@ def report(
     """The study's tables and figures from evaluation tables.
 
     Grade distribution, grades per level, entry / angle by level and side, ablation table."""
-    from .report import write_report
+    from .evaluation.report import write_report
 
     missing = [e for e in evals if not os.path.exists(e)]
     if missing:

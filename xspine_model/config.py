@@ -1,6 +1,6 @@
 """Run configs (TOML): ``[model]`` and ``[train]``, frozen and validated.
 
-``[model] kind`` picks the policy (``policy.KINDS``: ``act`` by default,
+``[model] kind`` picks the policy (``policies.KINDS``: ``act`` by default,
 ``landmarks``); the rest of ``[model]`` is that kind's ``Config``. Unknown
 keys are errors naming the file and the key. ACT's defaults are the
 study's / ACT's (see docs/policies.md); ``pipelines/act-paper.toml``
@@ -15,63 +15,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.errors import ConfigError, closest
-from xspine_data.motion import ACTION_DIM
 
-from .augment import AugmentConfig
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    """views : input views (subset of ap, lat, ap-crop, lat-crop; the ablations).
-    backbone_width : ResNet18 base width (64: the standard network).
-    hidden, feedforward, heads : transformer sizes; encoder_layers,
-    decoder_layers, vae_layers : depths (one decoder layer: ACT's original
-    computed 7 and used only the first's output; here every layer computed is used).
-    latent : CVAE latent size; chunk : actions predicted per query (H).
-    dropout : transformer dropout."""
-
-    kind: str = "act"
-    views: tuple = VIEW_NAMES
-    backbone_width: int = 64
-    hidden: int = 512
-    feedforward: int = 3200
-    heads: int = 8
-    encoder_layers: int = 4
-    decoder_layers: int = 1
-    vae_layers: int = 4
-    latent: int = 32
-    chunk: int = 20
-    dropout: float = 0.1
-    action_dim: int = ACTION_DIM
-
-    def __post_init__(self):
-        if self.kind != "act":
-            raise ConfigError(f'Expected kind = "act" for ACT\'s model config. Got {self.kind!r} instead.')
-        object.__setattr__(self, "views", canonical_views(self.views, "model views"))
-        for name, lo in (
-            ("backbone_width", 4),
-            ("hidden", 8),
-            ("feedforward", 8),
-            ("heads", 1),
-            ("encoder_layers", 1),
-            ("decoder_layers", 1),
-            ("vae_layers", 1),
-            ("latent", 1),
-            ("chunk", 1),
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ConfigError(f"Expected a whole number >= {lo} for model {name}. Got {v!r} instead.")
-        if self.hidden % self.heads:
-            raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
-        if not 0.0 <= float(self.dropout) < 1.0:
-            raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
-        if self.action_dim != ACTION_DIM:
-            raise ConfigError(
-                f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead."
-            )
+from .datasets.augment import AugmentConfig
+from .policies.act.config import Config as ActConfig
 
 
 @dataclass(frozen=True)
@@ -82,7 +29,7 @@ class TrainConfig:
     schedule (cosine | constant) with warmup_steps; std_floor of the action
     normalisation; workers (data-loading processes), seed, device (auto:
     CUDA when present, else CPU); corrections : policy digests whose
-    correction episodes (``xspine_model.corrections``) join the train split;
+    correction episodes (``xspine_model.dagger.corrections``) join the train split;
     init_from : a checkpoint whose weights and statistics the run starts from
     (DAgger's warm start; "" for a fresh network); subjects : the share of the
     train split's subjects trained on (1: all; less: a learning curve's point,
@@ -139,11 +86,11 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """name; model : the policy kind's config (``ModelConfig`` for ACT); train; augment : the training
-    images' augmentation (``augment.AugmentConfig``, off unless the config has an ``[augment]`` table)."""
+    """name; model : the policy kind's config (``policies.act.Config`` for ACT); train; augment : the training
+    images' augmentation (``datasets.augment.AugmentConfig``, off unless the config has an ``[augment]`` table)."""
 
     name: str = "act"
-    model: object = field(default_factory=ModelConfig)
+    model: object = field(default_factory=ActConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -159,7 +106,7 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> RunConfig:
-        from .policy import kind_module
+        from .policies import kind_module
 
         known = {"name", "model", "train", "augment"}
         extra = set(d) - known

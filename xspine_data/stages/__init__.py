@@ -5,7 +5,7 @@ version, table schemas, params, unit planner and ``run``. Adding a stage is
 a module here plus its line in ``STAGES``.
 
 Another package may add stages whose inputs lie outside the manifest (a
-policy checkpoint: ``xspine_model.corrections``). It names their modules
+policy checkpoint: ``xspine_model.dagger.corrections``). It names their modules
 under the entry-point group ``xspine.stages``; ``get`` finds them, so that
 a worker process can too, and ``xspine_data.pipeline.build_stage`` builds
 one with params its caller gives. ``xspine-data build`` never runs them

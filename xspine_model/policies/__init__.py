@@ -1,6 +1,6 @@
 """The policy interface: what training, rollout, evaluation and checkpoints know of a policy.
 
-A policy kind is one module plus one line in ``KINDS``. The module defines
+A policy kind is one module (or package: ``policies/landmarks/``) plus one line in ``KINDS``. It defines
 
 - ``Config``: a frozen dataclass, the ``[model]`` table of a run config
   (its ``kind`` field names the kind);
@@ -13,13 +13,13 @@ A policy kind is one module plus one line in ``KINDS``. The module defines
   train episodes by ``train_stats(episodes, run_cfg)``; they travel with
   the checkpoint;
 - ``dataset(store_root, split, run_cfg, stats, samples, seed, ids)``: its
-  training windows (``data.ChunkDataset`` or a subclass), dicts of tensors
+  training windows (``datasets.windows.ChunkDataset`` or a subclass), dicts of tensors
   that ``Policy.loss`` takes batched.
 
 A policy sees what a calibrated bi-plane C-arm gives and nothing else:
 ``Observation`` holds the images, each view's projection matrix and the
 target side. The plan and the cannula's true pose never reach it (the
-reference policies in ``rollout`` are scripted from the plan, and say so).
+reference policies in ``evaluation.rollout`` are scripted from the plan, and say so).
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ import numpy as np
 from xspine_data.errors import ConfigError
 
 KINDS: dict[str, str] = {
-    "act": "xspine_model.act",
-    "landmarks": "xspine_model.landmarks",
+    "act": "xspine_model.policies.act",
+    "landmarks": "xspine_model.policies.landmarks",
 }
 
 
@@ -63,3 +63,8 @@ def kind_module(kind: str) -> ModuleType:
 def build(model_cfg, stats):
     """A fresh policy of ``model_cfg.kind`` with its statistics."""
     return kind_module(model_cfg.kind).Policy(model_cfg, stats)
+
+
+def parameter_count(model) -> int:
+    """Trainable and frozen parameters of a policy (any ``torch.nn.Module``)."""
+    return sum(p.numel() for p in model.parameters())

@@ -32,7 +32,7 @@ import pyarrow.parquet as pq
 from xspine_data.errors import ConfigError, XspineError
 from xspine_data.store.tables import table_schema, to_table
 
-from .config import RunConfig
+from ..config import RunConfig
 
 ROUNDS_SCHEMA = table_schema(
     "dagger_rounds",
@@ -106,9 +106,9 @@ def dagger(
     log=print,
 ) -> list[dict]:
     """Run (or resume) the rounds; returns the rounds table's rows."""
+    from ..evaluation.evaluate import evaluate
+    from ..training.train import train
     from . import corrections as corr
-    from .evaluate import evaluate
-    from .train import train
 
     run = Path(out)
     run.mkdir(parents=True, exist_ok=True)

@@ -34,11 +34,10 @@ from xspine_data.dataset import Episodes
 from xspine_data.errors import NotFoundError
 from xspine_data.store import Store
 
+from ..config import RunConfig
+from ..datasets.windows import ChunkDataset, dataset_digest, subject_share
+from ..policies import build, kind_module, parameter_count
 from . import checkpoint
-from .act import parameter_count
-from .config import RunConfig
-from .data import ChunkDataset, dataset_digest, subject_share
-from .policy import build, kind_module
 
 
 def _device(name: str) -> torch.device:

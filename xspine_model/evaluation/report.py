@@ -291,7 +291,7 @@ def write_report(paths: list[str], out_dir: str) -> Path:
         "",
         "```python",
         "import pandas as pd",
-        "from xspine_model.report import load, summary, grades_by_level",
+        "from xspine_model.evaluation.report import load, summary, grades_by_level",
         f"df = load({paths!r})",
         "summary(df)                                   # this report's summary table",
         "grades_by_level(df[df['eval'] == df['eval'].iloc[0]])",

@@ -38,8 +38,8 @@ from xspine_data.scenes import vertebra_frame
 from xspine_data.store import Store
 from xspine_data.store.tables import CAT, LEVEL, Categories, table_schema, to_table
 
+from ..policies import KINDS
 from .grading import GRADES, grade
-from .policy import KINDS
 from .rollout import ExpertPolicy, NoisyExpert, rollout
 
 
@@ -64,7 +64,7 @@ def make_policy(spec: str | None, run: str | None):
         )
     if not run:
         raise ConfigError(f"Policy {spec or 'trained'} needs a run folder or checkpoint.", option="run")
-    from .checkpoint import CheckpointError, load
+    from ..training.checkpoint import CheckpointError, load
 
     p = Path(run)
     if not p.exists():

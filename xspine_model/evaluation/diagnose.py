@@ -27,7 +27,7 @@ from xspine_data.dataset import LANDMARKS, Episodes
 from xspine_data.errors import InputError
 from xspine_data.motion import ACTION_NAMES, PHASES
 
-from .policy import Observation
+from ..policies import Observation
 
 
 def _frames(eps: Episodes, n: int, seed: int) -> list[tuple[str, int]]:

@@ -6,7 +6,7 @@ current pose exactly as episodes store them (``scenes.observe``: the
 anatomy is cached, the cannula composited, the image quantised and
 clipped as stored), query the policy every ``query_every`` steps for a
 chunk, combine the chunks' predictions for this step
-(``ensemble.TemporalEnsembler``), apply the first aggregated action
+(``policies.ensemble.TemporalEnsembler``), apply the first aggregated action
 (``motion.apply_action``). It stops after ``steps`` steps (eval's
 ``--max-steps``, 1.5 T by default: the expert needs T - 1), when a policy
 that stops itself says it is done (the landmark policy, at its estimated
@@ -15,7 +15,7 @@ Options: lock translation and rotation once insertion starts (the study's
 proposed safeguard); pose updates after insertion started are counted
 either way.
 
-A learned policy sees a ``policy.Observation`` only (images, projection
+A learned policy sees a ``policies.Observation`` only (images, projection
 matrices, side): never the plan or the pose. The reference policies are
 scripted from the plan, which ``script`` hands them before the rollout:
 
@@ -41,8 +41,8 @@ from xspine_data.motion import (
 )
 from xspine_data.scenes import observe
 
-from .ensemble import TemporalEnsembler, harden
-from .policy import Observation
+from ..policies import Observation
+from ..policies.ensemble import TemporalEnsembler, harden
 
 
 class ExpertPolicy:

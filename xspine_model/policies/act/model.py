@@ -1,27 +1,5 @@
-"""ACT (Zhao et al. 2023) for bi-plane X-ray cannula guidance, as the study uses it.
-
-Inputs per query: V single-channel images (the configured views) and the
-target side (0 left, 1 right) as a conditioning input: the crops already
-show the level, but both pedicles of it, so the side tells the policy which
-one to go for. Output: a chunk of H actions (H, 11), normalised.
-
-- Backbone: one ResNet18 (``resnet.py``, GroupNorm) shared by all views;
-  each view's (h, w) feature map is projected to ``hidden``, given the same
-  2-D sine position code and a learned view embedding (ACT had none, so its
-  cameras were told apart by content alone).
-- Encoder: the image tokens plus a latent token and a side token, a
-  transformer encoder (pre-norm).
-- Decoder: H learned queries attending to the encoder's memory, exactly
-  ``decoder_layers`` layers, each one's output feeding the next and the
-  last one's feeding the action head (ACT's original ran 7 and kept the
-  first; nothing here is computed and then ignored).
-- CVAE (training only): a transformer encoder over [CLS, side, a_1..a_H]
-  (padded steps masked out) gives mu, log var of the latent z; z = mu +
-  sigma eps is projected into the latent token. At inference z = 0.
-- Loss: L1 over the valid steps only (divided by their count, not by H:
-  ACT's mean over padding dilutes the loss) + kl_weight x KL(q(z) || N(0, I)),
-  the KL summed over latent dimensions and averaged over the batch.
-"""
+"""ACT's network: the ResNet18 backbone's tokens, the CVAE transformer and its loss (the module
+docstring of ``policies.act`` says what it is and where it departs from the original)."""
 
 from __future__ import annotations
 
@@ -31,43 +9,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .config import ModelConfig
-from .data import ChunkDataset, Stats, compute_stats
+from ...datasets.windows import Stats
+from .config import Config
 from .resnet import ResNet18
-
-Config = ModelConfig
-
-
-def train_stats(eps, cfg) -> Stats:
-    """Action and image statistics of the train episodes (``cfg``: the run config)."""
-    return compute_stats(eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
-
-
-def dataset(
-    store_root: str,
-    split: str | None,
-    cfg,
-    stats: Stats,
-    samples: int,
-    seed: int,
-    ids: list[str],
-    training: bool = False,
-) -> ChunkDataset:
-    """Training windows: images, the action chunk and its mask, the side; ``training``: the
-    training set, with the run config's ``[augment]`` and ``[train] corrections``."""
-    views, chunk = cfg.model.views, cfg.model.chunk
-    return ChunkDataset(
-        store_root,
-        split,
-        views,
-        chunk,
-        stats,
-        samples,
-        seed,
-        ids,
-        cfg.augment if training else None,
-        cfg.train.corrections if training else None,
-    )
 
 
 def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
@@ -102,7 +46,7 @@ def sine_1d(n: int, dim: int) -> torch.Tensor:
     return out
 
 
-def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
+def _encoder(cfg: Config, layers: int) -> nn.TransformerEncoder:
     layer = nn.TransformerEncoderLayer(
         cfg.hidden, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True
     )
@@ -110,9 +54,9 @@ def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
 
 
 class ACT(nn.Module):
-    """The ACT policy (``policy.KINDS["act"]``); ``stats`` normalise its inputs and outputs."""
+    """The ACT policy (``policies.KINDS["act"]``); ``stats`` normalise its inputs and outputs."""
 
-    def __init__(self, cfg: ModelConfig, stats: Stats | None = None):
+    def __init__(self, cfg: Config, stats: Stats | None = None):
         super().__init__()
         self.cfg, self.stats = cfg, stats
         self.views, self.horizon = cfg.views, cfg.chunk
@@ -183,7 +127,7 @@ class ACT(nn.Module):
         out = self.decoder(self.queries.weight[None].expand(b, -1, -1), memory)
         return self.head(out), mu, logvar
 
-    # -- the policy interface (policy.py) --
+    # -- the policy interface (``xspine_model.policies``) --
     def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
         """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows."""
         pred, mu, logvar = self(batch["images"], batch["side"], batch["actions"], batch["mask"])
@@ -208,9 +152,6 @@ class ACT(nn.Module):
         return self.stats.denormalise_actions(pred[0].cpu().numpy())
 
 
-Policy = ACT
-
-
 def act_loss(
     pred: torch.Tensor,
     target: torch.Tensor,
@@ -225,7 +166,3 @@ def act_loss(
     kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(dim=-1).mean()
     loss = l1 + kl_weight * kl
     return loss, {"l1": float(l1.detach()), "kl": float(kl.detach()), "loss": float(loss.detach())}
-
-
-def parameter_count(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())

@@ -94,7 +94,7 @@ class CorrectionParams:
     expert's action; repeats : rollouts per trajectory; seed : of the starts; init : random |
     center; max_steps : the rollout budget (1.5 T of the store's episodes when 0); horizon :
     steps of each stored expert chunk (at least the policy's chunk); query_every and m : as in
-    eval; sim and episodes : the store's episode settings (``evaluate.store_settings``)."""
+    eval; sim and episodes : the store's episode settings (``evaluation.evaluate.store_settings``)."""
 
     checkpoint: str
     policy_digest: str
@@ -137,8 +137,8 @@ class CorrectionParams:
 def make_params(store: Store, checkpoint: str | Path, **kw) -> CorrectionParams:
     """Params for ``checkpoint`` on ``store``, refusing (one line, before any work) a missing or
     unreadable checkpoint, and one whose views the store's episodes lack."""
-    from .checkpoint import load
-    from .evaluate import store_settings
+    from ..evaluation.evaluate import store_settings
+    from ..training.checkpoint import load
 
     path = Path(checkpoint)
     if path.is_dir():
@@ -147,7 +147,7 @@ def make_params(store: Store, checkpoint: str | Path, **kw) -> CorrectionParams:
     sim, ep = store_settings(store)
     missing = [v for v in policy.views if v not in ep.views]
     if missing:
-        from .checkpoint import CheckpointError
+        from ..training.checkpoint import CheckpointError
 
         raise CheckpointError(f"{path}: the policy sees views {missing} that the store's episodes lack ({ep.views}).")
     p = CorrectionParams(str(path.resolve()), file_digest(path), sim=sim.to_dict(), episodes=ep.to_dict(), **kw)
@@ -190,7 +190,7 @@ def plan_units(plan: BuildPlan, store: Store, cache) -> None:
 
 def _policy_of(p: CorrectionParams):
     if p.policy_digest not in _POLICY:
-        from .checkpoint import CheckpointError, load
+        from ..training.checkpoint import CheckpointError, load
 
         if not Path(p.checkpoint).is_file() or file_digest(p.checkpoint) != p.policy_digest:
             raise CheckpointError(f"{p.checkpoint}: changed or removed since the corrections were planned")
@@ -268,8 +268,8 @@ def corrected_rollout(scene, ep: EpisodeParams, policy, start: np.ndarray, tgt, 
     from xspine_data.motion import INSERTION, apply_action
     from xspine_data.sim.quantise import dequantise, quantise
 
-    from .ensemble import TemporalEnsembler, harden
-    from .policy import Observation
+    from ..policies import Observation
+    from ..policies.ensemble import TemporalEnsembler, harden
 
     views, seen = list(ep.views), tuple(policy.views)
     sel = [views.index(v) for v in seen]

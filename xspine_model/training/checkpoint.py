@@ -17,7 +17,7 @@ from pathlib import Path
 
 from xspine_data.errors import ConfigError
 
-from .policy import kind_module
+from ..policies import kind_module
 
 FORMAT = "xspine-policy-1"
 LEGACY = {"xspine-act-1": "act"}  # format -> kind, for checkpoints that do not name theirs

@@ -50,10 +50,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from scipy.spatial.transform import Rotation
 
-from .dataset import Episodes
-from .errors import ConfigError, InputError
-from .motion import ACTION_NAMES
-from .store import Store
+from ..dataset import Episodes
+from ..errors import ConfigError, InputError
+from ..motion import ACTION_NAMES
+from ..store import Store
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk folder (LeRobot's default)
@@ -106,7 +106,7 @@ def check_out(out: str | Path, overwrite: bool) -> Path:
     return out
 
 
-def export_lerobot(
+def export(
     store: Store | str,
     out: str | Path,
     splits: list[str] | None = None,

@@ -1,0 +1,66 @@
+"""ACT (Zhao et al. 2023) for bi-plane X-ray cannula guidance, as the study uses it.
+
+Inputs per query: V single-channel images (the configured views) and the
+target side (0 left, 1 right) as a conditioning input: the crops already
+show the level, but both pedicles of it, so the side tells the policy which
+one to go for. Output: a chunk of H actions (H, 11), normalised.
+
+- Backbone: one ResNet18 (``resnet.py``, GroupNorm) shared by all views;
+  each view's (h, w) feature map is projected to ``hidden``, given the same
+  2-D sine position code and a learned view embedding (ACT had none, so its
+  cameras were told apart by content alone).
+- Encoder: the image tokens plus a latent token and a side token, a
+  transformer encoder (pre-norm).
+- Decoder: H learned queries attending to the encoder's memory, exactly
+  ``decoder_layers`` layers, each one's output feeding the next and the
+  last one's feeding the action head (ACT's original ran 7 and kept the
+  first; nothing here is computed and then ignored).
+- CVAE (training only): a transformer encoder over [CLS, side, a_1..a_H]
+  (padded steps masked out) gives mu, log var of the latent z; z = mu +
+  sigma eps is projected into the latent token. At inference z = 0.
+- Loss: L1 over the valid steps only (divided by their count, not by H:
+  ACT's mean over padding dilutes the loss) + kl_weight x KL(q(z) || N(0, I)),
+  the KL summed over latent dimensions and averaged over the batch.
+"""
+
+from __future__ import annotations
+
+from ...datasets.windows import ChunkDataset, Stats, compute_stats
+from .config import Config
+from .model import ACT, act_loss, sine_1d, sine_2d
+
+Policy = ACT  # the kind interface's name (``policies.KINDS``)
+
+__all__ = ["ACT", "Config", "Policy", "Stats", "act_loss", "dataset", "sine_1d", "sine_2d", "train_stats"]
+
+
+def train_stats(eps, cfg) -> Stats:
+    """Action and image statistics of the train episodes (``cfg``: the run config)."""
+    return compute_stats(eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
+
+
+def dataset(
+    store_root: str,
+    split: str | None,
+    cfg,
+    stats: Stats,
+    samples: int,
+    seed: int,
+    ids: list[str],
+    training: bool = False,
+) -> ChunkDataset:
+    """Training windows: images, the action chunk and its mask, the side; ``training``: the
+    training set, with the run config's ``[augment]`` and ``[train] corrections``."""
+    views, chunk = cfg.model.views, cfg.model.chunk
+    return ChunkDataset(
+        store_root,
+        split,
+        views,
+        chunk,
+        stats,
+        samples,
+        seed,
+        ids,
+        cfg.augment if training else None,
+        cfg.train.corrections if training else None,
+    )

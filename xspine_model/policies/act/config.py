@@ -1,0 +1,62 @@
+"""ACT's ``[model]`` table (``kind = "act"``): the study's / ACT's sizes by default
+(``pipelines/act-paper.toml`` spells them out, ``pipelines/act-tiny.toml`` is the CI size)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from xspine_data.config import VIEW_NAMES, canonical_views
+from xspine_data.errors import ConfigError
+from xspine_data.motion import ACTION_DIM
+
+
+@dataclass(frozen=True)
+class Config:
+    """views : input views (subset of ap, lat, ap-crop, lat-crop; the ablations).
+    backbone_width : ResNet18 base width (64: the standard network).
+    hidden, feedforward, heads : transformer sizes; encoder_layers,
+    decoder_layers, vae_layers : depths (one decoder layer: ACT's original
+    computed 7 and used only the first's output; here every layer computed is used).
+    latent : CVAE latent size; chunk : actions predicted per query (H).
+    dropout : transformer dropout."""
+
+    kind: str = "act"
+    views: tuple = VIEW_NAMES
+    backbone_width: int = 64
+    hidden: int = 512
+    feedforward: int = 3200
+    heads: int = 8
+    encoder_layers: int = 4
+    decoder_layers: int = 1
+    vae_layers: int = 4
+    latent: int = 32
+    chunk: int = 20
+    dropout: float = 0.1
+    action_dim: int = ACTION_DIM
+
+    def __post_init__(self):
+        if self.kind != "act":
+            raise ConfigError(f'Expected kind = "act" for ACT\'s model config. Got {self.kind!r} instead.')
+        object.__setattr__(self, "views", canonical_views(self.views, "model views"))
+        for name, lo in (
+            ("backbone_width", 4),
+            ("hidden", 8),
+            ("feedforward", 8),
+            ("heads", 1),
+            ("encoder_layers", 1),
+            ("decoder_layers", 1),
+            ("vae_layers", 1),
+            ("latent", 1),
+            ("chunk", 1),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ConfigError(f"Expected a whole number >= {lo} for model {name}. Got {v!r} instead.")
+        if self.hidden % self.heads:
+            raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
+        if not 0.0 <= float(self.dropout) < 1.0:
+            raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
+        if self.action_dim != ACTION_DIM:
+            raise ConfigError(
+                f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead."
+            )

@@ -1,0 +1,167 @@
+"""The landmark policy's ``[model]`` table (``Config``) and the statistics it takes from the train
+episodes (``Stats``, ``train_stats``): the detector's input scale and the controller's step bounds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from xspine_data.config import VIEW_NAMES, canonical_views
+from xspine_data.dataset import LANDMARKS, Episodes
+from xspine_data.errors import ConfigError, InputError
+from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
+
+K = len(LANDMARKS)  # tip, shaft, entry, target
+TIP, SHAFT, ENTRY, TARGET = range(K)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The ``[model]`` table of ``kind = "landmarks"``.
+
+    views : input views; at least one AP (ap, ap-crop) and one LAT (lat,
+        lat-crop), else nothing can be triangulated.
+    width : channels of the detector's first level (doubling per level).
+    stride : heatmap stride, 2 or 4 (128 px images give 32 x 32 heatmaps at 4).
+    shaft_mm : how far behind the tip the shaft landmark sits.
+    sigma : the heatmap target's Gaussian sigma, in heatmap cells.
+    ce_weight, vis_weight : weights of the heatmap cross-entropy and the
+        visibility loss beside the coordinate L1 (in heatmap cells).
+    vis_threshold : a landmark is used in a view above this probability.
+    gain : proportional gain of the control law (share of the remaining
+        error taken per step, within the step bounds).
+    tol_mm, tol_deg : when the tip is at the entry and the shaft on the axis.
+    conf_mm : residual (mm) at which a step is halved.
+    filter : weight of the commanded prediction in the tip and shaft estimate.
+    min_baseline_deg : a landmark needs views at least this far apart.
+    reject_px : a view whose reprojection error exceeds this is dropped (while two views that
+        far apart remain) and the landmark triangulated again.
+    anatomy_from_crops : place the entry and target from the crops alone when the policy has
+        an AP and a LAT crop: their pixels are finer (on the cohort's test subjects, single-frame
+        3-D errors of 0.98 and 2.45 mm from the crops against 1.34 and 3.09 mm from all views).
+    probe_mm : while no view sees the tip, the policy advances along its own shaft (a start
+        points into the patient), by half a navigation step at a time, up to this far."""
+
+    kind: str = "landmarks"
+    views: tuple = VIEW_NAMES
+    width: int = 16
+    stride: int = 4
+    shaft_mm: float = 30.0
+    sigma: float = 1.0
+    ce_weight: float = 0.1
+    vis_weight: float = 0.1
+    vis_threshold: float = 0.5
+    gain: float = 0.5
+    tol_mm: float = 0.5
+    tol_deg: float = 0.5
+    conf_mm: float = 1.0
+    filter: float = 0.5
+    min_baseline_deg: float = 20.0
+    reject_px: float = 3.0
+    anatomy_from_crops: bool = True
+    probe_mm: float = 40.0
+    action_dim: int = ACTION_DIM
+
+    def __post_init__(self):
+        if self.kind != "landmarks":
+            raise ConfigError(f'Expected kind = "landmarks". Got {self.kind!r} instead.')
+        object.__setattr__(self, "views", canonical_views(self.views, "model views"))
+        if not ({"ap", "ap-crop"} & set(self.views) and {"lat", "lat-crop"} & set(self.views)):
+            raise ConfigError(
+                "Expected an AP and a LAT view among the landmark policy's views (it triangulates). "
+                f"Got {list(self.views)} instead."
+            )
+        if isinstance(self.width, bool) or not isinstance(self.width, int) or self.width < 4:
+            raise ConfigError(f"Expected a whole number >= 4 for model width. Got {self.width!r} instead.")
+        if self.stride not in (2, 4):
+            raise ConfigError(f"Expected model stride 2 or 4. Got {self.stride!r} instead.")
+        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px", "probe_mm"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
+            object.__setattr__(self, name, float(v))
+        for name in ("ce_weight", "vis_weight"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise ConfigError(f"Expected a non-negative number for model {name}. Got {v!r} instead.")
+            object.__setattr__(self, name, float(v))
+        for name in ("vis_threshold", "gain", "filter"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not 0.0 <= v <= 1.0
+                or (name == "gain" and v == 0)
+            ):
+                raise ConfigError(
+                    f"Expected model {name} in {'(0, 1]' if name == 'gain' else '[0, 1]'}. Got {v!r} instead."
+                )
+            object.__setattr__(self, name, float(v))
+        if not isinstance(self.anatomy_from_crops, bool):
+            raise ConfigError(
+                f"Expected true or false for model anatomy_from_crops. Got {self.anatomy_from_crops!r} instead."
+            )
+        if self.action_dim != ACTION_DIM:
+            raise ConfigError(f"Expected action_dim = {ACTION_DIM}. Got {self.action_dim} instead.")
+
+
+@dataclass(frozen=True)
+class Stats:
+    """image_mean, image_std : of -ln(I/I0) over train frames (the detector's input scale);
+    step_mm, step_rad, insert_mm : the largest translation (navigation), rotation
+    (orientation) and insertion step of the train episodes;
+    phase_steps : the longest navigation, orientation and insertion of them (moves)."""
+
+    image_mean: float
+    image_std: float
+    step_mm: float
+    step_rad: float
+    insert_mm: float
+    phase_steps: tuple
+
+    def to_dict(self) -> dict:
+        return {**self.__dict__, "phase_steps": list(self.phase_steps)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Stats:
+        return cls(
+            float(d["image_mean"]),
+            float(d["image_std"]),
+            float(d["step_mm"]),
+            float(d["step_rad"]),
+            float(d["insert_mm"]),
+            tuple(int(x) for x in d["phase_steps"]),
+        )
+
+    def normalise_images(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.image_mean) / self.image_std).astype(np.float32)
+
+
+def train_stats(eps: Episodes, cfg, frames: int = 64) -> Stats:
+    """Image statistics and per-phase step bounds of the train episodes."""
+    if not len(eps):
+        raise InputError(
+            "the train split has no episodes (build episodes and splits first, or change [splits])",
+            file=eps.store.table_path("episodes"),
+        )
+    step_mm = step_rad = insert_mm = 0.0
+    longest = np.zeros(3, int)
+    for i in eps.ids:
+        ep = eps.open(i)
+        a, ph = ep.actions, ep.phase
+        step_mm = max(step_mm, float(np.linalg.norm(a[ph == NAVIGATION, 0:3], axis=1).max(initial=0.0)))
+        step_rad = max(step_rad, float(np.linalg.norm(a[ph == ORIENTATION, 3:6], axis=1).max(initial=0.0)))
+        insert_mm = max(insert_mm, float(a[ph == INSERTION, 6].max(initial=0.0)))
+        r = eps.rows[i]
+        longest = np.maximum(longest, [r["n_navigation"], r["n_orientation"], r["n_insertion"]])
+    rng = np.random.default_rng(cfg.train.seed)
+    px = []
+    for _ in range(frames):
+        ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
+        sel = [ep.views.index(v) for v in cfg.model.views]
+        px.append(ep.images_at(int(rng.integers(ep.steps)))[sel].ravel()[::7])
+    px = np.concatenate(px)
+    return Stats(
+        float(px.mean()), float(max(px.std(), 1e-3)), step_mm, step_rad, insert_mm, tuple(int(n) for n in longest)
+    )

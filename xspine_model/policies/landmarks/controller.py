@@ -1,0 +1,236 @@
+"""The landmark policy's closed-loop law: state estimates from the sightings, and the expert's phase
+logic (move the tip to the entry, pivot onto the axis, advance to the estimated depth, stop)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from xspine_data.geometry.triangulate import camera_centres
+from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
+
+from .config import ENTRY, SHAFT, TARGET, TIP, Config, Stats
+
+
+@dataclass
+class Sighting:
+    """One landmark at one step: ``tri`` its triangulation (None when the views that see it
+    do not fix it in 3-D), ``views`` the indices of the views used (or that see it),
+    ``uv`` (V, 2) its detected pixels in every view."""
+
+    tri: object
+    views: list
+    uv: np.ndarray
+
+
+class Controller:
+    """The closed-loop law of one rollout: state estimates and the phase logic."""
+
+    def __init__(self, cfg: Config, stats: Stats, obs):
+        self.cfg, self.stats, self.side = cfg, stats, obs.side
+        self.P, self.views = obs.projections, obs.views
+        self.size = obs.images.shape[-2:]  # (H, W)
+        lat = [i for i, v in enumerate(obs.views) if v.startswith("lat")][0]
+        self.right = obs.projections[lat, 2, :3] / np.linalg.norm(obs.projections[lat, 2, :3])  # the LAT beam
+        self.phase, self.in_phase = "navigation", 0
+        self.tip = self.rot = None  # estimated tip (3,) and cannula rotation (3, 3), world
+        self.static = {ENTRY: [np.zeros(3), 0.0], TARGET: [np.zeros(3), 0.0]}  # weighted sums
+        self.last = np.zeros(ACTION_DIM)
+        self.direction_measured = False
+        self.probed = 0.0  # mm advanced along the shaft while no view saw the tip
+
+    # estimates
+    def _point(self, k: int) -> np.ndarray | None:
+        total, weight = self.static[k]
+        return total / weight if weight > 0 else None
+
+    def _update(self, seen: list) -> tuple[float, bool]:
+        """Fold this step's sightings into the estimates; returns (the worst residual used, mm;
+        whether the tip was triangulated this step)."""
+        worst = 0.0
+        for k in (ENTRY, TARGET):
+            tri = seen[k].tri
+            if tri is not None:
+                w = 1.0 / (tri.residual_mm**2 + 0.25)
+                self.static[k][0] = self.static[k][0] + w * tri.point
+                self.static[k][1] += w
+            if self.static[k][1] > 0:  # the average's spread: 1 / sqrt(sum of weights), mm
+                worst = max(worst, 1.0 / np.sqrt(self.static[k][1]))
+        entry, target = self._point(ENTRY), self._point(TARGET)
+        tip_tri, shaft_tri = seen[TIP].tri, seen[SHAFT].tri
+        # orientation: measured from tip and shaft, else carried from the last command, else the planned axis as prior
+        d_meas = None
+        if tip_tri is not None and shaft_tri is not None:
+            d = tip_tri.point - shaft_tri.point
+            d_meas = d / np.linalg.norm(d)
+            worst = max(worst, shaft_tri.residual_mm)
+        elif tip_tri is not None and seen[SHAFT].views:  # the shaft point on one ray: shaft_mm from the tip
+            shaft = self._on_ray(seen[SHAFT], tip_tri.point, self.cfg.shaft_mm)
+            if shaft is not None:
+                d_meas = (tip_tri.point - shaft) / self.cfg.shaft_mm
+        self.direction_measured = d_meas is not None
+        a = self.last
+        if self.rot is not None:
+            rot_pred = self.rot @ Rotation.from_rotvec(a[3:6]).as_matrix()
+            self.rot = rot_pred if d_meas is None else _align(rot_pred, _blend(rot_pred[:, 2], d_meas, self.cfg.filter))
+        elif d_meas is not None:
+            self.rot = _frame(d_meas, self.right)
+        elif entry is not None and target is not None:
+            self.rot = _frame(
+                (target - entry) / np.linalg.norm(target - entry), self.right
+            )  # the start is 5-25 deg off it
+        # the tip: triangulated, else on the ray of the views that see it
+        tip_pred = (
+            None
+            if self.tip is None
+            else self.tip + (self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else 0.0)
+        )
+        if tip_tri is not None:
+            meas = tip_tri.point
+            self.tip = meas if tip_pred is None else self.cfg.filter * tip_pred + (1 - self.cfg.filter) * meas
+            return max(worst, tip_tri.residual_mm), True
+        if seen[TIP].views:
+            source, ray = self._ray(seen[TIP])
+            others = [i for i in range(len(self.P)) if i not in seen[TIP].views]
+            if tip_pred is not None:
+                self.tip = source + ((tip_pred - source) @ ray) * ray
+            if entry is not None and (tip_pred is None or self._inside(self.tip[None], others)[0]):
+                # unseen by the other views, so not in their field: where the ray leaves it
+                self.tip = self._outside(source, ray, others, entry)
+        elif tip_pred is not None:
+            self.tip = tip_pred
+        return (max(worst, self.cfg.conf_mm) if self.tip is not None else np.inf), False
+
+    def _ray(self, sighting: Sighting) -> tuple[np.ndarray, np.ndarray]:
+        """(source, unit direction) of the ray through a landmark seen in one direction only,
+        from the finest view that sees it (a crop comes after its full view)."""
+        v = sighting.views[-1]
+        ray = np.linalg.solve(self.P[v][:, :3], np.append(sighting.uv[v], 1.0))
+        return camera_centres(self.P[v : v + 1])[0], ray / np.linalg.norm(ray)
+
+    def _on_ray(self, sighting: Sighting, centre: np.ndarray, radius: float) -> np.ndarray | None:
+        """The point of the landmark's ray at ``radius`` from ``centre``, on the source's side
+        (the shaft runs back out of the patient, towards the AP source); None if it misses."""
+        source, ray = self._ray(sighting)
+        b = (source - centre) @ ray
+        disc = b * b - ((source - centre) @ (source - centre) - radius * radius)
+        if disc < 0:
+            return None
+        return source + (-b - np.sqrt(disc)) * ray
+
+    def _inside(self, points: np.ndarray, views: list) -> np.ndarray:
+        """(n,) bool: whether each world point (n, 3) falls inside the image of any of ``views``."""
+        if not views:
+            return np.zeros(len(points), bool)
+        h = np.c_[points, np.ones(len(points))] @ self.P[views].transpose(0, 2, 1)  # (n_views, n, 3)
+        front = h[..., 2] > 1.0
+        uv = h[..., :2] / np.where(front, h[..., 2], 1.0)[..., None]
+        height, width = self.size
+        return (
+            front & (uv[..., 0] > -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < height - 0.5)
+        ).any(axis=0)
+
+    def _outside(self, source: np.ndarray, ray: np.ndarray, others: list, entry: np.ndarray) -> np.ndarray:
+        """The tip seen along one ray only, placed where the ray enters the field of the views
+        that do not see it, on the source's side: the cannula comes in from the skin, and the AP
+        source is behind the patient. The point nearest the entry if the ray never crosses
+        their field."""
+        s = np.arange(0.0, 2000.0, 2.0)
+        pts = source + s[:, None] * ray
+        inside = self._inside(pts, others)
+        if inside.any():
+            return pts[max(int(np.argmax(inside)) - 1, 0)]
+        return source + ((entry - source) @ ray) * ray
+
+    # control
+    def step(self, seen: list) -> np.ndarray:
+        worst, measured = self._update(seen)
+        entry, target = self._point(ENTRY), self._point(TARGET)
+        a = np.zeros(ACTION_DIM)
+        a[10] = self.side
+        if self.tip is None and entry is not None and self.probed < self.cfg.probe_mm:
+            # no view sees the tip: the start points into the patient, so advance along the shaft until one does
+            step = min(0.5 * self.stats.step_mm, self.cfg.probe_mm - self.probed)
+            self.probed += step
+            a[2], a[7 + NAVIGATION] = step, 1.0
+            self.last = a
+            return a
+        if (
+            self.tip is None
+            or self.rot is None
+            or entry is None
+            or target is None
+            or not np.isfinite(worst)
+            or self.phase == "done"
+        ):
+            a[7 + (INSERTION if self.phase in ("insertion", "done") else NAVIGATION)] = 1.0
+            self.last = a
+            return a  # nothing reliable to act on: hold still
+        c = self.cfg
+        scale = 1.0 / (1.0 + (worst / c.conf_mm) ** 2)  # confidence: a doubtful estimate, a small step
+        axis = (target - entry) / np.linalg.norm(target - entry)
+        err = entry - self.tip
+        z = self.rot[:, 2]
+        angle = float(np.arccos(np.clip(z @ axis, -1.0, 1.0)))
+        budget = self.stats.phase_steps
+        self.in_phase += 1
+        if self.phase == "navigation" and measured:  # leave it only on a triangulated tip
+            slack = 1.0 + self.in_phase / max(budget[0], 1)  # the tolerance widens once the phase runs long
+            if np.linalg.norm(err) <= c.tol_mm * slack:
+                self.phase, self.in_phase = "orientation", 1
+        if self.phase == "orientation" and self.direction_measured:  # leave it only on a measured shaft
+            slack = 1.0 + self.in_phase / max(budget[1], 1)
+            if angle <= np.deg2rad(c.tol_deg) * slack and np.linalg.norm(err) <= 2 * c.tol_mm * slack:
+                self.phase, self.in_phase = "insertion", 1
+        move = np.zeros(3)
+        turn = np.zeros(3)
+        if self.phase == "navigation":
+            move = _limit(c.gain * err, self.stats.step_mm * scale)
+            a[7 + NAVIGATION] = 1.0
+        elif self.phase == "orientation":
+            if np.linalg.norm(err) > c.tol_mm:  # the entry estimate still settles: small corrections
+                move = _limit(c.gain * err, 0.25 * self.stats.step_mm * scale)
+            n = np.cross(z, axis)
+            if np.linalg.norm(n) > 1e-12:
+                turn = n / np.linalg.norm(n) * min(c.gain * angle, self.stats.step_rad * scale)
+            a[7 + ORIENTATION] = 1.0
+        else:  # insertion: along the shaft only, to the estimated target depth
+            left = float(np.linalg.norm(target - entry) - (self.tip - entry) @ axis)
+            a[7 + INSERTION] = 1.0
+            if left <= 0.25 or self.in_phase > 2 * max(budget[2], 1):
+                self.phase = "done"
+            else:
+                a[6] = min(max(c.gain * left, 0.25), self.stats.insert_mm * max(scale, 0.25), left)
+        a[0:3] = self.rot.T @ move
+        a[3:6] = self.rot.T @ turn
+        self.last = a
+        return a
+
+
+def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """Unit vector between unit ``a`` (weight w) and ``b`` (weight 1 - w)."""
+    v = w * a + (1 - w) * b
+    return v / np.linalg.norm(v)
+
+
+def _limit(v: np.ndarray, most: float) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v if n <= most else v * (most / n)
+
+
+def _frame(z: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation with third column ``z`` and first column as near ``right`` as is orthogonal."""
+    x = right - (right @ z) * z
+    x = x / np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def _align(rot: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``rot`` turned by the smallest rotation that takes its third column onto unit ``z``."""
+    n = np.cross(rot[:, 2], z)
+    s, cos = np.linalg.norm(n), float(np.clip(rot[:, 2] @ z, -1.0, 1.0))
+    if s < 1e-12:
+        return rot
+    return Rotation.from_rotvec(n / s * np.arctan2(s, cos)).as_matrix() @ rot

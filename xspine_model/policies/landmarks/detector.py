@@ -1,0 +1,95 @@
+"""The landmark detector: a small U-Net shared by the views, one heatmap per landmark, read out by
+soft-argmax (sub-pixel), with a visibility logit per landmark."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .config import Config, K
+
+
+def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
+    def norm(c):
+        return nn.GroupNorm(min(8, c // 4), c)
+
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride, 1, bias=False),
+        norm(cout),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, 1, 1, bias=False),
+        norm(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class Detector(nn.Module):
+    """A small U-Net shared by the views: four stride-2 levels down (w, 2w, 4w, 8w
+    channels), back up to ``stride`` with skip connections, one heatmap per landmark.
+    The view and the side condition it by FiLM (a per-channel scale and shift) at the
+    bottleneck and again before the heatmap head; a global-context vector (the
+    bottleneck's mean) is added at the bottleneck so every cell knows the whole view."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        w, self.stride = cfg.width, cfg.stride
+        self.down = nn.ModuleList(
+            [_block(1, w, 2), _block(w, 2 * w, 2), _block(2 * w, 4 * w, 2), _block(4 * w, 8 * w, 2)]
+        )
+        self.context = nn.Linear(8 * w, 8 * w)
+        self.film_low = nn.Embedding(len(cfg.views) * 2, 2 * 8 * w)  # (view, side) -> scale, shift
+        self.up3 = _block(8 * w + 4 * w, 4 * w, 1)  # stride 8
+        self.up2 = _block(4 * w + 2 * w, 2 * w, 1)  # stride 4
+        self.up1 = _block(2 * w + w, w, 1) if cfg.stride == 2 else None
+        out = w if cfg.stride == 2 else 2 * w
+        self.film_high = nn.Embedding(len(cfg.views) * 2, 2 * out)
+        self.heat = nn.Conv2d(out, K, 1)
+        self.vis = nn.Linear(8 * w, K)
+        for emb in (self.film_low, self.film_high):  # start as the identity (scale 1, shift 0)
+            nn.init.zeros_(emb.weight)
+
+    @staticmethod
+    def _film(x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        scale, shift = emb.chunk(2, dim=-1)
+        return x * (1 + scale[..., None, None]) + shift[..., None, None]
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (N, 1, H, W) normalised; cond (N,) long = view index x 2 + side.
+        Returns heatmap logits (N, K, H / stride, W / stride) and visibility logits (N, K)."""
+        skips = []
+        for level in self.down:
+            x = level(x)
+            skips.append(x)
+        x = x + self.context(x.mean(dim=(2, 3)))[..., None, None]  # (N, 8w, H/16, W/16)
+        x = self._film(x, self.film_low(cond))
+        vis = self.vis(x.mean(dim=(2, 3)))
+        for block, skip in ((self.up3, skips[2]), (self.up2, skips[1]), (self.up1, skips[0])):
+            if block is None:
+                break
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = block(torch.cat([x, skip], dim=1))
+        x = self._film(x, self.film_high(cond))
+        return self.heat(x), vis
+
+
+def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:
+    """(..., h, w) heatmap logits -> (..., 2) expected pixel (u, v) of the softmax (DSNT's readout).
+
+    Cell (i, j) covers image pixels [j s, (j + 1) s) of a stride-s map, so its
+    centre is pixel j s + (s - 1) / 2 (pixel centres at integers)."""
+    h, w = logits.shape[-2:]
+    p = torch.softmax(logits.flatten(-2), dim=-1).unflatten(-1, (h, w))
+    u = torch.arange(w, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
+    v = torch.arange(h, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
+    return torch.stack([(p.sum(-2) * u).sum(-1), (p.sum(-1) * v).sum(-1)], dim=-1)
+
+
+def gaussian_targets(uv: torch.Tensor, h: int, w: int, stride: int, sigma: float) -> torch.Tensor:
+    """(..., 2) pixels -> (..., h, w) normalised Gaussian heatmaps (sigma in cells)."""
+    cu = (uv[..., 0] - (stride - 1) / 2) / stride
+    cv = (uv[..., 1] - (stride - 1) / 2) / stride
+    gu = torch.exp(-0.5 * ((torch.arange(w, device=uv.device) - cu[..., None]) / sigma) ** 2)  # (..., w)
+    gv = torch.exp(-0.5 * ((torch.arange(h, device=uv.device) - cv[..., None]) / sigma) ** 2)  # (..., h)
+    g = gv[..., :, None] * gu[..., None, :]
+    return g / g.sum(dim=(-2, -1), keepdim=True).clamp_min(1e-12)
