@@ -94,14 +94,34 @@ def test_loaders_augment_deterministically_and_keep_the_windows(tiny_store):
 
     plain, a, b = make(base, True), make(aug, True), make(aug, True)
     off = make(aug, False)  # validation data: never augmented
+    gains = []
     for i in range(8):
         p, x, y, o = plain[i], a[i], b[i], off[i]
         assert all(np.array_equal(x[k], y[k]) for k in x)  # the same sample, every time
         assert np.array_equal(o["images"], p["images"]) and np.array_equal(o["uv"], p["uv"])
         assert int(x["side"]) == int(p["side"])  # the same (episode, t)
-        moved = x["uv"] - p["uv"]
+        moved = (x["uv"] - p["uv"]).numpy()
         assert np.allclose(moved, moved[:, :1])  # one shift per view moves every landmark of it
-        assert np.abs(moved.numpy()).max() <= 6 + 1e-4  # float32 pixels
+        assert np.abs(moved).max() <= 6 + 1e-4  # float32 pixels
+        assert not np.array_equal(x["images"], p["images"])  # augmented: the sample differs
+        # each view is the plain one moved by its labels' shift and scaled by one gain in [0.5, 1.5],
+        # rebuilt here by hand from the raw line integrals (no call into the augmentation code)
+        raw_p = p["images"].numpy() * stats.image_std + stats.image_mean
+        raw_x = x["images"].numpy() * stats.image_std + stats.image_mean
+        h, w = raw_p.shape[-2:]
+        for v in range(raw_p.shape[0]):
+            du, dv = np.rint(moved[v, 0]).astype(int)
+            want = np.zeros((h, w))
+            want[max(dv, 0) : h + min(dv, 0), max(du, 0) : w + min(du, 0)] = raw_p[
+                v, max(-dv, 0) : h + min(-dv, 0), max(-du, 0) : w + min(-du, 0)
+            ]
+            ok = (want > 0.2) & (raw_x[v] < 15.9)  # off the uncovered border and below the clip
+            g = np.median(raw_x[v][ok] / want[ok])
+            assert 0.5 - 1e-4 <= g <= 1.5 + 1e-4
+            np.testing.assert_allclose(raw_x[v][ok], g * want[ok], rtol=2e-3, atol=2e-3)
+            gains.append(g)
+    assert np.std(gains) > 0.05  # a gain drawn per view, not one fixed factor
+    assert any(np.abs(moved).max() > 0 for moved in [(a[i]["uv"] - plain[i]["uv"]).numpy() for i in range(8)])
 
 
 def _episodes(root):

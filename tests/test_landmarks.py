@@ -98,17 +98,25 @@ def _trajectories(store):
 
 
 class _Oracle:
-    """Perfect detections (the test's stand-in for the detector), for the control law alone."""
+    """The detector replaced by the true projections, as a real detector would see them: a landmark off a
+    view's image, or behind its source, is not visible there (so the tip of a start outside the crops is
+    seen by the full views only, along one ray, or by none), and one view's tip is ``bad_px`` off (a wrong
+    detection the reprojection check must drop while three views see it)."""
 
-    def __init__(self, policy, state):
-        self.policy, self.state = policy, state
+    def __init__(self, policy, state, bad_view: int = 0, bad_px: float = 0.0):
+        self.policy, self.state, self.bad_view, self.bad_px = policy, state, bad_view, bad_px
 
     def __call__(self, images, side):
         pose, tgt, P = self.state["pose"], self.state["tgt"], self.state["P"]
         tip = pose[:3, 3]
         pts = np.stack([tip, tip - self.policy.cfg.shaft_mm * pose[:3, 2], tgt.entry, tgt.target])
-        h = np.c_[pts, np.ones(4)] @ P.transpose(0, 2, 1)
-        return h[..., :2] / h[..., 2:3], np.ones((len(P), 4))
+        h = np.c_[pts, np.ones(4)] @ P.transpose(0, 2, 1)  # (V, 4, 3)
+        uv = h[..., :2] / h[..., 2:3]
+        height, width = images.shape[-2:]
+        inside = (h[..., 2] > 0) & (uv[..., 0] > -0.5) & (uv[..., 0] < width - 0.5)
+        inside &= (uv[..., 1] > -0.5) & (uv[..., 1] < height - 0.5)
+        uv[self.bad_view, 0, 1] += self.bad_px  # head-foot: an error the LAT views can expose
+        return uv, inside.astype(float)
 
 
 def _landmark_policy(tiny_store, **cfg):
@@ -138,8 +146,17 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
         return real_rollout(scene, views, policy, start, tgt, *a, **k)
 
     policy = _landmark_policy(tiny_store)
-    policy.detect = _Oracle(policy, state)
+    policy.detect = _Oracle(policy, state, bad_view=0, bad_px=8.0)  # the AP view's tip 8 px off
     policy.name, policy.meta = "oracle", {}
+    sightings = []
+    locate = policy.locate
+
+    def recorded(obs):
+        seen = locate(obs)
+        sightings.append(seen[0])  # the tip's
+        return seen
+
+    policy.locate = recorded
     monkeypatch.setattr(rollout, "observe", spy)
     monkeypatch.setattr(evaluate, "rollout", with_target)
     monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: policy)
@@ -151,6 +168,54 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
         r["trajectory"]: np.linalg.norm(np.subtract(r["target_mm"], r["entry_mm"])) for r in _trajectories(tiny_store)
     }
     assert all(abs(r["depth_mm"] - planned[r["trajectory"]]) < 1.0 for r in rows)  # stopped at the target depth
+    triangulated = [s for s in sightings if s.tri is not None]
+    assert sum(0 not in s.views for s in triangulated) > 0.5 * len(triangulated)  # the bad AP tip was dropped
+    assert any(s.tri is None and s.views for s in sightings)  # steps with the tip on one ray only
+
+
+def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray(tiny_store):
+    """Hand-built views: a start whose tip lies outside every image makes the policy advance along its own
+    shaft (the probe) until a view sees it; a tip seen by the AP views alone, along one ray, is placed where
+    that ray enters the LAT view's field, on the source's side (``_outside``), not at the ray's far end."""
+    from xspine_model.policies.landmarks import ENTRY, TARGET, TIP, Controller, Sighting
+    from xspine_model.policies.landmarks.config import Config, Stats
+
+    ap, lat, crop = _views()
+    P = np.stack([ap.P, lat.P])
+    cfg = Config(width=4)
+    stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
+
+    class Obs:
+        projections, views, side, images = P, ("ap", "lat"), 0, np.zeros((2, ap.height, ap.width))
+
+    entry, target = np.array([5.0, -10.0, 0.0]), np.array([5.0, 20.0, 0.0])
+
+    def seen(tip_uv=None, tip_views=()):
+        out = [Sighting(None, [], np.full((2, 2), np.nan)) for _ in range(4)]
+        for k, x in ((ENTRY, entry), (TARGET, target)):
+            out[k] = Sighting(triangulate(P, project(P, x)), [0, 1], project(P, x))
+        if tip_uv is not None:
+            out[TIP] = Sighting(None, list(tip_views), tip_uv)
+        return out
+
+    c = Controller(cfg, stats, Obs)
+    a = c.step(seen())  # no view sees the tip: advance along the shaft, half a navigation step
+    assert a[2] == pytest.approx(0.5 * stats.step_mm) and not a[[0, 1, 3, 4, 5, 6]].any() and a[7] == 1.0
+    for _ in range(100):
+        c.step(seen())
+    assert c.probed == pytest.approx(cfg.probe_mm)  # at most probe_mm, then it holds still
+    assert not c.step(seen())[:7].any()
+    # the AP view alone sees a tip 60 mm in front of the entry (towards the AP source, outside the LAT image)
+    tip = entry - np.array([0.0, 60.0, 0.0]) + np.array([0.0, 0.0, 3.0])
+    c = Controller(cfg, stats, Obs)
+    c.step(seen(project(P, tip), [0]))
+    source = ap.source
+    ray = (tip - source) / np.linalg.norm(tip - source)
+    assert np.linalg.norm(np.cross(c.tip - source, ray)) < 1e-6  # on the AP view's ray
+    h = lat.P @ np.append(c.tip, 1.0)
+    u = h[0] / h[2]
+    assert -6.0 < u < -0.5 or lat.width - 0.5 < u < lat.width + 6.0  # just outside the LAT image, where it enters
+    assert (c.tip - source) @ ray < (entry - source) @ ray  # on the source's side of the entry
 
 
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):

@@ -3,6 +3,7 @@ and run-xray end to end on foreign DRRs (other physics, written as DICOM)."""
 
 import dataclasses
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -116,6 +117,59 @@ def test_the_policy_views_resampled_from_a_finer_image_match_the_simulators(case
         np.testing.assert_allclose(xray.warp_into(want, cam, cam), want, atol=1e-6)
 
 
+def _reference_resampling(p: np.ndarray, real, view) -> tuple[np.ndarray, np.ndarray]:
+    """``p`` (seen by camera ``real``) resampled into ``view`` pixel by pixel: each view pixel's ray from the
+    source, projected through the real matrix, read bilinearly (scipy), with no homography and no OpenCV.
+    Returns (image, mask of the pixels whose ray lands at least one pixel inside the real image)."""
+    from scipy import ndimage
+
+    v, u = np.mgrid[0 : view.height, 0 : view.width].astype(float)
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(view.K).T @ view.world_to_camera[:3, :3]
+    points = view.source + 300.0 * rays  # (H, W, 3) world mm, on each pixel's ray
+    h = np.concatenate([points, np.ones_like(u)[..., None]], -1) @ real.P.T
+    ur, vr = h[..., 0] / h[..., 2], h[..., 1] / h[..., 2]
+    got = ndimage.map_coordinates(p.astype(np.float64), [vr, ur], order=1, cval=0.0)
+    inside = (ur >= 1) & (ur <= real.width - 2) & (vr >= 1) & (vr <= real.height - 2)
+    return got, inside
+
+
+def test_policy_views_against_an_independent_resampling(case):
+    """A coarse 'real' image (an off-centre, rolled camera with another pixel size and shape) resampled into
+    the policy's four views: each view equals the pixel-by-pixel reference, sits at the real source and
+    looks at the level's centre, and the crops frame the vertebra."""
+    from scipy import ndimage
+
+    from xspine_data.sim.projector import Camera, intrinsics, look_at
+
+    st, sim, _, r, vf, _, _ = case
+    centre = vf.isocentre
+    rng = np.random.default_rng(3)
+    pattern = ndimage.gaussian_filter(rng.normal(size=(36, 40)), 2.0) * 40.0 + 2.0  # smooth, any content
+    reals = {}
+    for kind, beam, up in (("ap", [0.1, 1.0, -0.05], [0.2, 0.0, 1.0]), ("lat", [1.0, -0.08, 0.1], [0.0, -0.1, 1.0])):
+        beam = np.asarray(beam) / np.linalg.norm(beam)
+        source = centre - sim.sid_mm * beam
+        K = intrinsics(sim.sdd_mm, 1.3 * sim.detector_mm / 40, 36, 40, cu=21.2, cv=15.4)  # coarser pixels
+        cam = Camera(K, look_at(source, centre + np.array([3.0, 0.0, -4.0]), np.asarray(up)), 36, 40)
+        reals[kind] = xray.XrayImage(kind, pattern.astype(np.float32), cam, f"{kind}.dcm")
+    views = xray.policy_views(list(reals.values()), ("ap", "lat", "ap-crop", "lat-crop"), sim, centre, vf.points)
+    assert list(views) == ["ap", "lat", "ap-crop", "lat-crop"]
+    for name, (cam, img) in views.items():
+        real = reals[name.split("-")[0]]
+        np.testing.assert_allclose(cam.source, real.camera.source, atol=1e-6)  # the same source
+        assert img.shape == (cam.height, cam.width)
+        want, inside = _reference_resampling(real.p, real.camera, cam)
+        assert inside.mean() > 0.3, name
+        err = np.abs(img - want)[inside]
+        spread = want[inside].max() - want[inside].min()
+        assert err.max() < 0.02 * spread and err.mean() < 0.004 * spread, (name, err.max(), spread)
+        uv = cam.project(vf.points)  # the crops frame the vertebra, the full views see it
+        assert ((uv >= -0.5) & (uv <= [cam.width - 0.5, cam.height - 0.5])).all(), name
+    full = views["ap"][0]
+    np.testing.assert_allclose(full.project(centre[None])[0], [(full.width - 1) / 2, (full.height - 1) / 2], atol=1e-6)
+    np.testing.assert_allclose(full.K[0, 0], sim.sdd_mm / (sim.detector_mm / sim.image_px))  # the simulator's focal
+
+
 def test_the_cannula_on_a_static_image_matches_the_simulator(case):
     """The simulator's anatomy images as the 'real' ones: the cannula drawn in through the water-equivalent
     path against the simulator's exact rendering (tissue and steel together): identical off the cannula,
@@ -156,6 +210,92 @@ def test_run_xray_on_foreign_dicoms_grades_the_expert_a(case, foreign, tmp_path)
     assert gif.n_frames > 5
     assert json.loads((tmp_path / "out" / "result.json").read_text())["grade"] == "A"
     assert not list((tmp_path / "out").glob("*.tmp"))
+
+
+class _MarkerFollower:
+    """A stub policy whose actions depend on the pixels only: it finds a radiopaque bead in each of its
+    views (a local peak of the line integral, stronger than the steel cannula's), triangulates it through the views' matrices (its own DLT) and drives
+    the tip there, dead-reckoning its pose from its own commands from the start it is handed."""
+
+    name, horizon, views, done = "marker", 1, ("ap", "lat", "ap-crop", "lat-crop"), False
+
+    def __init__(self, start: np.ndarray):
+        self.start, self.meta = start, {}
+
+    def reset(self):
+        self.pose, self.goal, self.seen, self.done = self.start.copy(), None, None, False
+
+    @staticmethod
+    def _dot(img: np.ndarray) -> np.ndarray:
+        from scipy import ndimage
+
+        dip = img - ndimage.gaussian_filter(img.astype(np.float64), 3.0)  # > 0 where p peaks locally
+        r, c = np.unravel_index(np.argmax(dip), dip.shape)
+        win = np.clip(dip[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3], 0, None)
+        rr, cc = np.mgrid[max(r - 2, 0) : r + 3, max(c - 2, 0) : c + 3][:, : win.shape[0], : win.shape[1]]
+        return np.array([(cc * win).sum(), (rr * win).sum()]) / win.sum()
+
+    def chunk(self, obs):
+        from xspine_data.motion import apply_action
+
+        if self.goal is None:
+            self.seen = np.stack([self._dot(im) for im in obs.images])
+            rows = [u * P[2] - P[0] for P, (u, _) in zip(obs.projections, self.seen)]
+            rows += [v * P[2] - P[1] for P, (_, v) in zip(obs.projections, self.seen)]
+            x = np.linalg.svd(np.array(rows) / np.linalg.norm(rows, axis=1, keepdims=True))[2][-1]
+            self.goal = x[:3] / x[3]
+        err = self.goal - self.pose[:3, 3]
+        self.done = bool(np.linalg.norm(err) < 1e-3)  # the rollout stops before executing this chunk
+        step = err if np.linalg.norm(err) <= 3.0 else 3.0 * err / np.linalg.norm(err)
+        a = np.zeros(11)
+        a[0:3], a[7], a[10] = self.pose[:3, :3].T @ step, 1.0, obs.side
+        self.pose = apply_action(self.pose, a)
+        return a[None]
+
+
+def test_run_xray_drives_an_image_reading_policy_to_a_bead_drawn_in_the_images(case, tmp_path, monkeypatch):
+    """A radiopaque bead (a fiducial) drawn into both DICOMs where a chosen 3-D point projects (through the
+    images' own matrices): a policy that sees only the pixels run-xray gives it, and the matrices of its views, must
+    end with the tip on that point. Reading, calibration and the policy's views all have to be right."""
+    import pydicom
+
+    import xspine_model.evaluation.evaluate as evaluate
+    from xspine_model.xray.foreign import write_dicom
+
+    st, sim, _, r, vf, seed, start = case
+    goal = np.asarray(r["target_mm"]) + np.array([1.5, -2.0, 1.0])  # in the vertebra, off the voxel centres
+    images, matrices = render_case(st, r, start.offsets, sim, Physics(image_px=96, photons=0.0, blur_px=0.0), seed,
+                                   tmp_path / "plain")  # fmt: skip
+    dotted = []
+    for img, mat in zip(images, matrices):
+        P = np.asarray(json.loads(open(mat).read())["P"])
+        h = P @ np.append(goal, 1.0)
+        u, v = h[:2] / h[2]
+        pixels = pydicom.dcmread(img).pixel_array.astype(np.float64)
+        rows, cols = np.mgrid[0 : pixels.shape[0], 0 : pixels.shape[1]]
+        dot = np.exp(-0.5 * ((cols - u) ** 2 + (rows - v) ** 2) / 1.5**2)
+        out = str(tmp_path / Path(img).name)
+        write_dicom(Path(out), np.clip(np.rint(pixels * np.exp(-8.0 * dot)), 1, 65535).astype(np.uint16), "dotted")
+        dotted.append(out)
+    # the start: 45 mm from the bead, the shaft pointing away from it obliquely to both beams, so that
+    # the steel (seen end on, it is the darkest thing in a view) does not hide the bead
+    away = np.array([1.0, 0.6, 0.8]) / np.linalg.norm([1.0, 0.6, 0.8])
+    z = -away
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = np.stack([x, np.cross(z, x), z], axis=1), goal + 45.0 * away
+    (tmp_path / "start.json").write_text(json.dumps(pose.tolist()))
+    policy = _MarkerFollower(pose)
+    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: policy)
+    res = xray.run_xray(
+        None, dotted, matrices, str(r["level"]), r["side"], str(tmp_path / "out"), store=str(st.root),
+        subject=r["subject"], start_pose=str(tmp_path / "start.json"), i0=60000.0, max_steps=60,
+    )  # fmt: skip
+    poses = np.load(tmp_path / "out" / "poses.npy", allow_pickle=False)
+    np.testing.assert_allclose(poses[0], pose)
+    assert res["steps"] < 60 and res["graded"]  # it stopped itself, on the bead
+    assert np.linalg.norm(poses[-1][:3, 3] - goal) < 1.0, (poses[-1][:3, 3], goal, policy.seen)
 
 
 def test_bad_calibration_is_refused_before_any_rollout(case, foreign, tmp_path):
