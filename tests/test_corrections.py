@@ -4,6 +4,7 @@ import math
 import shutil
 
 import numpy as np
+import pandas as pd
 import pytest
 from helpers import REPO
 from typer.testing import CliRunner
@@ -206,10 +207,33 @@ def test_training_on_the_union_reads_the_expert_chunks_of_the_corrections(checkp
     summary = train(str(store_copy), str(tmp_path / "union"), cfg, progress=False)
     st = Store(store_copy)
     assert summary["dataset_digest"] == dataset_digest(st, "train", (digest,)) != dataset_digest(st, "train")
+    from xspine_model.datasets.windows import ChunkDataset, Stats
+    from xspine_model.policies.landmarks import Stats as LandmarkStats
     from xspine_model.policies.landmarks import dataset
 
-    ds = dataset(str(store_copy), "train", cfg, None, 4, 0, None, training=True)
+    lm_stats = LandmarkStats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1))
+    ds = dataset(str(store_copy), "train", cfg, lm_stats, 4, 0, None, training=True)
     assert any("/correction/" in i for i in ds.ids) and len(ds.ids) > len(Episodes(st, split="train"))
+    # the samples of a correction episode: read here straight from its object with zarr
+    import zarr
+
+    rows = pd.read_parquet(store_copy / "manifests" / "corrections.parquet")
+    row = rows[rows["policy_digest"] == digest].iloc[0]
+    eid = row["episode"]
+    assert eid in ds.ids and "/correction/" in eid
+    g = zarr.open_group(str(store_copy / "objects" / "corrections" / row["key"][:2] / f"{row['key']}.zarr"), mode="r")
+    chunks, steps = np.asarray(g["chunks"][...]), np.asarray(g["chunk_steps"][...])
+    poses, P = np.asarray(g["poses"][...]), np.asarray(g["projections"][...])
+    unit = Stats((0.0,) * 11, (1.0,) * 11, 0.0, 1.0)  # no normalisation: the labels as stored
+    windows = ChunkDataset(str(store_copy), "train", ("ap", "lat"), 5, unit, 4, 0, None, corrections=(digest,))
+    for t in (0, len(poses) // 2, len(poses) - 1):
+        item = windows.item(eid, t)  # the ACT windows: the expert's chunk from the visited pose, not the actions
+        n = min(5, int(steps[t]))
+        np.testing.assert_allclose(item["actions"][:n].numpy(), chunks[t, :n], atol=1e-6)
+        assert item["mask"].tolist() == [k < n for k in range(5)]
+        labels = ds.item(eid, t)  # the landmark labels: the visited pose's tip, through the stored cameras
+        h = P @ np.append(poses[t][:3, 3], 1.0)
+        np.testing.assert_allclose(labels["uv"][:, 0].numpy(), h[:, :2] / h[:, 2:3], atol=1e-3)
 
 
 def test_dagger_runs_rounds_resumes_and_refuses_other_settings(checkpoints, store_copy, tmp_path):

@@ -22,6 +22,26 @@ def export(tiny_store, tmp_path_factory):
     return out, summary
 
 
+# LeRobot's published v3.0 layout, written out here from its documentation (LeRobotDataset v3.0: info.json's
+# keys and path templates, the episodes metadata file, one video key per camera), not read from the exporter
+V3_INFO_KEYS = {
+    "codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks", "chunks_size",
+    "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits", "data_path", "video_path", "features",
+}  # fmt: skip
+V3_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V3_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+V3_EPISODES = "meta/episodes/chunk-000/file-000.parquet"
+VIDEO_KEYS = {
+    "ap": "observation.images.ap", "lat": "observation.images.lat",
+    "ap-crop": "observation.images.ap_crop", "lat-crop": "observation.images.lat_crop",
+}  # fmt: skip
+
+
+def _gray(p: np.ndarray, p_max: float) -> np.ndarray:
+    """The documented tone map, by hand: round(255 min(p / p_max, 1)), p >= 0."""
+    return np.floor(255.0 * np.minimum(p / p_max, 1.0) + 0.5).astype(int)
+
+
 def _decode(path) -> np.ndarray:
     with av.open(str(path)) as c:
         return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
@@ -30,16 +50,21 @@ def _decode(path) -> np.ndarray:
 def test_layout_and_info(export, tiny_store):
     out, summary = export
     info = json.loads((out / "meta" / "info.json").read_text())
-    assert info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert V3_INFO_KEYS <= set(info) and info["codebase_version"] == "v3.0" and info["fps"] == 10
+    assert (info["data_path"], info["video_path"]) == (V3_DATA_PATH, V3_VIDEO_PATH)
+    assert (out / V3_EPISODES).exists() and (out / "data" / "chunk-000" / "file-000.parquet").exists()
+    for name, f in info["features"].items():
+        assert {"dtype", "shape", "names"} <= set(f), name
     eps = Episodes(tiny_store)
     n = sum(eps.open(i).steps for i in eps.ids)
     assert info["total_episodes"] == len(eps.ids) == summary["episodes"] and info["total_frames"] == n
     assert info["features"]["action"]["shape"] == [11] and info["features"]["observation.state"]["shape"] == [7]
     views = eps.open(eps.ids[0]).views
+    assert {k for k, f in info["features"].items() if f["dtype"] == "video"} == {VIDEO_KEYS[v] for v in views}
     for v in views:
-        f = info["features"][lerobot.video_key(v)]
-        assert f["dtype"] == "video" and f["info"]["video.codec"] == "h264"
-        assert (out / info["video_path"].format(video_key=lerobot.video_key(v), chunk_index=0, file_index=0)).exists()
+        f = info["features"][VIDEO_KEYS[v]]
+        assert f["dtype"] == "video" and f["info"]["video.codec"] == "h264" and f["shape"][2] == 3
+        assert (out / "videos" / VIDEO_KEYS[v] / "chunk-000" / "file-000.mp4").exists()
     assert (out / info["data_path"].format(chunk_index=0, file_index=0)).exists()
     assert (out / "meta" / "stats.json").exists() and (out / "meta" / "tasks.parquet").exists()
 
@@ -47,7 +72,7 @@ def test_layout_and_info(export, tiny_store):
 def test_episodes_splits_and_tasks_match_the_store(export, tiny_store):
     out, _ = export
     info = json.loads((out / "meta" / "info.json").read_text())
-    meta = pd.read_parquet(out / lerobot.EPISODES_PATH)
+    meta = pd.read_parquet(out / V3_EPISODES)
     table = pd.read_parquet(tiny_store / "manifests" / "episodes.parquet").set_index("episode")
     for split, span in info["splits"].items():
         lo, hi = map(int, span.split(":"))
@@ -75,7 +100,7 @@ def test_frames_read_with_datasets_equal_the_store(export, tiny_store, tmp_path,
     out, _ = export
     ds = datasets.load_dataset("parquet", data_files=str(out / "data" / "*" / "*.parquet"), split="train")
     df = ds.to_pandas()
-    meta = pd.read_parquet(out / lerobot.EPISODES_PATH)
+    meta = pd.read_parquet(out / V3_EPISODES)
     tasks = pd.read_parquet(out / "meta" / "tasks.parquet")
     assert df["index"].tolist() == list(range(len(df)))
     eps = Episodes(tiny_store)
@@ -103,13 +128,13 @@ def test_video_frames_are_the_tone_mapped_store_images(export, tiny_store):
     out, summary = export
     info = json.loads((out / "meta" / "info.json").read_text())
     p_max = info["xspine"]["tone_mapping"]["p_max"]
-    meta = pd.read_parquet(out / lerobot.EPISODES_PATH)
+    meta = pd.read_parquet(out / V3_EPISODES)
     eps = Episodes(tiny_store)
     views = eps.open(eps.ids[0]).views
     clipped = 0
     for vi, v in enumerate(views):
-        key = lerobot.video_key(v)
-        frames = _decode(out / info["video_path"].format(video_key=key, chunk_index=0, file_index=0))
+        key = VIDEO_KEYS[v]
+        frames = _decode(out / "videos" / key / "chunk-000" / "file-000.mp4")
         assert frames.shape[0] == info["total_frames"]
         assert (frames[..., 0] == frames[..., 1]).all() and (frames[..., 1] == frames[..., 2]).all()  # gray
         for _, r in meta.iterrows():
@@ -117,12 +142,18 @@ def test_video_frames_are_the_tone_mapped_store_images(export, tiny_store):
             lo = round(r[f"videos/{key}/from_timestamp"] * info["fps"])
             got = frames[lo : lo + ep.steps, ..., 0].astype(int)
             p = ep.images()[:, vi]
-            assert np.abs(got - lerobot.tone_map(p, p_max)).max() <= 1
+            assert np.abs(got - _gray(p, p_max)).max() <= 1
             ok = p < p_max
             clipped += int((~ok).sum())
             assert np.abs(got / 255.0 * p_max - p)[ok].max() <= 1.5 * p_max / 255.0
     total = info["total_frames"] * len(views) * frames.shape[1] * frames.shape[2]
     assert clipped / total == pytest.approx(summary["clipped_share"], abs=1e-3) and summary["clipped_share"] < 0.002
+
+
+def test_tone_map_by_hand():
+    p = np.array([0.0, 1.0, 2.0, 4.0, 9.0])
+    np.testing.assert_array_equal(lerobot.tone_map(p, 4.0), [0, 64, 128, 255, 255])  # 63.75, 127.5 round up
+    assert lerobot.tone_map(p, 4.0).dtype == np.uint8
 
 
 def test_state_quaternion_by_hand():

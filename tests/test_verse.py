@@ -64,11 +64,50 @@ def test_totalseg_and_verse_files_give_the_same_world_vertebrae(tmp_path, write_
     np.testing.assert_array_equal(g1["labels"][...], g2["labels"][...])
     assert [r["level"] for r in r2["vertebrae"]] == ["L1", "L2"]
     for lv in ("L1", "L2"):
-        v1, v2 = g1[f"meshes/{lv}/vertices"][...], g2[f"meshes/{lv}/vertices"][...]
-        np.testing.assert_allclose(np.sort(v1, axis=0), np.sort(v2, axis=0), atol=1e-6)
+        _same_vertex_sets(g1[f"meshes/{lv}/vertices"][...], g2[f"meshes/{lv}/vertices"][...])
         # the annotated centroid (from the JSON, axes P, I, R) is the mask's, in world mm
         np.testing.assert_allclose(g2.attrs["centroids"][lv], verse.mask_centroids(ph.labels, ph.affine)[lv], atol=1e-2)
     assert r2["subjects"][0]["notes"] == ""
+
+
+def _same_vertex_sets(a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> None:
+    """Every vertex of ``a`` has one of ``b`` within ``tol`` mm and back: the same points, in any order."""
+    from scipy.spatial import cKDTree
+
+    assert len(a) == len(b) > 100
+    assert cKDTree(b).query(a)[0].max() < tol and cKDTree(a).query(b)[0].max() < tol
+
+
+def test_a_verse_file_written_by_hand_gives_the_totalseg_vertebrae(tmp_path, write_subject, small_phantom):
+    """A VerSe subject written here with nibabel alone (not the project's writer): the volume reoriented to
+    P, I, R as VerSe stores it, labels renumbered to VerSe's published ids (L1 20, L2 21, the rest 0),
+    VerSe's file names, no centroid file. Its import equals the TotalSegmentator file's, meshes compared
+    as vertex sets."""
+    from xspine_data.anatomy.levels import LABEL_MAPS
+
+    ph = small_phantom
+    ts_ct, ts_seg = write_subject("ts", ph.ct, ph.labels, ph.affine)
+    trans = nio.ornt_transform(nio.io_orientation(ph.affine), nio.axcodes2ornt(("P", "I", "R")))
+    affine = ph.affine @ nio.inv_ornt_aff(trans, ph.labels.shape)
+    ct = nio.apply_orientation(ph.ct, trans).astype(np.int16)
+    mask = np.zeros(ph.labels.shape, np.uint8)
+    for level, verse_id in (("L1", 20), ("L2", 21)):
+        mask[ph.labels == LABEL_MAPS["v2"][level]] = verse_id
+    mask = nio.apply_orientation(mask, trans).astype(np.uint8)
+    assert nib.aff2axcodes(affine) == ("P", "I", "R")
+    raw, der = tmp_path / "v" / "rawdata" / "sub-hand", tmp_path / "v" / "derivatives" / "sub-hand"
+    raw.mkdir(parents=True)
+    der.mkdir(parents=True)
+    nib.save(nib.Nifti1Image(ct, affine), raw / "sub-hand_ct.nii.gz")
+    nib.save(nib.Nifti1Image(mask, affine), der / "sub-hand_seg-vert_msk.nii.gz")
+    st = Store(tmp_path / "s")
+    g1, _, _ = _import(st, "same", ts_ct, ts_seg)
+    g2, r2, inputs = _import(st, "same", raw / "sub-hand_ct.nii.gz", der / "sub-hand_seg-vert_msk.nii.gz")
+    assert r2["subjects"][0]["label_map"] == "verse" and "centroids" not in inputs
+    assert [r["level"] for r in r2["vertebrae"]] == ["L1", "L2"]
+    np.testing.assert_array_equal(g1["labels"][...], g2["labels"][...])
+    for lv in ("L1", "L2"):
+        _same_vertex_sets(g1[f"meshes/{lv}/vertices"][...], g2[f"meshes/{lv}/vertices"][...])
 
 
 def test_centroids_read_against_nibabel_reorientation(tmp_path, small_phantom):
