@@ -165,6 +165,13 @@ def test_policy_views_against_an_independent_resampling(case):
         assert err.max() < 0.02 * spread and err.mean() < 0.004 * spread, (name, err.max(), spread)
         uv = cam.project(vf.points)  # the crops frame the vertebra, the full views see it
         assert ((uv >= -0.5) & (uv <= [cam.width - 0.5, cam.height - 0.5])).all(), name
+        # the view keeps the real image's orientation: what runs down / right there runs down / right here
+        r = real.camera.world_to_camera[:3, :3]
+        for axis in (r[0], r[1]):  # the real image's column and row directions in the world
+            d_real = np.diff(real.camera.project(centre + np.outer([-10.0, 10.0], axis)), axis=0)[0]
+            d_view = np.diff(cam.project(centre + np.outer([-10.0, 10.0], axis)), axis=0)[0]
+            cos = d_real @ d_view / np.linalg.norm(d_real) / np.linalg.norm(d_view)
+            assert cos > np.cos(np.deg2rad(10.0)), (name, cos)
     full = views["ap"][0]
     np.testing.assert_allclose(full.project(centre[None])[0], [(full.width - 1) / 2, (full.height - 1) / 2], atol=1e-6)
     np.testing.assert_allclose(full.K[0, 0], sim.sdd_mm / (sim.detector_mm / sim.image_px))  # the simulator's focal
@@ -214,8 +221,9 @@ def test_run_xray_on_foreign_dicoms_grades_the_expert_a(case, foreign, tmp_path)
 
 class _MarkerFollower:
     """A stub policy whose actions depend on the pixels only: it finds a radiopaque bead in each of its
-    views (a local peak of the line integral, stronger than the steel cannula's), triangulates it through the views' matrices (its own DLT) and drives
-    the tip there, dead-reckoning its pose from its own commands from the start it is handed."""
+    views (a local peak of the line integral, stronger than the steel cannula's), triangulates it through
+    the views' matrices (its own DLT) and drives the tip there, dead-reckoning its pose from its own
+    commands from the start it is handed."""
 
     name, horizon, views, done = "marker", 1, ("ap", "lat", "ap-crop", "lat-crop"), False
 

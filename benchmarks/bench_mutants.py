@@ -1,0 +1,145 @@
+"""Tests that can fail: break the code each rewritten test guards, one deliberate mutation at a time,
+run the tests that guard it, and record whether they fail (they must). The code is restored after each.
+
+    python benchmarks/bench_mutants.py [--out benchmarks/out/mutants.json] [--only SUBSTRING]
+
+Each row: the mutation, the file, the tests run, whether they failed, pytest's last line. Exit 1 if a
+mutation survives (its tests pass on the broken copy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+# (what is broken, file, the original text, the broken text, the tests that must fail)
+MUTATIONS = [
+    (
+        "policy_views: the view's up turned over (the image shown upside down)",
+        "xspine_model/xray/views.py",
+        "up = -im.camera.world_to_camera[1, :3]",
+        "up = im.camera.world_to_camera[1, :3]",
+        "tests/test_xray.py::test_policy_views_against_an_independent_resampling",
+    ),
+    (
+        "read_pixels: a DICOM's rows and columns swapped",
+        "xspine_model/xray/images.py",
+        "            a = ds.pixel_array.astype(np.float64)\n",
+        "            a = ds.pixel_array.astype(np.float64).T\n",
+        "tests/test_xray.py::test_run_xray_drives_an_image_reading_policy_to_a_bead_drawn_in_the_images",
+    ),
+    (
+        "warp_into: the homography's rotations swapped",
+        "xspine_model/xray/views.py",
+        "H = real.K @ real.world_to_camera[:3, :3] @ view.world_to_camera[:3, :3].T",
+        "H = real.K @ view.world_to_camera[:3, :3] @ real.world_to_camera[:3, :3].T",
+        "tests/test_xray.py::test_policy_views_against_an_independent_resampling "
+        "tests/test_xray.py::test_run_xray_drives_an_image_reading_policy_to_a_bead_drawn_in_the_images",
+    ),
+    (
+        "the training loader silently skips augmentation",
+        "xspine_model/datasets/windows.py",
+        "augment_views(ep.images_at(t)[self.view_index], self.augment, self._augment_rng)",
+        "augment_views(ep.images_at(t)[self.view_index], None, self._augment_rng)",
+        "tests/test_augment.py::test_loaders_augment_deterministically_and_keep_the_windows",
+    ),
+    (
+        "landmarks: view rejection never drops a view",
+        "xspine_model/policies/landmarks/policy.py",
+        "if tri.residual_px[worst] <= self.cfg.reject_px:",
+        "if True:",
+        "tests/test_landmarks.py::test_the_control_law_with_perfect_landmarks_grades_a",
+    ),
+    (
+        "controller: a one-ray tip placed nearest the entry, not where the ray enters the other views",
+        "xspine_model/policies/landmarks/controller.py",
+        "if inside.any():",
+        "if False:",
+        "tests/test_landmarks.py::test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray",
+    ),
+    (
+        "controller: no probe while no view sees the tip",
+        "xspine_model/policies/landmarks/controller.py",
+        "self.tip is None and entry is not None and self.probed < self.cfg.probe_mm",
+        "False",
+        "tests/test_landmarks.py::test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray",
+    ),
+    (
+        "lerobot: LeRobot v2.1's data path",
+        "xspine_data/export/lerobot.py",
+        'DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"',
+        'DATA_PATH = "data/chunk-{chunk_index:03d}/episode_{file_index:06d}.parquet"',
+        "tests/test_lerobot.py",
+    ),
+    (
+        "lerobot: the tone map truncates",
+        "xspine_data/export/lerobot.py",
+        "np.rint(255.0 * np.clip(p / p_max, 0.0, 1.0))",
+        "np.floor(255.0 * np.clip(p / p_max, 0.0, 1.0))",
+        "tests/test_lerobot.py::test_tone_map_by_hand",
+    ),
+    (
+        "verse: lumbar ids one off",
+        "xspine_data/anatomy/levels.py",
+        "VERSE_IDS: dict[str, int] = _verse_ids()",
+        "VERSE_IDS: dict[str, int] = {k: (v + 1 if k.startswith('L') else v) for k, v in _verse_ids().items()}",
+        "tests/test_verse.py::test_a_verse_file_written_by_hand_gives_the_totalseg_vertebrae",
+    ),
+    (
+        "corrections: windows read the executed actions, not the expert's chunks",
+        "xspine_data/dataset.py",
+        "        if self.chunks is not None:\n            chunks, steps = self.chunks",
+        "        if False:\n            chunks, steps = self.chunks",
+        "tests/test_corrections.py::test_training_on_the_union_reads_the_expert_chunks_of_the_corrections",
+    ),
+    (
+        "training: statistics from every split",
+        "xspine_model/training/train.py",
+        'expert_eps = Episodes(store, split="train" if episodes is None else None)',
+        "expert_eps = Episodes(store, split=None)",
+        "tests/test_training.py",
+    ),
+    (
+        "architecture: a policy module imports the evaluation",
+        "xspine_model/policies/ensemble.py",
+        "from xspine_data.motion import ACTION_DIM",
+        "from xspine_data.motion import ACTION_DIM\nfrom ..evaluation import grading  # noqa: F401",
+        "tests/test_architecture.py::test_imports_run_one_way_between_and_inside_the_packages",
+    ),
+]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default=str(REPO / "benchmarks" / "out" / "mutants.json"))
+    ap.add_argument("--only", default="", help="run the mutations whose name contains this")
+    args = ap.parse_args()
+    rows = []
+    for name, file, old, new, tests in MUTATIONS:
+        if args.only not in name:
+            continue
+        path = REPO / file
+        original = path.read_text()
+        if original.count(old) != 1:
+            raise SystemExit(f"{file}: expected the text of mutation {name!r} once. Got {original.count(old)}.")
+        path.write_text(original.replace(old, new))
+        try:
+            cmd = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-x", "-p", "no:cacheprovider", *tests.split()]
+            r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+        finally:
+            path.write_text(original)
+        last = ([line for line in r.stdout.splitlines() if line.strip()] or [""])[-1]
+        rows.append({"mutation": name, "file": file, "tests": tests, "failed": r.returncode != 0, "summary": last})
+        print(json.dumps(rows[-1]), flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(rows, indent=1))
+    return 0 if all(r["failed"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
