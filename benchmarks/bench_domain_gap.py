@@ -58,6 +58,7 @@ def summary(name: str, df: pd.DataFrame) -> dict:
         "variant": name,
         "rollouts": len(df),
         "acceptable_pct": 100.0 * df["acceptable"].mean(),
+        "complete_pct": 100.0 * df["complete"].mean(),
         "grade_a_pct": 100.0 * (df["grade"] == "A").mean(),
         "entry_mm": float(ins["entry_mm"].mean()) if len(ins) else float("nan"),
         "angle_deg": float(ins["angle_deg"].mean()) if len(ins) else float("nan"),

@@ -66,6 +66,7 @@ def grade(store: str, out: Path, name: str, repeats: int, run: str | None = None
     return {
         "rollouts": len(df),
         "acceptable_pct": 100.0 * df["acceptable"].mean(),
+        "complete_pct": 100.0 * df["complete"].mean(),
         "entry_mm": float(entered["entry_mm"].mean()) if len(entered) else math.nan,
         "angle_deg": float(entered["angle_deg"].mean()) if len(entered) else math.nan,
         "not_inserted_pct": 100.0 * (1.0 - df["inserted"].mean()),

@@ -256,6 +256,8 @@ def test_dagger_runs_rounds_resumes_and_refuses_other_settings(checkpoints, stor
     assert (out / "round-1" / "log.csv").read_text() == log  # the finished training was reused
     same = ["round", "policy_digest", "corrections", "correction_steps", "val_rollouts", "val_acceptable_pct"]
     assert pd.read_parquet(out / "rounds.parquet")[same].equals(rounds[same])
+    val = pd.read_parquet(out / "round-1" / "val.parquet")  # the round's val table, counted here by hand
+    assert rounds["val_complete_pct"].iloc[1] == pytest.approx(100.0 * val["complete"].mean())
     r = CliRunner().invoke(app, [*args[:-4], "--round-epochs", "2", *args[-2:]])
     assert r.exit_code == 1 and "other settings (settings.round_epochs" in r.output
     import json

@@ -63,6 +63,32 @@ def test_boundaries_are_half_open_and_a_cannula_outside_is_not_inserted():
     assert not shallow.inserted and shallow.depth_mm == pytest.approx(2.0, abs=0.01)  # docked not yet reached
 
 
+@pytest.mark.parametrize(
+    "tip_y, complete",
+    [(-5.0, False), (-0.5, False), (0.5, True), (5.0, True), (9.5, True), (10.5, False), (15.0, False)],
+)
+def test_complete_only_at_the_planned_depth(tip_y, complete):
+    """The plan enters the box's -y face at y = -20 and ends at y = 5 (25 mm); a straight, central cannula
+    graded A whatever its depth. It is complete only with its tip within 5 mm of y = 5: one that stops
+    10 mm early in the bone, or runs 10 mm past its target while its tip stays in bone, is not."""
+    entry, target = np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0])
+    r = grade(BOX, _pose(0.0, tip_y=tip_y), "left", EYE, entry, target)
+    assert r.grade == "A" and r.acceptable and r.inserted
+    assert r.depth_error_mm == pytest.approx(tip_y - 5.0, abs=1e-9)  # along the planned axis
+    assert r.target_mm == pytest.approx(abs(tip_y - 5.0), abs=1e-9)
+    assert r.complete == complete
+
+
+def test_target_distance_counts_the_sideways_offset_and_an_uninserted_cannula_is_never_complete():
+    entry, target = np.array([0.0, -20.0, 0.0]), np.array([0.0, 5.0, 0.0])
+    r = grade(BOX, _pose(1.5, tip_y=3.0), "left", EYE, entry, target)  # 1.5 mm aside, 2 mm short
+    assert r.target_mm == pytest.approx(2.5) and r.depth_error_mm == pytest.approx(-2.0) and r.complete
+    outside = grade(BOX, _pose(0.0, tip_y=-25.0), "left", EYE, entry, target)
+    assert not outside.inserted and not outside.complete and outside.depth_error_mm == pytest.approx(-30.0)
+    breached = grade(BOX, _pose(0.0, tip_y=26.0), "left", EYE, entry, np.array([0.0, 24.0, 0.0]))
+    assert breached.grade == "E" and not breached.complete  # at its planned depth, but out of the far wall
+
+
 def test_a_path_outside_the_isthmus_is_extra_pedicular():
     square = np.array([[-3.0, -10.0, -3.0], [3.0, -10.0, -3.0], [3.0, -10.0, 3.0], [-3.0, -10.0, 3.0]])
     isthmus = (square, np.array([0.0, -10.0, 0.0]), np.array([0.0, 1.0, 0.0]))

@@ -49,6 +49,9 @@ def _rows(grades, levels, entries, inserted=None):
                 "entry_mm": e,
                 "angle_deg": 2 * e,
                 "depth_mm": 30.0,
+                "target_mm": e + 1.0,
+                "depth_error_mm": -8.0 if i == 1 else 0.5,  # the second rollout stops 8 mm short
+                "complete": g in "AB" and i != 1,
                 "steps": 10,
                 "post_insertion_updates": 0,
                 "reached_depth": True,
@@ -70,6 +73,10 @@ def test_summary_and_levels_match_hand_counts(tmp_path):
         4.0
     )  # inserted only
     assert s.loc["a", "not inserted %"] == pytest.approx(25.0) and s.loc["b", "% C"] == pytest.approx(100.0)
+    assert s.loc["a", "complete %"] == pytest.approx(50.0)  # A (complete), A (8 mm short), B (complete), E
+    assert s.loc["a", "target mm"] == pytest.approx(3.0) and s.loc["b", "complete %"] == 0.0  # inserted only
+    old = df.drop(columns=["complete", "target_mm", "depth_error_mm"])  # a table from before complete existed
+    assert summary(old)["complete %"].isna().all() and summary(old).loc["a", "acceptable %"] == pytest.approx(75.0)
     lv = grades_by_level(df[df["eval"] == "a"])
     assert list(lv.index) == ["L1", "L2"] and lv.loc["L1", "A"] == 100.0 and lv.loc["L2", "B"] == 50.0
     path = write_report([str(a), str(b)], str(tmp_path / "rep"))
@@ -145,7 +152,11 @@ def test_bar_legends_cover_no_bar_and_every_series_is_in_them(tmp_path):
         (ax,) = fig.axes
         assert {c.get_label() for c in ax.containers} == _legend_texts(ax) == set("ABCDE")
         _legend_clear(fig, ax, [ax, *_bars(ax), *ax.texts])  # outside the axes
-        assert [t.get_text() for t in ax.get_xticklabels()] == ["run-a\nn=4", "run-b\nn=5", "run-c\nn=4"]
+        assert [t.get_text() for t in ax.get_xticklabels()] == [
+            "run-a\nn=4\ncomplete 75 %",  # the second rollout of each table stops short (see _rows)
+            "run-b\nn=5\ncomplete 20 %",
+            "run-c\nn=4\ncomplete 0 %",
+        ]
     finally:
         plt.close(fig)
     lv = grades_by_level(df[df["eval"] == "run-b"])

@@ -74,6 +74,8 @@ def test_expert_rollouts_grade_a_and_noisy_experts_get_worse(tiny_store):
     assert len(rows) >= 6 and all(r["grade"] == "A" and r["reached_depth"] and r["inserted"] for r in rows)
     assert max(r["entry_mm"] for r in rows) < 0.3 and max(r["angle_deg"] for r in rows) < 0.01
     assert all(r["post_insertion_updates"] == 0 for r in rows)
+    # complete: at the planned target (the expert stops at the planned depth, within the 1 mm step)
+    assert all(r["complete"] and abs(r["depth_error_mm"]) < 1.0 and r["target_mm"] < 1.0 for r in rows)
     acceptance = [
         np.mean([r["acceptable"] for r in evaluate(str(tiny_store), f"noisy-expert:{k}", split="all")])
         for k in (0, 3, 6)
@@ -109,7 +111,7 @@ def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
         ],
     )
     assert r.exit_code == 0, r.output
-    assert "acceptable 100.0 %" in r.output
+    assert "acceptable 100.0 %" in r.output and "complete 100.0 %" in r.output
     df = pd.read_parquet(out)
     cols = {
         "run",
@@ -280,8 +282,13 @@ def test_eval_step_budget_and_resume(tiny_store, tmp_path, monkeypatch):
             resume=True,
             params={"policy": "expert", "limit": 2},
         )
+    # a table of an earlier xspine (no complete-insertion columns) is not resumed into a mixed table
+    pq.write_table(first.drop_columns(["complete", "target_mm", "depth_error_mm"]), out)
+    with pytest.raises(InputError, match="lacks target_mm, depth_error_mm, complete"):
+        evaluate.evaluate(str(tiny_store), "expert", split="all", limit=3, out=str(out), resume=True, params=params)
     short = evaluate.evaluate(str(tiny_store), "expert", split="all", limit=1, max_steps=5)
     assert short[0]["steps"] == 5 and short[0]["max_steps"] == 5 and short[0]["phase_reached"] == "navigation"
+    assert not short[0]["inserted"] and not short[0]["complete"] and short[0]["depth_error_mm"] < -5.0
 
 
 def test_an_empty_selection_says_what_the_store_holds():

@@ -206,6 +206,7 @@ def test_run_xray_on_foreign_dicoms_grades_the_expert_a(case, foreign, tmp_path)
         store=str(st.root), subject=r["subject"], policy_spec="expert",
     )  # fmt: skip
     assert res["graded"] and res["grade"] == "A" and res["acceptable"] and res["entry_mm"] < 0.5
+    assert res["complete"] and abs(res["depth_error_mm"]) < 1.0  # at the planned target
     assert res["seed"] == seed and res["trajectory"] == r["trajectory"]
     steps = pd.read_parquet(tmp_path / "out" / "steps.parquet")
     poses = np.load(tmp_path / "out" / "poses.npy", allow_pickle=False)

@@ -295,7 +295,8 @@ def eval_(
         f"{df.steps.mean():.1f} of {df.max_steps.iloc[0]} steps): "
         f"acceptable {100 * df.acceptable.mean():.1f} % ("
         + ", ".join(f"{g} {100 * v:.1f}" for g, v in dist.items())
-        + f"); entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, "
+        + f"), complete {100 * df.complete.mean():.1f} %; "
+        f"entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, "
         f"angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
     )
 

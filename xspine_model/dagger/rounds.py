@@ -48,6 +48,7 @@ ROUNDS_SCHEMA = table_schema(
         ("corrections_seconds", pa.float64(), "wall time of building the corrections it added"),
         ("val_rollouts", pa.int32(), "rollouts of its val evaluation"),
         ("val_acceptable_pct", pa.float64(), "acceptable (grade A or B) on val, %"),
+        ("val_complete_pct", pa.float64(), "complete on val (acceptable, at the planned depth), % (nan: not graded)"),
         ("val_entry_mm", pa.float64(), "mean entry error on val, mm (rollouts that entered)"),
         ("val_angle_deg", pa.float64(), "mean angle error on val, degrees"),
         ("val_not_inserted_pct", pa.float64(), "val rollouts that never entered the bone, %"),
@@ -156,7 +157,8 @@ def dagger(
             _write_rows(rows, run / "rounds.parquet")
             r = rows[-1]
             log(
-                f"round {k}: val {r['val_acceptable_pct']:.1f} % acceptable of {r['val_rollouts']} "
+                f"round {k}: val {r['val_acceptable_pct']:.1f} % acceptable, {r['val_complete_pct']:.1f} % complete "
+                f"of {r['val_rollouts']} "
                 f"(not inserted {r['val_not_inserted_pct']:.1f} %)"
             )
         previous = best
@@ -206,6 +208,7 @@ def _round_row(k, best, digests, store_root, beta, rcfg, train_seconds, corr_sec
         "corrections_seconds": corr_seconds,
         "val_rollouts": n,
         "val_acceptable_pct": 100.0 * sum(e["acceptable"] for e in evals) / max(n, 1),
+        "val_complete_pct": 100.0 * sum(e["complete"] for e in evals) / max(n, 1),
         "val_entry_mm": sum(e["entry_mm"] for e in entered) / max(len(entered), 1) if entered else float("nan"),
         "val_angle_deg": sum(e["angle_deg"] for e in entered) / max(len(entered), 1) if entered else float("nan"),
         "val_not_inserted_pct": 100.0 * (n - len(entered)) / max(n, 1),
@@ -240,7 +243,8 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 
 def _read_rows(path: Path) -> list[dict]:
-    return pq.read_table(path).to_pylist() if path.exists() else []
+    """The finished rounds; those of a table written before complete insertions were graded get nan."""
+    return [{"val_complete_pct": float("nan"), **r} for r in pq.read_table(path).to_pylist()] if path.exists() else []
 
 
 def _write_rows(rows: list[dict], path: Path) -> None:

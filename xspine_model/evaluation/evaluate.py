@@ -263,6 +263,9 @@ def evaluate(
                 "entry_mm": g.entry_mm,
                 "angle_deg": g.angle_deg,
                 "depth_mm": g.depth_mm,
+                "target_mm": g.target_mm,
+                "depth_error_mm": g.depth_error_mm,
+                "complete": g.complete,
                 "steps": res.steps,
                 "max_steps": steps,
                 "phase_reached": res.phase,
@@ -307,6 +310,13 @@ def _resumed(path: str, params: dict) -> list[dict]:
     if not Path(path).exists():
         return []
     t = pq.read_table(path)
+    lacking = [f.name for f in EVAL_SCHEMA if f.name not in t.schema.names]
+    if lacking:
+        raise InputError(
+            f"cannot resume: the table was written by an earlier xspine and lacks {', '.join(lacking)}; "
+            "write to a new file",
+            file=path,
+        )
     meta = t.schema.metadata or {}
     earlier = json.loads(meta.get(b"xspine.params", b"{}"))
     if earlier != json.loads(json.dumps(params)):
@@ -348,6 +358,13 @@ EVAL_SCHEMA = table_schema(
         ("entry_mm", pa.float64(), "entry on the bone surface vs the planned entry, mm (nan if never entered)"),
         ("angle_deg", pa.float64(), "angle between the final shaft and the planned axis, degrees"),
         ("depth_mm", pa.float64(), "tip depth past the entry, mm"),
+        ("target_mm", pa.float64(), "tip to the planned target, mm"),
+        (
+            "depth_error_mm",
+            pa.float64(),
+            "tip depth along the planned axis minus the planned depth, mm (< 0: short of the target)",
+        ),
+        ("complete", pa.bool_(), "acceptable, the tip within 5 mm of the planned target depth (grading.COMPLETE_MM)"),
         ("steps", pa.int32(), "steps the rollout used"),
         ("max_steps", pa.int32(), "its step budget"),
         ("phase_reached", _cat, "furthest phase the executed actions reached: navigation | orientation | insertion"),

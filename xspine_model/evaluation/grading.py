@@ -29,6 +29,14 @@ graded E and never acceptable. Acceptable = A or B. Also reported: the direction
 worst breach in the vertebra's frame (medial, lateral, superior, inferior,
 anterior, posterior), the entry's distance from the reference entry and
 the axis's angle from the reference axis.
+
+Complete insertion: a Gertzbein-Robbins grade looks at the wall only, so a
+cannula that stops early in the pedicle, or runs past its target while its
+tip stays in bone, grades A. ``complete`` asks more: acceptable, and the
+tip within ``COMPLETE_MM`` (5) of the planned target depth, measured along
+the planned axis (``depth_error_mm``: negative short of the target,
+positive past it). ``target_mm`` is the tip's distance from the planned
+target (depth and sideways together).
 """
 
 from __future__ import annotations
@@ -41,6 +49,8 @@ from xspine_data.geometry.corridor import BoneSurface
 
 GRADES = ("A", "B", "C", "D", "E")
 BOUNDS_MM = (2.0, 4.0, 6.0)  # B | C | D | E lower edges (A ends at tol_mm)
+#: a complete insertion ends acceptable with the tip within this of the planned target depth, mm
+COMPLETE_MM = 5.0
 
 
 @dataclass(frozen=True)
@@ -54,6 +64,9 @@ class GradeResult:
     entry_mm: float  # actual entry on the bone surface vs the reference entry (nan if never entered)
     angle_deg: float  # cannula axis vs the reference axis
     depth_mm: float  # tip depth past the entry
+    target_mm: float  # tip to the planned target, mm
+    depth_error_mm: float  # tip depth along the planned axis minus the planned depth (< 0: short), mm
+    complete: bool  # acceptable and |depth_error_mm| <= COMPLETE_MM
 
     def to_row(self) -> dict:
         return dict(self.__dict__)
@@ -99,14 +112,18 @@ def grade(
     frame : the vertebra's pose (plan store ``pose``: x right, y anterior, z superior);
     isthmus : (outline (P, 3), centre (3,), normal (3,)) of this side's pedicle isthmus, if known."""
     tip, axis = pose[:3, 3], pose[:3, 2] / np.linalg.norm(pose[:3, 2])
-    ref_axis = (reference_target - reference_entry) / np.linalg.norm(reference_target - reference_entry)
+    planned = float(np.linalg.norm(reference_target - reference_entry))
+    ref_axis = (reference_target - reference_entry) / planned
     angle = float(np.rad2deg(np.arccos(np.clip(axis @ ref_axis, -1.0, 1.0))))
+    target_mm = float(np.linalg.norm(tip - reference_target))
+    depth_error = float((tip - reference_entry) @ ref_axis - planned)
+    missed = (target_mm, depth_error, False)  # not inserted: never complete
     s = np.arange(-reach_mm, 0.0 + 1e-9, step_mm)  # along the axis, from the shaft (-reach) to the tip (0)
     pts = tip + s[:, None] * axis
     c = surface.clearance_exact(pts)
     inside = np.nonzero(c > 0)[0]
     if len(inside) == 0:  # the axis never enters the bone (at most the wall grazes it): not inserted
-        return GradeResult("E", False, float("nan"), "", False, False, float("nan"), angle, 0.0)
+        return GradeResult("E", False, float("nan"), "", False, False, float("nan"), angle, 0.0, *missed)
     i0 = inside[0]
     entry = _refine(surface, pts[i0 - 1] if i0 > 0 else pts[i0], pts[i0], 0.0)
     entry_s = float((entry - tip) @ axis)
@@ -115,7 +132,7 @@ def grade(
     dock_s = s[docked[0]] if len(docked) else entry_s + dock_mm
     entry_mm = float(np.linalg.norm(entry - reference_entry))
     if dock_s > 0 or depth < min_insert_mm:  # docked at most: not inserted
-        return GradeResult("E", False, float("nan"), "", False, False, entry_mm, angle, depth)
+        return GradeResult("E", False, float("nan"), "", False, False, entry_mm, angle, depth, *missed)
     part = s >= dock_s
     over = radius_mm - c[part]
     k = int(np.argmax(over))
@@ -129,7 +146,11 @@ def grade(
         direction = breach_direction(surface.mesh.face_normals[tri[0]], frame, side)
     extra = _misses_isthmus(tip, axis, entry, isthmus) if isthmus is not None else False
     g = "E" if extra else grade_of(breach, tol_mm)
-    return GradeResult(g, g in ("A", "B"), breach, direction, True, bool(extra), entry_mm, angle, depth)
+    ok = g in ("A", "B")
+    complete = ok and abs(depth_error) <= COMPLETE_MM
+    return GradeResult(
+        g, ok, breach, direction, True, bool(extra), entry_mm, angle, depth, target_mm, depth_error, complete
+    )
 
 
 def _refine(surface: BoneSurface, outside: np.ndarray, inside: np.ndarray, level: float, iters: int = 12) -> np.ndarray:

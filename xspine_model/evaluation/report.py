@@ -4,8 +4,8 @@ Every number is a pandas group-by a user can repeat on the Parquet files
 (``summary``, ``grades_by_level``); the figures are PNGs beside a Markdown
 report:
 
-- ``grades.png``: grade distribution per evaluation (grouped bars; n per
-  evaluation under its name);
+- ``grades.png``: grade distribution per evaluation (grouped bars; n and
+  the complete share per evaluation under its name);
 - ``levels-<name>.png``: grades per vertebral level (stacked bars; n over
   each bar; the table has an ``n`` column);
 - ``entry_angle.png``: entry distance and angular offset by level and by
@@ -46,8 +46,12 @@ def load(paths: list[str]) -> pd.DataFrame:
 
 
 def summary(df: pd.DataFrame) -> pd.DataFrame:
-    """The study's ablation table: per evaluation, n, acceptable %, grade %, entry and angle
-    (mean, sd; inserted only)."""
+    """The study's ablation table: per evaluation, n, acceptable %, complete % (acceptable and at the
+    planned depth; NaN for tables written before it was graded), grade %, entry and angle (mean, sd;
+    inserted only), the tip's distance from the planned target (inserted only)."""
+    df = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
+    if "target_mm" not in df:
+        df = df.assign(target_mm=float("nan"))
     g = df.groupby("eval", sort=False)
     grades = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
     ins = df[df.inserted].groupby("eval", sort=False)
@@ -55,10 +59,12 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
         {
             "n": g.size(),
             "acceptable %": g.acceptable.mean() * 100,
+            "complete %": g.complete.mean() * 100,
             "entry mm": ins.entry_mm.mean(),
             "entry sd": ins.entry_mm.std(),
             "angle deg": ins.angle_deg.mean(),
             "angle sd": ins.angle_deg.std(),
+            "target mm": ins.target_mm.mean(),
             "not inserted %": (1 - g.inserted.mean()) * 100,
         }
     )
@@ -119,7 +125,11 @@ def grades_figure(summ: pd.DataFrame):
     w = 0.8 / len(GRADES)
     for j, g in enumerate(GRADES):
         ax.bar([i + (j - 2) * w for i in x], summ[f"% {g}"], w, color=GRADE_COLOURS[g], label=g)
-    ax.set_xticks(list(x), [f"{name}\nn={int(n)}" for name, n in zip(summ.index, summ["n"])], fontsize=8)
+    ticks = [
+        f"{name}\nn={int(n)}" + (f"\ncomplete {c:.0f} %" if c == c else "")
+        for name, n, c in zip(summ.index, summ["n"], summ["complete %"])
+    ]
+    ax.set_xticks(list(x), ticks, fontsize=8)
     ax.set_xlabel("evaluation (n rollouts)")
     ax.set_ylabel("% of rollouts")
     ax.set_ylim(0, 105)

@@ -144,6 +144,9 @@ def run_xray(
                 "entry_mm": g.entry_mm,
                 "angle_deg": g.angle_deg,
                 "depth_mm": g.depth_mm,
+                "target_mm": g.target_mm,
+                "depth_error_mm": g.depth_error_mm,
+                "complete": g.complete,
                 "reached_depth": res.reached_depth,
             }
         )
