@@ -339,6 +339,10 @@ def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
     assert set(lm["landmark"]) == {"tip", "shaft", "entry", "target"} and (tmp_path / "diag" / "actions.png").exists()
     acts = pd.read_parquet(tmp_path / "diag" / "actions.parquet")
     assert {"error", "baseline", "phase", "dim"} <= set(acts.columns)
+    assert set(lm["split"]) == set(acts["split"]) == {"train"} and len(lm) == 3 * 4 * 4  # train once, not twice
+    episodes = pd.read_parquet(tiny_store / "manifests" / "episodes.parquet")
+    train = episodes[episodes["split"] == "train"]
+    assert set(zip(lm["subject"], lm["level"])) <= set(zip(train["subject"], train["level"].astype(str)))
 
 
 def test_landmark_configs_are_checked():

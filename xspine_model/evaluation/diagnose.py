@@ -1,6 +1,8 @@
 """``xspine-model diagnose``: where a trained policy stands, open loop, on stored episodes.
 
-On seeded random frames of the train split and of a held-out split:
+On seeded random frames of the train split and of a held-out split (each row names the frame's
+subject and level; ``--split train`` on a store of held-out CTs, such as the real example CT's own
+store, diagnoses its frames alone):
 
 - **actions** (any kind): the policy's first action for the frame (a fresh
   rollout state: stateful policies such as the landmark policy answer as at
@@ -54,9 +56,10 @@ def diagnose(
         )
     mean = np.concatenate([train.open(i).actions for i in train.ids]).mean(axis=0)
     action_rows, mark_rows = [], []
-    for name, eps in (("train", train), (split, held)):
+    for name, eps in [("train", train)] + ([(split, held)] if split != "train" else []):
         for eid, t in _frames(eps, frames, seed):
             ep = eps.open(eid)
+            where = {"subject": str(ep.attrs["subject"]), "level": str(ep.attrs["level"])}
             sel = [ep.views.index(v) for v in policy.views]
             side = int(ep.actions[0, 10])
             obs = Observation(t, ep.images_at(t)[sel], ep.projections[sel], tuple(policy.views), side)
@@ -68,6 +71,7 @@ def diagnose(
                 action_rows.append(
                     {
                         "split": name,
+                        **where,
                         "phase": phase,
                         "dim": dim,
                         "error": abs(a[d] - truth[d]),
@@ -75,7 +79,7 @@ def diagnose(
                     }
                 )
             if policy.cfg.kind == "landmarks":
-                mark_rows += _landmark_rows(policy, ep, t, sel, obs, name)
+                mark_rows += [{**r, **where} for r in _landmark_rows(policy, ep, t, sel, obs, name)]
     tables = {"actions": pd.DataFrame(action_rows)}
     if mark_rows:
         tables["landmarks"] = pd.DataFrame(mark_rows)
