@@ -149,3 +149,56 @@ def test_a_subject_whose_import_failed_gets_no_split(tiny_store, tmp_path):
     assert not res.ok
     splits = Store(store).read_table("splits").to_pylist()
     assert {r["subject"] for r in splits} == {r["subject"] for r in TINY}
+
+
+def test_subjects_tagged_hold_out_are_test_whatever_their_draw():
+    """A real CT (tag ``real``) among phantoms: test, with all its episodes, by subject or by episode;
+    the others keep their hashed splits. Counted here by hand from the tags."""
+    from xspine_data.stages.splits import assign, tag_set
+
+    assert tag_set("real; fracture,  L1") == {"real", "fracture", "L1"} and tag_set(None) == set()
+    ids = [f"s{i:02d}" for i in range(30)]
+    p = SplitParams(hold_out=("real",))
+    real = [i for i in ids if split_of(i, p) == "train"][:2]  # two that hashing alone would train on
+
+    def tables():
+        subjects = [
+            {"subject": i, "dataset": "d", "tags": "real" if i in real else "fracture", "split": ""} for i in ids
+        ]
+        episodes = [
+            {"subject": i, "dataset": "d", "episode": f"{i}/L1/left/{k}", "split": ""} for i in ids for k in (0, 1)
+        ]
+        return {"subjects": subjects, "episodes": episodes}
+
+    t = tables()
+    rows = assign(t, [(i, "d") for i in ids], p)
+    split = {r["subject"]: r["split"] for r in rows}
+    assert all(split[i] == "test" for i in real) and {r["subject"] for r in rows if r["held_out"]} == set(real)
+    assert all(split[i] == split_of(i, p) for i in ids if i not in real)  # nobody else moves
+    assert all(e["split"] == split[e["subject"]] for e in t["episodes"])
+    t = tables()
+    rows = assign(t, [(i, "d") for i in ids], SplitParams(hold_out=("real",), by="episode"))
+    assert all(e["split"] == "test" for e in t["episodes"] if e["subject"] in real)
+    assert any(e["split"] == "train" for e in t["episodes"])
+    from xspine_data.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="hold_out"):
+        SplitParams(hold_out="real")  # a bare string, not a list
+
+
+def test_a_pipeline_holds_out_the_tagged_subjects(tiny_store, tmp_path):
+    """``[splits] hold_out = ["fracture"]`` on the tiny store (tiny-02 is tagged fracture): only the
+    splits are written again, tiny-02 and its episodes are test, and the table says why."""
+    from helpers import TINY_MANIFEST
+
+    store = tmp_path / "s"
+    shutil.copytree(tiny_store, store)
+    pipeline = tmp_path / "p.toml"
+    pipeline.write_text(TINY_PIPELINE.read_text() + '[splits]\nhold_out = ["fracture"]\n')
+    res = build(str(TINY_MANIFEST), str(pipeline), str(store), workers=1)
+    assert res.ok and not any(res.record["stages"][s]["built"] for s in ("import", "plan", "episodes"))
+    splits = {r["subject"]: r for r in Store(store).read_table("splits").to_pylist()}
+    assert splits["tiny-02"]["split"] == "test" and splits["tiny-02"]["held_out"]
+    assert not splits["tiny-01"]["held_out"]
+    episodes = Store(store).read_table("episodes").to_pylist()
+    assert {e["split"] for e in episodes if e["subject"] == "tiny-02"} == {"test"}

@@ -335,6 +335,8 @@ class SplitParams:
     by : "subject" (the default: a subject's episodes share one split, which
         never changes when subjects are added) or "episode" (the study's
         random split over episodes, which lets one patient be in train and test).
+    hold_out : manifest tags whose subjects are always test, whatever their draw (all their
+        episodes too): a real CT among phantoms, say, is never trained on or chosen by.
     """
 
     train: float = 0.7
@@ -342,8 +344,13 @@ class SplitParams:
     test: float = 0.1
     salt: str = "xspine"
     by: str = "subject"
+    hold_out: tuple = ()
 
     def __post_init__(self):
+        ok = isinstance(self.hold_out, (list, tuple)) and all(isinstance(t, str) and t.strip() for t in self.hold_out)
+        if not ok:
+            raise ConfigError(f"Expected [splits] hold_out as a list of tags. Got {self.hold_out!r} instead.")
+        object.__setattr__(self, "hold_out", tuple(t.strip() for t in self.hold_out))
         _coerce_floats(self)
         for name in ("train", "val", "test"):
             _positive(self, name, 0.0, 1.0)

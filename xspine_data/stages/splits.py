@@ -14,6 +14,12 @@ interval moves into it, taken from a split that keeps at least one unit
 (ties: the smaller id). Only then does a unit's split depend on the others;
 where hashing fills every split, nothing moves.
 
+Held-out subjects: a subject whose manifest tags include one of ``[splits]
+hold_out`` is test, whatever its draw, and so are all its episodes (after
+the small-cohort rule, which sees every subject): a real CT among
+phantoms is never trained on, nor chosen by on val. ``held_out`` in
+splits.parquet says which.
+
 Only subjects that were imported (with rows in ``subjects``, stale ones
 included) are split. No objects: the split is written into the ``split``
 column of every table (subject-level tables get "" when splitting by
@@ -44,6 +50,7 @@ SCHEMAS = {
             ("draw", pa.float64(), "u in [0, 1) from sha256(salt/unit)"),
             ("by", CAT, "subject | episode"),
             ("salt", pa.string(), "salt of the hash"),
+            ("held_out", pa.bool_(), "test because of a [splits] hold_out tag of its subject, whatever its draw"),
             ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
         "one row per subject (or episode): its split (stage splits)",
@@ -99,6 +106,16 @@ def fill(tables: dict[str, list[dict]], plan: BuildPlan) -> dict[str, list[dict]
     return {"splits": assign(tables, sorted(seen.items()), params(plan.pipeline))}
 
 
+def tag_set(tags: str | None) -> set[str]:
+    """A manifest's tags cell as a set: separated by commas, semicolons or spaces."""
+    return {t for t in (tags or "").replace(";", ",").replace(" ", ",").split(",") if t}
+
+
+def held_out(tables: dict[str, list[dict]], p: SplitParams) -> set[str]:
+    """The subjects whose tags include one of ``p.hold_out``."""
+    return {r["subject"] for r in tables.get("subjects", []) if tag_set(r.get("tags")) & set(p.hold_out)}
+
+
 def summary(tables: dict) -> dict[str, int]:
     """Units per split in a written ``splits`` table (for ``status``)."""
     t = tables.get("splits")
@@ -110,8 +127,9 @@ def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: Sp
     """Set ``split`` on every row of ``tables`` (in place); return the rows of splits.parquet.
 
     subjects: (subject, dataset) of the imported subjects."""
+    held = held_out(tables, p)
     if p.by == "subject":
-        by_subject = split_all([s for s, _ in subjects], p)
+        by_subject = {s: "test" if s in held else split for s, split in split_all([s for s, _ in subjects], p).items()}
         for rows in tables.values():
             for r in rows:
                 if "split" in r:
@@ -125,11 +143,13 @@ def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: Sp
                 "draw": draw(s, p.salt),
                 "by": p.by,
                 "salt": p.salt,
+                "held_out": s in held,
                 "stale": False,
             }
             for s, d in sorted(subjects)
         ]
     by_episode = split_all([r["episode"] for r in tables.get("episodes", [])], p)
+    by_episode.update({r["episode"]: "test" for r in tables.get("episodes", []) if r["subject"] in held})
     out = []
     for name, rows in tables.items():
         for r in rows:
@@ -145,6 +165,7 @@ def assign(tables: dict[str, list[dict]], subjects: list[tuple[str, str]], p: Sp
                         "draw": draw(r["episode"], p.salt),
                         "by": p.by,
                         "salt": p.salt,
+                        "held_out": r["subject"] in held,
                         "stale": False,
                     }
                 )
