@@ -111,6 +111,20 @@ MUTATIONS = [
         "from xspine_data.motion import ACTION_DIM\nfrom ..evaluation import grading  # noqa: F401",
         "tests/test_architecture.py::test_imports_run_one_way_between_and_inside_the_packages",
     ),
+    (
+        "grading: complete whenever acceptable (the depth not looked at)",
+        "xspine_model/evaluation/grading.py",
+        "complete = ok and abs(depth_error) <= COMPLETE_MM",
+        "complete = ok",
+        "tests/test_grading.py",
+    ),
+    (
+        "splits: hold_out tags ignored",
+        "xspine_data/stages/splits.py",
+        'by_subject = {s: "test" if s in held else split',
+        "by_subject = {s: split",
+        "tests/test_episodes.py::test_subjects_tagged_hold_out_are_test_whatever_their_draw",
+    ),
 ]
 
 
