@@ -69,7 +69,10 @@ class GradeResult:
     complete: bool  # acceptable and |depth_error_mm| <= COMPLETE_MM
 
     def to_row(self) -> dict:
-        return dict(self.__dict__)
+        """The grading columns of an eval table row (``evaluate.EVAL_SCHEMA``'s names)."""
+        row = dict(self.__dict__)
+        row["breach_direction"] = row.pop("direction")
+        return row
 
 
 def grade_of(breach_mm: float, tol_mm: float = 0.1) -> str:

@@ -135,21 +135,7 @@ def run_xray(
     if row is not None:
         surface, vpose, plan = vertebra_grading(st, row)
         g = grade(surface, res.final_pose, side, vpose, tgt.entry, tgt.target, isthmus=isthmus_of(row, plan))
-        result.update(
-            {
-                "grade": g.grade,
-                "acceptable": g.acceptable,
-                "breach_mm": g.breach_mm,
-                "inserted": g.inserted,
-                "entry_mm": g.entry_mm,
-                "angle_deg": g.angle_deg,
-                "depth_mm": g.depth_mm,
-                "target_mm": g.target_mm,
-                "depth_error_mm": g.depth_error_mm,
-                "complete": g.complete,
-                "reached_depth": res.reached_depth,
-            }
-        )
+        result.update({**g.to_row(), "reached_depth": res.reached_depth})  # eval's grading columns
     _write_outputs(Path(out), res.poses, result, xs, sim, gif)
     return result
 
