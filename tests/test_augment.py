@@ -35,6 +35,59 @@ def test_quantum_noise_keeps_the_mean_intensity_and_vanishes_at_high_dose():
     assert np.abs(y - 1.0).max() < 1e-3
 
 
+def test_tissue_adds_a_water_layer_thicker_on_one_side():
+    """30 mm of water at 0.0206 /mm adds 0.618 on average, as a plane that varies by at most 25 %."""
+    x = np.full((64, 48), 2.0)
+    y, _ = augment_view(x, AugmentConfig(tissue_mm=(30.0, 30.0)), _rng(3))
+    added = y.astype(np.float64) - 2.0
+    assert added.mean() == pytest.approx(30 * 0.0206, rel=1e-4)
+    assert added.min() >= 0.618 * 0.75 - 1e-5 and added.max() <= 0.618 * 1.25 + 1e-5
+    assert added.max() - added.min() > 0.05  # not uniform: a gradient
+    assert np.abs(np.diff(added, 2, axis=0)).max() < 1e-5 and np.abs(np.diff(added, 2, axis=1)).max() < 1e-5
+
+
+def test_a_distractor_is_one_thin_tube_of_the_given_peak():
+    """On an empty view: a tube's projection, 0 to its peak, one connected band, a small share of the view,
+    whose width across (pixels above half the peak) is about 2 sqrt(3)/2 r."""
+    from scipy import ndimage
+
+    for seed in range(5):
+        cfg = AugmentConfig(distractors=(1.0, 1.0), distractor_peak=(0.8, 0.8), distractor_px=(3.0, 3.0))
+        y, _ = augment_view(np.zeros((96, 96)), cfg, _rng(seed))
+        assert y.min() >= 0.0 and 0.75 <= y.max() <= 0.8 + 1e-6
+        band = y > 0.4
+        if band.sum() < 20:  # the arc may leave the view almost at once
+            continue
+        assert ndimage.label(band)[1] == 1 and (y > 0).mean() < 0.2
+        # width across: twice the largest distance inside the band to its outside
+        dist = ndimage.distance_transform_edt(np.pad(band, 1))
+        assert 2 * dist.max() == pytest.approx(2 * 3.0 * np.sqrt(3) / 2, abs=1.6)
+
+
+def test_bone_contrast_scales_detail_and_leaves_flat_images_alone():
+    flat = np.full((40, 40), 1.5)
+    y, _ = augment_view(flat, AugmentConfig(bone_contrast=(2.0, 2.0)), _rng())
+    assert np.allclose(y, 1.5, atol=1e-6)
+    x = flat.copy()
+    x[18:22, 18:22] += 1.0  # a small bone on even tissue
+    for k in (0.5, 2.0):
+        y, _ = augment_view(x, AugmentConfig(bone_contrast=(k, k)), _rng())
+        assert y[20, 20] - y[2, 2] == pytest.approx(k * (x[20, 20] - x[2, 2]), rel=0.15)
+
+
+def test_texture_is_multiplicative_noise_of_the_given_spread():
+    x = np.full((128, 128), 2.0)
+    y, _ = augment_view(x, AugmentConfig(texture=(0.1, 0.1)), _rng(5))
+    assert y.std() / 2.0 == pytest.approx(0.1, rel=1e-3) and abs(y.mean() - 2.0) < 0.02
+    neighbours = np.corrcoef(y[:, :-1].ravel(), y[:, 1:].ravel())[0, 1]
+    assert neighbours > 0.5  # correlated, not white
+
+
+def test_configs_without_anatomy_keep_their_dict():
+    assert set(AugmentConfig(gain=(0.9, 1.1)).to_dict()) == {"gain", "gamma", "photons", "blur_px", "shift_px"}
+    assert "tissue_mm" in AugmentConfig(tissue_mm=(0.0, 10.0)).to_dict()
+
+
 def test_blur_keeps_the_sum_and_spreads_by_sigma():
     x = np.zeros((41, 41))
     x[20, 20] = 10.0

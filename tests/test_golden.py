@@ -19,8 +19,8 @@ from xspine_data.stages import import_ct
 from xspine_data.store.hashing import DigestCache
 
 PINNED_KEYS = {
-    "tiny-01": "ba1f5fee60263fb0d4f38a2ab889bbd1af9875fd4abe1c446a3bfafade7b8a5c",
-    "tiny-02": "84d5b4dc551b9917d37af13f9e594e145adf30520eaf000da6763956550d0d58",
+    "tiny-01": "3828cff65bee34ecbf82aeaddd8d4aba229decd146409ffc59fa0ff63352facd",
+    "tiny-02": "094aa9fc077ef147538143277f5db8dd99949347018aca042b144a2011d20072",
 }
 
 
@@ -41,9 +41,9 @@ def test_tiny_ssm_and_plan_keys_are_pinned():
 
     p = load_pipeline(TINY_PIPELINE)
     key = ssm.key_for(p.ssm, atlas.inputs_for(p.ssm, p.import_, "L1", DigestCache()))
-    assert key == "186ef3218161cdf939ab2fedaa2ed6b056ef28edfb450df8b575ce5ee9f067f2"
+    assert key == "b2860c90c252a545922b5e0884977ca3c0ce408a6edc83acb69487783bf47879"
     inputs = {"subject": "tiny-01", "level": "L1", "import": PINNED_KEYS["tiny-01"], "ssm": key}
-    assert plan.key_for(p.plan, inputs) == "7a854857e37b965c39eb5b5880c1ba0c20fb005a985b259df2c22ec9dc9ea702"
+    assert plan.key_for(p.plan, inputs) == "ddce153dd8420de006cbc81281b7002e4f43f67e7ddb3d90754db9e74b23056e"
 
 
 def test_phantom_output_is_pinned():
@@ -52,13 +52,13 @@ def test_phantom_output_is_pinned():
     print(ph.ct.shape, dict(zip(*np.unique(ph.labels, return_counts=True))), ph.ct.mean())
     Voxel counts get 0.5 % slack so that last-bit float differences between CPUs do not fail it.
     """
-    assert PHANTOM_VERSION == "1"
+    assert PHANTOM_VERSION == "2"
     ph = make_phantom(PhantomSpec.from_uri("phantom:seed=11,levels=L1-L2,inplane=1.2"))
-    assert ph.ct.shape == (292, 179, 40)
+    assert ph.ct.shape == (286, 215, 108)
     counts = dict(zip(*np.unique(ph.labels, return_counts=True)))
-    for label, n in {30: 11957, 31: 10957, 79: 2091}.items():
+    for label, n in {30: 12106, 31: 10482, 79: 7178}.items():
         assert counts[label] == pytest.approx(n, rel=0.005), label
-    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-314.477, abs=0.5)
+    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-346.098, abs=0.5)
 
 
 def test_tiny_episode_key_is_pinned():
@@ -68,10 +68,10 @@ def test_tiny_episode_key_is_pinned():
     p = load_pipeline(TINY_PIPELINE)
     inputs = {
         "trajectory": "tiny-01/L1/left",
-        "plan": "7a854857e37b965c39eb5b5880c1ba0c20fb005a985b259df2c22ec9dc9ea702",
+        "plan": "ddce153dd8420de006cbc81281b7002e4f43f67e7ddb3d90754db9e74b23056e",
         "import": PINNED_KEYS["tiny-01"],
         "repeat": 0,
     }
     assert (
-        episodes.key_for(p.episode_stage, inputs) == "d6e00f79b42bfdcbbda2c66a30f11ca2dc426b3b524a37f66208a4621b95e85a"
+        episodes.key_for(p.episode_stage, inputs) == "1556151ca1010bc907b4389fda8ee0ac39f864bdff6aabc870face55e1d70c2f"
     )

@@ -35,6 +35,11 @@ class ImportParams:
         pedicles show in DRRs; 0.5 mm by default).
     levels : level range to keep (T1-L5 or part of it); the crop covers
         those present plus ``margin_mm``.
+    context_mm : the crop reaches this much further head- and footwards
+        (within the image), so that a view of the first or last kept level
+        shows the anatomy that continues beyond it, as a C-arm does, not the
+        volume's end (a view's field at the isocentre is ~104 mm, offsets
+        move it up to 25 mm: 80 mm covers it). 0: the margin alone.
     ct_smooth_sigma_mm : Gaussian smoothing of the resampled CT (removes the
         slice-interpolation staircase, as the study smooths after resampling).
     mask_smooth_sigma_mm : smoothing of each resampled vertebra indicator
@@ -46,6 +51,7 @@ class ImportParams:
     spacing_mm: float = 0.5
     levels: str = "T1-L5"
     margin_mm: float = 15.0
+    context_mm: float = 0.0
     ct_smooth_sigma_mm: float = 0.5
     mask_smooth_sigma_mm: float = 0.5
     air_below_hu: float = -800.0
@@ -56,6 +62,7 @@ class ImportParams:
         _coerce_floats(self)
         _positive(self, "spacing_mm", 0.1, 5.0)
         _positive(self, "margin_mm", 0.0, 200.0)
+        _positive(self, "context_mm", 0.0, 300.0)
         _positive(self, "ct_smooth_sigma_mm", 0.0, 5.0)
         _positive(self, "mask_smooth_sigma_mm", 0.0, 5.0)
         _positive(self, "mesh_smooth_sigma_vox", 0.0, 3.0)
@@ -70,7 +77,10 @@ class ImportParams:
         return parse_levels(self.levels)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(self)
+        if not out["context_mm"]:
+            del out["context_mm"]  # added later: stores built without it keep their keys
+        return out
 
 
 @dataclass(frozen=True)

@@ -119,15 +119,14 @@ def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: I
 
 
 def _crop_grid(ct: totalseg.Volume, parts: list[_Part], params: ImportParams) -> Grid:
-    """Output grid: world box of the kept vertebrae + margin, within the image."""
+    """Output grid: world box of the kept vertebrae + margin (+ context head- and footwards), within the image."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for p in parts:
         wlo, whi = index_box_to_world(ct.affine, [s.start for s in p.box], [s.stop - 1 for s in p.box])
         lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
     ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
-    return Grid.covering(
-        np.maximum(lo - params.margin_mm, ilo), np.minimum(hi + params.margin_mm, ihi), params.spacing_mm
-    )
+    reach = np.array([params.margin_mm, params.margin_mm, params.margin_mm + params.context_mm])
+    return Grid.covering(np.maximum(lo - reach, ilo), np.minimum(hi + reach, ihi), params.spacing_mm)
 
 
 def _resample_labels(src_affine: np.ndarray, parts: list[_Part], grid: Grid, params: ImportParams) -> np.ndarray:

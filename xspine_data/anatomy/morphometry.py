@@ -4,6 +4,17 @@ Values are approximate adult means from the published morphometry tables
 (pedicle: Zindrick 1987 / Panjabi 1991-92 style; body and canal: Panjabi).
 Ranges in the source are replaced by their midpoints. Levels that the body
 table does not list are linearly interpolated over the level index.
+
+The posterior elements (``processes``): transverse-process span tip to tip,
+spinous-process length and caudal inclination, and how far the articular
+processes reach past the endplates: rounded adult means as anatomy texts and
+CT morphometry series describe them (the thoracic spinous inclination
+follows the classic "rule of threes"), not one cited table; docs/phantoms.md
+lists them beside a real CT's measurements. ``WHOLE_RANGES`` are the plausible
+adult ranges of the whole vertebra's width (the transverse span) and height
+(superior articular tip to the lowest point of the inferior articular or
+spinous process) in the vertebra's own frame, which the phantoms are tested
+against.
 """
 
 from __future__ import annotations
@@ -45,6 +56,66 @@ _BODY_KNOTS = {
     "L3": (45.0, 34.0, 25.0, 23.0, 17.0),
     "L5": (49.0, 36.0, 24.0, 26.0, 17.0),
 }
+
+
+# level: (transverse span tip to tip, spinous length from the lamina, spinous caudal inclination deg,
+#         superior articular tip above the superior endplate, inferior articular tip below the
+#         inferior endplate), mm
+_PROCESSES = {
+    "T1": (75.0, 40.0, 25.0, 6.0, 9.0),
+    "T2": (70.0, 39.0, 33.0, 6.0, 9.0),
+    "T3": (66.0, 38.0, 40.0, 6.0, 8.5),
+    "T4": (63.0, 38.0, 50.0, 6.0, 8.5),
+    "T5": (62.0, 38.0, 57.0, 6.0, 8.5),
+    "T6": (62.0, 38.0, 60.0, 6.0, 8.5),
+    "T7": (61.0, 38.0, 60.0, 6.0, 8.5),
+    "T8": (60.0, 37.0, 58.0, 6.5, 9.0),
+    "T9": (59.0, 36.0, 50.0, 7.0, 9.5),
+    "T10": (56.0, 32.0, 40.0, 8.0, 10.0),
+    "T11": (51.0, 30.0, 28.0, 9.0, 12.0),
+    "T12": (47.0, 28.0, 15.0, 10.0, 12.5),
+    "L1": (70.0, 27.0, 6.0, 12.0, 13.0),
+    "L2": (78.0, 27.0, 5.0, 12.0, 13.0),
+    "L3": (88.0, 27.0, 4.0, 12.0, 13.0),
+    "L4": (85.0, 26.0, 4.0, 11.0, 12.0),
+    "L5": (90.0, 23.0, 0.0, 10.0, 10.0),
+}
+# spinous process height (cranio-caudal, mm): slender in the thorax, tall and blade-like from T11 down
+_SPINOUS_HEIGHT = {**{f"T{k}": 9.0 for k in range(1, 10)}, "T10": 13.0, "T11": 18.0, "T12": 21.0}
+
+#: level: ((width lo, hi), (height lo, hi)), mm, of the whole vertebra in its own frame.
+WHOLE_RANGES = {
+    **{f"T{k}": ((62.0, 84.0), (32.0, 48.0)) for k in (1, 2)},
+    **{f"T{k}": ((54.0, 74.0), (38.0, 60.0)) for k in range(3, 10)},
+    "T10": ((50.0, 66.0), (38.0, 56.0)),
+    "T11": ((44.0, 60.0), (38.0, 56.0)),
+    "T12": ((40.0, 58.0), (40.0, 58.0)),
+    "L1": ((60.0, 82.0), (44.0, 60.0)),
+    "L2": ((68.0, 90.0), (44.0, 60.0)),
+    "L3": ((76.0, 100.0), (44.0, 60.0)),
+    "L4": ((74.0, 98.0), (42.0, 58.0)),
+    "L5": ((78.0, 102.0), (40.0, 56.0)),
+}
+
+
+@dataclass(frozen=True)
+class Processes:
+    """Mean sizes (mm) and angles (deg) of one level's posterior elements (see the module docstring)."""
+
+    level: str
+    transverse_span: float
+    spinous_length: float
+    spinous_deg: float
+    superior_articular_mm: float
+    inferior_articular_mm: float
+    spinous_height: float
+
+
+def processes(level: str) -> Processes:
+    """Posterior-element morphometry of one procedure level (T1-L5)."""
+    if level not in _PROCESSES:
+        raise NotFoundError(f"Expected a level within T1-L5. Got {level!r} instead.{closest(level, _PROCESSES)}")
+    return Processes(level, *_PROCESSES[level], _SPINOUS_HEIGHT.get(level, 22.0))
 
 
 @dataclass(frozen=True)

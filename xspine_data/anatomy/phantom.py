@@ -2,21 +2,24 @@
 
 A phantom is composed from signed distance functions in each vertebra's
 local frame (x: patient right, y: anterior, z: superior, mm): a D-shaped
-vertebral body with a cortical shell and cancellous core, hourglass pedicles
-at the level's transverse and sagittal angles (``morphometry.py``), the
-laminar arch round the spinal canal, spinous, transverse and articular
-processes; discs between bodies; spinal cord and CSF in the canal; a torso
-of muscle under a fat layer, lungs over the thoracic levels, bowel gas over
-the lumbar ones, air outside. Vertebrae are stacked along a kyphotic /
-lordotic curve. Every size, angle and HU value varies per subject from a
-generator seeded by the spec's ``seed`` alone, so a spec names one volume.
+vertebral body with a cortical shell of varying thickness, denser endplates
+and a textured (trabecular) cancellous core, hourglass pedicles at the
+level's transverse and sagittal angles (``morphometry.py``), the laminar arch
+round the spinal canal, spinous, transverse and articular processes sized
+per level; discs between bodies; spinal cord and CSF in the canal; ribs,
+costal cartilage and a sternum (``thorax.py``); a torso of muscle under a
+fat layer, lungs over the thoracic levels, bowel gas over the lumbar ones,
+air outside. Vertebrae are stacked along a kyphotic / lordotic curve, and
+the column continues unmasked ``CONTEXT_LEVELS`` levels beyond the requested
+ones. Subjects may be osteoporotic, have degenerated discs, osteophytes,
+hypertrophic facets, or a cemented neighbouring level. Every size, angle,
+HU value and rate varies per subject from a generator seeded by the spec's
+``seed`` alone, so a spec names one volume. docs/phantoms.md lists the
+values and what is not modelled.
 
 Because every pedicle is built along a known axis, the phantom also returns
 its ground truth (isthmus centre and size, axis, entry, target) for testing
 planners.
-
-Ribs are not modelled (documented limitation): they matter for full-field AP
-realism but not for the pedicle corridors the study crops to.
 """
 
 from __future__ import annotations
@@ -28,13 +31,13 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import ConfigError
-from . import sdf
+from . import sdf, thorax
 from .levels import LABEL_MAPS, PROCEDURE_LEVELS, SPINAL_CORD_V2, parse_levels
-from .morphometry import morphometry
+from .morphometry import morphometry, processes
 
 #: Version of the generator's output: bump it whenever the same spec would give
 #: different arrays, so that cached phantom imports are rebuilt.
-PHANTOM_VERSION = "1"
+PHANTOM_VERSION = "2"
 
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
@@ -206,6 +209,16 @@ class _Vertebra:
     cortex: float
     hu_cancellous: float
     hu_cortical: float
+    shape: str = ""  # the procedure level whose morphometry shapes it (its own level within T1-L5)
+    context: bool = False  # beyond the requested levels: bone in the CT, no mask, no truth
+    facet_scale: float = 1.0  # > 1: facet hypertrophy
+    osteophytes: tuple = ()  # ((rim angle rad, +1 superior / -1 inferior endplate, length mm), ...)
+    cement: bool = False  # a previously treated level: a cement cast in its body
+    osteoporotic: bool = False  # the subject's bone: low cancellous HU, thin cortex
+
+    def __post_init__(self):
+        self.shape = self.shape or self.level
+        self.proc = processes(self.shape)
 
     # ---- derived landmarks in local coordinates ----
     @property
@@ -218,7 +231,33 @@ class _Vertebra:
 
     @property
     def lamina_t(self) -> float:
-        return 5.0 + 2.0 * _lumbar_share(self.level)
+        return 5.0 + 2.0 * _lumbar_share(self.shape)
+
+    def tp_root(self, side: float) -> np.ndarray:
+        """Where the transverse process leaves the pedicle-lamina junction, behind the isthmus."""
+        return np.array([side * (self.cw / 2 + 0.8 + self.pw), self.canal_y - self.cd / 2 - 1.0, 0.12 * self.H + 1.0])
+
+    def tp_radius(self) -> float:
+        return 4.0 - 0.6 * _lumbar_share(self.shape)
+
+    def tp_tip(self, side: float) -> np.ndarray:
+        """The transverse process's tip (axis end), placed so the span tip to tip is the level's."""
+        root, r = self.tp_root(side), self.tp_radius()
+        lum = _lumbar_share(self.shape)
+        sweep = np.deg2rad(30.0 * (1 - lum) + 3.0)  # thoracic processes point back, lumbar ones sideways
+        lift = 0.25 * (1 - lum)  # and the thoracic ones a little up
+        u = np.array([side * np.cos(sweep), -np.sin(sweep), lift])
+        length = max(3.0, (self.span / 2 - r - abs(root[0])) / np.cos(sweep))
+        return root + length * u
+
+    @property
+    def span(self) -> float:
+        return self.proc.transverse_span * self.size
+
+    @property
+    def size(self) -> float:
+        """The subject's and level's size factor (body width against the table's mean)."""
+        return self.W / morphometry(self.shape).body_width
 
     def pedicle_centre(self, side: float) -> np.ndarray:
         return np.array([side * (self.cw / 2 + self.pw / 2 + 0.8), self.canal_y, 0.12 * self.H])
@@ -266,24 +305,30 @@ class _Vertebra:
         The bounds hold each solid with a margin, so evaluating it only
         inside them (``sdf_on_grid``) gives the same values near and inside
         the surface as evaluating it everywhere (``sdf``)."""
-        lam_t, H, yc, lum = self.lamina_t, self.H, self.canal_y, _lumbar_share(self.level)
+        lam_t, H, yc, lum, pr = self.lamina_t, self.H, self.canal_y, _lumbar_share(self.shape), self.proc
         comps = [(self.body_sdf, [-self.W / 2, -self.B, -H / 2], [self.W / 2, self.B, H / 2])]
+        facet_r = 3.5 * self.facet_scale
         for side in (-1.0, 1.0):
             p0, d = self.pedicle_centre(side), self.pedicle_dir(side)
             t_front, t_back = self._pedicle_span(side)
             ends = np.array([p0 + t_back * d, p0 + t_front * d])
             r = 1.3 * max(self.pw, self.ph)
             comps.append((lambda q, side=side: self._pedicle_sdf(q, side), ends.min(0) - r, ends.max(0) + r))
-            # transverse process from the pedicle-lamina junction, behind the isthmus
-            root = np.array([side * (self.cw / 2 + 0.8 + self.pw), yc - self.cd / 2 - 1.0, 0.12 * H + 1.0])
-            sweep = np.deg2rad(30.0 * (1 - lum) + 3.0)
-            tp_len = 16.0 + 8.0 * lum * (self.level != "L5")
-            tip = root + tp_len * np.array([side * np.cos(sweep), -np.sin(sweep), 0.1])
-            comps.append(_capsule(root, tip, 4.0 - 0.6 * lum))
+            comps.append(_capsule(self.tp_root(side), self.tp_tip(side), self.tp_radius()))
+            # articular processes: the superior ones rise past the superior endplate, the inferior
+            # ones reach past the inferior endplate over the next level's superior ones (the facet joint)
             sup = np.array([side * (self.cw / 2 + self.pw / 2), yc - self.cd / 2 + 1.0, 0.12 * H])
-            comps.append(_capsule(sup, sup + np.array([0, -2.0, 0.45 * H]), 3.5))
+            top = H / 2 + pr.superior_articular_mm * self.size - facet_r
+            comps.append(_capsule(sup, np.array([sup[0], sup[1] - 2.0, max(top, sup[2] + 1.0)]), facet_r))
             inf = np.array([side * (self.cw / 2 + self.pw / 2 - 1.5), yc - self.cd / 2 - lam_t / 2, 0.0])
-            comps.append(_capsule(inf, inf + np.array([0, -1.0, -0.45 * H]), 3.5))
+            bottom = -H / 2 - pr.inferior_articular_mm * self.size + facet_r
+            comps.append(_capsule(inf, np.array([inf[0], inf[1] - 1.0, bottom]), facet_r))
+        for angle, end, length in self.osteophytes:
+            # a spur from the body's rim at an endplate, outwards and towards the disc
+            a, b, yc_b = self.W / 2, 1.35 * self.B, self.B - 1.35 * self.B
+            rim = np.array([a * np.cos(angle), yc_b + b * np.sin(angle), end * H / 2])
+            out = np.array([np.cos(angle), np.sin(angle), 0.0])
+            comps.append(_capsule(rim - out, rim + length * (out + 0.5 * np.array([0, 0, end])), 2.2))
 
         def lamina(q):
             # posterior part of an elliptic ring round the canal, behind the isthmus only,
@@ -294,13 +339,13 @@ class _Vertebra:
 
         a, b = self.cw / 2 + lam_t, self.cd / 2 + lam_t
         comps.append((lamina, [-a, yc - b, -0.42 * H], [a, yc - 0.3 * self.cd, 0.42 * H]))
-        # spinous process: a box pointing posterior and caudal
-        gamma = np.deg2rad(_spinous_angle(self.level))
-        sp_len = 30.0 - 6.0 * (self.level == "L5")
-        half = np.array([3.0 + 1.0 * lum, sp_len / 2, 4.5 + 4.0 * lum])
+        # spinous process: a box pointing posterior and caudal, from the lamina's lower half
+        gamma = np.deg2rad(pr.spinous_deg)
+        sp_len = pr.spinous_length * self.size
+        half = np.array([3.0 + 1.0 * lum, sp_len / 2, pr.spinous_height * self.size / 2])
         u = np.array([0.0, -np.cos(gamma), -np.sin(gamma)])  # along the process
         v = np.array([0.0, np.sin(gamma), -np.cos(gamma)])  # its height direction
-        mid = np.array([0.0, yc - self.cd / 2 - lam_t + 2.0, 0.0]) + u * sp_len / 2
+        mid = np.array([0.0, yc - self.cd / 2 - lam_t + 2.0, -0.1 * H]) + u * sp_len / 2
 
         def spinous(q):
             rel = q - mid
@@ -321,10 +366,10 @@ class _Vertebra:
         Each solid is evaluated only in its own bounds (+ ``margin``); farther
         voxels get a large positive distance. Same values as ``sdf`` wherever
         the distance is below ``margin``."""
-        box, _ = _subgrid(axes_1d, *self.world_box(), points=False)
+        box, _ = sdf.subgrid(axes_1d, *self.world_box(), points=False)
         out = np.full(tuple(s.stop - s.start for s in box), FAR_MM, np.float32)
         for f, lo, hi in self.components():
-            sl, pts = _subgrid(axes_1d, *self.world_box(np.asarray(lo) - margin, np.asarray(hi) + margin))
+            sl, pts = sdf.subgrid(axes_1d, *self.world_box(np.asarray(lo) - margin, np.asarray(hi) + margin))
             sub = tuple(slice(max(a.start, b.start) - b.start, min(a.stop, b.stop) - b.start) for a, b in zip(sl, box))
             own = tuple(slice(max(a.start, b.start) - a.start, min(a.stop, b.stop) - a.start) for a, b in zip(sl, box))
             if any(s.stop <= s.start for s in sub):
@@ -363,11 +408,11 @@ class _Vertebra:
 
     def local_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Local box (lo, hi), mm, that holds the whole vertebra with a margin."""
-        gamma = np.deg2rad(_spinous_angle(self.level))
-        side = self.cw / 2 + self.pw + 1.0 + 25.0 + 5.0
-        back = self.B + self.cd + self.lamina_t + 30.0 * np.cos(gamma) + 8.0
-        down = self.H / 2 + 30.0 * np.sin(gamma) + 10.0
-        return np.array([-side, -back, -down]), np.array([side, self.B + 3.0, 0.6 * self.H + 6.0])
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for _, a, b in self.components():
+            lo, hi = np.minimum(lo, a), np.maximum(hi, b)
+        return lo - 4.0, hi + 4.0
 
     def world_box(self, lo: np.ndarray | None = None, hi: np.ndarray | None = None):
         """World axis-aligned box (lo, hi) of a local box (default: the vertebra's)."""
@@ -381,14 +426,6 @@ class _Vertebra:
 def _lumbar_share(level: str) -> float:
     """0 for thoracic levels, 1 for lumbar: blends process shapes."""
     return 1.0 if level.startswith("L") else 0.0
-
-
-def _spinous_angle(level: str) -> float:
-    """Caudal inclination (deg) of the spinous process."""
-    if level.startswith("L"):
-        return 8.0
-    k = int(level[1:])
-    return {1: 25, 2: 30, 3: 35, 4: 45, 5: 50, 6: 55, 7: 58, 8: 58, 9: 50, 10: 40, 11: 30, 12: 20}[k]
 
 
 def _disc_height(upper: str) -> float:
@@ -412,46 +449,103 @@ def _rot(axis: str, angle: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
+#: Levels of unmasked column beyond the requested ones, each way (as far as C5 and S1 go).
+CONTEXT_LEVELS = 3
+_COLUMN = tuple(f"C{k}" for k in range(1, 8)) + PROCEDURE_LEVELS + ("S1",)
+#: Size of the cervical context vertebrae against T1 (a C7 is about T1's size, C5 smaller).
+_CERVICAL_SIZE = {"C7": 0.85, "C6": 0.75, "C5": 0.7}
+
+#: Degeneration rates per level (docs/phantoms.md): a disc's height loss, a body's osteophytes,
+#: facet hypertrophy; and the rate of a previously cemented neighbouring level per phantom.
+DISC_LOSS_RATE = {"T": 0.2, "L": 0.35}
+OSTEOPHYTE_RATE = {"T": 0.2, "L": 0.3}
+FACET_HYPERTROPHY_RATE = {"T": 0.1, "L": 0.25}
+CEMENT_RATE = 0.15
+#: Share of osteoporotic subjects (cancellous bone 50-115 HU, others 140-260): the patients vertebroplasty treats.
+OSTEOPOROSIS_RATE = 0.4
+
+
+def column_levels(levels: tuple[str, ...], context: int = CONTEXT_LEVELS) -> tuple[list[str], list[str]]:
+    """The unmasked levels above and below a requested range."""
+    i, j = _COLUMN.index(levels[0]), _COLUMN.index(levels[-1])
+    return list(_COLUMN[max(i - context, _COLUMN.index("C5")) : i]), list(_COLUMN[j + 1 : j + 1 + context])
+
+
+def _shape_level(level: str) -> str:
+    """The procedure level whose morphometry a context vertebra borrows."""
+    if level in PROCEDURE_LEVELS:
+        return level
+    return "T1" if level.startswith("C") else "L5"
+
+
 def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra]:
     scale = rng.uniform(0.92, 1.08)
     amplitude = rng.uniform(0.7, 1.3)
-    hu_canc = rng.uniform(160.0, 300.0)
-    hu_cort = rng.uniform(950.0, 1300.0)
+    osteoporotic = rng.random() < OSTEOPOROSIS_RATE
+    hu_canc = rng.uniform(50.0, 115.0) if osteoporotic else rng.uniform(140.0, 260.0)
+    hu_cort = rng.uniform(750.0, 1050.0) if osteoporotic else rng.uniform(950.0, 1300.0)
     fractures = {f.level: f for f in spec.fractures}
+    above, below = column_levels(spec.levels)
+    cemented = None
+    if rng.random() < CEMENT_RATE:
+        near = [lv for lv in (above[-1:] + below[:1]) if lv in PROCEDURE_LEVELS]
+        cemented = near[int(rng.integers(len(near)))] if near else None
     verts = []
-    for lv in spec.levels:
-        m = morphometry(lv)
+    for lv in above + list(spec.levels) + below:
+        shape = _shape_level(lv)
+        m = morphometry(shape)
+        size = scale * _CERVICAL_SIZE.get(lv, 1.0)
         j = lambda: rng.uniform(0.96, 1.04)  # noqa: E731 - per-dimension jitter
-        tilt = np.deg2rad(_sagittal_tilt_deg(lv, amplitude))
+        tilt = np.deg2rad(_sagittal_tilt_deg(shape, amplitude))
         axes = _rot("x", -tilt) @ _rot("y", np.deg2rad(rng.normal(0, 1.5))) @ _rot("z", np.deg2rad(rng.normal(0, 1.5)))
+        region = "L" if shape.startswith("L") else "T"
+        spurs = ()
+        if rng.random() < OSTEOPHYTE_RATE[region]:
+            # anterior and lateral rims (rim angle 0: right, pi/2: anterior, pi: left)
+            spurs = tuple(
+                (float(rng.uniform(0.1, 0.9) * np.pi), float(rng.choice([1.0, -1.0])), float(rng.uniform(3.0, 7.0)))
+                for _ in range(int(rng.integers(1, 4)))
+            )
         verts.append(
             _Vertebra(
                 level=lv,
                 centre=np.zeros(3),
                 axes=axes,
-                W=m.body_width * scale * j(),
-                D=m.body_depth * scale * j(),
-                H=m.body_height * scale * j(),
-                cw=m.canal_width * scale * j(),
-                cd=m.canal_depth * scale * j(),
-                pw=m.pedicle_width * scale * rng.uniform(0.92, 1.08),
-                ph=m.pedicle_height * scale * rng.uniform(0.92, 1.08),
+                W=m.body_width * size * j(),
+                D=m.body_depth * size * j(),
+                H=m.body_height * size * j(),
+                cw=m.canal_width * size * j(),
+                cd=m.canal_depth * size * j(),
+                pw=m.pedicle_width * size * rng.uniform(0.92, 1.08),
+                ph=m.pedicle_height * size * rng.uniform(0.92, 1.08),
                 theta=np.deg2rad(m.transverse_deg + rng.uniform(-2, 2)),
                 beta=np.deg2rad(m.sagittal_deg + rng.uniform(-2, 2)),
                 fracture=fractures.get(lv),
-                cortex=1.0,
-                hu_cancellous=hu_canc * rng.uniform(0.9, 1.1),
+                cortex=float(rng.uniform(0.6, 1.0) if osteoporotic else rng.uniform(0.9, 1.4)),
+                hu_cancellous=hu_canc * rng.uniform(0.95, 1.05),
                 hu_cortical=hu_cort,
+                shape=shape,
+                context=lv not in spec.levels,
+                facet_scale=float(rng.uniform(1.25, 1.5)) if rng.random() < FACET_HYPERTROPHY_RATE[region] else 1.0,
+                osteophytes=spurs,
+                cement=lv == cemented,
+                osteoporotic=osteoporotic,
             )
         )
-    # stack from the caudal end upwards along each body's superior axis
+    # discs, some thinned by degeneration; stacked from the caudal end upwards along each body's superior axis
+    loss = {
+        v.level: float(rng.uniform(0.45, 0.8))
+        if rng.random() < DISC_LOSS_RATE["L" if v.shape[0] == "L" else "T"]
+        else 1.0
+        for v in verts
+    }
     for upper, lower in zip(verts[-2::-1], verts[:0:-1]):
         s_lo, s_up = lower.axes[:, 2], upper.axes[:, 2]
         s_mid = (s_lo + s_up) / np.linalg.norm(s_lo + s_up)
         upper.centre = (
             lower.centre
             + s_lo * lower.stack_height() / 2
-            + s_mid * _disc_height(upper.level)
+            + s_mid * _disc_height(upper.shape) * loss[upper.level]
             + s_up * upper.stack_height() / 2
         )
     return verts
@@ -459,9 +553,10 @@ def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra
 
 def _torso(spec: PhantomSpec, rng: np.random.Generator) -> dict:
     return {
-        "a": rng.uniform(140.0, 170.0),
-        "b": rng.uniform(95.0, 120.0),
-        "fat": rng.uniform(8.0, 22.0),
+        # habitus from slim to obese: half-width, half-depth, subcutaneous fat (mm)
+        "a": rng.uniform(135.0, 185.0),
+        "b": rng.uniform(90.0, 135.0),
+        "fat": rng.uniform(5.0, 40.0),
         "spine_depth": rng.uniform(75.0, 95.0),  # posterior skin to body centre
         "noise_hu": 8.0,
     }
@@ -473,8 +568,8 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     verts = _build_column(spec, rng)
     torso = _torso(spec, rng)
 
-    # place the column in the torso: centred left-right, near the back, z centred
-    centres = np.array([v.centre for v in verts])
+    # place the column in the torso: the requested levels centred left-right and in z, near the back
+    centres = np.array([v.centre for v in verts if not v.context])
     shift = np.array(
         [-centres[:, 0].mean(), -torso["b"] + torso["spine_depth"] - centres[:, 1].mean(), -centres[:, 2].mean()]
     )
@@ -488,7 +583,7 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     lo = np.array([-torso["a"] - 8.0, -torso["b"] - 8.0, z_lo])
     hi = np.array([torso["a"] + 8.0, torso["b"] + 8.0, z_hi])
     if spec.fov_mm:
-        centre = np.array([v.centre for v in verts]).mean(axis=0)
+        centre = centres.mean(axis=0) + shift
         centre[1] -= 25.0  # the posterior elements reach further back than the bodies forward
         lo[:2] = np.maximum(lo[:2], centre[:2] - spec.fov_mm / 2)
         hi[:2] = np.minimum(hi[:2], centre[:2] + spec.fov_mm / 2)
@@ -501,14 +596,17 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     best = np.full(shape, np.inf, np.float32)
     v2 = LABEL_MAPS["v2"]
     bone_hu = np.zeros(shape, np.float32)
+    trabecular = _trabecular_field(shape, spacing, rng)
+    thickness = _smooth_field(shape, spacing, 4.0, rng)  # 0-1: where the cortex is thinner or thicker
     for v in verts:
         sl, d = v.sdf_on_grid(axes_1d)
         win = d < best[sl]
         best[sl] = np.where(win, d, best[sl])
-        labels[sl] = np.where(win & (d < 0), np.uint8(v2[v.level]), labels[sl])
-        bone = np.where(d < -v.cortex, v.hu_cancellous, v.hu_cortical).astype(np.float32)
-        bone_hu[sl] = np.where(win, bone, bone_hu[sl])
+        if not v.context:
+            labels[sl] = np.where(win & (d < 0), np.uint8(v2[v.level]), labels[sl])
+        bone_hu[sl] = np.where(win, _bone_hu(v, axes_1d, sl, d, trabecular[sl], thickness[sl], rng), bone_hu[sl])
     _discs_and_canal(axes_1d, verts, hu, labels, best)
+    _ribs(axes_1d, verts, torso, hu, best, rng)
     hu = np.where(best < 0, bone_hu, hu)
 
     # partial volume / scanner PSF, then quantum-like noise
@@ -521,8 +619,90 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     if spec.orientation == "LPS":
         ct, labels = ct[::-1, ::-1].copy(), labels[::-1, ::-1].copy()
         affine = affine @ _flip_xy(shape)
-    truth = _truth(spec, verts)
+    truth = _truth(spec, [v for v in verts if not v.context])
+    truth["subject"] = {"osteoporotic": verts[0].osteoporotic}
+    truth["column"] = {
+        v.level: {
+            "centre": v.centre.tolist(),
+            "axes": v.axes.tolist(),
+            "body_mm": [v.W, v.D, v.H],
+            "masked": not v.context,
+            "cement": v.cement,
+            "osteophytes": len(v.osteophytes),
+            "facet_hypertrophy": v.facet_scale > 1.0,
+        }
+        for v in verts
+    }
     return Phantom(spec=spec, ct=ct, labels=labels, affine=affine, truth=truth)
+
+
+#: Trabecular texture (docs/phantoms.md): correlation lengths (mm) across and along the
+#: superior axis (the load-bearing trabeculae are vertical), and the spread against the mean HU.
+TRABECULAR_MM = (0.7, 1.6)
+TRABECULAR_SPREAD = 0.3
+#: Cement (PMMA with barium sulphate) in a treated body, HU.
+HU_CEMENT = 2600.0
+
+
+def _smooth_field(shape, spacing, sigma_mm, rng) -> np.ndarray:
+    """A smooth random field with values in about [0, 1] (seeded by ``rng``)."""
+    g = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), sigma_mm / np.asarray(spacing))
+    return np.clip(0.5 + g / (6.0 * max(float(g.std()), 1e-6)), 0.0, 1.0)
+
+
+def _trabecular_field(shape, spacing, rng) -> np.ndarray:
+    """Zero-mean, unit-spread, spatially correlated and anisotropic noise: the trabecular pattern
+    as a clinical CT resolves it (superior axis of the phantom ~ the grid's z)."""
+    sigma = np.array([TRABECULAR_MM[0], TRABECULAR_MM[0], TRABECULAR_MM[1]]) / np.asarray(spacing)
+    g = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), sigma)
+    return g / max(float(g.std()), 1e-6)
+
+
+def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness, rng) -> np.ndarray:
+    """HU of the vertebra's voxels in its box: textured cancellous core, a cortex whose
+    thickness varies (half to one and a half times the vertebra's), denser endplates, cement."""
+    cortex = v.cortex * (0.5 + thickness)
+    hu = np.where(d < -cortex, v.hu_cancellous * (1.0 + TRABECULAR_SPREAD * trabecular), v.hu_cortical)
+    inside = np.nonzero(d < 0)
+    if len(inside[0]):
+        world = np.stack([axes_1d[i][sl[i].start + inside[i]] for i in range(3)], axis=-1).astype(np.float32)
+        q = v.to_local(world)
+        in_body = v.body_sdf(q) < 0
+        half = v.body_height(q[:, 0], q[:, 1]) / 2
+        endplate = in_body & (np.abs(q[:, 2]) > half - 1.5) & (d[inside] < -cortex[inside])
+        vals = hu[inside]
+        vals = np.where(endplate, 0.5 * (vals + v.hu_cortical), vals)
+        if v.cement:
+            # a cast in the anterior two thirds of the body, its surface roughened by the texture
+            rel = (q - np.array([0.0, 0.15 * v.D, 0.0])) / np.array([0.3 * v.W, 0.3 * v.D, 0.35 * v.H])
+            cast = (np.sum(rel**2, axis=1) + 0.15 * trabecular[inside]) < 1.0
+            vals = np.where(cast & in_body, HU_CEMENT, vals)
+        hu[inside] = vals
+    return hu.astype(np.float32)
+
+
+def _ribs(axes_1d, verts, torso, hu, best, rng) -> None:
+    """Ribs of the column's thoracic vertebrae, their cartilage and the sternum (``thorax.py``)."""
+    thoracic = [v for v in verts if v.level.startswith("T")]
+    if not thoracic:
+        return
+    hu_marrow = float(np.mean([v.hu_cancellous for v in thoracic]))
+    hu_cortex = 0.8 * thoracic[0].hu_cortical
+    ribs = {}
+    for v in thoracic:
+        k = int(v.level[1:])
+        for side in (-1.0, 1.0):
+            head = v.to_world(np.array([side * (v.W / 2 - 2.0), -v.B + 5.0, v.H / 2]))
+            tip = v.tp_tip(side)
+            tubercle = v.to_world(tip + np.array([0.0, v.tp_radius() + 1.0, -1.0]))
+            angle = v.to_world(tip + np.array([side * 22.0, -6.0, -4.0]))
+            bone, cartilage = thorax.rib_segments(k, side, head, tubercle, angle, torso)
+            thorax.paint(axes_1d, hu, best, bone, hu_marrow, hu_cortex)
+            thorax.paint(axes_1d, hu, best, cartilage, thorax.HU_CARTILAGE * rng.uniform(0.8, 1.2), None)
+            ribs[k] = cartilage
+    box = thorax.sternum_box(ribs)
+    if box is not None:
+        thorax.paint_box(axes_1d, hu, best, *box, hu_marrow, hu_cortex)
 
 
 def _flip_xy(shape) -> np.ndarray:
@@ -530,21 +710,6 @@ def _flip_xy(shape) -> np.ndarray:
     f = np.diag([-1.0, -1.0, 1.0, 1.0])
     f[0, 3], f[1, 3] = shape[0] - 1, shape[1] - 1
     return f
-
-
-def _subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray, points: bool = True):
-    """Slices of the voxels inside the world box [lo, hi], and their world points (float32)."""
-    sl, coords = [], []
-    for i in range(3):
-        ax = axes_1d[i]
-        a = int(np.searchsorted(ax, lo[i]))
-        b = int(np.searchsorted(ax, hi[i]))
-        sl.append(slice(a, max(a, b)))
-        coords.append(ax[a:b].astype(np.float32))
-    if not points:
-        return tuple(sl), None
-    grid = np.stack(np.meshgrid(*coords, indexing="ij"), axis=-1)
-    return tuple(sl), grid
 
 
 def _capsule(a: np.ndarray, b: np.ndarray, r: float) -> tuple:
@@ -589,7 +754,7 @@ def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
             ]
         )
         r = rng.uniform(6.0, 15.0)
-        sl, pts = _subgrid(axes_1d, c - r, c + r)
+        sl, pts = sdf.subgrid(axes_1d, c - r, c + r)
         hu[sl] = np.where(np.linalg.norm(pts - c, axis=-1) <= r, -900.0, hu[sl])
     return hu
 
@@ -599,7 +764,7 @@ def _discs_and_canal(axes_1d, verts, hu, labels, best) -> None:
     for upper, lower in zip(verts[:-1], verts[1:]):
         mid = (upper.centre + lower.centre) / 2
         r = max(lower.W, lower.D) / 2 + 4.0
-        sl, pts = _subgrid(axes_1d, mid - r, mid + r)
+        sl, pts = sdf.subgrid(axes_1d, mid - r, mid + r)
         ql, qu = lower.to_local(pts), upper.to_local(pts)
         a, b = lower.W / 2 * 0.96, 1.35 * lower.B * 0.96
         d_xy = np.maximum(
@@ -610,7 +775,7 @@ def _discs_and_canal(axes_1d, verts, hu, labels, best) -> None:
     for v in verts:
         lo = np.array([-v.cw, v.canal_y - v.cd, -v.H / 2 - 6.0])
         hi = np.array([v.cw, v.canal_y + v.cd, v.H / 2 + 6.0])
-        sl, pts = _subgrid(axes_1d, *v.world_box(lo, hi))
+        sl, pts = sdf.subgrid(axes_1d, *v.world_box(lo, hi))
         q = v.to_local(pts)
         span = np.abs(q[..., 2]) < v.H / 2 + 6.0
         canal = (v.canal_sdf(q) < 0) & span & (best[sl] >= 0)

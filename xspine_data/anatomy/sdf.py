@@ -45,3 +45,18 @@ def frame_coords(p: np.ndarray, origin: np.ndarray, axes: np.ndarray) -> np.ndar
     """Coordinates of points ``p`` (..., 3) in the frame with ``origin`` (3,)
     and orthonormal ``axes`` (3, 3) given as columns."""
     return (p - origin) @ axes
+
+
+def subgrid(axes_1d, lo: np.ndarray, hi: np.ndarray, points: bool = True):
+    """Slices of the voxels inside the world box [lo, hi], and their world points (float32)."""
+    sl, coords = [], []
+    for i in range(3):
+        ax = axes_1d[i]
+        a = int(np.searchsorted(ax, lo[i]))
+        b = int(np.searchsorted(ax, hi[i]))
+        sl.append(slice(a, max(a, b)))
+        coords.append(ax[a:b].astype(np.float32))
+    if not points:
+        return tuple(sl), None
+    grid = np.stack(np.meshgrid(*coords, indexing="ij"), axis=-1)
+    return tuple(sl), grid

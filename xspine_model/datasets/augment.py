@@ -3,7 +3,24 @@
 Off by default (the study trains without it), set in a run config's
 ``[augment]`` table. Every augmentation acts on one view's image of
 -ln(I/I0) (the stored line integrals, before normalisation), each view drawn
-on its own, in this order:
+on its own, in this order. First what lies in the beam (line integrals add
+along a ray, so an object in the beam adds its own):
+
+- ``tissue_mm`` (lo, hi): more (or, negative, less) soft tissue in the beam,
+  in mm of water (``WATER_MU_PER_MM`` at a C-arm's ~60 keV effective energy),
+  thicker by up to ``TISSUE_GRADIENT`` on one side of the view than on the
+  other (a patient's habitus); (0, 0) is off;
+- ``distractors`` (lo, hi): that many rib-like bones (tubes along circular
+  arcs) across each view, a whole number drawn uniformly, of peak line
+  integral ``distractor_peak`` (lo, hi) and radius ``distractor_px`` (lo, hi)
+  pixels: bones the phantoms do not put where a patient has them; (0, 0) is off;
+- ``bone_contrast`` (lo, hi): the image's detail (its difference from an
+  8 px Gaussian background) scaled: denser or thinner bone against the
+  tissue round it; (1, 1) is off;
+- ``texture`` (lo, hi): multiplicative correlated noise (1.5 px) of that
+  spread: another trabecular and soft-tissue texture; (0, 0) is off.
+
+Then what the imaging chain varies:
 
 - ``gain`` (lo, hi): a multiplicative gain on the line integral (a denser or
   thinner patient, another kVp); (1, 1) is off;
@@ -39,6 +56,22 @@ from xspine_data.errors import ConfigError
 
 #: the stored range of -ln(I/I0) (uint16 / 4096: episodes clip there)
 MAX_LINE_INTEGRAL = 16.0
+#: water's linear attenuation at ~60 keV (NIST XCOM: 0.206 /cm), per mm
+WATER_MU_PER_MM = 0.0206
+#: the largest relative change of the added tissue across a view
+TISSUE_GRADIENT = 0.25
+_PAIRS = (
+    ("gain", 1e-3, (1.0, 1.0)),
+    ("gamma", 1e-3, (1.0, 1.0)),
+    ("photons", 0.0, (0.0, 0.0)),
+    ("blur_px", 0.0, (0.0, 0.0)),
+    ("tissue_mm", -200.0, (0.0, 0.0)),
+    ("distractors", 0.0, (0.0, 0.0)),
+    ("distractor_peak", 0.0, (0.3, 1.2)),
+    ("distractor_px", 0.5, (1.5, 4.0)),
+    ("bone_contrast", 1e-3, (1.0, 1.0)),
+    ("texture", 0.0, (0.0, 0.0)),
+)
 
 
 @dataclass(frozen=True)
@@ -50,9 +83,15 @@ class AugmentConfig:
     photons: tuple[float, float] = (0.0, 0.0)
     blur_px: tuple[float, float] = (0.0, 0.0)
     shift_px: int = 0
+    tissue_mm: tuple[float, float] = (0.0, 0.0)
+    distractors: tuple[float, float] = (0.0, 0.0)
+    distractor_peak: tuple[float, float] = (0.3, 1.2)
+    distractor_px: tuple[float, float] = (1.5, 4.0)
+    bone_contrast: tuple[float, float] = (1.0, 1.0)
+    texture: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
-        for name, lo_min in (("gain", 1e-3), ("gamma", 1e-3), ("photons", 0.0), ("blur_px", 0.0)):
+        for name, lo_min, _ in _PAIRS:
             v = getattr(self, name)
             if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(_finite(x) for x in v)):
                 raise ConfigError(f"Expected augment {name} = [lo, hi] (two numbers). Got {v!r} instead.")
@@ -60,6 +99,8 @@ class AugmentConfig:
             if not lo_min <= lo <= hi:
                 raise ConfigError(f"Expected {lo_min:g} <= lo <= hi for augment {name}. Got {[lo, hi]} instead.")
             object.__setattr__(self, name, (lo, hi))
+        if any(float(v) != int(v) for v in self.distractors):
+            raise ConfigError(f"Expected augment distractors = [lo, hi], whole numbers. Got {list(self.distractors)}.")
         if self.photons != (0.0, 0.0) and self.photons[0] < 1.0:
             raise ConfigError(f"Expected augment photons of at least 1 (or [0, 0]: off). Got {list(self.photons)}.")
         if isinstance(self.shift_px, bool) or not isinstance(self.shift_px, int) or self.shift_px < 0:
@@ -69,8 +110,21 @@ class AugmentConfig:
     def on(self) -> bool:
         return self != AugmentConfig()
 
+    @property
+    def anatomy_on(self) -> bool:
+        return any(getattr(self, n) != off for n, _, off in _PAIRS if n in _ANATOMY)
+
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """The config as TOML-ready values; keys added after a run was trained are left out while off,
+        so that earlier run configs read back equal."""
+        out = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        if not self.anatomy_on:
+            for name in _ANATOMY + ("distractor_peak", "distractor_px"):
+                out.pop(name)
+        return out
+
+
+_ANATOMY = ("tissue_mm", "distractors", "bone_contrast", "texture")
 
 
 def _finite(x) -> bool:
@@ -80,6 +134,8 @@ def _finite(x) -> bool:
 def augment_view(x: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> tuple[np.ndarray, tuple[int, int]]:
     """One view's (H, W) line integrals, augmented; and its shift (du, dv) in pixels (columns, rows)."""
     y = np.asarray(x, np.float64)
+    if cfg.anatomy_on:
+        y = _anatomy(y, cfg, rng)
     if cfg.gain != (1.0, 1.0):
         y = y * rng.uniform(*cfg.gain)
     if cfg.gamma != (1.0, 1.0):
@@ -97,6 +153,56 @@ def augment_view(x: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) ->
         du, dv = (int(s) for s in rng.integers(-cfg.shift_px, cfg.shift_px + 1, size=2))
         y = shift(y, du, dv)
     return np.clip(y, 0.0, MAX_LINE_INTEGRAL).astype(np.float32), (du, dv)
+
+
+def _anatomy(y: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """What lies in the beam: tissue, distractor bones, bone contrast, texture (see the module)."""
+    h, w = y.shape
+    if cfg.tissue_mm != (0.0, 0.0):
+        t = rng.uniform(*cfg.tissue_mm) * WATER_MU_PER_MM
+        a = rng.uniform(0.0, 2 * np.pi)
+        rows, cols = np.mgrid[0:h, 0:w]
+        u, v = (2 * cols - (w - 1)) / max(w - 1, 1), (2 * rows - (h - 1)) / max(h - 1, 1)  # -1..1 edge to edge
+        ramp = (np.cos(a) * u + np.sin(a) * v) / (abs(np.cos(a)) + abs(np.sin(a)))  # -1..1 at the corners
+        y = y + t * (1.0 + TISSUE_GRADIENT * ramp)
+    if cfg.distractors != (0.0, 0.0):
+        n = int(rng.integers(int(cfg.distractors[0]), int(cfg.distractors[1]) + 1))
+        for _ in range(n):
+            y = y + rib_like(h, w, rng.uniform(*cfg.distractor_peak), rng.uniform(*cfg.distractor_px), rng)
+    if cfg.bone_contrast != (1.0, 1.0):
+        background = ndimage.gaussian_filter(y, 8.0, mode="nearest")
+        y = background + rng.uniform(*cfg.bone_contrast) * (y - background)
+    if cfg.texture != (0.0, 0.0):
+        noise = ndimage.gaussian_filter(rng.standard_normal((h, w)), 1.5, mode="wrap")
+        y = y * (1.0 + rng.uniform(*cfg.texture) * noise / max(float(noise.std()), 1e-9))
+    return y
+
+
+def rib_like(h: int, w: int, peak: float, radius: float, rng: np.random.Generator) -> np.ndarray:
+    """(h, w) line integrals of a tube of ``radius`` px and peak ``peak`` (through its axis) along a
+    circular arc across the view: peak * sqrt(1 - (d / radius)^2) at a distance d from the arc."""
+    mid = rng.uniform([0, 0], [w, h])
+    heading = rng.uniform(0.0, 2 * np.pi)
+    bend = rng.uniform(0.5, 3.0) * max(h, w)  # the arc's radius
+    turn = 1.0 if rng.random() < 0.5 else -1.0
+    half = rng.uniform(0.15, 0.6) * max(h, w) / bend  # half the arc's angle
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
+    tangent = np.array([np.cos(heading), np.sin(heading)])
+    normal = turn * np.array([-tangent[1], tangent[0]])
+    centre = mid + bend * normal
+    du, dv = cols - centre[0], rows - centre[1]
+    rel = np.arctan2(du * -normal[1] - dv * -normal[0], du * -normal[0] + dv * -normal[1])  # angle from mid
+    on_arc = np.abs(rel) <= half
+    d = np.abs(np.hypot(du, dv) - bend)
+    ends = [centre + bend * (-normal * np.cos(t) + _perp(-normal) * np.sin(t)) for t in (-half, half)]
+    d_end = np.minimum(*(np.hypot(cols - e[0], rows - e[1]) for e in ends))
+    d = np.where(on_arc, d, d_end)
+    return peak * np.sqrt(np.clip(1.0 - (d / radius) ** 2, 0.0, None))
+
+
+def _perp(v: np.ndarray) -> np.ndarray:
+    """v turned +90 degrees in (u, v) pixel axes, matching the angle atan2 measures."""
+    return np.array([-v[1], v[0]])
 
 
 def shift(img: np.ndarray, du: int, dv: int) -> np.ndarray:

@@ -1,0 +1,160 @@
+"""Phantom anatomy round the pedicles, measured on the CT and the masks: whole-vertebra extents
+against published ranges, the column beyond the requested levels, ribs, bone texture,
+osteoporotic subjects, cement, and the import's context head- and footwards."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from xspine_data.anatomy.levels import LABEL_MAPS
+from xspine_data.anatomy.morphometry import WHOLE_RANGES
+from xspine_data.anatomy.phantom import CEMENT_RATE, OSTEOPOROSIS_RATE, PhantomSpec, column_levels, make_phantom
+from xspine_data.config import ImportParams
+from xspine_data.manifest import SubjectInput
+from xspine_data.stages import import_ct
+from xspine_data.store import Store
+from xspine_data.store.hashing import DigestCache
+
+
+def _world(ph, idx):
+    return idx @ ph.affine[:3, :3].T + ph.affine[:3, 3]
+
+
+def _index(ph, pts):
+    inv = np.linalg.inv(ph.affine)
+    return np.rint(np.asarray(pts) @ inv[:3, :3].T + inv[:3, 3]).astype(int)
+
+
+def _ball(ph, centre, radius):
+    """Voxel indices within ``radius`` mm of a world point."""
+    c = _index(ph, centre)
+    step = np.abs(np.diag(ph.affine)[:3])
+    r = np.ceil(radius / step).astype(int)
+    grid = np.stack(np.meshgrid(*[np.arange(-k, k + 1) for k in r], indexing="ij"), -1).reshape(-1, 3) + c
+    grid = grid[np.all((grid >= 0) & (grid < ph.ct.shape), axis=1)]
+    return grid[np.linalg.norm(_world(ph, grid) - centre, axis=1) <= radius]
+
+
+@pytest.mark.parametrize("levels", [("T1", "T2"), ("T6", "T7"), ("T11", "T12"), ("L1", "L2"), ("L4", "L5")])
+def test_whole_vertebra_extents_within_published_ranges(levels):
+    """Width (transverse span) and height (articular and spinous processes included) of each
+    vertebra's mask in its own frame, within the adult ranges of morphometry.WHOLE_RANGES,
+    for two subjects."""
+    for seed in (3, 4):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=levels, inplane_mm=1.0, slice_mm=1.0, fov_mm=170.0))
+        for level in levels:
+            lv = ph.truth["levels"][level]
+            idx = np.argwhere(ph.labels == LABEL_MAPS["v2"][level])
+            q = (_world(ph, idx) - np.array(lv["centre"])) @ np.array(lv["axes"])
+            (wlo, whi), (hlo, hhi) = WHOLE_RANGES[level]
+            width, height = np.ptp(q[:, 0]) + 1.0, np.ptp(q[:, 2]) + 1.0
+            assert wlo <= width <= whi, (seed, level, width)
+            assert hlo <= height <= hhi, (seed, level, height)
+
+
+@pytest.fixture(scope="module")
+def thoracic():
+    return make_phantom(PhantomSpec(seed=21, levels=("T6", "T7"), inplane_mm=1.5, slice_mm=2.0))
+
+
+def test_the_column_continues_unmasked_beyond_the_requested_levels(thoracic):
+    ph = thoracic
+    above, below = column_levels(("T6", "T7"))
+    assert above == ["T3", "T4", "T5"] and below == ["T8", "T9", "T10"]
+    assert column_levels(("T1",))[0] == ["C5", "C6", "C7"] and column_levels(("L5",))[1] == ["S1"]
+    assert set(ph.truth["column"]) == {*above, "T6", "T7", *below} and set(ph.truth["levels"]) == {"T6", "T7"}
+    assert set(np.unique(ph.labels)) == {0, LABEL_MAPS["v2"]["T6"], LABEL_MAPS["v2"]["T7"], 79}
+    for lv in above + below:
+        info = ph.truth["column"][lv]
+        vox = _ball(ph, np.array(info["centre"]), info["body_mm"][2] / 2 + 1.0)
+        hu = ph.ct[tuple(vox.T)]
+        assert hu.max() > 400 and np.median(hu) > 0, lv  # bone (cancellous, endplates) where the body is
+        assert not np.any(np.isin(ph.labels[tuple(vox.T)], list(LABEL_MAPS["v2"].values()))), lv
+    # the volume ends beyond the last context body, so a view of T6 or T7 never sees it
+    z = _world(ph, np.array([[0, 0, 0], np.array(ph.ct.shape) - 1]))[:, 2]
+    z_lev = [ph.truth["column"][lv]["centre"][2] for lv in ("T6", "T7")]
+    assert z.max() - max(z_lev) > 75 and min(z_lev) - z.min() > 75
+
+
+def test_ribs_lie_beside_the_thoracic_vertebrae_unmasked(thoracic):
+    """In the axial slice through T6's body: unmasked bone left and right of the spine, behind and
+    beside the body (rib heads, necks, angles) and round the thorax (shafts): several separate
+    cross-sections per side. A lumbar phantom has none at L3."""
+    ph = thoracic
+
+    def rib_sections(ph, level):
+        c = np.array(ph.truth["levels"][level]["centre"])
+        k = _index(ph, c)[2]
+        sl = (ph.ct[:, :, k] > 350) & (ph.labels[:, :, k] == 0)
+        ij = np.argwhere(np.ones(sl.shape, bool))
+        x = _world(ph, np.c_[ij, np.full(len(ij), k)])[:, 0].reshape(sl.shape)
+        counts = []
+        for side in (-1, 1):
+            part = sl & (side * (x - c[0]) > 25.0)
+            counts.append(ndimage.label(part)[1])
+        return counts
+
+    assert min(rib_sections(ph, "T6")) >= 2
+    lumbar = make_phantom(PhantomSpec(seed=21, levels=("L3", "L4"), inplane_mm=1.5, slice_mm=2.0))
+    assert max(rib_sections(lumbar, "L3")) == 0
+
+
+def test_cancellous_bone_is_textured_and_anisotropic():
+    """In the core of a vertebral body at 0.5 mm: the HU spread is a sizeable share of the mean
+    (trabecular texture, not one value plus scanner noise), and neighbouring voxels agree more
+    along the superior axis than across it (vertical trabeculae)."""
+    ph = make_phantom(PhantomSpec(seed=5, levels=("L2",), inplane_mm=0.5, slice_mm=0.5, fov_mm=110.0))
+    lv = ph.truth["levels"]["L2"]
+    c, (w, d, h) = np.array(lv["centre"]), lv["body_mm"]
+    lo, hi = _index(ph, c - [0.25 * w, 0.25 * d, 0.3 * h]), _index(ph, c + [0.25 * w, 0.25 * d, 0.3 * h])
+    lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
+    core = ph.ct[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]].astype(float)
+    assert 0.12 < core.std() / core.mean() < 0.6, (core.mean(), core.std())
+    z = core - core.mean()
+
+    def corr(axis, lag=2):
+        a, b = np.moveaxis(z, axis, 0)[:-lag], np.moveaxis(z, axis, 0)[lag:]
+        return float((a * b).mean() / z.var())
+
+    assert corr(2) > corr(0) + 0.1 and corr(2) > corr(1) + 0.1
+
+
+def test_osteoporotic_subjects_and_cement_come_at_their_rates():
+    """Over 40 coarse subjects: about OSTEOPOROSIS_RATE of them have a cancellous core below
+    127 HU (measured in the CT), the others above; cemented neighbouring levels come at about
+    CEMENT_RATE, each unmasked and denser than any bone (>= 2000 HU in the body)."""
+    cores, flags, cemented = [], [], 0
+    for seed in range(40):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=("T12", "L1"), inplane_mm=2.0, slice_mm=2.0, fov_mm=120.0))
+        vox = _ball(ph, np.array(ph.truth["levels"]["L1"]["centre"]), 5.0)
+        cores.append(float(np.median(ph.ct[tuple(vox.T)])))
+        flags.append(ph.truth["subject"]["osteoporotic"])
+        for info in ph.truth["column"].values():
+            if info["cement"]:
+                cemented += 1
+                assert not info["masked"]
+                vox = _ball(ph, np.array(info["centre"]) + 0.15 * info["body_mm"][1] * np.array(info["axes"])[:, 1], 4)
+                assert np.max(ph.ct[tuple(vox.T)]) >= 2000
+    cores, flags = np.array(cores), np.array(flags)
+    assert np.all(cores[flags] < 127) and np.all(cores[~flags] > 127)
+    assert abs(flags.mean() - OSTEOPOROSIS_RATE) < 0.2
+    assert 0 < cemented <= 40 * CEMENT_RATE * 2.5
+
+
+def test_import_context_reaches_head_and_footwards(tmp_path):
+    """context_mm widens the stored CT along the superior axis only, by that much each way."""
+    st = Store(tmp_path / "s")
+    s = SubjectInput("p", "phantom:seed=2,levels=T11-T12,inplane=1.5,slice=2.0", None, "test", "auto", "", 2)
+    inputs = import_ct.unit_inputs(s, DigestCache())
+    shapes = {}
+    for context in (0.0, 30.0):
+        params = ImportParams(spacing_mm=1.5, margin_mm=5.0, context_mm=context)
+        key = import_ct.key_for(params, inputs)
+        import_ct.run(s, params, inputs, key, st)
+        g = st.open_object("import", key)
+        shapes[context] = (np.array(g["ct"].shape), np.array(g.attrs["affine"]))
+    (a, aff_a), (b, aff_b) = shapes[0.0], shapes[30.0]
+    np.testing.assert_array_equal(a[:2], b[:2])
+    assert (b[2] - a[2]) * 1.5 == pytest.approx(60.0, abs=3.1)
+    assert aff_a[2, 3] - aff_b[2, 3] == pytest.approx(30.0, abs=1.6)
+    assert "context_mm" not in ImportParams().to_dict()  # stores built before it keep their keys
