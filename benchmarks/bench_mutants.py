@@ -58,8 +58,8 @@ MUTATIONS = [
     (
         "controller: a one-ray tip placed nearest the entry, not where the ray enters the other views",
         "xspine_model/policies/landmarks/controller.py",
-        "if inside.any():",
-        "if False:",
+        "        if not len(inside):\n            return source",
+        "        if True:\n            return source",
         "tests/test_landmarks.py::test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray",
     ),
     (
@@ -124,6 +124,55 @@ MUTATIONS = [
         'by_subject = {s: "test" if s in held else split',
         "by_subject = {s: split",
         "tests/test_episodes.py::test_subjects_tagged_hold_out_are_test_whatever_their_draw",
+    ),
+    (
+        "controller: a tip the LAT views alone see put on the LAT source's side, not the pedicle's",
+        "xspine_model/policies/landmarks/controller.py",
+        "return first if (first - entry) @ approach >= (last - entry) @ approach else last",
+        "return first",
+        "tests/test_landmarks.py::test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray",
+    ),
+    (
+        "phantom: no ribs",
+        "xspine_data/anatomy/phantom.py",
+        "    _ribs(axes_1d, verts, torso, hu, best, rng)\n",
+        "",
+        "tests/test_phantom_anatomy.py::test_ribs_lie_beside_the_thoracic_vertebrae_unmasked",
+    ),
+    (
+        "phantom: the context levels masked like the requested ones",
+        "xspine_data/anatomy/phantom.py",
+        "        if not v.context:\n            labels[sl]",
+        "        if True:\n            labels[sl]",
+        "tests/test_phantom_anatomy.py::test_the_column_continues_unmasked_beyond_the_requested_levels",
+    ),
+    (
+        "phantom: cancellous bone without texture",
+        "xspine_data/anatomy/phantom.py",
+        "TRABECULAR_SPREAD = 0.3",
+        "TRABECULAR_SPREAD = 0.0",
+        "tests/test_phantom_anatomy.py::test_cancellous_bone_is_textured_and_anisotropic",
+    ),
+    (
+        "phantom: transverse processes from the old fixed length, not the level's span",
+        "xspine_data/anatomy/phantom.py",
+        "length = max(3.0, (self.span / 2 - r - abs(root[0])) / np.cos(sweep))",
+        "length = 16.0 + 8.0 * lum",
+        "tests/test_phantom_anatomy.py::test_whole_vertebra_extents_within_published_ranges",
+    ),
+    (
+        "import: context_mm ignored",
+        "xspine_data/ctmesh.py",
+        "params.margin_mm + params.context_mm])",
+        "params.margin_mm])",
+        "tests/test_phantom_anatomy.py::test_import_context_reaches_head_and_footwards",
+    ),
+    (
+        "augment: the tissue layer without its gradient",
+        "xspine_model/datasets/augment.py",
+        "y = y + t * (1.0 + TISSUE_GRADIENT * ramp)",
+        "y = y + t",
+        "tests/test_augment.py::test_tissue_adds_a_water_layer_thicker_on_one_side",
     ),
 ]
 

@@ -176,7 +176,9 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
 def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray(tiny_store):
     """Hand-built views: a start whose tip lies outside every image makes the policy advance along its own
     shaft (the probe) until a view sees it; a tip seen by the AP views alone, along one ray, is placed where
-    that ray enters the LAT view's field, on the source's side (``_outside``), not at the ray's far end."""
+    that ray enters the LAT view's field, on the source's side (``_outside``), not at the ray's far end; a tip
+    seen by the LAT view alone is placed at the AP field's edge on the pedicle's side (a right pedicle's
+    cannula is on the patient's right), not on the LAT source's side."""
     from xspine_model.policies.landmarks import ENTRY, TARGET, TIP, Controller, Sighting
     from xspine_model.policies.landmarks.config import Config, Stats
 
@@ -216,6 +218,22 @@ def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray(tiny_st
     u = h[0] / h[2]
     assert -6.0 < u < -0.5 or lat.width - 0.5 < u < lat.width + 6.0  # just outside the LAT image, where it enters
     assert (c.tip - source) @ ray < (entry - source) @ ray  # on the source's side of the entry
+    # the LAT view alone sees a tip beside the patient, outside the AP image: the LAT ray crosses the AP
+    # field twice, and the tip is put at the crossing on the pedicle's side, whichever side the source is on
+    for side, x in ((1, 75.0), (0, -75.0)):
+
+        class Sided(Obs):
+            pass
+
+        Sided.side = side
+        tip = np.array([x, -12.0, 2.0])
+        h = ap.P @ np.append(tip, 1.0)
+        assert not -0.5 < h[0] / h[2] < ap.width - 0.5  # the AP view cannot see it
+        c = Controller(cfg, stats, Sided)
+        c.step(seen(project(P, tip), [1]))
+        ray = (tip - lat.source) / np.linalg.norm(tip - lat.source)
+        assert np.linalg.norm(np.cross(c.tip - lat.source, ray)) < 1e-6  # on the LAT view's ray
+        assert np.sign(c.tip[0]) == np.sign(x) and 40.0 < abs(c.tip[0]) < 60.0, (side, c.tip)  # at the AP field's edge
 
 
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):

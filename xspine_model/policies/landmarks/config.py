@@ -38,8 +38,11 @@ class Config:
     reject_px : a view whose reprojection error exceeds this is dropped (while two views that
         far apart remain) and the landmark triangulated again.
     anatomy_from_crops : place the entry and target from the crops alone when the policy has
-        an AP and a LAT crop: their pixels are finer (on the cohort's test subjects, single-frame
-        3-D errors of 0.98 and 2.45 mm from the crops against 1.34 and 3.09 mm from all views).
+        an AP and a LAT crop, whose pixels are finer. Measured on the val split (v2 phantoms,
+        landmarks-short, 200 frames, ``benchmarks/bench_anatomy_views.py``): median single-frame
+        3-D errors of 1.13 (entry) and 1.25 mm (target) from the crops against 1.04 and 1.25 mm
+        from all views (means 1.26 / 1.72 against 1.20 / 1.78): level within the noise, so the
+        default stays (it was first chosen on test-split figures, which are no longer used).
     probe_mm : while no view sees the tip, the policy advances along its own shaft (a start
         points into the patient), by half a navigation step at a time, up to this far."""
 

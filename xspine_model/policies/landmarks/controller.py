@@ -34,6 +34,8 @@ class Controller:
         self.size = obs.images.shape[-2:]  # (H, W)
         lat = [i for i, v in enumerate(obs.views) if v.startswith("lat")][0]
         self.right = obs.projections[lat, 2, :3] / np.linalg.norm(obs.projections[lat, 2, :3])  # the LAT beam
+        ap = [i for i, v in enumerate(obs.views) if v.startswith("ap")][0]
+        self.anterior = obs.projections[ap, 2, :3] / np.linalg.norm(obs.projections[ap, 2, :3])  # the AP beam
         self.phase, self.in_phase = "navigation", 0
         self.tip = self.rot = None  # estimated tip (3,) and cannula rotation (3, 3), world
         self.static = {ENTRY: [np.zeros(3), 0.0], TARGET: [np.zeros(3), 0.0]}  # weighted sums
@@ -133,16 +135,21 @@ class Controller:
         ).any(axis=0)
 
     def _outside(self, source: np.ndarray, ray: np.ndarray, others: list, entry: np.ndarray) -> np.ndarray:
-        """The tip seen along one ray only, placed where the ray enters the field of the views
-        that do not see it, on the source's side: the cannula comes in from the skin, and the AP
-        source is behind the patient. The point nearest the entry if the ray never crosses
-        their field."""
+        """The tip seen along one ray only, placed where the ray crosses the edge of the field of the
+        views that do not see it, at the crossing on the side the cannula comes from: behind the patient
+        (the AP source's side) and on the pedicle's side, as a cannula enters from the skin. The AP
+        views' ray is told apart by the first, the LAT views' ray (which crosses the AP field from the
+        LAT source's side to the other) by the second: a right pedicle's cannula is on the patient's
+        right whichever side the LAT source is on. The point nearest the entry if the ray never
+        crosses their field."""
         s = np.arange(0.0, 2000.0, 2.0)
         pts = source + s[:, None] * ray
-        inside = self._inside(pts, others)
-        if inside.any():
-            return pts[max(int(np.argmax(inside)) - 1, 0)]
-        return source + ((entry - source) @ ray) * ray
+        inside = np.flatnonzero(self._inside(pts, others))
+        if not len(inside):
+            return source + ((entry - source) @ ray) * ray
+        first, last = pts[max(inside[0] - 1, 0)], pts[min(inside[-1] + 1, len(s) - 1)]
+        approach = -self.anterior + self.right * (1.0 if self.side == 1 else -1.0)
+        return first if (first - entry) @ approach >= (last - entry) @ approach else last
 
     # control
     def step(self, seen: list) -> np.ndarray:
