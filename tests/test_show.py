@@ -227,7 +227,7 @@ def test_gif_skips_frames_to_stay_under_the_limit(tiny_episode, tmp_path):
     _, steps = write_episode_gif(tiny_episode, str(tmp_path / "full.gif"), every=1)
     size = (tmp_path / "full.gif").stat().st_size
     assert steps == list(range(40))
-    limit = size // 3
+    limit = size // 2  # the first and last frames alone are a third of the full GIF (textured phantoms)
     out, fewer = write_episode_gif(tiny_episode, str(tmp_path / "small.gif"), every=1, max_bytes=limit)
     assert (tmp_path / "small.gif").stat().st_size <= limit and fewer[-1] == 39 and len(fewer) < 40
     stride = fewer[1] - fewer[0]

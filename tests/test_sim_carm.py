@@ -35,8 +35,9 @@ def test_ap_is_mirror_symmetric_and_lat_superimposes_the_pedicles():
     ph, t, cams = _phantom_views()
     mat = assign_materials(ph.ct, ph.labels > 0, -800.0, 350.0)
     dens = material_densities(ph.ct, mat)
-    # the bone (vertebra) channel: the torso's bowel gas is placed at random, not mirrored
-    ap = line_integrals(dens[2], ph.affine, cams["ap"], step_mm=1.0)
+    # the masked vertebra's bone only: the torso's bowel gas is placed at random, and the unmasked context
+    # vertebrae and ribs round it each have their own small rotations, so they are not mirrored exactly
+    ap = line_integrals(dens[2] * (ph.labels == 31), ph.affine, cams["ap"], step_mm=1.0)  # 31: L1 (v2)
     mirrored = ap[:, ::-1]
     win = (slice(24, 104), slice(24, 104))
     a, b = ap[win] - ap[win].mean(), mirrored[win] - mirrored[win].mean()

@@ -139,7 +139,10 @@ def test_a_wrong_centroid_is_noted(tmp_path, small_phantom):
     c["L1"] = c["L1"] + np.array([0.0, 0.0, 30.0])  # a label one level off
     verse.write_centroids(ctd, c, ph.affine, ph.labels.shape)
     _, rows, _ = _import(Store(tmp_path / "s"), "p7", tmp_path / ct_rel, tmp_path / seg_rel, "verse")
-    assert "L1: annotated centroid 30.0 mm from its mask's" in rows["subjects"][0]["notes"]
+    import re
+
+    found = re.search(r"L1: annotated centroid ([\d.]+) mm from its mask's", rows["subjects"][0]["notes"])
+    assert found and abs(float(found.group(1)) - 30.0) <= 0.5  # the mask's centroid is the voxels', not the spec's
 
 
 def test_unknown_verse_labels_are_named(tmp_path, small_phantom):
