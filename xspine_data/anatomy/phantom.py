@@ -604,7 +604,7 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
         best[sl] = np.where(win, d, best[sl])
         if not v.context:
             labels[sl] = np.where(win & (d < 0), np.uint8(v2[v.level]), labels[sl])
-        bone_hu[sl] = np.where(win, _bone_hu(v, axes_1d, sl, d, trabecular[sl], thickness[sl], rng), bone_hu[sl])
+        bone_hu[sl] = np.where(win, _bone_hu(v, axes_1d, sl, d, trabecular[sl], thickness[sl]), bone_hu[sl])
     _discs_and_canal(axes_1d, verts, hu, labels, best)
     _ribs(axes_1d, verts, torso, hu, best, rng)
     hu = np.where(best < 0, bone_hu, hu)
@@ -658,7 +658,7 @@ def _trabecular_field(shape, spacing, rng) -> np.ndarray:
     return g / max(float(g.std()), 1e-6)
 
 
-def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness, rng) -> np.ndarray:
+def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness) -> np.ndarray:
     """HU of the vertebra's voxels in its box: textured cancellous core, a cortex whose
     thickness varies (half to one and a half times the vertebra's), denser endplates, cement."""
     cortex = v.cortex * (0.5 + thickness)
