@@ -10,33 +10,21 @@ is made there, never on the test subjects or a real CT). Prints a Markdown table
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
 import numpy as np
 import pandas as pd
+from frames import open_run, parser
 
-from xspine_data.dataset import Episodes
-from xspine_data.threads import cap_threads
-from xspine_model.evaluation.diagnose import _frames
-from xspine_model.evaluation.evaluate import make_policy
 from xspine_model.policies import Observation
 from xspine_model.policies.landmarks.config import ENTRY, TARGET
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run")
-    ap.add_argument("--store", required=True)
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args()
-    cap_threads()
-    policy = make_policy(None, args.run)
-    eps = Episodes(args.store, split=args.split)
+    args = parser(__doc__).parse_args()
+    policy, eps, frames = open_run(args)
     rows = []
-    for eid, t in _frames(eps, args.frames, args.seed):
+    for eid, t in frames:
         ep = eps.open(eid)
         sel = [ep.views.index(v) for v in policy.views]
         obs = Observation(t, ep.images_at(t)[sel], ep.projections[sel], tuple(policy.views), int(ep.actions[0, 10]))

@@ -11,6 +11,24 @@ from xspine_data.anatomy import totalseg
 from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _atlas_cache(tmp_path_factory):
+    """One phantom atlas per test session: every store the tests build takes its shape models from
+    a session cache (``XSPINE_ATLAS_CACHE``) once one build has made them; the cache's own test
+    checks that they equal models built from scratch."""
+    from xspine_data.stages.ssm import CACHE_ENV
+
+    old = os.environ.get(CACHE_ENV)
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")  # the workers of one run share it (writes are atomic)
+    base = tmp_path_factory.getbasetemp()
+    os.environ[CACHE_ENV] = str(base.parent / f"atlas-cache-{run}" if run else base / "atlas-cache")
+    yield
+    if old is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = old
+
+
 @pytest.fixture(scope="session")
 def small_phantom():
     """Two lumbar levels at a coarse clinical-like spacing (fast)."""

@@ -1,5 +1,6 @@
 """The landmark policy: labels from the store, triangulation, heatmap readout, control, and what it may see."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +73,25 @@ def test_soft_argmax_reads_gaussian_targets_back_at_sub_pixel_precision():
     one_hot = torch.full((1, 8, 8), -1e4)
     one_hot[0, 2, 5] = 0.0  # cell (row 2, col 5) at stride 4: pixels 20..23 x 8..11
     assert torch.allclose(soft_argmax(one_hot, 4), torch.tensor([[21.5, 9.5]]))
+
+
+def test_the_level_prior_picks_the_pedicle_of_the_framed_level():
+    """Two look-alike peaks a level apart: the plain read-out lands between them, the prior's picks
+    the one where the train frames put the landmark; without a prior nothing changes."""
+    from xspine_model.policies.landmarks import log_prior, soft_argmax
+
+    h = w = 32
+    heat = torch.full((1, 4, h, w), -20.0, dtype=torch.float64)
+    heat[0, 2, 10, 16] = heat[0, 2, 20, 16] = 0.0  # entry: this level's pedicle and the next one down
+    plain = soft_argmax(heat, 4)[0, 2]
+    assert torch.allclose(plain, torch.tensor([65.5, 61.5], dtype=torch.float64), atol=1e-6)  # halfway
+    prior = {"ap-crop": {"entry": [65.5, 41.5, 4.0, 4.0]}}  # this level's entry at cell row 10
+    lp = log_prior(prior, ("ap-crop",), 4, h, w, 4, 3.0)
+    assert torch.all(lp[0, [0, 1, 3]] == 0)  # tip, shaft, target: no prior
+    picked = soft_argmax(heat + lp, 4)[0, 2]
+    # the peaks' log odds: (40 px / 12 px)^2 / 2 = 5.6 -> 99.6 % on the framed level's pedicle
+    assert abs(float(picked[1]) - 41.5) < 0.5 and abs(float(picked[0]) - 65.5) < 1e-6
+    assert torch.all(log_prior({}, ("ap-crop",), 4, h, w, 4, 3.0) == 0)
 
 
 def test_labels_come_from_the_stored_poses_plan_and_projections(tiny_store):
@@ -297,6 +317,40 @@ def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
     assert log[0].startswith("epoch,step,train_loss,train_px,train_ce,train_vis,val_loss") and len(log) == 3
     policy, stats, meta = checkpoint.load(run / "checkpoints" / "best.safetensors")
     assert meta["kind"] == "landmarks" and policy.cfg.width == 4 and stats.step_mm > 0 and len(stats.phase_steps) == 3
+    # the level prior: every crop frames its vertebra, so the entry and target sit near its middle
+    eps = Episodes(tiny_store, split="train")
+    size = eps.open(eps.ids[0]).images_at(0).shape[-1]  # square views
+    assert set(stats.prior) <= {"left", "right"} and stats.prior
+    for per_view in stats.prior.values():
+        for view in ("ap-crop", "lat-crop"):
+            for mark in ("entry", "target"):
+                mu_u, mu_v, sd_u, sd_v = per_view[view][mark]
+                assert abs(mu_v - (size - 1) / 2) < size / 4 and 0 < mu_u < size and sd_u >= 1 and sd_v >= 1
+    # a run from before the prior: restat puts it back into every checkpoint, weights untouched
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    best = run / "checkpoints" / "best.safetensors"
+    weights = load_file(str(best))
+    for path in (run / "checkpoints").glob("*.safetensors"):
+        with safe_open(str(path), framework="pt") as f:
+            meta_old = dict(f.metadata())
+        old_stats = json.loads(meta_old["stats"])
+        del old_stats["prior"]
+        save_file(load_file(str(path)), str(path), metadata={**meta_old, "stats": json.dumps(old_stats)})
+    assert checkpoint.load(best)[1].prior is None
+    r = runner.invoke(app, ["restat", str(run), "--store", str(tiny_store)])
+    assert r.exit_code == 0, r.output
+    again = checkpoint.load(best)[1]
+    assert again.prior == stats.prior and again.step_mm == stats.step_mm
+    assert all(torch.equal(weights[k], v) for k, v in load_file(str(best)).items())
+    other = tmp_path / "other.json"
+    (other).write_text((run / "config.json").read_text().replace('"dataset_digest": "', '"dataset_digest": "x'))
+    (run / "config.json").rename(tmp_path / "config.keep")
+    other.rename(run / "config.json")
+    r = runner.invoke(app, ["restat", str(run), "--store", str(tiny_store)])
+    assert r.exit_code == 1 and "cannot be recomputed from this store" in r.output
+    (tmp_path / "config.keep").replace(run / "config.json")
     out = tmp_path / "lm.parquet"
     r = runner.invoke(
         app,

@@ -117,6 +117,48 @@ def test_plans_are_deterministic(tiny_store, tmp_path):
     assert ta == b.read_table("trajectories").to_pylist()
 
 
+def test_shape_models_from_the_machine_cache_equal_those_built_from_scratch(tiny_store, tmp_path, monkeypatch):
+    """``XSPINE_ATLAS_CACHE``: a level built from scratch writes its model there, the same model a
+    store built without the cache holds; a second store takes it from there without generating
+    the atlas; a damaged entry is built again."""
+    from xspine_data import atlas
+    from xspine_data.stages import ssm
+
+    m = write_manifest(
+        tmp_path / "m.csv",
+        [{"subject": "one", "ct": "phantom:seed=11,levels=L1,inplane=1.2,slice=2.5", "dataset": "tiny"}],
+    )
+    cache = tmp_path / "cache"
+    monkeypatch.setenv(ssm.CACHE_ENV, str(cache))
+
+    def models(root):
+        store = Store(root)
+        return {r["level"]: (r["key"], ssm.load(store, r["key"])) for r in store.read_table("ssm").to_pylist()}
+
+    assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "a"), workers=1, until="ssm").ok
+    key, built = models(tmp_path / "a")["L1"]
+    assert (cache / f"ssm-{key}.npz").exists()
+    monkeypatch.delenv(ssm.CACHE_ENV)
+    ref_key, ref = models(tiny_store)["L1"]  # the session's store (its own build or the cache)
+    assert ref_key == key and all(
+        np.array_equal(a, b) for a, b in zip(built.to_arrays().values(), ref.to_arrays().values())
+    )
+    monkeypatch.setenv(ssm.CACHE_ENV, str(cache))
+
+    def no_atlas(*a, **k):
+        raise AssertionError("the atlas was generated again")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(atlas, "members_for", no_atlas)
+        assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "b"), workers=1, until="ssm").ok
+    again = models(tmp_path / "b")["L1"][1]
+    assert all(np.array_equal(a, b) for a, b in zip(built.to_arrays().values(), again.to_arrays().values()))
+    (cache / f"ssm-{key}.npz").write_bytes(b"PK\x03\x04 truncated")
+    assert build(str(m), str(TINY_PIPELINE), str(tmp_path / "c"), workers=1, until="ssm").ok
+    assert np.array_equal(models(tmp_path / "c")["L1"][1].mean, built.mean)
+    assert ssm._from_cache("L1", key) is not None  # written over with a whole file
+
+
 @pytest.fixture(scope="module")
 def user_atlas(tmp_path_factory):
     """An L1 atlas of three phantom vertebrae exported as a user would: STL

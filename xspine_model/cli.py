@@ -72,6 +72,22 @@ def train(
 
 @app.command()
 @friendly
+def restat(
+    run: str = typer.Argument(..., help="Run folder (trained on this store's train split)."),
+    store: str = typer.Option(None, "--store", "-s", help="Store the run was trained on (default: its config's)."),
+):
+    """Recompute a run's train statistics (e.g. the landmark level prior) into its checkpoints; weights untouched."""
+    from xspine_data.threads import cap_threads
+
+    from .training.train import restat as run_restat
+
+    cap_threads()
+    stats = run_restat(run, store)
+    typer.echo(f"{run}: statistics recomputed ({', '.join(sorted(stats))})")
+
+
+@app.command()
+@friendly
 def corrections(
     run: str = typer.Argument(..., metavar="RUN", help="Run folder (its best checkpoint) or checkpoint file."),
     store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),

@@ -13,9 +13,21 @@ SSM store (one Zarr group)::
     stdev             (K,) float64    mm along each mode
     registration_rmse (n,) float64    template -> member surface RMSE, mm
     attrs: level, members, landmarks, frame, notes
+
+A shape model depends only on its key (atlas, import and SSM params), never on the
+subjects, so stores built on one machine can share them: with ``XSPINE_ATLAS_CACHE`` set
+to a folder, a level's model is taken from ``ssm-<key>.npz`` there when present (and put
+there when built), instead of generating and registering the atlas again (about 20 s per
+level at the tiny recipe, minutes at the cohort's). The file holds arrays only (read with
+``allow_pickle=False``); one that cannot be read is rebuilt over.
 """
 
 from __future__ import annotations
+
+import json
+import os
+import zipfile
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -86,16 +98,53 @@ def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
         plan.units.append(u)
 
 
+CACHE_ENV = "XSPINE_ATLAS_CACHE"
+
+
+def _cache_file(key: str) -> Path | None:
+    folder = os.environ.get(CACHE_ENV)
+    return Path(folder) / f"ssm-{key}.npz" if folder else None
+
+
+def _from_cache(level: str, key: str) -> tuple[ShapeModel, list[str]] | None:
+    path = _cache_file(key)
+    if path is None or not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta = json.loads(str(z["meta"]))
+        return ShapeModel.from_arrays(level, list(meta["members"]), arrays), list(meta["notes"])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None  # damaged: built again and written over
+
+
+def _to_cache(key: str, model: ShapeModel, notes: list[str]) -> None:
+    path = _cache_file(key)
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    meta = json.dumps({"members": list(model.members), "notes": list(notes)})
+    np.savez(tmp, meta=np.array(meta), **model.to_arrays())
+    os.replace(tmp, path)  # atomic: a reader sees the whole file or none
+
+
 def run(level: str, params: SsmParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
-    members, notes = atlas.members_for(params, inputs)
-    if len(members) < params.min_members:
-        why = f"{len(members)} usable atlas member(s) for {level}, need {params.min_members}"
-        raise InputError(
-            why + (f" ({'; '.join(notes)})" if notes else ""),
-            subject=f"atlas {level}",
-            file=None if params.is_phantom else params.atlas,
-        )
-    model = build_ssm(level, members, params.template_spacing_mm, params.variance_kept)
+    cached = _from_cache(level, key)
+    if cached is not None:
+        model, notes = cached
+    else:
+        members, notes = atlas.members_for(params, inputs)
+        if len(members) < params.min_members:
+            why = f"{len(members)} usable atlas member(s) for {level}, need {params.min_members}"
+            raise InputError(
+                why + (f" ({'; '.join(notes)})" if notes else ""),
+                subject=f"atlas {level}",
+                file=None if params.is_phantom else params.atlas,
+            )
+        model = build_ssm(level, members, params.template_spacing_mm, params.variance_kept)
+        _to_cache(key, model, notes)
     frame = (
         "vertebra frame: x right, y anterior, z superior, mm"
         if params.is_phantom

@@ -391,3 +391,43 @@ def loss_figure(log):
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def restat(run_dir: str | Path, store_root: str | Path | None = None) -> dict:
+    """Recompute a run's train statistics (the kind's ``train_stats``) from its store's train split
+    and write them into its checkpoints and ``stats.json``; the weights stay as they are. For runs
+    trained before a statistic existed (the landmark policy's level prior). Refused unless the
+    store's train split is the one the run was trained on (the same dataset digest). Returns the
+    new statistics as a dict."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    run = Path(run_dir)
+    try:
+        recorded = json.loads((run / "config.json").read_text())
+    except (OSError, ValueError) as e:
+        raise NotFoundError(f"{run / 'config.json'}: not a readable run config ({e})") from None
+    cfg = RunConfig.from_dict({k: recorded[k] for k in ("name", "model", "train", "augment") if k in recorded})
+    store = Store(store_root or recorded["store"])
+    expert_eps = Episodes(store, split="train")
+    ids = None
+    if cfg.train.subjects < 1.0:
+        train_eps = Episodes(store, split="train", corrections=list(cfg.train.corrections))
+        ids = subject_share(train_eps, cfg.train.subjects, cfg.train.seed)
+        expert_eps.ids = [i for i in ids if i in expert_eps.rows]
+    digest = dataset_digest(store, "train", cfg.train.corrections, ids)
+    if digest != recorded.get("dataset_digest"):
+        raise checkpoint.CheckpointError(
+            f"{run}: trained on dataset {str(recorded.get('dataset_digest', '?'))[:12]}, the store's train split "
+            f"is {digest[:12]}; its statistics cannot be recomputed from this store"
+        )
+    stats = kind_module(cfg.model.kind).train_stats(expert_eps, cfg)
+    for path in sorted((run / "checkpoints").glob("*.safetensors")):
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+        meta["stats"] = json.dumps(stats.to_dict())
+        tmp = path.with_name(path.name + ".tmp")
+        save_file(load_file(str(path)), str(tmp), metadata=meta)
+        tmp.replace(path)
+    (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
+    return stats.to_dict()

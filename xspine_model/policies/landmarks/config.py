@@ -44,7 +44,16 @@ class Config:
         from all views (means 1.26 / 1.72 against 1.20 / 1.78): level within the noise, so the
         default stays (it was first chosen on test-split figures, which are no longer used).
     probe_mm : while no view sees the tip, the policy advances along its own shaft (a start
-        points into the patient), by half a navigation step at a time, up to this far."""
+        points into the patient), by half a navigation step at a time, up to this far.
+    prior_widen : the level check. Every view frames its level alike (a crop round the treated
+        vertebra, a full view round the C-arm's isocentre), so the train frames put the entry and
+        target in a narrow band of each view (``Stats.prior``: in a crop the sd is 3-9 px of 128,
+        while a neighbouring level's pedicle lies ~40 px away). The detector's heatmap logits of
+        those two landmarks get the log of that Gaussian, its sd widened this many times, before
+        the read-out: of two look-alike pedicles the one at this level wins. 0 turns it off; runs
+        whose statistics have no prior (trained before it existed, see ``xspine-model restat``)
+        read out as before. One prior per side, since the AP views tell the pedicles apart. The
+        widening was chosen on the val split (``docs/results.md``)."""
 
     kind: str = "landmarks"
     views: tuple = VIEW_NAMES
@@ -64,6 +73,7 @@ class Config:
     reject_px: float = 3.0
     anatomy_from_crops: bool = True
     probe_mm: float = 40.0
+    prior_widen: float = 3.0
     action_dim: int = ACTION_DIM
 
     def __post_init__(self):
@@ -84,7 +94,7 @@ class Config:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
             object.__setattr__(self, name, float(v))
-        for name in ("ce_weight", "vis_weight"):
+        for name in ("ce_weight", "vis_weight", "prior_widen"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"Expected a non-negative number for model {name}. Got {v!r} instead.")
@@ -114,7 +124,10 @@ class Stats:
     """image_mean, image_std : of -ln(I/I0) over train frames (the detector's input scale);
     step_mm, step_rad, insert_mm : the largest translation (navigation), rotation
     (orientation) and insertion step of the train episodes;
-    phase_steps : the longest navigation, orientation and insertion of them (moves)."""
+    phase_steps : the longest navigation, orientation and insertion of them (moves);
+    prior : where train frames put the entry and target in each view, per side, {"left" |
+        "right": {view: {landmark: [mean u, mean v, sd u, sd v]}}} in pixels (the level check,
+        ``Config.prior_widen``); None for runs trained before it existed."""
 
     image_mean: float
     image_std: float
@@ -122,9 +135,13 @@ class Stats:
     step_rad: float
     insert_mm: float
     phase_steps: tuple
+    prior: dict | None = None
 
     def to_dict(self) -> dict:
-        return {**self.__dict__, "phase_steps": list(self.phase_steps)}
+        d = {**self.__dict__, "phase_steps": list(self.phase_steps)}
+        if d["prior"] is None:
+            del d["prior"]  # added later: older statistics read back unchanged
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> Stats:
@@ -135,14 +152,15 @@ class Stats:
             float(d["step_rad"]),
             float(d["insert_mm"]),
             tuple(int(x) for x in d["phase_steps"]),
+            d.get("prior"),
         )
 
     def normalise_images(self, x: np.ndarray) -> np.ndarray:
         return ((x - self.image_mean) / self.image_std).astype(np.float32)
 
 
-def train_stats(eps: Episodes, cfg, frames: int = 64) -> Stats:
-    """Image statistics and per-phase step bounds of the train episodes."""
+def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256) -> Stats:
+    """Image statistics, per-phase step bounds and the landmark prior of the train episodes."""
     if not len(eps):
         raise InputError(
             "the train split has no episodes (build episodes and splits first, or change [splits])",
@@ -166,5 +184,38 @@ def train_stats(eps: Episodes, cfg, frames: int = 64) -> Stats:
         px.append(ep.images_at(int(rng.integers(ep.steps)))[sel].ravel()[::7])
     px = np.concatenate(px)
     return Stats(
-        float(px.mean()), float(max(px.std(), 1e-3)), step_mm, step_rad, insert_mm, tuple(int(n) for n in longest)
+        float(px.mean()),
+        float(max(px.std(), 1e-3)),
+        step_mm,
+        step_rad,
+        insert_mm,
+        tuple(int(n) for n in longest),
+        landmark_prior(eps, cfg.model.views, cfg.model.shaft_mm, prior_frames, cfg.train.seed),
     )
+
+
+SIDES = ("left", "right")  # the action's side flag: 0, 1
+
+
+def landmark_prior(eps: Episodes, views, shaft_mm: float, frames: int, seed: int) -> dict:
+    """{side: {view: {"entry" | "target": [mean u, mean v, sd u, sd v]}}} (pixels, sd at least 1)
+    of the entry and target where they are visible, over ``frames`` seeded random frames of
+    ``eps`` (``Stats.prior``)."""
+    rng = np.random.default_rng([seed, 1])
+    seen: dict = {}
+    for _ in range(frames):
+        ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
+        side = SIDES[int(ep.actions[0, 10])]
+        uv, vis = ep.landmarks(int(rng.integers(ep.steps)), shaft_mm)
+        for v in views:
+            i = ep.views.index(v)
+            for k in (ENTRY, TARGET):
+                if vis[i, k]:
+                    seen.setdefault((side, v, k), []).append(uv[i, k])
+    out: dict = {}
+    for (side, v, k), pts in sorted(seen.items()):
+        if len(pts) >= 2:
+            a = np.asarray(pts, float)
+            mean, sd = a.mean(0).tolist(), np.maximum(a.std(0), 1.0).tolist()
+            out.setdefault(side, {}).setdefault(v, {})[LANDMARKS[k]] = [*mean, *sd]
+    return out

@@ -85,6 +85,25 @@ def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:
     return torch.stack([(p.sum(-2) * u).sum(-1), (p.sum(-1) * v).sum(-1)], dim=-1)
 
 
+def log_prior(prior: dict, views, k: int, h: int, w: int, stride: int, widen: float) -> torch.Tensor:
+    """(V, k, h, w) log of the Gaussian prior of each landmark's position (``Stats.prior``:
+    {view: {landmark: [mean u, mean v, sd u, sd v]}} in pixels), its sd times ``widen``, on the
+    cells of a stride-``stride`` map; 0 where a view or landmark has no prior."""
+    from xspine_data.dataset import LANDMARKS
+
+    out = torch.zeros(len(views), k, h, w, dtype=torch.float64)
+    u = torch.arange(w, dtype=torch.float64) * stride + (stride - 1) / 2
+    v = torch.arange(h, dtype=torch.float64) * stride + (stride - 1) / 2
+    for i, view in enumerate(views):
+        for j, mark in enumerate(LANDMARKS[:k]):
+            if mark in prior.get(view, {}):
+                mu_u, mu_v, sd_u, sd_v = prior[view][mark]
+                out[i, j] = -0.5 * (
+                    ((u[None] - mu_u) / (widen * sd_u)) ** 2 + ((v[:, None] - mu_v) / (widen * sd_v)) ** 2
+                )
+    return out
+
+
 def gaussian_targets(uv: torch.Tensor, h: int, w: int, stride: int, sigma: float) -> torch.Tensor:
     """(..., 2) pixels -> (..., h, w) normalised Gaussian heatmaps (sigma in cells)."""
     cu = (uv[..., 0] - (stride - 1) / 2) / stride

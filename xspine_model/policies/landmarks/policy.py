@@ -10,9 +10,9 @@ from torch.nn import functional as F
 
 from xspine_data.geometry.triangulate import DegenerateViews, baseline_deg, triangulate
 
-from .config import ENTRY, TARGET, Config, K, Stats
+from .config import ENTRY, SIDES, TARGET, Config, K, Stats
 from .controller import Controller, Sighting
-from .detector import Detector, gaussian_targets, soft_argmax
+from .detector import Detector, gaussian_targets, log_prior, soft_argmax
 
 
 class LandmarkPolicy(nn.Module):
@@ -25,6 +25,7 @@ class LandmarkPolicy(nn.Module):
         self.loss_parts = ("px", "ce", "vis")
         self.detector = Detector(cfg)
         self.controller: Controller | None = None
+        self._prior: dict = {}  # side -> (V, K, h, w) log prior, built at the first detect
 
     def heatmaps(self, images: torch.Tensor, side: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """images (B, V, H, W) normalised, side (B,) -> logits (B, V, K, h, w), visibility logits (B, V, K)."""
@@ -64,14 +65,22 @@ class LandmarkPolicy(nn.Module):
 
     @torch.no_grad()
     def detect(self, images: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
-        """images (V, H, W) -ln(I/I0) -> (V, K, 2) pixels and (V, K) visibility probabilities."""
+        """images (V, H, W) -ln(I/I0) -> (V, K, 2) pixels and (V, K) visibility probabilities;
+        the entry's and target's heatmaps weighed by the level prior (``Config.prior_widen``)."""
         self.eval()
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(images))[None].to(device)
         heat, vis = self.heatmaps(x, torch.tensor([side], device=device))
-        return soft_argmax(heat, self.cfg.stride)[0].double().cpu().numpy(), torch.sigmoid(vis)[
-            0
-        ].double().cpu().numpy()
+        heat = heat[0].double().cpu()
+        prior = (self.stats.prior or {}).get(SIDES[int(side)]) if self.cfg.prior_widen > 0 else None
+        if prior:
+            key = (int(side), heat.shape)
+            if key not in self._prior:
+                self._prior[key] = log_prior(
+                    prior, self.views, K, *heat.shape[-2:], self.cfg.stride, self.cfg.prior_widen
+                )
+            heat = heat + self._prior[key]
+        return soft_argmax(heat, self.cfg.stride).numpy(), torch.sigmoid(vis)[0].double().cpu().numpy()
 
     def locate(self, obs) -> list[Sighting]:
         """Per landmark, where the views put it (``Sighting``): triangulated from the views that see
