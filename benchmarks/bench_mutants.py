@@ -133,6 +133,13 @@ MUTATIONS = [
         "tests/test_landmarks.py::test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray",
     ),
     (
+        "phantom: the body's shell as thick as the posterior elements'",
+        "xspine_data/anatomy/phantom.py",
+        "np.where(in_body, v.body_cortex, v.cortex)",
+        "v.cortex",
+        "tests/test_phantom_anatomy.py::test_the_vertebral_body_has_a_thin_shell",
+    ),
+    (
         "phantom: no ribs",
         "xspine_data/anatomy/phantom.py",
         "    _ribs(axes_1d, verts, torso, hu, best, rng)\n",

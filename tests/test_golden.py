@@ -19,8 +19,8 @@ from xspine_data.stages import import_ct
 from xspine_data.store.hashing import DigestCache
 
 PINNED_KEYS = {
-    "tiny-01": "3828cff65bee34ecbf82aeaddd8d4aba229decd146409ffc59fa0ff63352facd",
-    "tiny-02": "094aa9fc077ef147538143277f5db8dd99949347018aca042b144a2011d20072",
+    "tiny-01": "490b896a18b41a16a478657d92beebea63d55c0bae21e04c1a50d55e585ac9ec",
+    "tiny-02": "d215010655ae8398543df5f641b5cff7965b75842b71a20e19f873ea2002a230",
 }
 
 
@@ -41,9 +41,9 @@ def test_tiny_ssm_and_plan_keys_are_pinned():
 
     p = load_pipeline(TINY_PIPELINE)
     key = ssm.key_for(p.ssm, atlas.inputs_for(p.ssm, p.import_, "L1", DigestCache()))
-    assert key == "b2860c90c252a545922b5e0884977ca3c0ce408a6edc83acb69487783bf47879"
+    assert key == "06b3fb798cdf0f3c71877841e897e171e26cd2283b93494744937a30028078cc"
     inputs = {"subject": "tiny-01", "level": "L1", "import": PINNED_KEYS["tiny-01"], "ssm": key}
-    assert plan.key_for(p.plan, inputs) == "ddce153dd8420de006cbc81281b7002e4f43f67e7ddb3d90754db9e74b23056e"
+    assert plan.key_for(p.plan, inputs) == "d8d7550ef6c70bdd68dd884cf882db7881baf8dfb3a225d63621d2a18b0fa150"
 
 
 def test_phantom_output_is_pinned():
@@ -52,13 +52,13 @@ def test_phantom_output_is_pinned():
     print(ph.ct.shape, dict(zip(*np.unique(ph.labels, return_counts=True))), ph.ct.mean())
     Voxel counts get 0.5 % slack so that last-bit float differences between CPUs do not fail it.
     """
-    assert PHANTOM_VERSION == "2"
+    assert PHANTOM_VERSION == "3"
     ph = make_phantom(PhantomSpec.from_uri("phantom:seed=11,levels=L1-L2,inplane=1.2"))
-    assert ph.ct.shape == (286, 215, 108)
+    assert ph.ct.shape == (272, 202, 107)
     counts = dict(zip(*np.unique(ph.labels, return_counts=True)))
-    for label, n in {30: 12106, 31: 10482, 79: 7178}.items():
+    for label, n in {30: 11824, 31: 10656, 79: 7072}.items():
         assert counts[label] == pytest.approx(n, rel=0.005), label
-    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-346.098, abs=0.5)
+    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-341.144, abs=0.5)
 
 
 def test_tiny_episode_key_is_pinned():
@@ -68,10 +68,10 @@ def test_tiny_episode_key_is_pinned():
     p = load_pipeline(TINY_PIPELINE)
     inputs = {
         "trajectory": "tiny-01/L1/left",
-        "plan": "ddce153dd8420de006cbc81281b7002e4f43f67e7ddb3d90754db9e74b23056e",
+        "plan": "d8d7550ef6c70bdd68dd884cf882db7881baf8dfb3a225d63621d2a18b0fa150",
         "import": PINNED_KEYS["tiny-01"],
         "repeat": 0,
     }
     assert (
-        episodes.key_for(p.episode_stage, inputs) == "1556151ca1010bc907b4389fda8ee0ac39f864bdff6aabc870face55e1d70c2f"
+        episodes.key_for(p.episode_stage, inputs) == "41c4cbedccc23434466089bf95697785fbf63851a2ac615fad188833d4e484c5"
     )

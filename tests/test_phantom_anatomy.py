@@ -119,6 +119,45 @@ def test_cancellous_bone_is_textured_and_anisotropic():
     assert corr(2) > corr(0) + 0.1 and corr(2) > corr(1) + 0.1
 
 
+def _body_wall(ph, level):
+    """(width at half maximum mm, peak over the marrow HU) of the body's wall along 9 rays from
+    the body centre through its anterior half, at mid-height, sampled every 0.1 mm."""
+    from scipy import ndimage
+
+    col = ph.truth["column"][level]
+    c, ax = np.array(col["centre"]), np.array(col["axes"])
+    inv = np.linalg.inv(ph.affine)
+    s = np.arange(0.0, 40.0, 0.1)
+    out = []
+    for angle in np.deg2rad(np.arange(-60, 61, 15)):
+        pts = c + s[:, None] * (np.cos(angle) * ax[:, 1] + np.sin(angle) * ax[:, 0])
+        prof = ndimage.map_coordinates(ph.ct.astype(float), (np.c_[pts, np.ones(len(s))] @ inv.T)[:, :3].T, order=1)
+        marrow, k = np.median(prof[: len(s) * 3 // 10]), int(np.argmax(prof))
+        above = prof >= marrow + (prof[k] - marrow) / 2
+        a, b = k, k
+        while a > 0 and above[a - 1]:
+            a -= 1
+        while b < len(s) - 1 and above[b + 1]:
+            b += 1
+        out.append((s[b] - s[a] + 0.1, prof[k] - marrow))
+    return np.array(out)
+
+
+def test_the_vertebral_body_has_a_thin_shell():
+    """At 0.5 mm, the body's cortical shell (0.2-0.6 mm, ``BODY_CORTEX_MM``) is thinner than a
+    clinical voxel: across its anterior half the wall is under 0.85 mm wide at half maximum and
+    stands under 600 HU above the marrow (a posterior elements' 0.9-1.4 mm cortex there would
+    measure ~1-1.1 mm and ~700-780 HU), in a normal and an osteoporotic subject."""
+    kinds = set()
+    for seed in (5, 6):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=("L2",), inplane_mm=0.5, slice_mm=0.5, fov_mm=110.0))
+        kinds.add(ph.truth["subject"]["osteoporotic"])
+        wall = _body_wall(ph, "L2")
+        assert wall[:, 0].mean() < 0.85 and wall[:, 1].mean() < 600, (seed, wall.mean(axis=0))
+        assert wall[:, 1].min() > 150  # a shell all the same
+    assert kinds == {True, False}
+
+
 def test_osteoporotic_subjects_and_cement_come_at_their_rates():
     """Over 40 coarse subjects: about OSTEOPOROSIS_RATE of them have a cancellous core below
     127 HU (measured in the CT), the others above; cemented neighbouring levels come at about

@@ -37,7 +37,7 @@ from .morphometry import morphometry, processes
 
 #: Version of the generator's output: bump it whenever the same spec would give
 #: different arrays, so that cached phantom imports are rebuilt.
-PHANTOM_VERSION = "2"
+PHANTOM_VERSION = "3"
 
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
@@ -206,7 +206,7 @@ class _Vertebra:
     theta: float  # transverse (medial) angle, rad
     beta: float  # sagittal (caudal) angle, rad
     fracture: Fracture | None
-    cortex: float
+    cortex: float  # cortical shell of the posterior elements (pedicles, laminae, processes), mm
     hu_cancellous: float
     hu_cortical: float
     shape: str = ""  # the procedure level whose morphometry shapes it (its own level within T1-L5)
@@ -215,6 +215,7 @@ class _Vertebra:
     osteophytes: tuple = ()  # ((rim angle rad, +1 superior / -1 inferior endplate, length mm), ...)
     cement: bool = False  # a previously treated level: a cement cast in its body
     osteoporotic: bool = False  # the subject's bone: low cancellous HU, thin cortex
+    body_cortex: float = 0.45  # the body's shell, mm: a fraction of the posterior elements'
 
     def __post_init__(self):
         self.shape = self.shape or self.level
@@ -463,6 +464,10 @@ FACET_HYPERTROPHY_RATE = {"T": 0.1, "L": 0.25}
 CEMENT_RATE = 0.15
 #: Share of osteoporotic subjects (cancellous bone 50-115 HU, others 140-260): the patients vertebroplasty treats.
 OSTEOPOROSIS_RATE = 0.4
+#: The vertebral body's cortical shell, mm: a few tenths of a millimetre (micro-CT of thoracic
+#: and lumbar bodies measures 0.2-0.6 mm, thinner in osteoporosis), far thinner than a clinical
+#: CT voxel, so it is painted by its share of each voxel (docs/phantoms.md).
+BODY_CORTEX_MM = {"normal": (0.3, 0.6), "osteoporotic": (0.2, 0.4)}
 
 
 def column_levels(levels: tuple[str, ...], context: int = CONTEXT_LEVELS) -> tuple[list[str], list[str]]:
@@ -484,6 +489,7 @@ def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra
     osteoporotic = rng.random() < OSTEOPOROSIS_RATE
     hu_canc = rng.uniform(50.0, 115.0) if osteoporotic else rng.uniform(140.0, 260.0)
     hu_cort = rng.uniform(750.0, 1050.0) if osteoporotic else rng.uniform(950.0, 1300.0)
+    body_cortex = rng.uniform(*BODY_CORTEX_MM["osteoporotic" if osteoporotic else "normal"])
     fractures = {f.level: f for f in spec.fractures}
     above, below = column_levels(spec.levels)
     cemented = None
@@ -530,6 +536,7 @@ def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra
                 osteophytes=spurs,
                 cement=lv == cemented,
                 osteoporotic=osteoporotic,
+                body_cortex=float(body_cortex),
             )
         )
     # discs, some thinned by degeneration; stacked from the caudal end upwards along each body's superior axis
@@ -659,18 +666,26 @@ def _trabecular_field(shape, spacing, rng) -> np.ndarray:
 
 
 def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness) -> np.ndarray:
-    """HU of the vertebra's voxels in its box: textured cancellous core, a cortex whose
-    thickness varies (half to one and a half times the vertebra's), denser endplates, cement."""
-    cortex = v.cortex * (0.5 + thickness)
-    hu = np.where(d < -cortex, v.hu_cancellous * (1.0 + TRABECULAR_SPREAD * trabecular), v.hu_cortical)
+    """HU of the vertebra's voxels in its box: textured cancellous core; a cortical shell whose
+    thickness varies (half to one and a half times the subject's), thin round the body and
+    thicker on the posterior elements, each voxel taking the shell's share of its width along
+    the surface normal (partial volume: the body's shell is thinner than a voxel); denser
+    endplates; cement."""
+    marrow = v.hu_cancellous * (1.0 + TRABECULAR_SPREAD * trabecular)
+    hu = marrow.astype(np.float32)
     inside = np.nonzero(d < 0)
     if len(inside[0]):
         world = np.stack([axes_1d[i][sl[i].start + inside[i]] for i in range(3)], axis=-1).astype(np.float32)
         q = v.to_local(world)
         in_body = v.body_sdf(q) < 0
+        di = d[inside]
+        shell = np.where(in_body, v.body_cortex, v.cortex) * (0.5 + thickness[inside])
+        h = float(min(axes_1d[0][1] - axes_1d[0][0], axes_1d[1][1] - axes_1d[1][0]))  # in-plane voxel, mm
+        lo, hi = di - h / 2, np.minimum(di + h / 2, 0.0)  # the voxel's bone part along the normal
+        share = np.clip(hi - np.maximum(lo, -shell), 0.0, None) / np.maximum(hi - lo, 1e-6)
+        vals = marrow[inside] + share * (v.hu_cortical - marrow[inside])
         half = v.body_height(q[:, 0], q[:, 1]) / 2
-        endplate = in_body & (np.abs(q[:, 2]) > half - 1.5) & (d[inside] < -cortex[inside])
-        vals = hu[inside]
+        endplate = in_body & (np.abs(q[:, 2]) > half - 1.5) & (share < 0.5)
         vals = np.where(endplate, 0.5 * (vals + v.hu_cortical), vals)
         if v.cement:
             # a cast in the anterior two thirds of the body, its surface roughened by the texture
