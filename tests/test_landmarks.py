@@ -256,6 +256,49 @@ def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray(tiny_st
         assert np.sign(c.tip[0]) == np.sign(x) and 40.0 < abs(c.tip[0]) < 60.0, (side, c.tip)  # at the AP field's edge
 
 
+def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe(tiny_store):
+    """The motion check, hand-built: a tip triangulated at the same point every step while the policy
+    drives it (a false positive on a fixed structure) is dropped after a few steps, the policy probes
+    along its shaft as when no view sees the tip, and that detection stays ignored; a tip that moves
+    as commanded is never dropped."""
+    from xspine_model.policies.landmarks import ENTRY, TARGET, TIP, Controller, Sighting
+    from xspine_model.policies.landmarks.config import Config, Stats
+    from xspine_model.policies.landmarks.controller import GHOST_STEPS
+
+    ap, lat, crop = _views()
+    P = np.stack([ap.P, lat.P])
+    cfg = Config(width=4)
+    stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
+
+    class Obs:
+        projections, views, side, images = P, ("ap", "lat"), 0, np.zeros((2, ap.height, ap.width))
+
+    entry, target = np.array([5.0, -10.0, 0.0]), np.array([5.0, 20.0, 0.0])
+
+    def seen(tip):
+        out = [Sighting(None, [], np.full((2, 2), np.nan)) for _ in range(4)]
+        for k, x in ((ENTRY, entry), (TARGET, target)):
+            out[k] = Sighting(triangulate(P, project(P, x)), [0, 1], project(P, x))
+        out[TIP] = Sighting(triangulate(P, project(P, tip)), [0, 1], project(P, tip))
+        return out
+
+    ghost = entry + np.array([20.0, -25.0, 5.0])  # 33 mm from the entry: navigation drives hard
+    c = Controller(cfg, stats, Obs)
+    actions = [c.step(seen(ghost)) for _ in range(GHOST_STEPS + 3)]
+    assert c.ghost is not None and c.tip is None
+    assert actions[-1][2] == pytest.approx(0.5 * stats.step_mm) and not actions[-1][[0, 1, 3, 4, 5, 6]].any()
+    assert c.step(seen(ghost))[2] == pytest.approx(0.5 * stats.step_mm)  # still ignored: probing
+    # the real tip coming into view elsewhere is taken up again
+    c.step(seen(entry + np.array([0.0, -30.0, 0.0])))
+    assert c.tip is not None and np.linalg.norm(c.tip - (entry + np.array([0.0, -30.0, 0.0]))) < 1e-6
+    # a tip that follows the commands: never dropped, and it reaches the entry
+    c, tip = Controller(cfg, stats, Obs), ghost.copy()
+    for _ in range(40):
+        a = c.step(seen(tip))
+        tip = tip + c.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]]))
+    assert c.ghost is None and np.linalg.norm(tip - entry) < 1.0
+
+
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     """Scrambling the plan and the pose fields handed to the rollout changes nothing it does."""
     from xspine_data.episode_scene import Target

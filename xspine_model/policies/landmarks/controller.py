@@ -25,6 +25,10 @@ class Sighting:
     uv: np.ndarray
 
 
+GHOST_STEPS = 4  # the motion check's window, steps
+GHOST_MM = 2.0  # and the commanded tip motion it needs, mm
+
+
 class Controller:
     """The closed-loop law of one rollout: state estimates and the phase logic."""
 
@@ -42,15 +46,54 @@ class Controller:
         self.last = np.zeros(ACTION_DIM)
         self.direction_measured = False
         self.probed = 0.0  # mm advanced along the shaft while no view saw the tip
+        self.trail: list = []  # per step: (triangulated tip or None, the tip's commanded world move into it)
+        self.ghost: np.ndarray | None = None  # (V, 2) pixels of a tip detection that ignored the commands
 
     # estimates
     def _point(self, k: int) -> np.ndarray | None:
         total, weight = self.static[k]
         return total / weight if weight > 0 else None
 
+    def _at_ghost(self, sighting: Sighting) -> bool:
+        """Whether a tip sighting sits where a detection that ignored the commands sat (3 px)."""
+        if self.ghost is None:
+            return False
+        near = [
+            np.linalg.norm(sighting.uv[v] - self.ghost[v]) < 3.0
+            for v in sighting.views
+            if np.isfinite(self.ghost[v]).all()
+        ]
+        return bool(near) and all(near)
+
+    def _follows_commands(self, tip_tri, a: np.ndarray) -> bool:
+        """The motion check: over the last ``GHOST_STEPS`` steps the triangulated tip must move by at
+        least a quarter of what the policy commanded it to (when that exceeds ``GHOST_MM``). A
+        detection that stays put while the cannula is driven is not the cannula (a false positive
+        on some fixed structure, which the views can agree on), as a robot knows what it commanded."""
+        move = self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else np.zeros(3)
+        self.trail.append((None if tip_tri is None else tip_tri.point, move))
+        del self.trail[: -GHOST_STEPS - 1]
+        if tip_tri is None or len(self.trail) <= GHOST_STEPS:
+            return True
+        then = self.trail[-1 - GHOST_STEPS][0]
+        if then is None:
+            return True
+        commanded = float(np.linalg.norm(sum(m for _, m in self.trail[-GHOST_STEPS:])))
+        return commanded <= GHOST_MM or float(np.linalg.norm(tip_tri.point - then)) >= 0.25 * commanded
+
     def _update(self, seen: list) -> tuple[float, bool]:
         """Fold this step's sightings into the estimates; returns (the worst residual used, mm;
         whether the tip was triangulated this step)."""
+        if seen[TIP].views and self._at_ghost(seen[TIP]):  # the detection that ignored the commands
+            seen = list(seen)
+            seen[TIP] = Sighting(None, [], seen[TIP].uv)
+        if not self._follows_commands(seen[TIP].tri, self.last):
+            self.ghost = np.full_like(seen[TIP].uv, np.nan)
+            self.ghost[seen[TIP].views] = seen[TIP].uv[seen[TIP].views]
+            self.tip, self.probed, self.trail = None, 0.0, []  # lost: probe along the shaft as at a start
+            self.phase, self.in_phase = "navigation", 0
+            seen = list(seen)
+            seen[TIP] = Sighting(None, [], seen[TIP].uv)
         worst = 0.0
         for k in (ENTRY, TARGET):
             tri = seen[k].tri
