@@ -460,6 +460,18 @@ def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
     assert set(zip(lm["subject"], lm["level"])) <= set(zip(train["subject"], train["level"].astype(str)))
 
 
+def test_diagnose_baseline_is_the_phase_mean():
+    """Hand-built episodes: the baseline predicts each phase's own mean action, not the global one."""
+    from types import SimpleNamespace
+
+    from xspine_model.evaluation.diagnose import phase_means
+
+    one = SimpleNamespace(actions=np.array([[1.0, 0.0], [3.0, 0.0], [0.0, 4.0]]), phase=np.array([0, 0, 1]))
+    two = SimpleNamespace(actions=np.array([[0.0, 2.0], [0.0, 0.0], [5.0, 5.0]]), phase=np.array([1, 2, 2]))
+    eps = SimpleNamespace(ids=["a", "b"], open={"a": one, "b": two}.__getitem__)
+    assert np.allclose(phase_means(eps), [[2.0, 0.0], [0.0, 3.0], [2.5, 2.5]])
+
+
 def test_landmark_configs_are_checked():
     from xspine_data.errors import ConfigError
     from xspine_model.config import RunConfig, load_config

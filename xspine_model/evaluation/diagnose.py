@@ -7,9 +7,10 @@ store, diagnoses its frames alone):
 - **actions** (any kind): the policy's first action for the frame (a fresh
   rollout state: stateful policies such as the landmark policy answer as at
   their first step) against the stored expert action, as the mean absolute
-  error per action dimension and phase, beside the predict-the-mean
-  baseline (the train split's mean action). Error at or above the
-  baseline means that dimension was not learnt. ``actions.parquet``,
+  error per action dimension and phase, beside the predict-the-phase's-mean
+  baseline (the train split's mean action in that frame's phase). Error at
+  or above the baseline means that dimension was not learnt beyond knowing
+  the phase. ``actions.parquet``,
   ``actions.png``.
 - **landmarks** (kind ``landmarks``): pixel error per landmark and view
   where the landmark is visible, the share of views whose visibility was
@@ -54,7 +55,7 @@ def diagnose(
         raise InputError(
             f"diagnose needs episodes in the train split and in {split!r}", file=train.store.table_path("episodes")
         )
-    mean = np.concatenate([train.open(i).actions for i in train.ids]).mean(axis=0)
+    mean = phase_means(train)
     action_rows, mark_rows = [], []
     for name, eps in [("train", train)] + ([(split, held)] if split != "train" else []):
         for eid, t in _frames(eps, frames, seed):
@@ -75,7 +76,7 @@ def diagnose(
                         "phase": phase,
                         "dim": dim,
                         "error": abs(a[d] - truth[d]),
-                        "baseline": abs(mean[d] - truth[d]),
+                        "baseline": abs(mean[int(ep.phase[t])][d] - truth[d]),
                     }
                 )
             if policy.cfg.kind == "landmarks":
@@ -89,6 +90,14 @@ def diagnose(
         df.to_parquet(folder / f"{key}.parquet", index=False)
     _plot(tables, folder)
     return tables
+
+
+def phase_means(eps: Episodes) -> np.ndarray:
+    """(phases, action dim) the mean stored action of each phase over ``eps`` (the baseline; a
+    phase no episode has gets the overall mean)."""
+    actions, phases = zip(*((ep.actions, ep.phase) for ep in map(eps.open, eps.ids)))
+    a, ph = np.concatenate(actions), np.concatenate(phases)
+    return np.stack([a[ph == k].mean(axis=0) if (ph == k).any() else a.mean(axis=0) for k in range(len(PHASES))])
 
 
 def _landmark_rows(policy, ep, t: int, sel: list[int], obs: Observation, split: str) -> list[dict]:
@@ -149,7 +158,7 @@ def _plot(tables: dict[str, pd.DataFrame], folder: Path) -> None:
         g = df[df["split"] == name].groupby("dim", sort=False)[["error", "baseline"]].mean()
         x = np.arange(len(g))
         ax.bar(x - 0.2, g["error"], 0.4, label="policy")
-        ax.bar(x + 0.2, g["baseline"], 0.4, label="predict the mean")
+        ax.bar(x + 0.2, g["baseline"], 0.4, label="predict the phase's mean")
         ax.set_xticks(x, g.index, rotation=45)
         ax.set_title(f"open-loop |error|, {name}")
         ax.legend()
