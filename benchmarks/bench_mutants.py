@@ -140,6 +140,27 @@ MUTATIONS = [
         "tests/test_phantom_anatomy.py::test_the_vertebral_body_has_a_thin_shell",
     ),
     (
+        "landmark controller: no motion check",
+        "xspine_model/policies/landmarks/controller.py",
+        '        if self.phase != "navigation" or tip_tri is None or len(self.trail) <= GHOST_STEPS:\n',
+        "        if True:\n",
+        "tests/test_landmarks.py::test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe",
+    ),
+    (
+        "landmark controller: the motion check in every phase",
+        "xspine_model/policies/landmarks/controller.py",
+        '        if self.phase != "navigation" or tip_tri is None or len(self.trail) <= GHOST_STEPS:\n',
+        "        if tip_tri is None or len(self.trail) <= GHOST_STEPS:\n",
+        "tests/test_landmarks.py::test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe",
+    ),
+    (
+        "landmark read-out: no level prior",
+        "xspine_model/policies/landmarks/policy.py",
+        "            heat = heat + self._prior[key]\n",
+        "",
+        "tests/test_landmarks.py::test_the_level_prior_picks_the_pedicle_of_the_framed_level",
+    ),
+    (
         "phantom: no ribs",
         "xspine_data/anatomy/phantom.py",
         "    _ribs(axes_1d, verts, torso, hu, best, rng)\n",

@@ -92,6 +92,17 @@ def test_the_level_prior_picks_the_pedicle_of_the_framed_level():
     # the peaks' log odds: (40 px / 12 px)^2 / 2 = 5.6 -> 99.6 % on the framed level's pedicle
     assert abs(float(picked[1]) - 41.5) < 0.5 and abs(float(picked[0]) - 65.5) < 1e-6
     assert torch.all(log_prior({}, ("ap-crop",), 4, h, w, 4, 3.0) == 0)
+    # the policy's read-out uses its side's prior: the left side's here, none for the right
+    from xspine_model.policies.landmarks import Config, LandmarkPolicy, Stats
+
+    stats = Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior={"left": prior})
+    policy = LandmarkPolicy(Config(width=4, views=("ap-crop", "lat-crop")), stats)
+    two = heat.expand(2, -1, -1, -1)[None].clone()  # (1, V, K, h, w): both views alike
+    policy.heatmaps = lambda images, side: (two.float(), torch.zeros(1, 2, 4))
+    left, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 0)
+    right, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 1)
+    assert abs(left[0, 2, 1] - 41.5) < 0.5 and abs(left[1, 2, 1] - 61.5) < 1e-3  # no lat-crop prior given
+    assert abs(right[0, 2, 1] - 61.5) < 1e-3
 
 
 def test_labels_come_from_the_stored_poses_plan_and_projections(tiny_store):
@@ -256,7 +267,7 @@ def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray(tiny_st
         assert np.sign(c.tip[0]) == np.sign(x) and 40.0 < abs(c.tip[0]) < 60.0, (side, c.tip)  # at the AP field's edge
 
 
-def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe(tiny_store):
+def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe():
     """The motion check, hand-built: a tip triangulated at the same point every step while the policy
     drives it (a false positive on a fixed structure) is dropped after a few steps, the policy probes
     along its shaft as when no view sees the tip, and that detection stays ignored; a tip that moves
@@ -297,6 +308,14 @@ def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe(tiny
         a = c.step(seen(tip))
         tip = tip + c.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]]))
     assert c.ghost is None and np.linalg.norm(tip - entry) < 1.0
+    # inserting, a tip seen late at the cortex is not dropped: the check is for navigation
+    c = Controller(cfg, stats, Obs)
+    for _ in range(3):
+        c.step(seen(entry))
+    c.phase, c.in_phase = "insertion", 1
+    for _ in range(GHOST_STEPS + 4):
+        a = c.step(seen(entry))
+    assert c.ghost is None and c.phase in ("insertion", "done")
 
 
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):

@@ -26,7 +26,7 @@ class Sighting:
 
 
 GHOST_STEPS = 4  # the motion check's window, steps
-GHOST_MM = 2.0  # and the commanded tip motion it needs, mm
+GHOST_MM = 4.0  # and the commanded tip motion it needs, mm (navigation steps are 1-3 mm)
 
 
 class Controller:
@@ -66,14 +66,16 @@ class Controller:
         return bool(near) and all(near)
 
     def _follows_commands(self, tip_tri, a: np.ndarray) -> bool:
-        """The motion check: over the last ``GHOST_STEPS`` steps the triangulated tip must move by at
-        least a quarter of what the policy commanded it to (when that exceeds ``GHOST_MM``). A
-        detection that stays put while the cannula is driven is not the cannula (a false positive
-        on some fixed structure, which the views can agree on), as a robot knows what it commanded."""
+        """The motion check: while navigating, over the last ``GHOST_STEPS`` steps the triangulated tip
+        must move by at least a quarter of what the policy commanded it to (when that exceeds
+        ``GHOST_MM``). A detection that stays put while the cannula is driven is not the cannula (a
+        false positive on some fixed structure, which the views can agree on), as a robot knows what
+        it commanded. Not in insertion: a tip going into bone may be seen a step or two late at the
+        cortex (one val rollout was dropped there when the check ran in every phase)."""
         move = self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else np.zeros(3)
         self.trail.append((None if tip_tri is None else tip_tri.point, move))
         del self.trail[: -GHOST_STEPS - 1]
-        if tip_tri is None or len(self.trail) <= GHOST_STEPS:
+        if self.phase != "navigation" or tip_tri is None or len(self.trail) <= GHOST_STEPS:
             return True
         then = self.trail[-1 - GHOST_STEPS][0]
         if then is None:
