@@ -139,8 +139,10 @@ def test_a_bead_lands_at_its_world_position(tmp_path, write_subject, small_phant
         (ct, affine), labels = flip_to_ras(ct, affine), flip_to_ras(labels, affine)[0]
     target = np.array(ph.truth["levels"]["L1"]["centre"]) + [-20.0, 12.0, 3.0]  # left, anterior, superior
     ijk = np.rint(np.linalg.inv(affine)[:3] @ np.r_[target, 1.0]).astype(int)
-    ct[tuple(ijk)] = 3000
-    bead = affine[:3] @ np.r_[ijk, 1.0]  # the voxel centre actually set
+    # 3 voxels a side at the top of the CT range, so that smoothing leaves it brighter than
+    # anything a phantom holds (cement: 2600 HU); its centre is the bead
+    ct[tuple(slice(i - 1, i + 2) for i in ijk)] = 3071
+    bead = affine[:3] @ np.r_[ijk, 1.0]  # the centre voxel's centre
     g, _ = _import(Store(tmp_path / "s"), f"bead-{orientation}", *write_subject(orientation, ct, labels, affine))
     hu = g["ct"][...]
     peak = np.array(np.unravel_index(np.argmax(hu), hu.shape))

@@ -25,8 +25,8 @@ class Sighting:
     uv: np.ndarray
 
 
-GHOST_STEPS = 4  # the motion check's window, steps
-GHOST_MM = 4.0  # and the commanded tip motion it needs, mm (navigation steps are 1-3 mm)
+GHOST_STEPS = 8  # the motion check's window, steps
+GHOST_MM = 3.0  # and the commanded tip motion it needs, mm (a doubtful estimate steps 0.3-1 mm)
 
 
 class Controller:
