@@ -59,6 +59,31 @@ def test_triangulation_recovers_a_point_and_says_when_it_cannot():
         triangulate(P[:1], uv[:1])
 
 
+def _hand_built():
+    """The controller tests' world: the AP and LAT views of ``_views`` (no crop), their matrices, a
+    config, step bounds, an observation stub (side 0), an entry and a target, and ``anatomy()``: a
+    step's sightings with the entry and target triangulated and nothing else seen."""
+    from xspine_model.policies.landmarks import ENTRY, TARGET, Sighting
+    from xspine_model.policies.landmarks.config import Config, Stats
+
+    ap, lat, _ = _views()
+    P = np.stack([ap.P, lat.P])
+    stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
+
+    class Obs:
+        projections, views, side, images = P, ("ap", "lat"), 0, np.zeros((2, ap.height, ap.width))
+
+    entry, target = np.array([5.0, -10.0, 0.0]), np.array([5.0, 20.0, 0.0])
+
+    def anatomy():
+        out = [Sighting(None, [], np.full((2, 2), np.nan)) for _ in range(4)]
+        for k, x in ((ENTRY, entry), (TARGET, target)):
+            out[k] = Sighting(triangulate(P, project(P, x)), [0, 1], project(P, x))
+        return out
+
+    return ap, lat, P, Config(width=4), stats, Obs, entry, target, anatomy
+
+
 def test_soft_argmax_reads_gaussian_targets_back_at_sub_pixel_precision():
     from xspine_model.policies.landmarks import gaussian_targets, soft_argmax
 
@@ -204,29 +229,18 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
     assert any(s.tri is None and s.views for s in sightings)  # steps with the tip on one ray only
 
 
-def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray(tiny_store):
+def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray():
     """Hand-built views: a start whose tip lies outside every image makes the policy advance along its own
     shaft (the probe) until a view sees it; a tip seen by the AP views alone, along one ray, is placed where
     that ray enters the LAT view's field, on the source's side (``_outside``), not at the ray's far end; a tip
     seen by the LAT view alone is placed at the AP field's edge on the pedicle's side (a right pedicle's
     cannula is on the patient's right), not on the LAT source's side."""
-    from xspine_model.policies.landmarks import ENTRY, TARGET, TIP, Controller, Sighting
-    from xspine_model.policies.landmarks.config import Config, Stats
+    from xspine_model.policies.landmarks import TIP, Controller, Sighting
 
-    ap, lat, crop = _views()
-    P = np.stack([ap.P, lat.P])
-    cfg = Config(width=4)
-    stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
-
-    class Obs:
-        projections, views, side, images = P, ("ap", "lat"), 0, np.zeros((2, ap.height, ap.width))
-
-    entry, target = np.array([5.0, -10.0, 0.0]), np.array([5.0, 20.0, 0.0])
+    ap, lat, P, cfg, stats, Obs, entry, target, anatomy = _hand_built()
 
     def seen(tip_uv=None, tip_views=()):
-        out = [Sighting(None, [], np.full((2, 2), np.nan)) for _ in range(4)]
-        for k, x in ((ENTRY, entry), (TARGET, target)):
-            out[k] = Sighting(triangulate(P, project(P, x)), [0, 1], project(P, x))
+        out = anatomy()
         if tip_uv is not None:
             out[TIP] = Sighting(None, list(tip_views), tip_uv)
         return out
@@ -272,24 +286,13 @@ def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe():
     drives it (a false positive on a fixed structure) is dropped after a few steps, the policy probes
     along its shaft as when no view sees the tip, and that detection stays ignored; a tip that moves
     as commanded is never dropped."""
-    from xspine_model.policies.landmarks import ENTRY, TARGET, TIP, Controller, Sighting
-    from xspine_model.policies.landmarks.config import Config, Stats
+    from xspine_model.policies.landmarks import TIP, Controller, Sighting
     from xspine_model.policies.landmarks.controller import GHOST_STEPS
 
-    ap, lat, crop = _views()
-    P = np.stack([ap.P, lat.P])
-    cfg = Config(width=4)
-    stats = Stats(2.0, 1.0, step_mm=2.5, step_rad=0.06, insert_mm=2.5, phase_steps=(15, 8, 15))
-
-    class Obs:
-        projections, views, side, images = P, ("ap", "lat"), 0, np.zeros((2, ap.height, ap.width))
-
-    entry, target = np.array([5.0, -10.0, 0.0]), np.array([5.0, 20.0, 0.0])
+    _, _, P, cfg, stats, Obs, entry, target, anatomy = _hand_built()
 
     def seen(tip):
-        out = [Sighting(None, [], np.full((2, 2), np.nan)) for _ in range(4)]
-        for k, x in ((ENTRY, entry), (TARGET, target)):
-            out[k] = Sighting(triangulate(P, project(P, x)), [0, 1], project(P, x))
+        out = anatomy()
         out[TIP] = Sighting(triangulate(P, project(P, tip)), [0, 1], project(P, tip))
         return out
 

@@ -111,21 +111,15 @@ def train(
     torch.manual_seed(cfg.train.seed)
     kind = kind_module(cfg.model.kind)
     store = Store(store_root)
-    corrections = list(cfg.train.corrections)
-    expert_eps = Episodes(store, split="train" if episodes is None else None)
-    train_eps = Episodes(store, split="train" if episodes is None else None, corrections=corrections)
-    if episodes is not None:
+    if episodes is None:
+        expert_eps, train_eps, digest = train_split(store, cfg)
+    else:
+        expert_eps = Episodes(store)
+        train_eps = Episodes(store, corrections=list(cfg.train.corrections))
         unknown = sorted(set(episodes) - set(train_eps.ids))
         if unknown:
             raise NotFoundError(f"Expected episode ids of this store. Got {unknown} instead.")
         train_eps.ids = expert_eps.ids = sorted(episodes)
-    if episodes is None and cfg.train.subjects < 1.0:  # a learning curve's share of the subjects
-        train_eps.ids = subject_share(train_eps, cfg.train.subjects, cfg.train.seed)
-        expert_eps.ids = [i for i in train_eps.ids if i in expert_eps.rows]
-    if episodes is None:
-        ids = train_eps.ids if cfg.train.subjects < 1.0 else None
-        digest = dataset_digest(store, "train", cfg.train.corrections, ids)
-    else:
         digest = "episodes:" + ",".join(sorted(episodes))
     resuming = resume and (ckpt_dir / "state.pt").exists()
     start = None  # a warm start: the weights and statistics of cfg.train.init_from
@@ -393,6 +387,18 @@ def loss_figure(log):
     return fig
 
 
+def train_split(store: Store, cfg: RunConfig) -> tuple[Episodes, Episodes, str]:
+    """(the expert episodes, the episodes trained on with their corrections, the dataset digest) of
+    the store's train split, or of a learning curve's share of its subjects (``[train] subjects``)."""
+    expert_eps = Episodes(store, split="train")
+    train_eps = Episodes(store, split="train", corrections=list(cfg.train.corrections))
+    ids = None
+    if cfg.train.subjects < 1.0:  # a learning curve's share of the subjects
+        ids = train_eps.ids = subject_share(train_eps, cfg.train.subjects, cfg.train.seed)
+        expert_eps.ids = [i for i in train_eps.ids if i in expert_eps.rows]
+    return expert_eps, train_eps, dataset_digest(store, "train", cfg.train.corrections, ids)
+
+
 def restat(run_dir: str | Path, store_root: str | Path | None = None) -> dict:
     """Recompute a run's train statistics (the kind's ``train_stats``) from its store's train split
     and write them into its checkpoints and ``stats.json``; the weights stay as they are. For runs
@@ -408,14 +414,7 @@ def restat(run_dir: str | Path, store_root: str | Path | None = None) -> dict:
     except (OSError, ValueError) as e:
         raise NotFoundError(f"{run / 'config.json'}: not a readable run config ({e})") from None
     cfg = RunConfig.from_dict({k: recorded[k] for k in ("name", "model", "train", "augment") if k in recorded})
-    store = Store(store_root or recorded["store"])
-    expert_eps = Episodes(store, split="train")
-    ids = None
-    if cfg.train.subjects < 1.0:
-        train_eps = Episodes(store, split="train", corrections=list(cfg.train.corrections))
-        ids = subject_share(train_eps, cfg.train.subjects, cfg.train.seed)
-        expert_eps.ids = [i for i in ids if i in expert_eps.rows]
-    digest = dataset_digest(store, "train", cfg.train.corrections, ids)
+    expert_eps, _, digest = train_split(Store(store_root or recorded["store"]), cfg)
     if digest != recorded.get("dataset_digest"):
         raise checkpoint.CheckpointError(
             f"{run}: trained on dataset {str(recorded.get('dataset_digest', '?'))[:12]}, the store's train split "

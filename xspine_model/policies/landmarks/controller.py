@@ -86,16 +86,16 @@ class Controller:
     def _update(self, seen: list) -> tuple[float, bool]:
         """Fold this step's sightings into the estimates; returns (the worst residual used, mm;
         whether the tip was triangulated this step)."""
-        if seen[TIP].views and self._at_ghost(seen[TIP]):  # the detection that ignored the commands
+        tip = seen[TIP]
+        masked = bool(tip.views) and self._at_ghost(tip)  # the detection that ignored the commands
+        if not self._follows_commands(None if masked else tip.tri, self.last):
+            self.ghost = np.full_like(tip.uv, np.nan)
+            self.ghost[tip.views] = tip.uv[tip.views]
+            self.tip, self.probed, self.trail, self.in_phase = None, 0.0, [], 0  # lost: probe as at a start
+            masked = True
+        if masked:
             seen = list(seen)
-            seen[TIP] = Sighting(None, [], seen[TIP].uv)
-        if not self._follows_commands(seen[TIP].tri, self.last):
-            self.ghost = np.full_like(seen[TIP].uv, np.nan)
-            self.ghost[seen[TIP].views] = seen[TIP].uv[seen[TIP].views]
-            self.tip, self.probed, self.trail = None, 0.0, []  # lost: probe along the shaft as at a start
-            self.phase, self.in_phase = "navigation", 0
-            seen = list(seen)
-            seen[TIP] = Sighting(None, [], seen[TIP].uv)
+            seen[TIP] = Sighting(None, [], tip.uv)
         worst = 0.0
         for k in (ENTRY, TARGET):
             tri = seen[k].tri
