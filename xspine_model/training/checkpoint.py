@@ -44,6 +44,20 @@ def save(path: str | Path, model, stats, digest: str, extra: dict | None = None)
     tmp.replace(path)
 
 
+def replace_stats(path: str | Path, stats) -> None:
+    """Rewrite a checkpoint with new ``stats`` (the kind's ``Stats``): the same tensors and
+    other metadata, written under a temporary name and renamed into place."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata() or {})
+    meta["stats"] = json.dumps(stats.to_dict())
+    tmp = Path(str(path) + ".tmp")
+    save_file(load_file(str(path)), str(tmp), metadata=meta)
+    tmp.replace(path)
+
+
 def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int | None = None):
     """(policy in eval mode, its stats, metadata) from a checkpoint, refusing mismatches."""
     from safetensors import SafetensorError

@@ -405,9 +405,6 @@ def restat(run_dir: str | Path, store_root: str | Path | None = None) -> dict:
     trained before a statistic existed (the landmark policy's level prior). Refused unless the
     store's train split is the one the run was trained on (the same dataset digest). Returns the
     new statistics as a dict."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file, save_file
-
     run = Path(run_dir)
     try:
         recorded = json.loads((run / "config.json").read_text())
@@ -422,11 +419,6 @@ def restat(run_dir: str | Path, store_root: str | Path | None = None) -> dict:
         )
     stats = kind_module(cfg.model.kind).train_stats(expert_eps, cfg)
     for path in sorted((run / "checkpoints").glob("*.safetensors")):
-        with safe_open(str(path), framework="pt") as f:
-            meta = dict(f.metadata() or {})
-        meta["stats"] = json.dumps(stats.to_dict())
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(load_file(str(path)), str(tmp), metadata=meta)
-        tmp.replace(path)
+        checkpoint.replace_stats(path, stats)
     (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
     return stats.to_dict()

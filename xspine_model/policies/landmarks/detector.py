@@ -7,6 +7,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from xspine_data.dataset import LANDMARKS
+
 from .config import Config, K
 
 
@@ -89,8 +91,6 @@ def log_prior(prior: dict, views, k: int, h: int, w: int, stride: int, widen: fl
     """(V, k, h, w) log of the Gaussian prior of each landmark's position (``Stats.prior``:
     {view: {landmark: [mean u, mean v, sd u, sd v]}} in pixels), its sd times ``widen``, on the
     cells of a stride-``stride`` map; 0 where a view or landmark has no prior."""
-    from xspine_data.dataset import LANDMARKS
-
     out = torch.zeros(len(views), k, h, w, dtype=torch.float64)
     u = torch.arange(w, dtype=torch.float64) * stride + (stride - 1) / 2
     v = torch.arange(h, dtype=torch.float64) * stride + (stride - 1) / 2
