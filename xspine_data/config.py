@@ -40,6 +40,11 @@ class ImportParams:
         shows the anatomy that continues beyond it, as a C-arm does, not the
         volume's end (a view's field at the isocentre is ~104 mm, offsets
         move it up to 25 mm: 80 mm covers it). 0: the margin alone.
+    box_mm : the crop is at least this wide left-right and front-back,
+        centred on the kept vertebrae (within the image), so every level's
+        rays cross the same depth of body however many levels are kept (a
+        tight crop round 17 levels of a kyphotic column reaches 55 mm
+        further forward than one round 3). 0: the margin alone.
     ct_smooth_sigma_mm : Gaussian smoothing of the resampled CT (removes the
         slice-interpolation staircase, as the study smooths after resampling).
     mask_smooth_sigma_mm : smoothing of each resampled vertebra indicator
@@ -52,6 +57,7 @@ class ImportParams:
     levels: str = "T1-L5"
     margin_mm: float = 15.0
     context_mm: float = 0.0
+    box_mm: float = 0.0
     ct_smooth_sigma_mm: float = 0.5
     mask_smooth_sigma_mm: float = 0.5
     air_below_hu: float = -800.0
@@ -63,6 +69,7 @@ class ImportParams:
         _positive(self, "spacing_mm", 0.1, 5.0)
         _positive(self, "margin_mm", 0.0, 200.0)
         _positive(self, "context_mm", 0.0, 300.0)
+        _positive(self, "box_mm", 0.0, 600.0)
         _positive(self, "ct_smooth_sigma_mm", 0.0, 5.0)
         _positive(self, "mask_smooth_sigma_mm", 0.0, 5.0)
         _positive(self, "mesh_smooth_sigma_vox", 0.0, 3.0)
@@ -80,6 +87,8 @@ class ImportParams:
         out = dataclasses.asdict(self)
         if not out["context_mm"]:
             del out["context_mm"]  # added later: stores built without it keep their keys
+        if not out["box_mm"]:
+            del out["box_mm"]
         return out
 
 

@@ -119,14 +119,18 @@ def _source_parts(sid: str, seg: totalseg.Segmentation, seg_file: str, params: I
 
 
 def _crop_grid(ct: totalseg.Volume, parts: list[_Part], params: ImportParams) -> Grid:
-    """Output grid: world box of the kept vertebrae + margin (+ context head- and footwards), within the image."""
+    """Output grid: world box of the kept vertebrae + margin (+ context head- and footwards), at least
+    ``box_mm`` wide and deep round its centre, within the image."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for p in parts:
         wlo, whi = index_box_to_world(ct.affine, [s.start for s in p.box], [s.stop - 1 for s in p.box])
         lo, hi = np.minimum(lo, wlo), np.maximum(hi, whi)
     ilo, ihi = index_box_to_world(ct.affine, [0, 0, 0], np.array(ct.data.shape) - 1)
     reach = np.array([params.margin_mm, params.margin_mm, params.margin_mm + params.context_mm])
-    return Grid.covering(np.maximum(lo - reach, ilo), np.minimum(hi + reach, ihi), params.spacing_mm)
+    lo, hi = lo - reach, hi + reach
+    half = np.maximum((hi - lo) / 2, [params.box_mm / 2, params.box_mm / 2, 0.0])
+    centre = (lo + hi) / 2
+    return Grid.covering(np.maximum(centre - half, ilo), np.minimum(centre + half, ihi), params.spacing_mm)
 
 
 def _resample_labels(src_affine: np.ndarray, parts: list[_Part], grid: Grid, params: ImportParams) -> np.ndarray:

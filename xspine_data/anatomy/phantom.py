@@ -8,7 +8,8 @@ level's transverse and sagittal angles (``morphometry.py``), the laminar arch
 round the spinal canal, spinous, transverse and articular processes sized
 per level; discs between bodies; spinal cord and CSF in the canal; ribs,
 costal cartilage and a sternum (``thorax.py``); a torso of muscle under a
-fat layer, lungs over the thoracic levels, bowel gas over the lumbar ones,
+fat layer, the organs beside the column (lungs, airway, aorta, heart, oesophagus,
+kidneys: ``viscera.py``), bowel gas over the lumbar ones,
 air outside. Vertebrae are stacked along a kyphotic / lordotic curve, and
 the column continues unmasked ``CONTEXT_LEVELS`` levels beyond the requested
 ones. Subjects may be osteoporotic, have degenerated discs, osteophytes,
@@ -31,13 +32,13 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import ConfigError
-from . import sdf, thorax
+from . import sdf, thorax, viscera
 from .levels import LABEL_MAPS, PROCEDURE_LEVELS, SPINAL_CORD_V2, parse_levels
 from .morphometry import morphometry, processes
 
 #: Version of the generator's output: bump it whenever the same spec would give
 #: different arrays, so that cached phantom imports are rebuilt.
-PHANTOM_VERSION = "3"
+PHANTOM_VERSION = "4"
 
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
@@ -46,7 +47,6 @@ FRACTURE_KINDS = ("wedge", "biconcave", "crush")
 HU_AIR = -1000.0
 HU_FAT = -100.0
 HU_MUSCLE = 40.0
-HU_LUNG = -850.0
 HU_DISC = 90.0
 HU_CSF = 15.0
 HU_CORD = 35.0
@@ -598,7 +598,8 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     shape = tuple(int(n) for n in np.ceil((hi - lo) / spacing).astype(int) + 1)
     axes_1d = [lo[i] + spacing[i] * np.arange(shape[i]) for i in range(3)]
 
-    hu = _soft_tissue(axes_1d, verts, torso, rng)
+    # the organs draw from their own substream, so they move no other part of a phantom
+    hu, organs = _soft_tissue(axes_1d, verts, torso, rng, np.random.default_rng([spec.seed, 4]))
     labels = np.zeros(shape, np.uint8)
     best = np.full(shape, np.inf, np.float32)
     v2 = LABEL_MAPS["v2"]
@@ -627,7 +628,7 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
         ct, labels = ct[::-1, ::-1].copy(), labels[::-1, ::-1].copy()
         affine = affine @ _flip_xy(shape)
     truth = _truth(spec, [v for v in verts if not v.context])
-    truth["subject"] = {"osteoporotic": verts[0].osteoporotic}
+    truth["subject"] = {"osteoporotic": verts[0].osteoporotic, **organs}
     truth["column"] = {
         v.level: {
             "centre": v.centre.tolist(),
@@ -736,27 +737,17 @@ def _capsule(a: np.ndarray, b: np.ndarray, r: float) -> tuple:
     )
 
 
-def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
-    """HU of everything but bone: air, fat, muscle, lungs, bowel gas."""
+def _soft_tissue(axes_1d, verts, torso, rng, organs_rng) -> tuple[np.ndarray, dict]:
+    """HU of everything but bone: air, fat, muscle, the organs (``viscera.py``, drawn from
+    ``organs_rng``), bowel gas; and what the organs drew."""
     x, y, z = axes_1d
     X, Y = np.meshgrid(x, y, indexing="ij")
     outer = sdf.ellipse(X, Y, torso["a"], torso["b"])
     inner = sdf.ellipse(X, Y, torso["a"] - torso["fat"], torso["b"] - torso["fat"])
     axial = np.where(outer > 0, HU_AIR, np.where(inner > 0, HU_FAT, HU_MUSCLE)).astype(np.float32)
     hu = np.repeat(axial[:, :, None], len(z), axis=2)
-
-    # lungs over the thoracic levels, above the diaphragm (about the T11 body)
-    thoracic = [v for v in verts if v.level.startswith("T") and v.level not in ("T11", "T12")]
-    if thoracic:
-        z_top = max(v.centre[2] for v in thoracic) + 40.0
-        z_bot = min(v.centre[2] for v in thoracic) - 10.0
-        zc, hz = (z_top + z_bot) / 2, (z_top - z_bot) / 2
-        Z = z[None, None, :]
-        for side in (-1, 1):
-            cx, a, b = side * 0.5 * torso["a"], 0.38 * torso["a"], 0.72 * torso["b"]
-            lung = ((X - cx) / a) ** 2 + ((Y - 0.05 * torso["b"]) / b) ** 2
-            inside = lung[:, :, None] + ((Z - zc) / hz) ** 2 <= 1.0
-            hu[inside] = HU_LUNG
+    column = viscera.Column([viscera.Level(v.level, v.centre, v.W, v.D, v.H) for v in verts], _COLUMN)
+    organs = viscera.paint(axes_1d, hu, column, torso, organs_rng)
     # bowel gas pockets in front of the lumbar levels
     lumbar = [v for v in verts if v.level.startswith("L")]
     for _ in range(4 * len(lumbar)):
@@ -771,7 +762,7 @@ def _soft_tissue(axes_1d, verts, torso, rng) -> np.ndarray:
         r = rng.uniform(6.0, 15.0)
         sl, pts = sdf.subgrid(axes_1d, c - r, c + r)
         hu[sl] = np.where(np.linalg.norm(pts - c, axis=-1) <= r, -900.0, hu[sl])
-    return hu
+    return hu, organs
 
 
 def _discs_and_canal(axes_1d, verts, hu, labels, best) -> None:

@@ -1,0 +1,139 @@
+"""The organs round a phantom's column, measured on its CT at points placed from the vertebrae's
+ground truth: lungs in the paravertebral gutters and not in the mediastinum, the costodiaphragmatic
+recess, the descending aorta, the trachea; and the import's in-plane box."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
+from xspine_data.config import ImportParams
+from xspine_data.manifest import SubjectInput
+from xspine_data.stages import import_ct
+from xspine_data.store import Store
+from xspine_data.store.hashing import DigestCache
+
+
+def _hu_at(ph, p, radius=3.0):
+    """Median HU within ``radius`` mm of world point ``p``."""
+    inv = np.linalg.inv(ph.affine)
+    c = p @ inv[:3, :3].T + inv[:3, 3]
+    step = np.abs(np.diag(ph.affine)[:3])
+    r = np.maximum(np.ceil(radius / step), 1).astype(int)
+    lo, hi = np.maximum(np.rint(c).astype(int) - r, 0), np.rint(c).astype(int) + r + 1
+    return float(np.median(ph.ct[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]))
+
+
+def _frame(ph, level):
+    info = ph.truth["column"][level]
+    axes = np.array(info["axes"])
+    W, D, _ = info["body_mm"]
+    return np.array(info["centre"]), axes[:, 0], axes[:, 1], W, D
+
+
+def _slice_world(ph, z):
+    """(HU slice, world x, world y) of the axial slice nearest height z."""
+    k = int(np.rint((z - ph.affine[2, 3]) / ph.affine[2, 2]))
+    i, j = np.meshgrid(np.arange(ph.ct.shape[0]), np.arange(ph.ct.shape[1]), indexing="ij")
+    x = ph.affine[0, 0] * i + ph.affine[0, 3]
+    y = ph.affine[1, 1] * j + ph.affine[1, 3]
+    return ph.ct[:, :, k].astype(float), x, y
+
+
+@pytest.fixture(scope="module")
+def chest():
+    return make_phantom(PhantomSpec(seed=21, levels=("T6", "T7"), inplane_mm=1.5, slice_mm=2.0))
+
+
+def test_lungs_fill_the_paravertebral_gutters_not_the_mediastinum(chest):
+    """Beside T7's body, 10 mm behind its centre on both sides and at its mid-depth on the right
+    (the aorta lies at the left's), is lung;
+    15 mm in front of the body on the midline (the posterior mediastinum) is soft tissue; beside a
+    lumbar body there is no lung."""
+    c, ex, ey, W, D = _frame(chest, "T7")
+    for side, back in ((-1.0, -10.0), (1.0, -10.0), (1.0, 0.0)):
+        assert _hu_at(chest, c + side * (W / 2 + 10.0) * ex + back * ey) < -600, (side, back)
+    assert _hu_at(chest, c + (D / 2 + 15.0) * ey) > -200
+    lumbar = make_phantom(PhantomSpec(seed=21, levels=("L3", "L4"), inplane_mm=1.5, slice_mm=2.0))
+    c, ex, ey, W, D = _frame(lumbar, "L3")
+    for side in (-1.0, 1.0):
+        assert _hu_at(lumbar, c + side * (W / 2 + 10.0) * ex) > -200
+
+
+def test_the_lungs_reach_down_behind_the_diaphragm():
+    """At T12 the lung is only in the posterior recess: beside and behind the body, not in front
+    of it (under the dome: liver, stomach)."""
+    ph = make_phantom(PhantomSpec(seed=22, levels=("T11", "T12"), inplane_mm=1.5, slice_mm=2.0))
+    c, ex, ey, W, D = _frame(ph, "T12")
+    hu = {side: _hu_at(ph, c + side * (W / 2 + 25.0) * ex - 8.0 * ey) for side in (-1.0, 1.0)}
+    assert max(hu.values()) < -600, hu
+    for side in (-1.0, 1.0):
+        assert _hu_at(ph, c + side * (W / 2 + 25.0) * ex + (D + 40.0) * ey, 4.0) > -200
+
+
+def test_the_descending_aorta_runs_left_of_the_body_at_its_size():
+    """With contrast, the T8 slice holds a round blood-dense section left of the body (patient
+    left is -x), of 11-14 mm radius, touching the body's side."""
+    for seed in range(30, 60):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=("T8", "T9"), inplane_mm=1.0, slice_mm=2.0))
+        blood = ph.truth["subject"]["contrast_hu"]
+        if blood is not None:
+            break
+    c, ex, ey, W, D = _frame(ph, "T8")
+    hu, x, y = _slice_world(ph, c[2])
+    near = np.hypot(x - c[0], y - c[1]) < W / 2 + 40.0
+    # the heart holds 0.8 blood + 0.2 plain blood: keep within half that difference (noise filtered)
+    hu = ndimage.median_filter(hu, 3)
+    parts, n = ndimage.label((np.abs(hu - blood) < 0.1 * (blood - 40.0)) & near)
+    assert n >= 1
+    sizes = ndimage.sum(np.ones_like(hu), parts, range(1, n + 1))
+    k = int(np.argmax(sizes)) + 1
+    radius = np.sqrt(sizes[k - 1] * abs(ph.affine[0, 0] * ph.affine[1, 1]) / np.pi)
+    assert 10.0 <= radius <= 15.0, radius
+    cx, cy = x[parts == k].mean(), y[parts == k].mean()
+    assert cx < c[0] - W / 2  # left of the body
+    assert np.hypot(cx - c[0], cy - c[1]) < W / 2 + 2 * 15.0
+
+
+def test_the_trachea_is_an_air_tube_in_front_of_the_upper_column(chest):
+    """Air in the midline in front of T4's body (the trachea, above the carina at T4-T5); none
+    there at T7 (below it, where the airway has split into the bronchi and the midline is the
+    mediastinum)."""
+    ph = make_phantom(PhantomSpec(seed=23, levels=("T3", "T4"), inplane_mm=1.0, slice_mm=2.0))
+    c, ex, ey, W, D = _frame(ph, "T3")
+    hu, x, y = _slice_world(ph, c[2])
+    air = (hu < -800) & (np.abs(x - c[0]) < 15.0) & (y > c[1] + D / 2) & (y < c[1] + D / 2 + 45.0)
+    parts, n = ndimage.label(air)
+    sizes = ndimage.sum(np.ones_like(hu), parts, range(1, n + 1))
+    radius = np.sqrt(sizes.max() * abs(ph.affine[0, 0] * ph.affine[1, 1]) / np.pi)
+    assert 5.5 <= radius <= 9.5, radius
+    c, ex, ey, W, D = _frame(chest, "T7")
+    assert _hu_at(chest, c + (D / 2 + 26.0) * ey) > -200
+
+
+def test_import_box_widens_the_crop_in_plane_only(tmp_path):
+    """box_mm makes the stored CT at least that wide left-right and front-back round the kept
+    vertebrae (within the image), and leaves its height alone; 0 leaves the store keys alone."""
+    st = Store(tmp_path / "s")
+    s = SubjectInput("p", "phantom:seed=2,levels=T11-T12,inplane=1.5,slice=2.0", None, "test", "auto", "", 2)
+    inputs = import_ct.unit_inputs(s, DigestCache())
+    out = {}
+    for box in (0.0, 150.0):
+        params = ImportParams(spacing_mm=1.5, margin_mm=5.0, box_mm=box)
+        key = import_ct.key_for(params, inputs)
+        import_ct.run(s, params, inputs, key, st)
+        g = st.open_object("import", key)
+        shape, affine = np.array(g["ct"].shape), np.array(g.attrs["affine"])
+        lo = affine[:3, 3]
+        hi = lo + affine[:3, :3] @ (shape - 1)
+        out[box] = (shape, np.minimum(lo, hi), np.maximum(lo, hi))
+    (a, alo, ahi), (b, blo, bhi) = out[0.0], out[150.0]
+    assert a[2] == b[2]
+    assert np.all((ahi - alo)[:2] < 120.0)  # a tight crop round two vertebrae
+    centre = (alo + ahi) / 2
+    assert bhi[0] - blo[0] >= 150.0 - 1.5 and abs((blo[0] + bhi[0]) / 2 - centre[0]) <= 1.5
+    # front-back: 75 mm forward of the centre; backward as far as the image goes (the phantom's
+    # volume ends a few mm behind its skin)
+    assert bhi[1] == pytest.approx(centre[1] + 75.0, abs=1.5)
+    assert blo[1] < alo[1] - 10.0
+    assert "box_mm" not in ImportParams().to_dict()
