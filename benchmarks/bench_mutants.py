@@ -231,6 +231,20 @@ MUTATIONS = [
         "tests/test_viscera.py::test_import_box_widens_the_crop_in_plane_only",
     ),
     (
+        "phantom: the posterior elements' core as the body's marrow",
+        "xspine_data/anatomy/phantom.py",
+        "core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * (v.hu_cortical - marrow[inside]))",
+        "core = marrow[inside]",
+        "tests/test_phantom_anatomy.py::test_the_posterior_elements_core_is_denser_than_the_body_marrow",
+    ),
+    (
+        "bench_realism: the isthmus wall read as the mean, not the peak",
+        "benchmarks/bench_realism.py",
+        "sample(c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).max()",
+        "sample(c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).mean()",
+        "tests/test_realism.py::test_isthmus_wall_and_core_on_a_hand_built_tube",
+    ),
+    (
         "augment: the tissue layer without its gradient",
         "xspine_model/datasets/augment.py",
         "y = y + t * (1.0 + TISSUE_GRADIENT * ramp)",

@@ -23,9 +23,16 @@ episodes render them. Per view (ap, lat, ap-crop, lat-crop):
 - ``air_pct`` : pixels whose ray meets (almost) nothing, p < 0.05: where a phantom's volume ends
   (no patient's view has them).
 
-Writes ``realism.parquet`` (one row per source, subject, level and view), ``realism.png`` (the crops
-side by side, with the line-integral histograms and spectra) and prints a Markdown table of the
-phantom-to-real gaps per level and view.
+Per planned pedicle, in the imported CT (what the views are rendered from), at the plan's isthmus:
+
+- ``wall_hu`` : the median over 24 directions round the isthmus of the peak HU from 0.3 to 1.6 of
+  its half-width and half-height out (the cortical wall, as the CT shows it);
+- ``core_hu`` : the median HU within 0.3 of them from its centre.
+
+Writes ``realism.parquet`` (one row per source, subject, level and view), ``isthmus.parquet`` (one
+row per source and trajectory), ``realism.png`` (the crops side by side, with the line-integral
+histograms and spectra) and prints a Markdown table of the phantom-to-real gaps per level and view
+and the isthmus HU per source.
 """
 
 from __future__ import annotations
@@ -115,6 +122,39 @@ def render(store: Store, subject: str, level: str, sim) -> dict[str, tuple]:
     return {n: (cams[n], scene.anatomy(n), vf.points) for n in VIEWS}
 
 
+def isthmus_hu(store: Store, rows: pd.DataFrame) -> pd.DataFrame:
+    """Wall and core HU at each trajectory's isthmus (``rows``: accepted trajectories with one found)."""
+    from scipy import ndimage
+
+    out, cached = [], (None, None, None)
+    for r in rows.sort_values("import_key").itertuples():
+        if cached[0] != r.import_key:
+            g = store.open_object("import", r.import_key)
+            affine = np.asarray(g.attrs["affine"], float)
+            cached = (r.import_key, np.asarray(g["ct"][...], np.float32), np.linalg.inv(affine))
+        _, ct, inv = cached
+        c, d = np.asarray(r.isthmus_centre_mm, float), np.asarray(r.direction, float)
+        d = d / np.linalg.norm(d)
+        u = np.cross(d, [0.0, 0.0, 1.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        half_w, half_h = r.isthmus_width_mm / 2, r.isthmus_height_mm / 2
+
+        def sample(points):
+            return ndimage.map_coordinates(ct, (points @ inv[:3, :3].T + inv[:3, 3]).T, order=1)
+
+        ts = np.linspace(0.3, 1.6, 40)[:, None]
+        peaks = [
+            sample(c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).max()
+            for a in np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
+        ]
+        grid = np.linspace(-0.3, 0.3, 5)
+        core = sample(np.array([c + x * half_w * u + y * half_h * v for x in grid for y in grid]))
+        out.append({"subject": r.subject, "level": r.level, "side": r.side, "wall_hu": float(np.median(peaks)),
+                    "core_hu": float(np.median(core)), "width_mm": float(r.isthmus_width_mm)})  # fmt: skip
+    return pd.DataFrame(out)
+
+
 def planned(store: Store, split: str | None) -> pd.DataFrame:
     t = store.read_table("trajectories").to_pandas()
     t = t[t["accepted"]]
@@ -175,6 +215,18 @@ def main() -> None:
     gap = summarise(table)
     print(f"{len(table)} views rendered in {time.perf_counter() - t0:.0f} s; wrote {out}/realism.parquet, realism.png")
     print(markdown(gap))
+    parts = []
+    for source, store, split in (("real", real, None), ("phantom", ph, args.split or None)):
+        t = store.read_table("trajectories").to_pandas()
+        t = t[t["accepted"] & t["isthmus_found"] & t["level"].isin(levels)]
+        if split:
+            t = t[t["split"] == split]
+        parts.append(isthmus_hu(store, t).assign(source=source))
+    ist = pd.concat(parts, ignore_index=True)
+    ist.to_parquet(out / "isthmus.parquet", index=False)
+    ist["wall_minus_core"] = ist["wall_hu"] - ist["core_hu"]
+    print("isthmus HU (medians):")
+    print(ist.groupby("source")[["wall_hu", "core_hu", "wall_minus_core", "width_mm"]].median().round(0).to_string())
 
 
 def summarise(table: pd.DataFrame) -> pd.DataFrame:

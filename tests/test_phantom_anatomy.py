@@ -8,7 +8,14 @@ from scipy import ndimage
 
 from xspine_data.anatomy.levels import LABEL_MAPS
 from xspine_data.anatomy.morphometry import WHOLE_RANGES
-from xspine_data.anatomy.phantom import CEMENT_RATE, OSTEOPOROSIS_RATE, PhantomSpec, column_levels, make_phantom
+from xspine_data.anatomy.phantom import (
+    CEMENT_RATE,
+    OSTEOPOROSIS_RATE,
+    POSTERIOR_CORE_SHARE,
+    PhantomSpec,
+    column_levels,
+    make_phantom,
+)
 from xspine_data.config import ImportParams
 from xspine_data.manifest import SubjectInput
 from xspine_data.stages import import_ct
@@ -155,6 +162,27 @@ def test_the_vertebral_body_has_a_thin_shell():
         wall = _body_wall(ph, "L2")
         assert wall[:, 0].mean() < 0.85 and wall[:, 1].mean() < 600, (seed, wall.mean(axis=0))
         assert wall[:, 1].min() > 150  # a shell all the same
+    assert kinds == {True, False}
+
+
+def test_the_posterior_elements_core_is_denser_than_the_body_marrow():
+    """At 0.5 mm, the pedicle's core at its isthmus (within 1 mm of the axis) is denser than the
+    body's marrow (a 4 mm ball at the body's centre) by about the subject's share
+    (``POSTERIOR_CORE_SHARE``) of the gap to the cortex (the vertebra's 99.5th HU percentile),
+    in a normal and an osteoporotic subject."""
+    kinds = set()
+    for seed in (5, 6):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=("T8",), inplane_mm=0.5, slice_mm=0.5, fov_mm=110.0))
+        kinds.add(ph.truth["subject"]["osteoporotic"])
+        share = ph.truth["subject"]["posterior_core"]
+        lv = ph.truth["levels"]["T8"]
+        body = np.median(ph.ct[tuple(_ball(ph, np.array(lv["centre"]), 4.0).T)])
+        cortex = np.percentile(ph.ct[ph.labels == LABEL_MAPS["v2"]["T8"]], 99.5)
+        core = np.mean(
+            [np.median(ph.ct[tuple(_ball(ph, np.array(p["isthmus_centre"]), 1.0).T)]) for p in lv["pedicles"].values()]
+        )
+        measured = (core - body) / (cortex - body)
+        assert POSTERIOR_CORE_SHARE[0] - 0.08 < measured < POSTERIOR_CORE_SHARE[1] + 0.08, (seed, measured, share)
     assert kinds == {True, False}
 
 

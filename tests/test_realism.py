@@ -43,3 +43,33 @@ def test_contrast_and_air_share_on_a_hand_built_view():
     assert s["extent_w_mm"] == pytest.approx(20.0) and s["extent_h_mm"] == pytest.approx(20.0)  # at the isocentre
     side_px = 20.0 / (CarmParams().sid_mm / cam.K[0, 0])
     assert side_px**2 <= inside.sum() <= (side_px + 2) ** 2  # the square, its edge pixels included
+
+
+def test_isthmus_wall_and_core_on_a_hand_built_tube():
+    """A tube of 600 HU wall (2 mm) round a 250 HU core, oblique to the grid: the wall's peak and
+    the core's median come back within the linear interpolation's blur."""
+    import pandas as pd
+
+    b = _bench()
+    n = 64
+    axis = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).astype(float)
+    rel = idx * 0.5 - 16.0  # 0.5 mm voxels, the centre at the origin
+    radial = np.linalg.norm(rel - (rel @ axis)[..., None] * axis, axis=-1)
+    ct = np.where(radial < 3.0, 250.0, np.where(radial < 5.0, 600.0, -100.0)).astype(np.float32)
+    affine = np.diag([0.5, 0.5, 0.5, 1.0])
+    affine[:3, 3] = -16.0
+
+    class Group(dict):
+        attrs = {"affine": affine.tolist()}
+
+    class FakeStore:
+        def open_object(self, stage, key):
+            return Group(ct=ct)
+
+    rows = pd.DataFrame([{"subject": "s", "level": "T7", "side": "left", "import_key": "k",
+                          "isthmus_centre_mm": np.zeros(3), "direction": axis, "isthmus_width_mm": 8.0,
+                          "isthmus_height_mm": 8.0}])  # fmt: skip
+    out = b.isthmus_hu(FakeStore(), rows).iloc[0]
+    assert out["wall_hu"] == pytest.approx(600.0, abs=5.0)
+    assert out["core_hu"] == pytest.approx(250.0, abs=5.0)

@@ -38,7 +38,7 @@ from .morphometry import morphometry, processes
 
 #: Version of the generator's output: bump it whenever the same spec would give
 #: different arrays, so that cached phantom imports are rebuilt.
-PHANTOM_VERSION = "4"
+PHANTOM_VERSION = "5"
 
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
@@ -216,6 +216,7 @@ class _Vertebra:
     cement: bool = False  # a previously treated level: a cement cast in its body
     osteoporotic: bool = False  # the subject's bone: low cancellous HU, thin cortex
     body_cortex: float = 0.45  # the body's shell, mm: a fraction of the posterior elements'
+    posterior_core: float = 0.0  # share of the way from marrow to cortical HU of the posterior elements' core
 
     def __post_init__(self):
         self.shape = self.shape or self.level
@@ -468,6 +469,11 @@ OSTEOPOROSIS_RATE = 0.4
 #: and lumbar bodies measures 0.2-0.6 mm, thinner in osteoporosis), far thinner than a clinical
 #: CT voxel, so it is painted by its share of each voxel (docs/phantoms.md).
 BODY_CORTEX_MM = {"normal": (0.3, 0.6), "osteoporotic": (0.2, 0.4)}
+#: The posterior elements' core (pedicles, laminae, processes), as a share of the way from the
+#: subject's cancellous to its cortical HU: these bones are cortex-rich (a thoracic pedicle's
+#: isthmus is 4-8 mm wide inside a 1-2 mm wall), so a clinical CT, whose voxels each span a good
+#: part of them, shows their interior denser than the body's marrow (docs/phantoms.md).
+POSTERIOR_CORE_SHARE = (0.15, 0.3)
 
 
 def column_levels(levels: tuple[str, ...], context: int = CONTEXT_LEVELS) -> tuple[list[str], list[str]]:
@@ -574,6 +580,9 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     rng = np.random.default_rng(spec.seed)
     verts = _build_column(spec, rng)
     torso = _torso(spec, rng)
+    core = float(np.random.default_rng([spec.seed, 5]).uniform(*POSTERIOR_CORE_SHARE))  # own substream
+    for v in verts:
+        v.posterior_core = core
 
     # place the column in the torso: the requested levels centred left-right and in z, near the back
     centres = np.array([v.centre for v in verts if not v.context])
@@ -628,7 +637,7 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
         ct, labels = ct[::-1, ::-1].copy(), labels[::-1, ::-1].copy()
         affine = affine @ _flip_xy(shape)
     truth = _truth(spec, [v for v in verts if not v.context])
-    truth["subject"] = {"osteoporotic": verts[0].osteoporotic, **organs}
+    truth["subject"] = {"osteoporotic": verts[0].osteoporotic, "posterior_core": core, **organs}
     truth["column"] = {
         v.level: {
             "centre": v.centre.tolist(),
@@ -684,7 +693,9 @@ def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness) -> np.ndarray:
         h = float(min(axes_1d[0][1] - axes_1d[0][0], axes_1d[1][1] - axes_1d[1][0]))  # in-plane voxel, mm
         lo, hi = di - h / 2, np.minimum(di + h / 2, 0.0)  # the voxel's bone part along the normal
         share = np.clip(hi - np.maximum(lo, -shell), 0.0, None) / np.maximum(hi - lo, 1e-6)
-        vals = marrow[inside] + share * (v.hu_cortical - marrow[inside])
+        # the posterior elements are thin, cortex-rich bones: their core is denser than the body's
+        core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * (v.hu_cortical - marrow[inside]))
+        vals = core + share * (v.hu_cortical - core)
         half = v.body_height(q[:, 0], q[:, 1]) / 2
         endplate = in_body & (np.abs(q[:, 2]) > half - 1.5) & (share < 0.5)
         vals = np.where(endplate, 0.5 * (vals + v.hu_cortical), vals)
