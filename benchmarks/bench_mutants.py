@@ -100,8 +100,8 @@ MUTATIONS = [
     (
         "training: statistics from every split",
         "xspine_model/training/train.py",
-        'expert_eps = Episodes(store, split="train" if episodes is None else None)',
-        "expert_eps = Episodes(store, split=None)",
+        '    expert_eps = Episodes(store, split="train")\n',
+        "    expert_eps = Episodes(store, split=None)\n",
         "tests/test_training.py",
     ),
     (
@@ -233,7 +233,8 @@ MUTATIONS = [
     (
         "phantom: the posterior elements' core as the body's marrow",
         "xspine_data/anatomy/phantom.py",
-        "core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * (v.hu_cortical - marrow[inside]))",
+        "core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * "
+        "(v.hu_cortical - marrow[inside]))",
         "core = marrow[inside]",
         "tests/test_phantom_anatomy.py::test_the_posterior_elements_core_is_denser_than_the_body_marrow",
     ),

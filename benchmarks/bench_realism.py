@@ -140,7 +140,7 @@ def isthmus_hu(store: Store, rows: pd.DataFrame) -> pd.DataFrame:
         v = np.cross(d, u)
         half_w, half_h = r.isthmus_width_mm / 2, r.isthmus_height_mm / 2
 
-        def sample(points):
+        def sample(points, ct=ct, inv=inv):
             return ndimage.map_coordinates(ct, (points @ inv[:3, :3].T + inv[:3, 3]).T, order=1)
 
         ts = np.linspace(0.3, 1.6, 40)[:, None]

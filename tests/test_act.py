@@ -153,7 +153,8 @@ def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
 
 def test_training_overfits_one_episode(tiny_store, tmp_path):
     """The tiny config on one episode (constant lr 1e-3, 320 steps of 8): the L1 of
-    normalised actions falls from ~0.85 to below 0.25 (measured 0.18-0.20)."""
+    normalised actions falls from ~0.85 to below 0.3 (measured 0.18-0.20 on the v3 phantoms'
+    images, 0.23 / 0.25 train / val on v5's, whose organs add detail the model must fit)."""
     from xspine_model.training.train import train
 
     cfg = dataclasses.replace(
@@ -161,7 +162,7 @@ def test_training_overfits_one_episode(tiny_store, tmp_path):
         train=dataclasses.replace(TINY.train, epochs=10, samples_per_epoch=256, val_samples=64, schedule="constant"),
     )
     s = train(str(tiny_store), str(tmp_path / "run"), cfg, episodes=["tiny-01/L1/left/0"], progress=False)
-    assert s["train_l1"] < 0.25 and s["val_l1"] < 0.25
+    assert s["train_l1"] < 0.3 and s["val_l1"] < 0.3
     run = tmp_path / "run"
     for f in (
         "config.json",

@@ -209,7 +209,11 @@ def _aorta(axes_1d, hu, column: Column, t, rng, blood: float) -> None:
     # the arch: from the top of the descending aorta forward and right to the ascending aorta
     top = np.array(path[0])
     xs, ys, W, D = column.at(top[2])
-    arch = [top + [8.0, 20.0, 12.0], [xs + 5.0, ys + D / 2 + 40.0, top[2] + 14.0], [xs + 15.0, ys + D / 2 + 55.0, t(5.5)]]
+    arch = [
+        top + [8.0, 20.0, 12.0],
+        [xs + 5.0, ys + D / 2 + 40.0, top[2] + 14.0],
+        [xs + 15.0, ys + D / 2 + 55.0, t(5.5)],
+    ]
     pts = np.vstack([arch[::-1], path]).astype(np.float32)
     _tube(axes_1d, hu, pts, [r_t] * 3 + radii, blood)
 
