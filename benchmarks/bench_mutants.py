@@ -228,7 +228,7 @@ MUTATIONS = [
         "xspine_data/ctmesh.py",
         "half = np.maximum((hi - lo) / 2, [params.box_mm / 2, params.box_mm / 2, 0.0])",
         "half = (hi - lo) / 2",
-        "tests/test_viscera.py::test_import_box_widens_the_crop_in_plane_only",
+        "tests/test_phantom_anatomy.py::test_import_box_widens_the_crop_in_plane_only",
     ),
     (
         "phantom: the posterior elements' core as the body's marrow",

@@ -1,6 +1,6 @@
 """Phantom anatomy round the pedicles, measured on the CT and the masks: whole-vertebra extents
 against published ranges, the column beyond the requested levels, ribs, bone texture,
-osteoporotic subjects, cement, and the import's context head- and footwards."""
+osteoporotic subjects, cement, and the import's context head- and footwards and in-plane box."""
 
 import numpy as np
 import pytest
@@ -208,20 +208,47 @@ def test_osteoporotic_subjects_and_cement_come_at_their_rates():
     assert 0 < cemented <= 40 * CEMENT_RATE * 2.5
 
 
-def test_import_context_reaches_head_and_footwards(tmp_path):
-    """context_mm widens the stored CT along the superior axis only, by that much each way."""
+def _import_grids(tmp_path, **variants) -> dict:
+    """name -> (shape, affine) of one small phantom's stored CT, imported with each variant's
+    extra ImportParams."""
     st = Store(tmp_path / "s")
     s = SubjectInput("p", "phantom:seed=2,levels=T11-T12,inplane=1.5,slice=2.0", None, "test", "auto", "", 2)
     inputs = import_ct.unit_inputs(s, DigestCache())
-    shapes = {}
-    for context in (0.0, 30.0):
-        params = ImportParams(spacing_mm=1.5, margin_mm=5.0, context_mm=context)
+    out = {}
+    for name, extra in variants.items():
+        params = ImportParams(spacing_mm=1.5, margin_mm=5.0, **extra)
         key = import_ct.key_for(params, inputs)
         import_ct.run(s, params, inputs, key, st)
         g = st.open_object("import", key)
-        shapes[context] = (np.array(g["ct"].shape), np.array(g.attrs["affine"]))
-    (a, aff_a), (b, aff_b) = shapes[0.0], shapes[30.0]
+        out[name] = (np.array(g["ct"].shape), np.array(g.attrs["affine"]))
+    return out
+
+
+def test_import_context_reaches_head_and_footwards(tmp_path):
+    """context_mm widens the stored CT along the superior axis only, by that much each way."""
+    grids = _import_grids(tmp_path, tight={}, context={"context_mm": 30.0})
+    (a, aff_a), (b, aff_b) = grids["tight"], grids["context"]
     np.testing.assert_array_equal(a[:2], b[:2])
     assert (b[2] - a[2]) * 1.5 == pytest.approx(60.0, abs=3.1)
     assert aff_a[2, 3] - aff_b[2, 3] == pytest.approx(30.0, abs=1.6)
     assert "context_mm" not in ImportParams().to_dict()  # stores built before it keep their keys
+
+
+def test_import_box_widens_the_crop_in_plane_only(tmp_path):
+    """box_mm makes the stored CT at least that wide left-right and front-back round the kept
+    vertebrae (within the image), and leaves its height alone; 0 leaves the store keys alone."""
+    out = {}
+    for name, (shape, affine) in _import_grids(tmp_path, tight={}, box={"box_mm": 150.0}).items():
+        lo = affine[:3, 3]
+        hi = lo + affine[:3, :3] @ (shape - 1)
+        out[name] = (shape, np.minimum(lo, hi), np.maximum(lo, hi))
+    (a, alo, ahi), (b, blo, bhi) = out["tight"], out["box"]
+    assert a[2] == b[2]
+    assert np.all((ahi - alo)[:2] < 120.0)  # a tight crop round two vertebrae
+    centre = (alo + ahi) / 2
+    assert bhi[0] - blo[0] >= 150.0 - 1.5 and abs((blo[0] + bhi[0]) / 2 - centre[0]) <= 1.5
+    # front-back: 75 mm forward of the centre; backward as far as the image goes (the phantom's
+    # volume ends a few mm behind its skin)
+    assert bhi[1] == pytest.approx(centre[1] + 75.0, abs=1.5)
+    assert blo[1] < alo[1] - 10.0
+    assert "box_mm" not in ImportParams().to_dict()

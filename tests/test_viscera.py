@@ -1,17 +1,12 @@
 """The organs round a phantom's column, measured on its CT at points placed from the vertebrae's
 ground truth: lungs in the paravertebral gutters and not in the mediastinum, the costodiaphragmatic
-recess, the descending aorta, the trachea; and the import's in-plane box."""
+recess, the descending aorta, the trachea."""
 
 import numpy as np
 import pytest
 from scipy import ndimage
 
 from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
-from xspine_data.config import ImportParams
-from xspine_data.manifest import SubjectInput
-from xspine_data.stages import import_ct
-from xspine_data.store import Store
-from xspine_data.store.hashing import DigestCache
 
 
 def _hu_at(ph, p, radius=3.0):
@@ -109,31 +104,3 @@ def test_the_trachea_is_an_air_tube_in_front_of_the_upper_column(chest):
     assert 5.5 <= radius <= 9.5, radius
     c, ex, ey, W, D = _frame(chest, "T7")
     assert _hu_at(chest, c + (D / 2 + 26.0) * ey) > -200
-
-
-def test_import_box_widens_the_crop_in_plane_only(tmp_path):
-    """box_mm makes the stored CT at least that wide left-right and front-back round the kept
-    vertebrae (within the image), and leaves its height alone; 0 leaves the store keys alone."""
-    st = Store(tmp_path / "s")
-    s = SubjectInput("p", "phantom:seed=2,levels=T11-T12,inplane=1.5,slice=2.0", None, "test", "auto", "", 2)
-    inputs = import_ct.unit_inputs(s, DigestCache())
-    out = {}
-    for box in (0.0, 150.0):
-        params = ImportParams(spacing_mm=1.5, margin_mm=5.0, box_mm=box)
-        key = import_ct.key_for(params, inputs)
-        import_ct.run(s, params, inputs, key, st)
-        g = st.open_object("import", key)
-        shape, affine = np.array(g["ct"].shape), np.array(g.attrs["affine"])
-        lo = affine[:3, 3]
-        hi = lo + affine[:3, :3] @ (shape - 1)
-        out[box] = (shape, np.minimum(lo, hi), np.maximum(lo, hi))
-    (a, alo, ahi), (b, blo, bhi) = out[0.0], out[150.0]
-    assert a[2] == b[2]
-    assert np.all((ahi - alo)[:2] < 120.0)  # a tight crop round two vertebrae
-    centre = (alo + ahi) / 2
-    assert bhi[0] - blo[0] >= 150.0 - 1.5 and abs((blo[0] + bhi[0]) / 2 - centre[0]) <= 1.5
-    # front-back: 75 mm forward of the centre; backward as far as the image goes (the phantom's
-    # volume ends a few mm behind its skin)
-    assert bhi[1] == pytest.approx(centre[1] + 75.0, abs=1.5)
-    assert blo[1] < alo[1] - 10.0
-    assert "box_mm" not in ImportParams().to_dict()
