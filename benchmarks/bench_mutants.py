@@ -241,8 +241,8 @@ MUTATIONS = [
     (
         "bench_realism: the isthmus wall read as the mean, not the peak",
         "benchmarks/bench_realism.py",
-        "sample(c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).max()",
-        "sample(c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).mean()",
+        "_sample(ct, inv, c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).max()",
+        "_sample(ct, inv, c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).mean()",
         "tests/test_realism.py::test_isthmus_wall_and_core_on_a_hand_built_tube",
     ),
     (

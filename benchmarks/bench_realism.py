@@ -122,10 +122,15 @@ def render(store: Store, subject: str, level: str, sim) -> dict[str, tuple]:
     return {n: (cams[n], scene.anatomy(n), vf.points) for n in VIEWS}
 
 
-def isthmus_hu(store: Store, rows: pd.DataFrame) -> pd.DataFrame:
-    """Wall and core HU at each trajectory's isthmus (``rows``: accepted trajectories with one found)."""
+def _sample(ct: np.ndarray, inv: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Trilinear HU of ``ct`` (world-to-index ``inv``) at world points (n, 3)."""
     from scipy import ndimage
 
+    return ndimage.map_coordinates(ct, (points @ inv[:3, :3].T + inv[:3, 3]).T, order=1)
+
+
+def isthmus_hu(store: Store, rows: pd.DataFrame) -> pd.DataFrame:
+    """Wall and core HU at each trajectory's isthmus (``rows``: accepted trajectories with one found)."""
     out, cached = [], (None, None, None)
     for r in rows.sort_values("import_key").itertuples():
         if cached[0] != r.import_key:
@@ -139,17 +144,13 @@ def isthmus_hu(store: Store, rows: pd.DataFrame) -> pd.DataFrame:
         u /= np.linalg.norm(u)
         v = np.cross(d, u)
         half_w, half_h = r.isthmus_width_mm / 2, r.isthmus_height_mm / 2
-
-        def sample(points, ct=ct, inv=inv):
-            return ndimage.map_coordinates(ct, (points @ inv[:3, :3].T + inv[:3, 3]).T, order=1)
-
         ts = np.linspace(0.3, 1.6, 40)[:, None]
         peaks = [
-            sample(c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).max()
+            _sample(ct, inv, c + ts * (np.cos(a) * half_w * u + np.sin(a) * half_h * v)).max()
             for a in np.linspace(0.0, 2 * np.pi, 24, endpoint=False)
         ]
         grid = np.linspace(-0.3, 0.3, 5)
-        core = sample(np.array([c + x * half_w * u + y * half_h * v for x in grid for y in grid]))
+        core = _sample(ct, inv, np.array([c + x * half_w * u + y * half_h * v for x in grid for y in grid]))
         out.append({"subject": r.subject, "level": r.level, "side": r.side, "wall_hu": float(np.median(peaks)),
                     "core_hu": float(np.median(core)), "width_mm": float(r.isthmus_width_mm)})  # fmt: skip
     return pd.DataFrame(out)
