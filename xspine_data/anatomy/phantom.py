@@ -35,18 +35,16 @@ from ..errors import ConfigError
 from . import sdf, thorax, viscera
 from .levels import LABEL_MAPS, PROCEDURE_LEVELS, SPINAL_CORD_V2, parse_levels
 from .morphometry import morphometry, processes
+from .tissue import HU_AIR, HU_FAT, HU_MUSCLE, unit_noise
 
 #: Version of the generator's output: bump it whenever the same spec would give
 #: different arrays, so that cached phantom imports are rebuilt.
-PHANTOM_VERSION = "5"
+PHANTOM_VERSION = "6"
 
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
 FRACTURE_KINDS = ("wedge", "biconcave", "crush")
 
-HU_AIR = -1000.0
-HU_FAT = -100.0
-HU_MUSCLE = 40.0
 HU_DISC = 90.0
 HU_CSF = 15.0
 HU_CORD = 35.0
@@ -608,7 +606,8 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     axes_1d = [lo[i] + spacing[i] * np.arange(shape[i]) for i in range(3)]
 
     # the organs draw from their own substream, so they move no other part of a phantom
-    hu, organs = _soft_tissue(axes_1d, verts, torso, rng, np.random.default_rng([spec.seed, 4]))
+    organs_rng = np.random.default_rng([spec.seed, 4]), np.random.default_rng([spec.seed, 6])
+    hu, organs = _soft_tissue(axes_1d, verts, torso, rng, organs_rng)
     labels = np.zeros(shape, np.uint8)
     best = np.full(shape, np.inf, np.float32)
     v2 = LABEL_MAPS["v2"]
@@ -663,16 +662,14 @@ HU_CEMENT = 2600.0
 
 def _smooth_field(shape, spacing, sigma_mm, rng) -> np.ndarray:
     """A smooth random field with values in about [0, 1] (seeded by ``rng``)."""
-    g = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), sigma_mm / np.asarray(spacing))
-    return np.clip(0.5 + g / (6.0 * max(float(g.std()), 1e-6)), 0.0, 1.0)
+    return np.clip(0.5 + unit_noise(shape, sigma_mm / np.asarray(spacing), rng) / 6.0, 0.0, 1.0)
 
 
 def _trabecular_field(shape, spacing, rng) -> np.ndarray:
     """Zero-mean, unit-spread, spatially correlated and anisotropic noise: the trabecular pattern
     as a clinical CT resolves it (superior axis of the phantom ~ the grid's z)."""
     sigma = np.array([TRABECULAR_MM[0], TRABECULAR_MM[0], TRABECULAR_MM[1]]) / np.asarray(spacing)
-    g = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), sigma)
-    return g / max(float(g.std()), 1e-6)
+    return unit_noise(shape, sigma, rng)
 
 
 def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness) -> np.ndarray:
@@ -749,8 +746,9 @@ def _capsule(a: np.ndarray, b: np.ndarray, r: float) -> tuple:
 
 
 def _soft_tissue(axes_1d, verts, torso, rng, organs_rng) -> tuple[np.ndarray, dict]:
-    """HU of everything but bone: air, fat, muscle, the organs (``viscera.py``, drawn from
-    ``organs_rng``), bowel gas; and what the organs drew."""
+    """HU of everything but bone: air, fat, muscle, the organs (``viscera.py``, drawn from the
+    two generators ``organs_rng``: the organs', then the great veins'), bowel gas; and what the
+    organs drew."""
     x, y, z = axes_1d
     X, Y = np.meshgrid(x, y, indexing="ij")
     outer = sdf.ellipse(X, Y, torso["a"], torso["b"])
@@ -758,7 +756,7 @@ def _soft_tissue(axes_1d, verts, torso, rng, organs_rng) -> tuple[np.ndarray, di
     axial = np.where(outer > 0, HU_AIR, np.where(inner > 0, HU_FAT, HU_MUSCLE)).astype(np.float32)
     hu = np.repeat(axial[:, :, None], len(z), axis=2)
     column = viscera.Column([viscera.Level(v.level, v.centre, v.W, v.D, v.H) for v in verts], _COLUMN)
-    organs = viscera.paint(axes_1d, hu, column, torso, organs_rng)
+    organs = viscera.paint(axes_1d, hu, column, torso, *organs_rng)
     # bowel gas pockets in front of the lumbar levels
     lumbar = [v for v in verts if v.level.startswith("L")]
     for _ in range(4 * len(lumbar)):

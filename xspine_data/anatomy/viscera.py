@@ -1,12 +1,15 @@
 """The soft organs round a phantom's column that a C-arm sees past: lungs, airway, aorta, heart,
-oesophagus and kidneys.
+great veins, oesophagus and kidneys.
 
 What lies beside a thoracic pedicle in an AP or lateral view is mostly lung: the lungs fill the
 rib cage down to the diaphragm and reach back beside the vertebral bodies into the paravertebral
 gutters, as far as the rib angles, and down to T12 behind the diaphragm's dome (the
 costodiaphragmatic recess). Between them, in front of the column, lie the descending aorta (left
 of the bodies, moving to the midline by T12), the oesophagus (an air lumen at times), the
-trachea to its carina at T4-T5 and the main bronchi, and the heart in front of T5-T9. Below the
+trachea to its carina at T4-T5 and the main bronchi, the heart in front of T5-T9, and the great
+veins (subclavian and brachiocephalic veins into the superior vena cava, right of the trachea,
+down to the right atrium). A contrast scan enhances the arterial blood; the vein of the injected
+arm often still holds undiluted contrast, far denser than any bone. Below the
 diaphragm the kidneys sit beside T12-L3 in perirenal fat. Each organ is placed relative to the
 vertebra beside it, so it follows the column's curve and size.
 
@@ -22,18 +25,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from . import sdf
+from .tissue import HU_AIR, HU_BLOOD, HU_FAT, unit_noise
 
 HU_LUNG = -860.0
-HU_AIR = -1000.0
-HU_BLOOD = 40.0
-HU_FAT = -100.0
 HU_KIDNEY = 35.0
-#: Share of subjects scanned with intravenous contrast (arterial phase), and its blood HU.
+#: Share of subjects scanned with intravenous contrast (arterial phase), and its aortic HU: from a
+#: routine contrast chest CT (150-200) to CT angiography (300-450).
 CONTRAST_RATE = 0.5
-CONTRAST_HU = (150.0, 350.0)
+CONTRAST_HU = (150.0, 450.0)
+#: The heart's chambers enhance by this share of the aorta's excess over plain blood (per subject:
+#: the left heart as the aorta, the right heart mixed with unenhanced return).
+HEART_SHARE = (0.6, 1.0)
+#: Share of contrast scans whose injected arm's subclavian and brachiocephalic vein and superior
+#: vena cava still hold undiluted contrast, and its HU; the injected arm is the right one at this
+#: rate (our rates). The other veins enhance by a fifth of the aorta's excess.
+BOLUS_RATE = 0.6
+BOLUS_HU = (600.0, 2000.0)
+RIGHT_ARM_RATE = 0.7
 #: Share of subjects with air in the oesophagus.
 OESOPHAGUS_AIR_RATE = 0.4
 #: Pulmonary vessels per lung (branching tubes from the hilum, tapering 4 -> 1 mm radius).
@@ -83,29 +93,41 @@ class Column:
         return float(np.interp(i, idx, z))
 
 
-def paint(axes_1d, hu: np.ndarray, column: Column, torso: dict, rng: np.random.Generator) -> dict:
-    """Paint the organs into ``hu`` (soft tissue only: bone is painted over them later).
+def paint(
+    axes_1d, hu: np.ndarray, column: Column, torso: dict, rng: np.random.Generator, veins_rng: np.random.Generator
+) -> dict:
+    """Paint the organs into ``hu`` (soft tissue only: bone is painted over them later). The great
+    veins and the heart's enhancement draw from ``veins_rng`` (added later, so the other organs
+    stay where they were).
 
-    Returns what was drawn (contrast HU or None, oesophageal air), for the phantom's truth."""
+    Returns what was drawn (contrast HU or None, heart share, bolus HU or None and its arm,
+    oesophageal air), for the phantom's truth."""
     t = lambda k: column.level_z(column.order.index("T1") + k - 1)  # noqa: E731 - z of level T(k), k may be fractional
     contrast = float(rng.uniform(*CONTRAST_HU)) if rng.random() < CONTRAST_RATE else None
     blood = HU_BLOOD if contrast is None else contrast
-    texture = _smooth(hu.shape, axes_1d, 2.5, rng)
+    heart_share = float(veins_rng.uniform(*HEART_SHARE))
+    bolus = float(veins_rng.uniform(*BOLUS_HU)) if contrast is not None and veins_rng.random() < BOLUS_RATE else None
+    arm = "right" if veins_rng.random() < RIGHT_ARM_RATE else "left"
+    z = axes_1d[2]
+    if z[-1] >= t(13.0) and z[0] <= t(1) + 30.0:  # the lungs' span (_lungs): no texture without them
+        spacing = [float(a[1] - a[0]) if len(a) > 1 else 1.0 for a in axes_1d]
+        texture = unit_noise(hu.shape, [2.5 / s for s in spacing], rng)
     lung = _lungs(axes_1d, column, torso, t, rng)
-    hu[lung] = (HU_LUNG + 40.0 * texture[lung]).astype(np.float32)
+    if lung.any():
+        hu[lung] = (HU_LUNG + 40.0 * texture[lung]).astype(np.float32)
     _vessels(axes_1d, hu, lung, column, t, rng, 0.7 * blood + 0.3 * HU_BLOOD)
-    _heart(axes_1d, hu, column, t, rng, blood)
+    _heart(axes_1d, hu, column, t, rng, heart_share * blood + (1.0 - heart_share) * HU_BLOOD)
+    _veins(axes_1d, hu, column, t, veins_rng, 0.2 * blood + 0.8 * HU_BLOOD, bolus, arm)
     _aorta(axes_1d, hu, column, t, rng, blood)
     air = _airway(axes_1d, hu, column, t, rng)
     _kidneys(axes_1d, hu, column, t, rng, HU_KIDNEY if contrast is None else HU_KIDNEY + 0.4 * contrast)
-    return {"contrast_hu": contrast, "oesophageal_air": air}
-
-
-def _smooth(shape, axes_1d, sigma_mm: float, rng) -> np.ndarray:
-    """Zero-mean, unit-spread smooth noise (float32)."""
-    spacing = [float(a[1] - a[0]) if len(a) > 1 else 1.0 for a in axes_1d]
-    g = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), [sigma_mm / s for s in spacing])
-    return g / max(float(g.std()), 1e-6)
+    return {
+        "contrast_hu": contrast,
+        "heart_share": heart_share,
+        "bolus_hu": bolus,
+        "injected_arm": arm if bolus is not None else None,
+        "oesophageal_air": air,
+    }
 
 
 def _lungs(axes_1d, column: Column, torso: dict, t, rng) -> np.ndarray:
@@ -177,8 +199,8 @@ def _vessels(axes_1d, hu, lung, column: Column, t, rng, value: float) -> None:
             _tube(axes_1d, hu, pts.astype(np.float32), [4.0, 2.8, 1.8, 1.0], value, lung)
 
 
-def _heart(axes_1d, hu, column: Column, t, rng, blood: float) -> None:
-    """The heart in front of T5-T9, left of centre: blood-dense (enhanced with contrast)."""
+def _heart(axes_1d, hu, column: Column, t, rng, value: float) -> None:
+    """The heart in front of T5-T9, left of centre, at ``value`` (its chambers' blood)."""
     zc = t(7.5) + rng.uniform(-10, 10)
     xs, ys, W, D = column.at(zc)
     c = np.array([xs - rng.uniform(10, 25), ys + D / 2 + rng.uniform(55, 70), zc])
@@ -186,7 +208,29 @@ def _heart(axes_1d, hu, column: Column, t, rng, blood: float) -> None:
     sl, pts = sdf.subgrid(axes_1d, c - r, c + r)
     if pts.size:
         inside = np.sum(((pts - c) / r) ** 2, axis=-1) < 1.0
-        hu[sl] = np.where(inside, 0.8 * blood + 0.2 * HU_BLOOD, hu[sl])
+        hu[sl] = np.where(inside, value, hu[sl])
+
+
+def _veins(axes_1d, hu, column: Column, t, rng, value: float, bolus: float | None, arm: str) -> None:
+    """Subclavian veins over the first ribs into the brachiocephalic veins (the left one crossing
+    in front of the arch's branches), joining behind the first right costal cartilage (T2-T3) into
+    the superior vena cava, which runs down right of the ascending aorta to the right atrium (T6).
+    The injected arm's veins and the cava hold ``bolus`` HU if given, the others ``value``."""
+    xs, ys, W, D = column.at(t(2.8))
+    front = ys + D / 2
+    junction = np.array([xs + W / 2 + rng.uniform(15.0, 25.0), front + rng.uniform(38.0, 50.0), t(2.8)])
+    r_svc = rng.uniform(9.0, 11.0)
+    xa, ya, Wa, Da = column.at(t(6.0))
+    atrium = np.array([xa + Wa / 2 + rng.uniform(15.0, 25.0), ya + Da / 2 + rng.uniform(45.0, 60.0), t(6.0)])
+    xt, yt, Wt, Dt = column.at(t(1.0))
+    for side, name in ((1.0, "right"), (-1.0, "left")):
+        clavicle = np.array([xt + side * rng.uniform(40.0, 55.0), yt + Dt / 2 + rng.uniform(40.0, 55.0), t(1.0) + 10.0])
+        arm_end = clavicle + [side * rng.uniform(55.0, 70.0), -rng.uniform(10.0, 25.0), rng.uniform(5.0, 15.0)]
+        r = rng.uniform(5.5, 7.5)
+        pts = np.array([arm_end, clavicle, junction]).astype(np.float32)
+        _tube(axes_1d, hu, pts, [r, r, r_svc], bolus if (bolus is not None and name == arm) else value)
+    cava = bolus if bolus is not None else value
+    _tube(axes_1d, hu, np.array([junction, atrium]).astype(np.float32), [r_svc, r_svc], cava)
 
 
 def _aorta(axes_1d, hu, column: Column, t, rng, blood: float) -> None:
