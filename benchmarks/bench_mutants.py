@@ -224,6 +224,20 @@ MUTATIONS = [
         "tests/test_viscera.py::test_the_trachea_is_an_air_tube_in_front_of_the_upper_column",
     ),
     (
+        "viscera: the cava at the other veins' HU (no bolus)",
+        "xspine_data/anatomy/viscera.py",
+        "cava = bolus if bolus is not None else value",
+        "cava = value",
+        "tests/test_viscera.py::test_the_superior_vena_cava_holds_the_injected_arms_bolus",
+    ),
+    (
+        "viscera: the heart at the aorta's HU whatever its share",
+        "xspine_data/anatomy/viscera.py",
+        "heart_share * blood + (1.0 - heart_share) * HU_BLOOD",
+        "blood",
+        "tests/test_viscera.py::test_the_heart_enhances_by_its_share_of_the_aortas_contrast",
+    ),
+    (
         "import: box_mm ignored",
         "xspine_data/ctmesh.py",
         "half = np.maximum((hi - lo) / 2, [params.box_mm / 2, params.box_mm / 2, 0.0])",

@@ -19,8 +19,8 @@ from xspine_data.stages import import_ct
 from xspine_data.store.hashing import DigestCache
 
 PINNED_KEYS = {
-    "tiny-01": "3efc556aaecb44cee1fdc6df8e2ae44a8facad649437e944279fe27d7f636faf",
-    "tiny-02": "582fd97116dfc963ec187ff7776a1f2698d8b1ec701501d1560109858d19cbc5",
+    "tiny-01": "68848e6f30f9ff8c63308578d521beb05178e4109d514df399d57ee137fc226f",
+    "tiny-02": "e50b40a000c0819a0e6873dda9bb05c102b5b6c02dbe46ed96262d680cc9fc74",
 }
 
 
@@ -41,9 +41,9 @@ def test_tiny_ssm_and_plan_keys_are_pinned():
 
     p = load_pipeline(TINY_PIPELINE)
     key = ssm.key_for(p.ssm, atlas.inputs_for(p.ssm, p.import_, "L1", DigestCache()))
-    assert key == "16aa6f820a5ef46947da4dfe6be60495963870604b9dfb26f4df6f6821b10ddb"
+    assert key == "c303055c474a4c98d40ca6a2db43616b42ca7f74e0d22b178094d437fcea77c0"
     inputs = {"subject": "tiny-01", "level": "L1", "import": PINNED_KEYS["tiny-01"], "ssm": key}
-    assert plan.key_for(p.plan, inputs) == "1ea665fc02bd76ce81c748dfbfa71449cbee7443c9ce0c25985e285975aa5a46"
+    assert plan.key_for(p.plan, inputs) == "a8b6227fc7ecb30e0936e72f757f6b1c13d9b154f564803862b28d1a4fe81726"
 
 
 def test_phantom_output_is_pinned():
@@ -52,13 +52,13 @@ def test_phantom_output_is_pinned():
     print(ph.ct.shape, dict(zip(*np.unique(ph.labels, return_counts=True))), ph.ct.mean())
     Voxel counts get 0.5 % slack so that last-bit float differences between CPUs do not fail it.
     """
-    assert PHANTOM_VERSION == "5"
+    assert PHANTOM_VERSION == "6"
     ph = make_phantom(PhantomSpec.from_uri("phantom:seed=11,levels=L1-L2,inplane=1.2"))
     assert ph.ct.shape == (272, 202, 107)
     counts = dict(zip(*np.unique(ph.labels, return_counts=True)))
     for label, n in {30: 11824, 31: 10656, 79: 7072}.items():
         assert counts[label] == pytest.approx(n, rel=0.005), label
-    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-363.299, abs=0.5)
+    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-363.087, abs=0.5)
 
 
 def test_tiny_episode_key_is_pinned():
@@ -68,10 +68,10 @@ def test_tiny_episode_key_is_pinned():
     p = load_pipeline(TINY_PIPELINE)
     inputs = {
         "trajectory": "tiny-01/L1/left",
-        "plan": "1ea665fc02bd76ce81c748dfbfa71449cbee7443c9ce0c25985e285975aa5a46",
+        "plan": "a8b6227fc7ecb30e0936e72f757f6b1c13d9b154f564803862b28d1a4fe81726",
         "import": PINNED_KEYS["tiny-01"],
         "repeat": 0,
     }
     assert (
-        episodes.key_for(p.episode_stage, inputs) == "4ffc7301bc90d0122ad30d6036325c6d640d352024066c9df7f4113c99e42b42"
+        episodes.key_for(p.episode_stage, inputs) == "419685e4b46167d15daf105718466ba13e3315b93fe81bcf3f34975a19e0a934"
     )

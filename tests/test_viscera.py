@@ -1,6 +1,6 @@
 """The organs round a phantom's column, measured on its CT at points placed from the vertebrae's
 ground truth: lungs in the paravertebral gutters and not in the mediastinum, the costodiaphragmatic
-recess, the descending aorta, the trachea."""
+recess, the descending aorta, the trachea, the superior vena cava and the heart's enhancement."""
 
 import numpy as np
 import pytest
@@ -68,16 +68,17 @@ def test_the_lungs_reach_down_behind_the_diaphragm():
 
 def test_the_descending_aorta_runs_left_of_the_body_at_its_size():
     """With contrast, the T8 slice holds a round blood-dense section left of the body (patient
-    left is -x), of 11-14 mm radius, touching the body's side."""
+    left is -x), of 11-14 mm radius, touching the body's side (in a subject whose heart enhances
+    less than its aorta, so that the two differ)."""
     for seed in range(30, 60):
         ph = make_phantom(PhantomSpec(seed=seed, levels=("T8", "T9"), inplane_mm=1.0, slice_mm=2.0))
         blood = ph.truth["subject"]["contrast_hu"]
-        if blood is not None:
+        if blood is not None and ph.truth["subject"]["heart_share"] < 0.8:
             break
     c, ex, ey, W, D = _frame(ph, "T8")
     hu, x, y = _slice_world(ph, c[2])
     near = np.hypot(x - c[0], y - c[1]) < W / 2 + 40.0
-    # the heart holds 0.8 blood + 0.2 plain blood: keep within half that difference (noise filtered)
+    # the heart holds under 0.8 of the aorta's enhancement: keep within half that difference (noise filtered)
     hu = ndimage.median_filter(hu, 3)
     parts, n = ndimage.label((np.abs(hu - blood) < 0.1 * (blood - 40.0)) & near)
     assert n >= 1
@@ -104,3 +105,50 @@ def test_the_trachea_is_an_air_tube_in_front_of_the_upper_column(chest):
     assert 5.5 <= radius <= 9.5, radius
     c, ex, ey, W, D = _frame(chest, "T7")
     assert _hu_at(chest, c + (D / 2 + 26.0) * ey) > -200
+
+
+def _region(hu, x, y, where):
+    """(radius mm, centre x, centre y) of the largest connected region of ``where``."""
+    parts, n = ndimage.label(where)
+    assert n >= 1
+    sizes = ndimage.sum(np.ones_like(hu), parts, range(1, n + 1))
+    k = int(np.argmax(sizes)) + 1
+    return float(np.sqrt(sizes[k - 1] / np.pi)), float(x[parts == k].mean()), float(y[parts == k].mean())
+
+
+def test_the_superior_vena_cava_holds_the_injected_arms_bolus():
+    """In a scan whose injected arm still holds undiluted contrast, T4's slice shows the superior
+    vena cava at the bolus HU (far over any blood): round, 9-11 mm in radius (1 mm voxels), right
+    of the body (+x) and in front of it."""
+    for seed in range(100, 160):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=("T4", "T5"), inplane_mm=1.0, slice_mm=2.0))
+        bolus = ph.truth["subject"]["bolus_hu"]
+        if bolus is not None:
+            break
+    c, ex, ey, W, D = _frame(ph, "T4")
+    hu, x, y = _slice_world(ph, c[2])
+    hu = ndimage.median_filter(hu, 3)
+    front = (y > c[1] + D / 2) & (np.abs(x - c[0]) < 80.0)
+    radius, cx, cy = _region(hu, x, y, front & (np.abs(hu - bolus) < 0.15 * bolus))
+    assert 8.0 <= radius <= 12.0, radius
+    assert cx > c[0] + W / 2 and cy > c[1] + D / 2 + 20.0, (cx - c[0], cy - c[1])
+
+
+def test_the_heart_enhances_by_its_share_of_the_aortas_contrast():
+    """In front of T7-T8, 62 mm before the body and 17 mm left of it (inside any drawn heart), the
+    HU is plain blood plus the subject's heart share of the aorta's excess: the truth's numbers."""
+    seen = 0
+    for seed in range(60, 90):
+        ph = make_phantom(PhantomSpec(seed=seed, levels=("T7", "T8"), inplane_mm=1.5, slice_mm=2.0))
+        truth = ph.truth["subject"]
+        if truth["contrast_hu"] is None:
+            continue
+        c7, ex, ey, W, D = _frame(ph, "T7")
+        c8 = _frame(ph, "T8")[0]
+        p = (c7 + c8) / 2 + (D / 2 + 62.0) * ey - 17.0 * ex
+        want = 40.0 + truth["heart_share"] * (truth["contrast_hu"] - 40.0)
+        assert abs(_hu_at(ph, p, 4.0) - want) < 15.0, (seed, want)
+        seen += 1
+        if seen == 2:
+            break
+    assert seen == 2
