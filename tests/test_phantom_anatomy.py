@@ -186,6 +186,49 @@ def test_the_posterior_elements_core_is_denser_than_the_body_marrow():
     assert kinds == {True, False}
 
 
+def _wall_peak(ph, pedicle) -> float:
+    """Median over 24 directions round a pedicle's isthmus of the peak HU from its axis out to 1.6
+    of its half-width and half-height (the wall as the CT shows it)."""
+    from scipy import ndimage as ndi
+
+    c, d = np.array(pedicle["isthmus_centre"]), np.array(pedicle["direction"])
+    u = np.cross(d, [0.0, 0.0, 1.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(d, u)
+    hw, hh = pedicle["isthmus_width_mm"] / 2, pedicle["isthmus_height_mm"] / 2
+    inv = np.linalg.inv(ph.affine)
+    ts = np.linspace(0.3, 1.6, 40)[:, None]
+    peaks = []
+    for a in np.linspace(0.0, 2 * np.pi, 24, endpoint=False):
+        pts = c + ts * (np.cos(a) * hw * u + np.sin(a) * hh * v)
+        peaks.append(ndi.map_coordinates(ph.ct.astype(np.float32), (pts @ inv[:3, :3].T + inv[:3, 3]).T, order=1).max())
+    return float(np.median(peaks))
+
+
+def test_the_posterior_elements_wall_shows_its_share_of_the_cortical_hu(monkeypatch):
+    """The same subject at 0.5 mm built with the posterior elements' cortex at 0.7 and at 1.0 of
+    the cortical HU (``POSTERIOR_CORTEX_SCALE`` pinned; the draw consumes its stream alike): the
+    pedicle wall's peak over the body's marrow shrinks as (0.7 C - m) / (C - m), within 0.05, and
+    nothing of the body changes."""
+    from xspine_data.anatomy import phantom
+
+    spec = PhantomSpec(seed=11, levels=("T8",), inplane_mm=0.5, slice_mm=0.5, fov_mm=110.0)
+    built = {}
+    for k in (0.7, 1.0):
+        monkeypatch.setattr(phantom, "POSTERIOR_CORTEX_SCALE", (k, k))
+        built[k] = make_phantom(spec)
+    assert built[0.7].truth["subject"]["posterior_cortex"] == pytest.approx(0.7)
+    lv = built[1.0].truth["levels"]["T8"]
+    ball = tuple(_ball(built[1.0], np.array(lv["centre"]), 4.0).T)
+    marrow = float(np.median(built[1.0].ct[ball]))
+    assert np.array_equal(built[0.7].ct[ball], built[1.0].ct[ball])
+    C = built[1.0].truth["subject"]["hu_cortical"]
+    want = (0.7 * C - marrow) / (C - marrow)
+    for pedicle in lv["pedicles"].values():
+        got = (_wall_peak(built[0.7], pedicle) - marrow) / (_wall_peak(built[1.0], pedicle) - marrow)
+        assert got == pytest.approx(want, abs=0.05)
+
+
 def test_osteoporotic_subjects_and_cement_come_at_their_rates():
     """Over 40 coarse subjects: about OSTEOPOROSIS_RATE of them have a cancellous core below
     127 HU (measured in the CT), the others above; cemented neighbouring levels come at about

@@ -39,7 +39,7 @@ from .tissue import HU_AIR, HU_FAT, HU_MUSCLE, unit_noise
 
 #: Version of the generator's output: bump it whenever the same spec would give
 #: different arrays, so that cached phantom imports are rebuilt.
-PHANTOM_VERSION = "6"
+PHANTOM_VERSION = "7"
 
 #: Genant semi-quantitative grades -> fraction of vertebral height lost.
 FRACTURE_HEIGHT_LOSS = {1: 0.22, 2: 0.32, 3: 0.45}
@@ -215,6 +215,7 @@ class _Vertebra:
     osteoporotic: bool = False  # the subject's bone: low cancellous HU, thin cortex
     body_cortex: float = 0.45  # the body's shell, mm: a fraction of the posterior elements'
     posterior_core: float = 0.0  # share of the way from marrow to cortical HU of the posterior elements' core
+    posterior_cortex: float = 1.0  # the posterior elements' cortical HU as a share of the body's
 
     def __post_init__(self):
         self.shape = self.shape or self.level
@@ -472,6 +473,10 @@ BODY_CORTEX_MM = {"normal": (0.3, 0.6), "osteoporotic": (0.2, 0.4)}
 #: isthmus is 4-8 mm wide inside a 1-2 mm wall), so a clinical CT, whose voxels each span a good
 #: part of them, shows their interior denser than the body's marrow (docs/phantoms.md).
 POSTERIOR_CORE_SHARE = (0.15, 0.3)
+#: The posterior elements' cortex as a share of the body's cortical HU (per subject): their walls
+#: are 1-2 mm thick, about one clinical voxel, so a CT shows their peak well under the dense
+#: cortex's, by how much depending on the slice, the kernel and the subject (docs/phantoms.md).
+POSTERIOR_CORTEX_SCALE = (0.7, 1.0)
 
 
 def column_levels(levels: tuple[str, ...], context: int = CONTEXT_LEVELS) -> tuple[list[str], list[str]]:
@@ -578,9 +583,11 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     rng = np.random.default_rng(spec.seed)
     verts = _build_column(spec, rng)
     torso = _torso(spec, rng)
-    core = float(np.random.default_rng([spec.seed, 5]).uniform(*POSTERIOR_CORE_SHARE))  # own substream
+    posterior = np.random.default_rng([spec.seed, 5])  # own substream
+    core = float(posterior.uniform(*POSTERIOR_CORE_SHARE))
+    cortex_scale = float(posterior.uniform(*POSTERIOR_CORTEX_SCALE))
     for v in verts:
-        v.posterior_core = core
+        v.posterior_core, v.posterior_cortex = core, cortex_scale
 
     # place the column in the torso: the requested levels centred left-right and in z, near the back
     centres = np.array([v.centre for v in verts if not v.context])
@@ -636,7 +643,13 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
         ct, labels = ct[::-1, ::-1].copy(), labels[::-1, ::-1].copy()
         affine = affine @ _flip_xy(shape)
     truth = _truth(spec, [v for v in verts if not v.context])
-    truth["subject"] = {"osteoporotic": verts[0].osteoporotic, "posterior_core": core, **organs}
+    truth["subject"] = {
+        "osteoporotic": verts[0].osteoporotic,
+        "hu_cortical": verts[0].hu_cortical,
+        "posterior_core": core,
+        "posterior_cortex": cortex_scale,
+        **organs,
+    }
     truth["column"] = {
         v.level: {
             "centre": v.centre.tolist(),
@@ -690,9 +703,11 @@ def _bone_hu(v: _Vertebra, axes_1d, sl, d, trabecular, thickness) -> np.ndarray:
         h = float(min(axes_1d[0][1] - axes_1d[0][0], axes_1d[1][1] - axes_1d[1][0]))  # in-plane voxel, mm
         lo, hi = di - h / 2, np.minimum(di + h / 2, 0.0)  # the voxel's bone part along the normal
         share = np.clip(hi - np.maximum(lo, -shell), 0.0, None) / np.maximum(hi - lo, 1e-6)
-        # the posterior elements are thin, cortex-rich bones: their core is denser than the body's
-        core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * (v.hu_cortical - marrow[inside]))
-        vals = core + share * (v.hu_cortical - core)
+        # the posterior elements are thin, cortex-rich bones: their core is denser than the body's,
+        # their wall (about a voxel thick) shows less than the cortex's full HU
+        cortex = np.where(in_body, v.hu_cortical, v.posterior_cortex * v.hu_cortical)
+        core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * (cortex - marrow[inside]))
+        vals = core + share * (cortex - core)
         half = v.body_height(q[:, 0], q[:, 1]) / 2
         endplate = in_body & (np.abs(q[:, 2]) > half - 1.5) & (share < 0.5)
         vals = np.where(endplate, 0.5 * (vals + v.hu_cortical), vals)
