@@ -28,7 +28,8 @@ from frames import open_run, parser
 from xspine_data.dataset import LANDMARKS
 from xspine_data.sim.materials import AIR, SOFT_TISSUE
 
-#: TotalSegmentator v2 ``total`` ids per group (docs/inputs.md has the full map).
+#: TotalSegmentator v2 ``total`` class ids per group (its class map: 51 heart ... 68 iliac vena right, 69-74
+#: humeri, scapulae, claviculae, 92-115 ribs, 116-118 sternum and costal cartilages).
 GROUPS = {
     "contrast": tuple(range(51, 69)),  # heart, aorta, pulmonary vein, arch branches, great veins, IVC, portal, iliacs
     "shoulder": tuple(range(69, 75)),  # humeri, scapulae, claviculae
@@ -43,11 +44,12 @@ def body_mask(hu: np.ndarray) -> np.ndarray:
     filled slice by slice; the couch and mattress lie apart from it."""
     from scipy import ndimage
 
-    parts, n = ndimage.label(ndimage.binary_opening(hu > -500, iterations=2))
+    # opened slice by slice: a 3-D opening would erode the volume's first and last slices away
+    parts, n = ndimage.label(ndimage.binary_opening(hu > -500, structure=np.ones((3, 3, 1), bool), iterations=2))
     if n == 0:
         return np.zeros(hu.shape, bool)
     body = parts == 1 + int(np.argmax(ndimage.sum(np.ones(hu.shape), parts, range(1, n + 1))))
-    body = ndimage.binary_dilation(body, iterations=2)
+    body = ndimage.binary_dilation(body, structure=np.ones((3, 3, 1), bool), iterations=2)
     for k in range(hu.shape[2]):
         body[:, :, k] = ndimage.binary_fill_holes(body[:, :, k])
     return body
@@ -98,8 +100,8 @@ def main() -> None:
     args = ap.parse_args()
 
     from xspine_data.episode_scene import episode_scene
-    from xspine_data.sim.projector import Volume
     from xspine_data.scenes import vertebra_frame
+    from xspine_data.sim.projector import Volume
     from xspine_data.sim.quantise import dequantise, quantise
     from xspine_model.evaluation.evaluate import store_settings
 
@@ -147,7 +149,7 @@ def main() -> None:
         print(f"  {name}: done", flush=True)
     df = pd.DataFrame(rows)
     pd.set_option("display.width", 200)
-    order = [g for g in args.groups.split(",")]
+    order = args.groups.split(",")
     print(f"{args.run} on {args.store} {args.split}: {args.frames} frames, seed {args.seed}; mean pixel error")
     table = df.pivot_table(index="view", columns="variant", values="px", aggfunc="mean")[order]
     table.loc["all views"] = df.groupby("variant")["px"].mean()[order]

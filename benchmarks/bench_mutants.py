@@ -238,6 +238,13 @@ MUTATIONS = [
         "tests/test_viscera.py::test_the_heart_enhances_by_its_share_of_the_aortas_contrast",
     ),
     (
+        "phantom: the posterior elements' wall at the body's cortical HU whatever the share",
+        "xspine_data/anatomy/phantom.py",
+        "cortex = np.where(in_body, v.hu_cortical, v.posterior_cortex * v.hu_cortical)",
+        "cortex = np.where(in_body, v.hu_cortical, v.hu_cortical)",
+        "tests/test_phantom_anatomy.py::test_the_posterior_elements_wall_shows_its_share_of_the_cortical_hu",
+    ),
+    (
         "import: box_mm ignored",
         "xspine_data/ctmesh.py",
         "half = np.maximum((hi - lo) / 2, [params.box_mm / 2, params.box_mm / 2, 0.0])",

@@ -19,8 +19,8 @@ from xspine_data.stages import import_ct
 from xspine_data.store.hashing import DigestCache
 
 PINNED_KEYS = {
-    "tiny-01": "68848e6f30f9ff8c63308578d521beb05178e4109d514df399d57ee137fc226f",
-    "tiny-02": "e50b40a000c0819a0e6873dda9bb05c102b5b6c02dbe46ed96262d680cc9fc74",
+    "tiny-01": "b5e684b48b146992ca437d3ff21936b5a757f150698622b331c5ac748807a458",
+    "tiny-02": "1873d239ee56de8405a9ed820bc2be829dd555bee42b9748a46a992f08afba8e",
 }
 
 
@@ -41,9 +41,9 @@ def test_tiny_ssm_and_plan_keys_are_pinned():
 
     p = load_pipeline(TINY_PIPELINE)
     key = ssm.key_for(p.ssm, atlas.inputs_for(p.ssm, p.import_, "L1", DigestCache()))
-    assert key == "c303055c474a4c98d40ca6a2db43616b42ca7f74e0d22b178094d437fcea77c0"
+    assert key == "dc810609821a1877c6e1c74728c8193684b49704843a42c92081db7d09615358"
     inputs = {"subject": "tiny-01", "level": "L1", "import": PINNED_KEYS["tiny-01"], "ssm": key}
-    assert plan.key_for(p.plan, inputs) == "a8b6227fc7ecb30e0936e72f757f6b1c13d9b154f564803862b28d1a4fe81726"
+    assert plan.key_for(p.plan, inputs) == "015d051dd6b4da85da6338b5b6c30882805ef3094b27473b1dd7606d518047db"
 
 
 def test_phantom_output_is_pinned():
@@ -52,13 +52,13 @@ def test_phantom_output_is_pinned():
     print(ph.ct.shape, dict(zip(*np.unique(ph.labels, return_counts=True))), ph.ct.mean())
     Voxel counts get 0.5 % slack so that last-bit float differences between CPUs do not fail it.
     """
-    assert PHANTOM_VERSION == "6"
+    assert PHANTOM_VERSION == "7"
     ph = make_phantom(PhantomSpec.from_uri("phantom:seed=11,levels=L1-L2,inplane=1.2"))
     assert ph.ct.shape == (272, 202, 107)
     counts = dict(zip(*np.unique(ph.labels, return_counts=True)))
     for label, n in {30: 11824, 31: 10656, 79: 7072}.items():
         assert counts[label] == pytest.approx(n, rel=0.005), label
-    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-363.087, abs=0.5)
+    assert float(ph.ct.astype(np.float64).mean()) == pytest.approx(-363.964, abs=0.5)
 
 
 def test_tiny_episode_key_is_pinned():
@@ -68,10 +68,10 @@ def test_tiny_episode_key_is_pinned():
     p = load_pipeline(TINY_PIPELINE)
     inputs = {
         "trajectory": "tiny-01/L1/left",
-        "plan": "a8b6227fc7ecb30e0936e72f757f6b1c13d9b154f564803862b28d1a4fe81726",
+        "plan": "015d051dd6b4da85da6338b5b6c30882805ef3094b27473b1dd7606d518047db",
         "import": PINNED_KEYS["tiny-01"],
         "repeat": 0,
     }
     assert (
-        episodes.key_for(p.episode_stage, inputs) == "419685e4b46167d15daf105718466ba13e3315b93fe81bcf3f34975a19e0a934"
+        episodes.key_for(p.episode_stage, inputs) == "b4b6aa9707f22115e5bafed0d92dbaf4b250c4c0397ea4879ceb33df1aef433c"
     )
