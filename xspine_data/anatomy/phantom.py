@@ -8,7 +8,7 @@ level's transverse and sagittal angles (``morphometry.py``), the laminar arch
 round the spinal canal, spinous, transverse and articular processes sized
 per level; discs between bodies; spinal cord and CSF in the canal; ribs,
 costal cartilage and a sternum (``thorax.py``); a torso of muscle under a
-fat layer, the organs beside the column (lungs, airway, aorta, heart, oesophagus,
+fat layer, the organs beside the column (lungs, airway, aorta, heart, great veins, oesophagus,
 kidneys: ``viscera.py``), bowel gas over the lumbar ones,
 air outside. Vertebrae are stacked along a kyphotic / lordotic curve, and
 the column continues unmasked ``CONTEXT_LEVELS`` levels beyond the requested
