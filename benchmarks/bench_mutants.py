@@ -254,8 +254,7 @@ MUTATIONS = [
     (
         "phantom: the posterior elements' core as the body's marrow",
         "xspine_data/anatomy/phantom.py",
-        "core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * "
-        "(v.hu_cortical - marrow[inside]))",
+        "core = np.where(in_body, marrow[inside], marrow[inside] + v.posterior_core * (cortex - marrow[inside]))",
         "core = marrow[inside]",
         "tests/test_phantom_anatomy.py::test_the_posterior_elements_core_is_denser_than_the_body_marrow",
     ),
