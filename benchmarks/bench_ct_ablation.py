@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from frames import open_run, parser
+from frames import detector_errors, open_run, parser
 
-from xspine_data.dataset import LANDMARKS
 from xspine_data.sim.materials import AIR, SOFT_TISSUE
 
 #: TotalSegmentator v2 ``total`` class ids per group (its class map: 51 heart ... 68 iliac vena right, 69-74
@@ -139,13 +138,9 @@ def main() -> None:
                 images = np.stack([dequantise(quantise(rendered[v]), ep.scale) for v in ep.views])
                 sel = [ep.views.index(v) for v in policy.views]
                 found = policy.detect(images[sel], side)[0]
-                truth, visible = ep.landmarks(t, policy.cfg.shaft_mm)
-                for k in (2, 3):
-                    for v, view in enumerate(policy.views):
-                        if visible[sel[v], k]:
-                            err = float(np.linalg.norm(found[v, k] - truth[sel[v], k]))
-                            rows.append({"variant": name, "episode": eid, "t": t, "level": str(ep.attrs["level"]),
-                                         "landmark": LANDMARKS[k], "view": view, "px": err})  # fmt: skip
+                for landmark, view, px in detector_errors(policy, ep, t, found):
+                    rows.append({"variant": name, "episode": eid, "t": t, "level": str(ep.attrs["level"]),
+                                 "landmark": landmark, "view": view, "px": px})  # fmt: skip
         print(f"  {name}: done", flush=True)
     df = pd.DataFrame(rows)
     pd.set_option("display.width", 200)

@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
 import pandas as pd
-from frames import open_run, parser
-
-from xspine_data.dataset import LANDMARKS
+from frames import detector_errors, open_run, parser
 
 
 def main() -> None:
@@ -32,17 +29,14 @@ def main() -> None:
         ep = eps.open(eid)
         sel = [ep.views.index(v) for v in policy.views]
         side = int(ep.actions[0, 10])
-        truth, visible = ep.landmarks(t, base.shaft_mm)
         images = ep.images_at(t)[sel]
-        found = {}
+        errs = {}
         for w in widen:
             policy.cfg, policy._prior = dataclasses.replace(base, prior_widen=w), {}
-            found[w] = policy.detect(images, side)[0]
-        for k in (2, 3):
-            for v, view in enumerate(policy.views):
-                if visible[sel[v], k]:
-                    err = {f"widen {w:g}": float(np.linalg.norm(found[w][v, k] - truth[sel[v], k])) for w in widen}
-                    rows.append({"level": str(ep.attrs["level"]), "landmark": LANDMARKS[k], "view": view, **err})
+            errs[w] = detector_errors(policy, ep, t, policy.detect(images, side)[0])
+        for i, (landmark, view, _) in enumerate(errs[widen[0]]):
+            err = {f"widen {w:g}": errs[w][i][2] for w in widen}
+            rows.append({"level": str(ep.attrs["level"]), "landmark": landmark, "view": view, **err})
     df = pd.DataFrame(rows)
     cols = [c for c in df.columns if c.startswith("widen")]
     pd.set_option("display.width", 200)

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 
-from xspine_data.dataset import Episodes
+import numpy as np
+
+from xspine_data.dataset import LANDMARKS, Episodes
 from xspine_data.threads import cap_threads
 
 
@@ -27,3 +29,16 @@ def open_run(args):
 
     eps = Episodes(args.store, split=args.split)
     return make_policy(None, args.run), eps, _frames(eps, args.frames, args.seed)
+
+
+def detector_errors(policy, ep, t: int, found: np.ndarray) -> list[tuple[str, str, float]]:
+    """(landmark, view, pixel error) of the entry and target in each of the policy's views where
+    the landmark is visible at step t; ``found``: the detector's (V, K, 2) on the policy's views."""
+    sel = [ep.views.index(v) for v in policy.views]
+    truth, visible = ep.landmarks(t, policy.cfg.shaft_mm)
+    return [
+        (LANDMARKS[k], view, float(np.linalg.norm(found[v, k] - truth[sel[v], k])))
+        for k in (2, 3)
+        for v, view in enumerate(policy.views)
+        if visible[sel[v], k]
+    ]
