@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 from frames import detector_errors, open_run, parser
 
+from xspine_data.anatomy.tissue import HU_MUSCLE
 from xspine_data.sim.materials import AIR, SOFT_TISSUE
 
 #: TotalSegmentator v2 ``total`` class ids per group (its class map: 51 heart ... 68 iliac vena right, 69-74
@@ -35,7 +36,6 @@ GROUPS = {
     "ribs": tuple(range(92, 119)),  # ribs 1-12 both sides, sternum, costal cartilages
 }
 VERTEBRAE = tuple(range(25, 51))  # sacrum, S1, L5 ... C1
-HU_MUSCLE = 40.0
 
 
 def body_mask(hu: np.ndarray) -> np.ndarray:
@@ -99,7 +99,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from xspine_data.episode_scene import episode_scene
-    from xspine_data.scenes import vertebra_frame
+    from xspine_data.scenes import cameras, vertebra_frame
     from xspine_data.sim.projector import Volume
     from xspine_data.sim.quantise import dequantise, quantise
     from xspine_model.evaluation.evaluate import store_settings
@@ -120,23 +120,27 @@ def main() -> None:
     for eid, t in frames:
         by_episode.setdefault(eid, []).append(t)
 
+    # what does not depend on the anatomy, once: each episode's frame, its views checked against the stored ones
+    episodes = {}
+    for eid in by_episode:
+        ep = eps.open(eid)
+        vf = vertebra_frame(store, ep.attrs["subject"], ep.attrs["level"])
+        stored = dict(zip(ep.views, ep.projections))
+        for v, cam in cameras(vf, sim, ep.attrs["offsets"], tuple(ep.views)).items():
+            if not np.allclose(cam.P, stored[v], rtol=1e-9, atol=1e-6):
+                raise SystemExit(f"{eid}: view {v} rebuilt unlike the stored one")
+        episodes[eid] = ep, vf
+
     rows = []
     for name in args.groups.split(","):
         hu, mats = variant(name, hu0, mats0, seg, body)
         volume = Volume.from_ct(hu, mats, affine)
-        for eid, steps in by_episode.items():
-            ep = eps.open(eid)
-            vf = vertebra_frame(store, ep.attrs["subject"], ep.attrs["level"])
+        for eid, (ep, vf) in episodes.items():
             scene = episode_scene(vf, volume, sim, tuple(ep.views), ep.attrs["offsets"])
-            side = int(ep.actions[0, 10])
-            stored = {v: ep.projections[i] for i, v in enumerate(ep.views)}
-            for v, cam in scene.cameras.items():  # the episode's own views, rebuilt
-                if not np.allclose(cam.P, stored[v], rtol=1e-9, atol=1e-6):
-                    raise SystemExit(f"{eid}: view {v} rebuilt unlike the stored one")
-            for t in steps:
+            side, sel = int(ep.actions[0, 10]), [ep.views.index(v) for v in policy.views]
+            for t in by_episode[eid]:
                 rendered = scene.render(ep.poses[t], np.random.default_rng([int(ep.attrs["seed"]), 1, t]))
                 images = np.stack([dequantise(quantise(rendered[v]), ep.scale) for v in ep.views])
-                sel = [ep.views.index(v) for v in policy.views]
                 found = policy.detect(images[sel], side)[0]
                 for landmark, view, px in detector_errors(policy, ep, t, found):
                     rows.append({"variant": name, "episode": eid, "t": t, "level": str(ep.attrs["level"]),

@@ -35,6 +35,16 @@ def _slice_world(ph, z):
     return ph.ct[:, :, k].astype(float), x, y
 
 
+def _region(ph, where, x, y):
+    """(radius mm, centre x, centre y) of the largest connected region of ``where`` in an axial slice."""
+    parts, n = ndimage.label(where)
+    assert n >= 1
+    sizes = ndimage.sum(np.ones(where.shape), parts, range(1, n + 1))
+    k = int(np.argmax(sizes)) + 1
+    radius = np.sqrt(sizes[k - 1] * abs(ph.affine[0, 0] * ph.affine[1, 1]) / np.pi)
+    return float(radius), float(x[parts == k].mean()), float(y[parts == k].mean())
+
+
 @pytest.fixture(scope="module")
 def chest():
     return make_phantom(PhantomSpec(seed=21, levels=("T6", "T7"), inplane_mm=1.5, slice_mm=2.0))
@@ -80,13 +90,8 @@ def test_the_descending_aorta_runs_left_of_the_body_at_its_size():
     near = np.hypot(x - c[0], y - c[1]) < W / 2 + 40.0
     # the heart holds under 0.8 of the aorta's enhancement: keep within half that difference (noise filtered)
     hu = ndimage.median_filter(hu, 3)
-    parts, n = ndimage.label((np.abs(hu - blood) < 0.1 * (blood - 40.0)) & near)
-    assert n >= 1
-    sizes = ndimage.sum(np.ones_like(hu), parts, range(1, n + 1))
-    k = int(np.argmax(sizes)) + 1
-    radius = np.sqrt(sizes[k - 1] * abs(ph.affine[0, 0] * ph.affine[1, 1]) / np.pi)
+    radius, cx, cy = _region(ph, (np.abs(hu - blood) < 0.1 * (blood - 40.0)) & near, x, y)
     assert 10.0 <= radius <= 15.0, radius
-    cx, cy = x[parts == k].mean(), y[parts == k].mean()
     assert cx < c[0] - W / 2  # left of the body
     assert np.hypot(cx - c[0], cy - c[1]) < W / 2 + 2 * 15.0
 
@@ -99,26 +104,15 @@ def test_the_trachea_is_an_air_tube_in_front_of_the_upper_column(chest):
     c, ex, ey, W, D = _frame(ph, "T3")
     hu, x, y = _slice_world(ph, c[2])
     air = (hu < -800) & (np.abs(x - c[0]) < 15.0) & (y > c[1] + D / 2) & (y < c[1] + D / 2 + 45.0)
-    parts, n = ndimage.label(air)
-    sizes = ndimage.sum(np.ones_like(hu), parts, range(1, n + 1))
-    radius = np.sqrt(sizes.max() * abs(ph.affine[0, 0] * ph.affine[1, 1]) / np.pi)
+    radius = _region(ph, air, x, y)[0]
     assert 5.5 <= radius <= 9.5, radius
     c, ex, ey, W, D = _frame(chest, "T7")
     assert _hu_at(chest, c + (D / 2 + 26.0) * ey) > -200
 
 
-def _region(hu, x, y, where):
-    """(radius mm, centre x, centre y) of the largest connected region of ``where``."""
-    parts, n = ndimage.label(where)
-    assert n >= 1
-    sizes = ndimage.sum(np.ones_like(hu), parts, range(1, n + 1))
-    k = int(np.argmax(sizes)) + 1
-    return float(np.sqrt(sizes[k - 1] / np.pi)), float(x[parts == k].mean()), float(y[parts == k].mean())
-
-
 def test_the_superior_vena_cava_holds_the_injected_arms_bolus():
     """In a scan whose injected arm still holds undiluted contrast, T4's slice shows the superior
-    vena cava at the bolus HU (far over any blood): round, 9-11 mm in radius (1 mm voxels), right
+    vena cava at the bolus HU (far over any blood): round, 9-11 mm in radius, right
     of the body (+x) and in front of it."""
     for seed in range(100, 160):
         ph = make_phantom(PhantomSpec(seed=seed, levels=("T4", "T5"), inplane_mm=1.0, slice_mm=2.0))
@@ -129,7 +123,7 @@ def test_the_superior_vena_cava_holds_the_injected_arms_bolus():
     hu, x, y = _slice_world(ph, c[2])
     hu = ndimage.median_filter(hu, 3)
     front = (y > c[1] + D / 2) & (np.abs(x - c[0]) < 80.0)
-    radius, cx, cy = _region(hu, x, y, front & (np.abs(hu - bolus) < 0.15 * bolus))
+    radius, cx, cy = _region(ph, front & (np.abs(hu - bolus) < 0.15 * bolus), x, y)
     assert 8.0 <= radius <= 12.0, radius
     assert cx > c[0] + W / 2 and cy > c[1] + D / 2 + 20.0, (cx - c[0], cy - c[1])
 
