@@ -15,7 +15,7 @@ def parser(doc: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("run")
     ap.add_argument("--store", required=True)
-    ap.add_argument("--split", default="val")
+    ap.add_argument("--split", default="val", help="train | val | test | all")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     return ap
@@ -27,7 +27,7 @@ def open_run(args):
     from xspine_model.evaluation.diagnose import _frames
     from xspine_model.evaluation.evaluate import make_policy
 
-    eps = Episodes(args.store, split=args.split)
+    eps = Episodes(args.store, split=None if args.split == "all" else args.split)
     return make_policy(None, args.run), eps, _frames(eps, args.frames, args.seed)
 
 

@@ -64,6 +64,32 @@ def test_a_distractor_is_one_thin_tube_of_the_given_peak():
         assert 2 * dist.max() == pytest.approx(2 * 3.0 * np.sqrt(3) / 2, abs=1.6)
 
 
+def test_a_density_is_an_ellipsoids_projection_of_the_given_peak():
+    """On an empty view, where the ellipse lies inside it: 0 to its peak, over an elliptic support whose
+    area is pi a b for the semi-axes a, b its second moments give (a^2 / 4, b^2 / 4), holding 2/3 of
+    peak x area (the integral of sqrt(1 - r^2) over the unit disc is 2 pi / 3)."""
+    inside = 0
+    for seed in range(40):
+        cfg = AugmentConfig(densities=(1.0, 1.0), density_peak=(0.6, 0.6), density_px=(5.0, 14.0))
+        y, _ = augment_view(np.zeros((120, 120)), cfg, _rng(seed))
+        support = y > 0
+        if not support.any() or support[[0, -1]].any() or support[:, [0, -1]].any():
+            continue  # centred outside, or cut by the view's edge
+        inside += 1
+        assert 0.55 <= y.max() <= 0.6 + 1e-6
+        rc = np.argwhere(support).astype(np.float64)
+        lam = np.linalg.eigvalsh(np.cov(rc.T))
+        a, b = 2 * np.sqrt(lam)
+        assert 5.0 - 0.7 <= a <= b <= 14.0 + 0.7
+        assert support.sum() == pytest.approx(np.pi * a * b, rel=0.06)
+        assert y.sum() == pytest.approx(2 / 3 * 0.6 * support.sum(), rel=0.04)
+    assert inside >= 5
+    # a less dense body takes away what it displaces, never below no attenuation
+    cfg = AugmentConfig(densities=(2.0, 2.0), density_peak=(-3.0, -3.0), density_px=(30.0, 40.0))
+    y, _ = augment_view(np.full((64, 64), 1.0), cfg, _rng(2))
+    assert y.min() == 0.0 and y.max() == pytest.approx(1.0) and (y < 1.0).any()
+
+
 def test_bone_contrast_scales_detail_and_leaves_flat_images_alone():
     flat = np.full((40, 40), 1.5)
     y, _ = augment_view(flat, AugmentConfig(bone_contrast=(2.0, 2.0)), _rng())
@@ -86,6 +112,8 @@ def test_texture_is_multiplicative_noise_of_the_given_spread():
 def test_configs_without_anatomy_keep_their_dict():
     assert set(AugmentConfig(gain=(0.9, 1.1)).to_dict()) == {"gain", "gamma", "photons", "blur_px", "shift_px"}
     assert "tissue_mm" in AugmentConfig(tissue_mm=(0.0, 10.0)).to_dict()
+    assert "densities" not in AugmentConfig(tissue_mm=(0.0, 10.0)).to_dict()  # an earlier anatomy run's keys
+    assert AugmentConfig(densities=(0.0, 2.0)).to_dict()["density_px"] == [8.0, 60.0]
 
 
 def test_blur_keeps_the_sum_and_spreads_by_sigma():
@@ -115,7 +143,14 @@ def test_shifts_move_the_image_and_the_labels_together():
 
 
 @pytest.mark.parametrize(
-    "bad", [{"gain": [2.0, 1.0]}, {"photons": [0.5, 10.0]}, {"shift_px": -1}, {"blur_px": [0, float("nan")]}]
+    "bad",
+    [
+        {"gain": [2.0, 1.0]},
+        {"photons": [0.5, 10.0]},
+        {"shift_px": -1},
+        {"blur_px": [0, float("nan")]},
+        {"densities": [0.5, 2]},
+    ],
 )
 def test_bad_ranges_are_config_errors(bad):
     with pytest.raises(ConfigError, match="augment"):

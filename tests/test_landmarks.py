@@ -494,6 +494,16 @@ def test_diagnose_baseline_is_the_phase_mean():
     assert np.allclose(phase_means(eps), [[2.0, 0.0], [0.0, 3.0], [2.5, 2.5]])
 
 
+def test_frames_of_an_empty_split_are_a_clear_error(tiny_store):
+    from xspine_data.dataset import Episodes
+    from xspine_data.errors import InputError
+    from xspine_model.evaluation.diagnose import _frames
+
+    assert len(_frames(Episodes(tiny_store), 5, 0)) == 5
+    with pytest.raises(InputError, match="no episodes in this split"):
+        _frames(Episodes(tiny_store, split="nosuch"), 5, 0)
+
+
 def test_landmark_configs_are_checked():
     from xspine_data.errors import ConfigError
     from xspine_model.config import RunConfig, load_config

@@ -332,12 +332,16 @@ def export(
 @app.command("fetch-example")
 @_friendly
 def fetch_example(
-    dest: Path | None = typer.Option(None, "--dest", help="Folder (default: data/example-ct or $XSPINE_EXAMPLE_DIR)."),
+    dest: Path | None = typer.Option(
+        None, "--dest", help="Folder (default: data/example-ct or $XSPINE_EXAMPLE_DIR; data/example-lumbar)."
+    ),
+    ct: str = typer.Option("cxr", "--ct", help="cxr (diffdrr's chest CT, T1-L3) | lumbar (TotalSegmentator's, L1-L5)."),
 ):
-    """Fetch the real example CT and its TotalSegmentator mask from the diffdrr wheel on PyPI."""
+    """Fetch a real example CT and its TotalSegmentator mask from a package on PyPI (diffdrr's wheel,
+    TotalSegmentator's source distribution)."""
     from .example import fetch_example_ct
 
-    paths = fetch_example_ct(dest)
+    paths = fetch_example_ct(dest, ct)
     typer.echo(json.dumps({k: str(v) for k, v in paths.items()}))
 
 

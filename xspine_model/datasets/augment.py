@@ -14,6 +14,14 @@ along a ray, so an object in the beam adds its own):
   arcs) across each view, a whole number drawn uniformly, of peak line
   integral ``distractor_peak`` (lo, hi) and radius ``distractor_px`` (lo, hi)
   pixels: bones the phantoms do not put where a patient has them; (0, 0) is off;
+- ``densities`` (lo, hi): that many large smooth densities in each view, a whole
+  number drawn uniformly: the projection of a homogeneous ellipsoid (a
+  heart, a contrast-filled vessel, bowel content), peak line integral
+  ``density_peak`` (lo, hi) through its centre (negative: less dense than
+  what it displaces, as a lung or gas), semi-axes ``density_px`` (lo, hi)
+  pixels drawn one by one, at any orientation, its centre anywhere within
+  a quarter of the view outside it: what filled a real patient's AP views
+  where the phantoms had little (docs/results.md); (0, 0) is off;
 - ``bone_contrast`` (lo, hi): the image's detail (its difference from an
   8 px Gaussian background) scaled: denser or thinner bone against the
   tissue round it; (1, 1) is off;
@@ -69,6 +77,9 @@ _PAIRS = (
     ("distractors", 0.0, (0.0, 0.0)),
     ("distractor_peak", 0.0, (0.3, 1.2)),
     ("distractor_px", 0.5, (1.5, 4.0)),
+    ("densities", 0.0, (0.0, 0.0)),
+    ("density_peak", -MAX_LINE_INTEGRAL, (0.2, 1.5)),
+    ("density_px", 1.0, (8.0, 60.0)),
     ("bone_contrast", 1e-3, (1.0, 1.0)),
     ("texture", 0.0, (0.0, 0.0)),
 )
@@ -87,6 +98,9 @@ class AugmentConfig:
     distractors: tuple[float, float] = (0.0, 0.0)
     distractor_peak: tuple[float, float] = (0.3, 1.2)
     distractor_px: tuple[float, float] = (1.5, 4.0)
+    densities: tuple[float, float] = (0.0, 0.0)
+    density_peak: tuple[float, float] = (0.2, 1.5)
+    density_px: tuple[float, float] = (8.0, 60.0)
     bone_contrast: tuple[float, float] = (1.0, 1.0)
     texture: tuple[float, float] = (0.0, 0.0)
 
@@ -99,8 +113,11 @@ class AugmentConfig:
             if not lo_min <= lo <= hi:
                 raise ConfigError(f"Expected {lo_min:g} <= lo <= hi for augment {name}. Got {[lo, hi]} instead.")
             object.__setattr__(self, name, (lo, hi))
-        if any(float(v) != int(v) for v in self.distractors):
-            raise ConfigError(f"Expected augment distractors = [lo, hi], whole numbers. Got {list(self.distractors)}.")
+        for name in ("distractors", "densities"):
+            if any(float(v) != int(v) for v in getattr(self, name)):
+                raise ConfigError(
+                    f"Expected augment {name} = [lo, hi], whole numbers. Got {list(getattr(self, name))}."
+                )
         if self.photons != (0.0, 0.0) and self.photons[0] < 1.0:
             raise ConfigError(f"Expected augment photons of at least 1 (or [0, 0]: off). Got {list(self.photons)}.")
         if isinstance(self.shift_px, bool) or not isinstance(self.shift_px, int) or self.shift_px < 0:
@@ -121,10 +138,13 @@ class AugmentConfig:
         if not self.anatomy_on:
             for name in _ANATOMY + ("distractor_peak", "distractor_px"):
                 out.pop(name)
+        if self.densities == (0.0, 0.0):
+            for name in ("densities", "density_peak", "density_px"):
+                out.pop(name, None)
         return out
 
 
-_ANATOMY = ("tissue_mm", "distractors", "bone_contrast", "texture")
+_ANATOMY = ("tissue_mm", "distractors", "densities", "bone_contrast", "texture")
 
 
 def _finite(x) -> bool:
@@ -169,6 +189,11 @@ def _anatomy(y: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.
         n = int(rng.integers(int(cfg.distractors[0]), int(cfg.distractors[1]) + 1))
         for _ in range(n):
             y = y + rib_like(h, w, rng.uniform(*cfg.distractor_peak), rng.uniform(*cfg.distractor_px), rng)
+    if cfg.densities != (0.0, 0.0):
+        n = int(rng.integers(int(cfg.densities[0]), int(cfg.densities[1]) + 1))
+        for _ in range(n):
+            axes = rng.uniform(*cfg.density_px, size=2)
+            y = y + ellipsoid_like(h, w, rng.uniform(*cfg.density_peak), axes, rng)
     if cfg.bone_contrast != (1.0, 1.0):
         background = ndimage.gaussian_filter(y, 8.0, mode="nearest")
         y = background + rng.uniform(*cfg.bone_contrast) * (y - background)
@@ -198,6 +223,18 @@ def rib_like(h: int, w: int, peak: float, radius: float, rng: np.random.Generato
     d_end = np.minimum(*(np.hypot(cols - e[0], rows - e[1]) for e in ends))
     d = np.where(on_arc, d, d_end)
     return peak * np.sqrt(np.clip(1.0 - (d / radius) ** 2, 0.0, None))
+
+
+def ellipsoid_like(h: int, w: int, peak: float, axes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(h, w) line integrals of a homogeneous ellipsoid seen along one of its axes: peak *
+    sqrt(1 - r^2), r the elliptic radius for semi-axes ``axes`` (px) at a random orientation,
+    centred anywhere up to a quarter of the view outside it."""
+    centre = rng.uniform([-0.25 * w, -0.25 * h], [1.25 * w, 1.25 * h])
+    a = rng.uniform(0.0, np.pi)
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
+    du, dv = cols - centre[0], rows - centre[1]
+    r2 = ((np.cos(a) * du + np.sin(a) * dv) / axes[0]) ** 2 + ((-np.sin(a) * du + np.cos(a) * dv) / axes[1]) ** 2
+    return peak * np.sqrt(np.clip(1.0 - r2, 0.0, None))
 
 
 def _perp(v: np.ndarray) -> np.ndarray:

@@ -34,6 +34,10 @@ from ..policies import Observation
 
 
 def _frames(eps: Episodes, n: int, seed: int) -> list[tuple[str, int]]:
+    if not len(eps):
+        raise InputError(
+            "no episodes in this split (see the store's splits table)", file=eps.store.table_path("episodes")
+        )
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
