@@ -210,3 +210,12 @@ def test_the_cli_exports_and_refuses_a_non_empty_folder(tiny_store, tmp_path):
     assert r.exit_code == 1 and "--overwrite" in r.output
     r = runner.invoke(app, ["export", "--store", str(tiny_store), "--format", "rlds", "--out", str(tmp_path / "x")])
     assert r.exit_code == 1 and "lerobot" in r.output
+
+
+def test_the_tone_map_rounds_halves_up_as_documented():
+    """Stored line integrals are multiples of 1/4096, so 255 p / p_max can be an exact half: with the
+    p_max the tiny store gave, 6098 / 4096 and 18294 / 4096 map to 42.5 and 127.5 exactly."""
+    p_max = 8.9326171875
+    p = np.array([0.0, 6098 / 4096, 18294 / 4096, 2 * p_max])
+    assert (255.0 * np.minimum(p[1:3] / p_max, 1.0)).tolist() == [42.5, 127.5]
+    assert lerobot.tone_map(p, p_max).tolist() == [0, 43, 128, 255]

@@ -82,8 +82,9 @@ def task_text(side: str, level: str) -> str:
 
 
 def tone_map(p: np.ndarray, p_max: float) -> np.ndarray:
-    """Line integrals -> 8-bit gray: ``round(255 * min(p / p_max, 1))``."""
-    return np.rint(255.0 * np.clip(p / p_max, 0.0, 1.0)).astype(np.uint8)
+    """Line integrals -> 8-bit gray: ``round(255 * min(p / p_max, 1))``, halves rounded up (the stored
+    line integrals are multiples of 1/4096, so exact halves occur; ``np.rint`` would round them to even)."""
+    return np.floor(255.0 * np.clip(p / p_max, 0.0, 1.0) + 0.5).astype(np.uint8)
 
 
 def state_of(poses: np.ndarray) -> np.ndarray:
