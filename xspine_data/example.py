@@ -54,8 +54,6 @@ EXAMPLES = {
         "data/example-lumbar",
     ),
 }
-WHEEL = EXAMPLES["cxr"].requirement
-MEMBERS = EXAMPLES["cxr"].members
 
 
 def default_dir(name: str = "cxr") -> Path:
