@@ -56,11 +56,22 @@ def pairs(values: list[str]) -> dict[str, str]:
     return out
 
 
-def grade(store: str, out: Path, name: str, repeats: int, run: str | None = None, policy: str | None = None) -> dict:
-    """Test-split figures of a run (or a reference policy), its table kept as OUT/eval/NAME.parquet."""
+def grade(
+    store: str,
+    out: Path,
+    name: str,
+    repeats: int,
+    run: str | None = None,
+    policy: str | None = None,
+    init: str | None = None,
+    split: str = "test",
+) -> dict:
+    """Test-split (or ``split``) figures of a run (or a reference policy) from the store's starts
+    (or ``init``), its table kept as OUT/eval/NAME.parquet."""
     path = out / "eval" / f"{name.replace(':', '-')}.parquet"
-    rows = evaluate(store, policy, split="test", run=run, repeats=repeats, out=str(path), resume=True,
-                    params={"split": "test", "repeats": repeats, "seed": 0})  # fmt: skip
+    params = {"split": split, "repeats": repeats, "seed": 0, **({"init": init} if init else {})}
+    rows = evaluate(store, policy, split=split, init=init, run=run, repeats=repeats, out=str(path), resume=True,
+                    params=params)  # fmt: skip
     df = pd.DataFrame(rows)
     entered = df[df["inserted"]]
     return {

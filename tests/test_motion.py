@@ -88,3 +88,29 @@ def test_center_start_and_step_budget():
     assert min(phase_steps(300.0, 0.0, 1.0, 50, 10, 50.0)) == 10
     with pytest.raises(ValueError, match="steps >= 3 x min_steps"):
         phase_steps(30.0, 0.3, 40.0, 30, 10, 50.0)
+
+
+def test_the_constant_profile_moves_evenly_and_ends_where_minimum_jerk_ends():
+    """profile = "constant": each phase's moves are all one size (path / moves), over the same
+    phase counts and to the same poses at every phase boundary as the minimum-jerk profile."""
+    from xspine_data.config import EpisodeParams
+
+    poses, phase, actions, final, counts, (_, _, init, _) = _episode(seed=5)
+    even, even_phase = expert_poses(init, ENTRY, final, counts, profile="constant")
+    assert np.array_equal(even_phase, phase)
+    bounds = np.cumsum(counts)
+    np.testing.assert_allclose(even[bounds], poses[bounds], atol=1e-9)  # entry, on axis, target
+    acts = encode_actions(even, even_phase, "left")
+    n_nav, n_or, n_ins = counts
+    nav = np.linalg.norm(acts[:n_nav, 0:3], axis=1)
+    rot = np.linalg.norm(acts[n_nav : n_nav + n_or, 3:6], axis=1)
+    ins = acts[n_nav + n_or : n_nav + n_or + n_ins, 6]
+    np.testing.assert_allclose(nav, np.linalg.norm(ENTRY - init[:3, 3]) / n_nav, rtol=1e-9)
+    np.testing.assert_allclose(ins, np.linalg.norm(TARGET - ENTRY) / n_ins, rtol=1e-9)
+    pivot = np.arccos((np.trace(init[:3, :3].T @ final[:3, :3]) - 1) / 2)  # the geodesic's angle
+    np.testing.assert_allclose(rot, pivot / n_or, rtol=1e-6)
+    with pytest.raises(ValueError, match="profile"):
+        expert_poses(init, ENTRY, final, counts, profile="jerky")
+    # a new key: stores built before it keep their parameter keys
+    assert "profile" not in EpisodeParams().to_dict()
+    assert EpisodeParams(profile="constant").to_dict()["profile"] == "constant"

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from .anatomy.levels import parse_levels
 from .errors import ConfigError, closest
+from .motion import PROFILES
 from .sim.cannula import CannulaSpec
 from .sim.carm import CarmParams
 
@@ -305,6 +306,8 @@ class EpisodeParams:
         line (back along the axis) the start may lie.
     views : the rendered views, a subset of ap, lat, ap-crop, lat-crop (kept
         in that order; all four by default, as DESIGN's images (T, 4, H, W)).
+    profile : progress within a phase, "min-jerk" (from rest to rest, the default) or
+        "constant" (every move of a phase the same size: a label one frame can tell).
     """
 
     repeats: int = 1
@@ -319,6 +322,7 @@ class EpisodeParams:
     init_cone_deg: float = 45.0
     center_distance_mm: float = 60.0
     views: tuple = VIEW_NAMES
+    profile: str = "min-jerk"
 
     def __post_init__(self):
         _coerce_floats(self)
@@ -340,10 +344,14 @@ class EpisodeParams:
         if self.init_distance_min_mm > self.init_distance_max_mm or self.init_angle_min_deg > self.init_angle_max_deg:
             raise ConfigError("Expected each init_*_min no larger than its init_*_max.")
         object.__setattr__(self, "views", canonical_views(self.views))
+        if self.profile not in PROFILES:
+            raise ConfigError(f"Expected [episodes] profile in {list(PROFILES)}. Got {self.profile!r} instead.")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["views"] = list(self.views)
+        if d["profile"] == "min-jerk":
+            del d["profile"]  # added later: stores built without it keep their keys
         return d
 
 

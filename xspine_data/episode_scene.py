@@ -119,7 +119,7 @@ def expert_motion(start: np.ndarray, tgt: Target, ep: EpisodeParams) -> ExpertMo
         ep.min_phase_steps,
         ep.mm_per_rad,
     )
-    poses, phase = expert_poses(start, tgt.entry, final, counts)
+    poses, phase = expert_poses(start, tgt.entry, final, counts, profile=ep.profile)
     return ExpertMotion(poses, phase, tuple(counts), final)
 
 
@@ -149,7 +149,7 @@ def corrective_actions(pose: np.ndarray, tgt: Target, ep: EpisodeParams, pace_mm
     The expert is taken as under way, not starting from rest (a label that starts from rest
     would teach a policy to creep at every step): the phases left to do are those with work
     left (more than 0.1 mm or 0.1 deg), the first of them at constant speed, the later ones as
-    in episodes (minimum jerk, at least ``ep.min_phase_steps`` moves). A pose on the planned
+    in episodes (``ep.profile``, at least ``ep.min_phase_steps`` moves). A pose on the planned
     axis past the entry (within ``ON_AXIS_MM`` and ``ON_AXIS_DEG``) goes on inserting, straight
     to the target, its small tilt and offset taken out in the first move; a tip that entered the
     bone off the plan is taken back to the entry first."""
@@ -176,7 +176,7 @@ def corrective_actions(pose: np.ndarray, tgt: Target, ep: EpisodeParams, pace_mm
         0 if w == 0 else max(1 if i == first else ep.min_phase_steps, math.ceil(w / pace_mm - 1e-9))
         for i, w in enumerate(work)
     )
-    poses, phase = expert_poses(pose, tgt.entry, tgt.final_pose, counts, first_linear=True)
+    poses, phase = expert_poses(pose, tgt.entry, tgt.final_pose, counts, first_linear=True, profile=ep.profile)
     return encode_actions(poses, phase, tgt.side)
 
 

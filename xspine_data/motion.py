@@ -15,7 +15,9 @@ The T - 1 moves are shared among the phases in proportion to their path
 (mm, and rad x ``mm_per_rad`` for the pivot), each phase getting at least
 ``min_steps``; within a phase progress follows the minimum-jerk profile
 s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 (zero velocity and acceleration at
-both ends). ``poses[T - 1]`` is the planned final pose (tip at the target).
+both ends), or with the profile ``constant`` s(tau) = tau (every move of a
+phase the same: a label one frame can tell, since it does not depend on the
+time within the phase). ``poses[T - 1]`` is the planned final pose (tip at the target).
 
 Actions (as in the study), one per pose; action t moves ``poses[t]`` to
 ``poses[t + 1]`` and the last one is a stop (no motion):
@@ -75,32 +77,44 @@ def phase_steps(
     return tuple(int(k) + min_steps for k in n)
 
 
+PROFILES = ("min-jerk", "constant")  # progress within a phase (``EpisodeParams.profile``)
+
+
 def expert_poses(
-    initial: np.ndarray, entry: np.ndarray, final: np.ndarray, counts: tuple[int, int, int], first_linear: bool = False
+    initial: np.ndarray,
+    entry: np.ndarray,
+    final: np.ndarray,
+    counts: tuple[int, int, int],
+    first_linear: bool = False,
+    profile: str = "min-jerk",
 ) -> tuple[np.ndarray, np.ndarray]:
     """(T, 4, 4) poses and (T,) phase codes of the three phases (T = sum(counts) + 1), each a
-    minimum-jerk profile from rest to rest; with ``first_linear`` the first phase that moves
-    goes at constant speed instead (a motion already under way: corrections)."""
+    minimum-jerk profile from rest to rest, or at constant speed with ``profile = "constant"``;
+    with ``first_linear`` the first phase that moves goes at constant speed either way (a motion
+    already under way: corrections)."""
+    if profile not in PROFILES:
+        raise ValueError(f"Expected a motion profile in {PROFILES}. Got {profile!r} instead.")
     n_nav, n_or, n_ins = counts
     first = next((i for i, n in enumerate(counts) if n), -1) if first_linear else -1
+    constant = profile == "constant"
 
-    def profile(i: int, k: int, n: int) -> float:
-        return k / n if i == first else min_jerk(k / n)
+    def profile_at(i: int, k: int, n: int) -> float:
+        return k / n if constant or i == first else min_jerk(k / n)
 
     poses, phase = [], []
     p0, r0 = initial[:3, 3], initial[:3, :3]
     for k in range(n_nav):
-        s = profile(0, k, n_nav)
+        s = profile_at(0, k, n_nav)
         poses.append(_pose(r0, p0 + s * (entry - p0)))
         phase.append(NAVIGATION)
     pivot = Rotation.from_matrix(r0.T @ final[:3, :3]).as_rotvec()  # in the cannula frame
     for k in range(n_or):
-        s = profile(1, k, n_or)
+        s = profile_at(1, k, n_or)
         poses.append(_pose(r0 @ Rotation.from_rotvec(s * pivot).as_matrix(), entry))
         phase.append(ORIENTATION)
     target = final[:3, 3]
     for k in range(n_ins):
-        s = profile(2, k, n_ins)
+        s = profile_at(2, k, n_ins)
         poses.append(_pose(final[:3, :3], entry + s * (target - entry)))
         phase.append(INSERTION)
     poses.append(final.copy())

@@ -34,22 +34,36 @@ from .augment import AugmentConfig, augment_views
 
 @dataclass(frozen=True)
 class Stats:
+    """action_mean, action_std : per action dimension; image_mean, image_std : of -ln(I/I0);
+    backbone : what ACT's pretrained backbone was (``policies.act.backbone.describe``: the landmark
+    run's model config and statistics, its checkpoint and that file's sha256), None without one."""
+
     action_mean: tuple
     action_std: tuple
     image_mean: float
     image_std: float
+    backbone: dict | None = None
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "action_mean": list(self.action_mean),
             "action_std": list(self.action_std),
             "image_mean": self.image_mean,
             "image_std": self.image_std,
         }
+        if self.backbone is not None:  # added later: older statistics read back unchanged
+            d["backbone"] = self.backbone
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> Stats:
-        return cls(tuple(d["action_mean"]), tuple(d["action_std"]), float(d["image_mean"]), float(d["image_std"]))
+        return cls(
+            tuple(d["action_mean"]),
+            tuple(d["action_std"]),
+            float(d["image_mean"]),
+            float(d["image_std"]),
+            d.get("backbone"),
+        )
 
     def normalise_actions(self, a: np.ndarray) -> np.ndarray:
         return ((a - np.asarray(self.action_mean)) / np.asarray(self.action_std)).astype(np.float32)

@@ -164,6 +164,8 @@ def train(
     model = build(cfg.model, stats)
     if start is not None:
         model.load_state_dict(start.state_dict())
+    elif not resuming and hasattr(kind, "initialise"):  # a fresh run's pretrained parts (ACT's backbone)
+        kind.initialise(model, cfg)
     model = model.to(device)
     opt = torch.optim.AdamW(model.parameter_groups(cfg.train), weight_decay=cfg.train.weight_decay)
     steps_per_epoch = math.ceil(cfg.train.samples_per_epoch / (cfg.train.batch * world))

@@ -8,9 +8,15 @@ one to go for. Output: a chunk of H actions (H, 11), normalised.
 - Backbone: one ResNet18 (``resnet.py``, GroupNorm) shared by all views;
   each view's (h, w) feature map is projected to ``hidden``, given the same
   2-D sine position code and a learned view embedding (ACT had none, so its
-  cameras were told apart by content alone).
-- Encoder: the image tokens plus a latent token and a side token, a
-  transformer encoder (pre-norm).
+  cameras were told apart by content alone). Or (``[model] backbone``) a
+  trained landmark run's detector, frozen or fine-tuned: a backbone
+  pretrained on the store's own labels (``backbone.py``), whose bottleneck
+  gives the image tokens and whose read-out gives per view one token per
+  landmark (``landmark_tokens``).
+- Camera tokens (``camera_tokens``): per view its calibration, the rotation,
+  intrinsics and source distance of its projection matrix (``tokens.py``).
+- Encoder: the image (landmark, camera) tokens plus a latent token and a side
+  token, a transformer encoder (pre-norm).
 - Decoder: H learned queries attending to the encoder's memory, exactly
   ``decoder_layers`` layers, each one's output feeding the next and the
   last one's feeding the action head (ACT's original ran 7 and kept the
@@ -25,18 +31,39 @@ one to go for. Output: a chunk of H actions (H, 11), normalised.
 
 from __future__ import annotations
 
-from ...datasets.windows import ChunkDataset, Stats, compute_stats
+from dataclasses import replace
+
+from ...datasets.windows import Stats, compute_stats
+from .backbone import LandmarkBackbone, describe, load_weights
 from .config import Config
+from .dataset import ActDataset
 from .model import ACT, act_loss, sine_1d, sine_2d
+from .tokens import camera_features
 
 Policy = ACT  # the kind interface's name (``policies.KINDS``)
 
-__all__ = ["ACT", "Config", "Policy", "Stats", "act_loss", "dataset", "sine_1d", "sine_2d", "train_stats"]
+__all__ = [
+    "ACT", "ActDataset", "Config", "LandmarkBackbone", "Policy", "Stats", "act_loss", "camera_features", "dataset",
+    "initialise", "sine_1d", "sine_2d", "train_stats",
+]  # fmt: skip
 
 
 def train_stats(eps, cfg) -> Stats:
-    """Action and image statistics of the train episodes (``cfg``: the run config)."""
-    return compute_stats(eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
+    """Action and image statistics of the train episodes (``cfg``: the run config). With a landmark
+    backbone the images are normalised as that run normalised them, and the statistics record
+    the backbone (``backbone.describe``)."""
+    stats = compute_stats(eps, cfg.train.std_floor, seed=cfg.train.seed, views=cfg.model.views)
+    if not cfg.model.backbone:
+        return stats
+    info = describe(cfg.model.backbone, cfg.model.views)
+    return replace(stats, image_mean=info["stats"]["image_mean"], image_std=info["stats"]["image_std"], backbone=info)
+
+
+def initialise(model: ACT, cfg) -> None:
+    """A fresh run's start (``training.train`` calls it for runs neither resumed nor warm-started):
+    the landmark backbone's trained weights."""
+    if cfg.model.backbone:
+        load_weights(model.backbone, model.stats.backbone)
 
 
 def dataset(
@@ -48,11 +75,12 @@ def dataset(
     seed: int,
     ids: list[str],
     training: bool = False,
-) -> ChunkDataset:
-    """Training windows: images, the action chunk and its mask, the side; ``training``: the
-    training set, with the run config's ``[augment]`` and ``[train] corrections``."""
+) -> ActDataset:
+    """Training windows: images, the action chunk and its mask, the side (and the views' calibration
+    with camera tokens); ``training``: the training set, with the run config's ``[augment]`` and
+    ``[train] corrections``."""
     views, chunk = cfg.model.views, cfg.model.chunk
-    return ChunkDataset(
+    return ActDataset(
         store_root,
         split,
         views,
@@ -63,4 +91,5 @@ def dataset(
         ids,
         cfg.augment if training else None,
         cfg.train.corrections if training else None,
+        cameras=cfg.model.camera_tokens,
     )

@@ -18,7 +18,20 @@ class Config:
     decoder_layers, vae_layers : depths (one decoder layer: ACT's original
     computed 7 and used only the first's output; here every layer computed is used).
     latent : CVAE latent size; chunk : actions predicted per query (H).
-    dropout : transformer dropout."""
+    dropout : transformer dropout.
+    backbone : a trained landmark run (its folder, whose best checkpoint is taken, or a
+        checkpoint file) whose detector is ACT's image encoder instead of a ResNet18 trained from
+        scratch: a backbone pretrained on the store's own free labels (``policies.act.backbone``);
+        "" for the ResNet18. ACT's views must be among the run's (a view ablation runs the
+        detector on its own views only).
+    freeze_backbone : keep that detector's weights as trained (its features are computed
+        without gradients; on two cores the cheap and the stable choice); false fine-tunes it
+        at ``[train] backbone_lr``. Needs ``backbone``.
+    landmark_tokens : per view and landmark (tip, shaft, entry, target) a token of the detector's
+        read-out: sub-pixel position, visibility probability and the heatmap's spread (its
+        confidence), with the landmark run's level prior. Needs ``backbone``.
+    camera_tokens : per view a token of its projection matrix (``policies.act.tokens``: the
+        view's rotation, intrinsics and source distance), so ACT can relate the views."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -33,6 +46,10 @@ class Config:
     chunk: int = 20
     dropout: float = 0.1
     action_dim: int = ACTION_DIM
+    backbone: str = ""
+    freeze_backbone: bool = False
+    landmark_tokens: bool = False
+    camera_tokens: bool = False
 
     def __post_init__(self):
         if self.kind != "act":
@@ -56,6 +73,14 @@ class Config:
             raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
         if not 0.0 <= float(self.dropout) < 1.0:
             raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
+        if not isinstance(self.backbone, str):
+            raise ConfigError(f"Expected model backbone as a landmark run folder or checkpoint. Got {self.backbone!r}.")
+        for name in ("freeze_backbone", "landmark_tokens", "camera_tokens"):
+            v = getattr(self, name)
+            if not isinstance(v, bool):
+                raise ConfigError(f"Expected true or false for model {name}. Got {v!r} instead.")
+            if v and name != "camera_tokens" and not self.backbone:
+                raise ConfigError(f"Expected model backbone (a landmark run) with model {name} = true. Got none.")
         if self.action_dim != ACTION_DIM:
             raise ConfigError(
                 f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead."

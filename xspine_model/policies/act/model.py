@@ -10,8 +10,11 @@ import torch
 from torch import nn
 
 from ...datasets.windows import Stats
+from ..landmarks import K
+from .backbone import LandmarkBackbone
 from .config import Config
 from .resnet import ResNet18
+from .tokens import CAMERA_FEATURES, camera_features
 
 
 def sine_2d(h: int, w: int, dim: int) -> torch.Tensor:
@@ -62,9 +65,19 @@ class ACT(nn.Module):
         self.views, self.horizon = cfg.views, cfg.chunk
         self.loss_parts = ("l1", "kl")
         d = cfg.hidden
-        self.backbone = ResNet18(cfg.backbone_width)
+        if cfg.backbone:
+            if stats is None or not stats.backbone:
+                raise ValueError("ACT with a landmark backbone needs statistics that describe it (train_stats).")
+            self.backbone = LandmarkBackbone(stats.backbone, cfg.views, cfg.freeze_backbone)
+        else:
+            self.backbone = ResNet18(cfg.backbone_width)
         self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
         self.view_embed = nn.Embedding(len(cfg.views), d)
+        if cfg.landmark_tokens:  # (u, v) in [-1, 1], visibility, spread / width
+            self.landmark_proj = nn.Linear(4, d)
+            self.landmark_embed = nn.Embedding(K, d)
+        if cfg.camera_tokens:
+            self.camera_proj = nn.Linear(CAMERA_FEATURES, d)
         self.side_embed = nn.Embedding(2, d)
         self.latent_proj = nn.Linear(cfg.latent, d)
         self.extra_pos = nn.Embedding(2, d)  # positions of the latent and side tokens
@@ -103,19 +116,39 @@ class ACT(nn.Module):
         side: torch.Tensor,
         actions: torch.Tensor | None = None,
         mask: torch.Tensor | None = None,
+        cameras: torch.Tensor | None = None,
     ):
-        """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk).
+        """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk);
+        cameras (B, V, 14) (``tokens.camera_features``) with ``camera_tokens``.
 
         Returns (predicted actions (B, chunk, A), mu, logvar); mu, logvar are None at inference (z = 0)."""
         b, v, h, w = images.shape
         if v != len(self.cfg.views):
             raise ValueError(f"Expected {len(self.cfg.views)} views ({', '.join(self.cfg.views)}). Got {v} instead.")
-        feats = self.input_proj(self.backbone(images.reshape(b * v, 1, h, w)))  # (B V, d, h', w')
+        marks = None
+        if self.cfg.backbone:
+            raw, uv, vis, spr = self.backbone(images, side)  # (B, V, C, h', w'), (B, V, K, ...)
+            raw = nn.functional.avg_pool2d(raw.flatten(0, 1), 2)  # 1/16 -> 1/32 of the view, as the ResNet's
+            if self.cfg.landmark_tokens:
+                scale = uv.new_tensor([w, h])
+                marks = torch.cat([uv / scale * 2 - 1, vis[..., None], (spr / w)[..., None]], dim=-1)
+        else:
+            raw = self.backbone(images.reshape(b * v, 1, h, w))
+        feats = self.input_proj(raw)  # (B V, d, h', w')
         _, d, fh, fw = feats.shape
         tokens = feats.flatten(2).transpose(1, 2).reshape(b, v, fh * fw, d)
         pos = sine_2d(fh, fw, d).to(tokens)
         tokens = tokens + pos[None, None] + self.view_embed.weight[None, :, None]
-        tokens = tokens.reshape(b, v * fh * fw, d)
+        tokens = [tokens.reshape(b, v * fh * fw, d)]
+        if marks is not None:  # (B, V, K, d): what the detector read, where, in which view
+            lm = self.landmark_proj(marks) + self.view_embed.weight[None, :, None]
+            lm = lm + self.landmark_embed.weight[None, None]
+            tokens.append(lm.flatten(1, 2))
+        if self.cfg.camera_tokens:
+            if cameras is None:
+                raise ValueError("Expected cameras (B, V, 14) for ACT with camera tokens. Got none.")
+            tokens.append(self.camera_proj(cameras) + self.view_embed.weight[None])
+        tokens = torch.cat(tokens, dim=1)
         if actions is not None:
             mu, logvar = self.encode_latent(actions, mask, side)
             z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
@@ -130,14 +163,16 @@ class ACT(nn.Module):
     # -- the policy interface (``xspine_model.policies``) --
     def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
         """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows."""
-        pred, mu, logvar = self(batch["images"], batch["side"], batch["actions"], batch["mask"])
+        pred, mu, logvar = self(batch["images"], batch["side"], batch["actions"], batch["mask"], batch.get("cameras"))
         return act_loss(pred, batch["actions"], batch["mask"], mu, logvar, train.kl_weight)
 
     def parameter_groups(self, train) -> list[dict]:
-        """The backbone at its own learning rate (ACT's recipe), the rest at ``lr``."""
-        backbone = [p for n, p in self.named_parameters() if n.startswith("backbone.")]
+        """The backbone at its own learning rate (ACT's recipe), the rest at ``lr``; a frozen
+        backbone is not optimised at all."""
+        backbone = [p for n, p in self.named_parameters() if n.startswith("backbone.") and p.requires_grad]
         others = [p for n, p in self.named_parameters() if not n.startswith("backbone.")]
-        return [{"params": others, "lr": train.lr}, {"params": backbone, "lr": train.backbone_lr}]
+        groups = [{"params": others, "lr": train.lr}, {"params": backbone, "lr": train.backbone_lr}]
+        return [g for g in groups if g["params"]]
 
     def reset(self) -> None:
         """ACT keeps no state between queries (the rollout's ensembler does)."""
@@ -148,7 +183,10 @@ class ACT(nn.Module):
         self.eval()
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(obs.images))[None]
-        pred, _, _ = self(x.to(device), torch.tensor([obs.side], device=device))
+        cams = None
+        if self.cfg.camera_tokens:
+            cams = torch.from_numpy(camera_features(obs.projections, obs.images.shape[-2:]))[None].to(device)
+        pred, _, _ = self(x.to(device), torch.tensor([obs.side], device=device), cameras=cams)
         return self.stats.denormalise_actions(pred[0].cpu().numpy())
 
 

@@ -44,12 +44,13 @@ through the stored projection matrices.
 from .config import ENTRY, SHAFT, TARGET, TIP, Config, K, Stats, train_stats
 from .controller import Controller, Sighting
 from .dataset import LandmarkDataset, dataset
-from .detector import Detector, gaussian_targets, log_prior, soft_argmax
+from .detector import Detector, gaussian_targets, log_prior, soft_argmax, spread
 from .policy import LandmarkPolicy
 
 Policy = LandmarkPolicy  # the kind interface's name (``policies.KINDS``)
 
 __all__ = [
     "ENTRY", "SHAFT", "TARGET", "TIP", "K", "Config", "Controller", "Detector", "LandmarkDataset", "LandmarkPolicy",
-    "Policy", "Sighting", "Stats", "dataset", "gaussian_targets", "log_prior", "soft_argmax", "train_stats",
+    "Policy", "Sighting", "Stats", "dataset", "gaussian_targets", "log_prior", "soft_argmax", "spread",
+    "train_stats",
 ]  # fmt: skip

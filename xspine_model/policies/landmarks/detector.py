@@ -59,12 +59,19 @@ class Detector(nn.Module):
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (N, 1, H, W) normalised; cond (N,) long = view index x 2 + side.
         Returns heatmap logits (N, K, H / stride, W / stride) and visibility logits (N, K)."""
+        heat, vis, _ = self.encode(x, cond)
+        return heat, vis
+
+    def encode(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``forward``'s heatmap and visibility logits, and the conditioned bottleneck features
+        (N, 8 w, H / 16, W / 16) they come from (what ACT's image tokens are made of when a
+        landmark run is its backbone, ``policies.act``)."""
         skips = []
         for level in self.down:
             x = level(x)
             skips.append(x)
         x = x + self.context(x.mean(dim=(2, 3)))[..., None, None]  # (N, 8w, H/16, W/16)
-        x = self._film(x, self.film_low(cond))
+        x = bottleneck = self._film(x, self.film_low(cond))
         vis = self.vis(x.mean(dim=(2, 3)))
         for block, skip in ((self.up3, skips[2]), (self.up2, skips[1]), (self.up1, skips[0])):
             if block is None:
@@ -72,7 +79,7 @@ class Detector(nn.Module):
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = block(torch.cat([x, skip], dim=1))
         x = self._film(x, self.film_high(cond))
-        return self.heat(x), vis
+        return self.heat(x), vis, bottleneck
 
 
 def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:
@@ -85,6 +92,19 @@ def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:
     u = torch.arange(w, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
     v = torch.arange(h, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
     return torch.stack([(p.sum(-2) * u).sum(-1), (p.sum(-1) * v).sum(-1)], dim=-1)
+
+
+def spread(logits: torch.Tensor, stride: int) -> torch.Tensor:
+    """(..., h, w) heatmap logits -> (...,) the softmax's RMS distance from its soft-argmax, in
+    pixels: how sure the read-out is (0 for all mass in one cell)."""
+    h, w = logits.shape[-2:]
+    p = torch.softmax(logits.flatten(-2), dim=-1).unflatten(-1, (h, w))
+    u = torch.arange(w, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
+    v = torch.arange(h, dtype=p.dtype, device=p.device) * stride + (stride - 1) / 2
+    pu, pv = p.sum(-2), p.sum(-1)
+    mu, mv = (pu * u).sum(-1, keepdim=True), (pv * v).sum(-1, keepdim=True)
+    var = (pu * (u - mu) ** 2).sum(-1) + (pv * (v - mv) ** 2).sum(-1)
+    return var.clamp_min(0.0).sqrt()
 
 
 def log_prior(prior: dict, views, k: int, h: int, w: int, stride: int, widen: float) -> torch.Tensor:

@@ -1,0 +1,215 @@
+"""ACT with a backbone pretrained on the store's labels: camera tokens against hand-built
+cameras, the heatmap spread against its analytic values, the landmark tokens against the
+landmark policy's own read-out, and a backbone run trained, checkpointed and rolled out."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from xspine_data.dataset import Episodes
+from xspine_data.errors import ConfigError
+from xspine_model.config import load_config
+from xspine_model.policies.act import tokens
+from xspine_model.policies.landmarks import spread
+from xspine_model.training import checkpoint
+
+
+def _camera(K, R, C):
+    return K @ R @ np.c_[np.eye(3), -np.asarray(C, float)]
+
+
+def test_a_projection_matrix_decomposes_into_its_parts_whatever_its_scale_and_sign():
+    K = np.array([[650.0, 0.0, 60.0], [0.0, 640.0, 70.0], [0.0, 0.0, 1.0]])
+    R = Rotation.from_euler("xyz", [20, -35, 110], degrees=True).as_matrix()
+    C = np.array([300.0, -900.0, 120.0])
+    for scale in (1.0, -3.0, 0.01):
+        k, r, c = tokens.decompose(scale * _camera(K, R, C))
+        np.testing.assert_allclose(k, K, atol=1e-9)
+        np.testing.assert_allclose(r, R, atol=1e-12)
+        np.testing.assert_allclose(c, C, atol=1e-9)
+
+
+def test_camera_features_mean_the_same_in_every_scan_and_find_the_isocentre():
+    iso = np.array([10.0, -40.0, 250.0])
+    K = np.array([[640.0, 0.0, 64.0], [0.0, 640.0, 60.0], [0.0, 0.0, 1.0]])
+    r_ap = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # beam along -y... any rotation will do
+    r_lat = Rotation.from_euler("y", 90, degrees=True).as_matrix() @ r_ap
+    P = np.stack([_camera(K, r, iso - 700.0 * r[2]) for r in (r_ap, r_lat)])  # sources 700 mm before iso
+    f = tokens.camera_features(P, (128, 128))
+    assert f.shape == (2, tokens.CAMERA_FEATURES) and f.dtype == np.float32
+    np.testing.assert_allclose(f[:, 13], 0.7, atol=1e-5)  # the source distance, in metres
+    np.testing.assert_allclose(f[0, :9], r_ap.ravel(), atol=1e-6)
+    np.testing.assert_allclose(f[0, 9:13], [5.0, 5.0, 0.0, 60 / 128 - 0.5], atol=1e-6)
+    # moving the scan's origin (world point x -> x - o) changes P, never the features
+    o = np.array([123.0, -45.0, 678.0])
+    moved = P @ np.block([[np.eye(3), o[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+    np.testing.assert_allclose(tokens.camera_features(moved, (128, 128)), f, atol=1e-5)
+    # a view and its crop look along one direction: no isocentre, the distance is 0
+    crop = np.stack([P[0], np.array([[2.0, 0, -60], [0, 2.0, -50], [0, 0, 1]]) @ P[0]])
+    assert np.all(tokens.camera_features(crop, (128, 128))[:, 13] == 0)
+
+
+def test_a_shifted_view_projects_every_point_shifted():
+    P = np.stack([_camera(np.diag([500.0, 500.0, 1.0]), np.eye(3), [0, 0, -800.0])] * 2)
+    x = np.array([12.0, -7.0, 30.0, 1.0])
+    moved = tokens.shifted(P, np.array([[3, -2], [0, 5]]))
+    for v, (du, dv) in enumerate([(3, -2), (0, 5)]):
+        before, after = P[v] @ x, moved[v] @ x
+        np.testing.assert_allclose(after[:2] / after[2], before[:2] / before[2] + [du, dv], atol=1e-9)
+
+
+def test_the_heatmap_spread_is_zero_for_one_cell_and_analytic_for_a_flat_map():
+    s, h, w = 4, 6, 10
+    one = torch.full((h, w), -1e4)
+    one[2, 3] = 0.0
+    assert float(spread(one, s)) == pytest.approx(0.0, abs=1e-6)
+    # uniform over cell centres: variance s^2 (n^2 - 1) / 12 along each axis
+    flat = float(spread(torch.zeros(h, w, dtype=torch.float64), s))
+    assert flat == pytest.approx(s * np.sqrt((w * w - 1) / 12 + (h * h - 1) / 12), rel=1e-9)
+
+
+def test_backbone_options_need_a_backbone():
+    from xspine_model.policies.act import Config
+
+    for key in ("freeze_backbone", "landmark_tokens"):
+        with pytest.raises(ConfigError, match="backbone"):
+            Config(**{key: True})
+    with pytest.raises(ConfigError, match="true or false"):
+        Config(camera_tokens="yes")
+    Config(camera_tokens=True)  # camera tokens need no backbone
+
+
+@pytest.fixture(scope="module")
+def landmark_run(tiny_store, tmp_path_factory):
+    """A landmark run on the tiny store (width 4, two short epochs): the backbone."""
+    from xspine_model.training.train import train
+
+    cfg = tmp_path_factory.mktemp("lmcfg") / "lm.toml"
+    cfg.write_text(
+        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
+        "[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
+    )
+    run = tmp_path_factory.mktemp("lm") / "run"
+    train(str(tiny_store), str(run), load_config(cfg), progress=False)
+    return run
+
+
+def _act_config(tmp_path, backbone, **model):
+    extra = "".join(f"{k} = {json.dumps(v)}\n" for k, v in model.items())
+    cfg = tmp_path / "act.toml"
+    cfg.write_text(
+        f'name = "act-lm"\n[model]\nkind = "act"\nbackbone = "{backbone}"\nhidden = 32\nfeedforward = 64\n'
+        f"heads = 4\nencoder_layers = 1\nvae_layers = 1\nlatent = 8\nchunk = 6\ndropout = 0.0\n{extra}"
+        "[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 16\nval_samples = 8\nlr = 1e-3\nworkers = 0\n"
+    )
+    return cfg
+
+
+def test_landmark_tokens_are_the_landmark_policys_own_read_out(tiny_store, landmark_run, tmp_path):
+    from xspine_model.policies import act
+
+    lm, lm_stats, _ = checkpoint.load(landmark_run / "checkpoints" / "best.safetensors")
+    cfg = load_config(_act_config(tmp_path, landmark_run, freeze_backbone=True, landmark_tokens=True))
+    eps = Episodes(tiny_store, split="train")
+    stats = act.train_stats(eps, cfg)
+    assert (stats.image_mean, stats.image_std) == (lm_stats.image_mean, lm_stats.image_std)
+    model = act.Policy(cfg.model, stats)
+    act.initialise(model, cfg)
+    ep = eps.open(eps.ids[0])
+    images = ep.images_at(3)
+    side = int(ep.actions[0, 10])
+    uv, vis = lm.detect(images, side)  # the landmark policy: float64, its level prior
+    x = torch.from_numpy(stats.normalise_images(images))[None]
+    _, uv2, vis2, spr = model.backbone(x, torch.tensor([side]))
+    np.testing.assert_allclose(uv2[0].numpy(), uv, atol=2e-3)
+    np.testing.assert_allclose(vis2[0].numpy(), vis, atol=1e-5)
+    assert spr.shape == vis2.shape and bool((spr >= 0).all())
+
+
+def test_act_on_a_landmark_backbone_trains_checkpoints_and_rolls_out(tiny_store, landmark_run, tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_model.cli import app
+
+    backbone = tmp_path / "backbone"
+    shutil.copytree(landmark_run, backbone)
+    cfg = _act_config(tmp_path, backbone, freeze_backbone=True, landmark_tokens=True, camera_tokens=True)
+    run = tmp_path / "run"
+    runner = CliRunner()
+    args = ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    policy, stats, meta = checkpoint.load(run / "checkpoints" / "last.safetensors")
+    assert stats.backbone["checkpoint"] == str(backbone / "checkpoints" / "best.safetensors")
+    # frozen: the detector inside the ACT checkpoint is the landmark run's, bit for bit
+    lm, _, _ = checkpoint.load(backbone / "checkpoints" / "best.safetensors")
+    for k, v in lm.detector.state_dict().items():
+        assert torch.equal(policy.backbone.detector.state_dict()[k], v), k
+    # the ACT checkpoint stands alone: it loads and acts with the landmark run gone
+    shutil.rmtree(backbone)
+    policy, _, _ = checkpoint.load(run / "checkpoints" / "best.safetensors")
+    out = tmp_path / "eval.parquet"
+    r = runner.invoke(
+        app,
+        ["eval", str(run), "--store", str(tiny_store), "--split", "all", "--limit", "2", "--out", str(out)],
+    )
+    assert r.exit_code == 0, r.output
+    import pandas as pd
+
+    rows = pd.read_parquet(out)
+    assert len(rows) == 2 and set(rows["policy"]) == {"act"}
+    # a fresh run whose backbone is gone, or changed since the statistics read it, is refused
+    r = runner.invoke(app, [*args[:4], str(tmp_path / "run2"), *args[5:]])
+    assert r.exit_code == 1 and "backbone" in r.output and "\n" not in r.output.strip()
+
+
+def test_a_view_ablated_act_reads_its_views_as_the_full_backbone_does(tiny_store, landmark_run, tmp_path):
+    """ACT on AP and LAT only, with a backbone trained on all four views: the detector runs on
+    those two, each with its own conditioning, and reads them exactly as the four-view one."""
+    from xspine_model.policies import act
+
+    eps = Episodes(tiny_store, split="train")
+    full = load_config(_act_config(tmp_path, landmark_run, freeze_backbone=True))
+    part = load_config(_act_config(tmp_path, landmark_run, views=["ap", "lat"], freeze_backbone=True))
+    stats = act.train_stats(eps, full)
+    m_full, m_part = act.Policy(full.model, stats), act.Policy(part.model, act.train_stats(eps, part))
+    act.initialise(m_full, full)
+    act.initialise(m_part, part)
+    x = torch.from_numpy(stats.normalise_images(eps.open(eps.ids[0]).images_at(2)))[None]
+    side = torch.tensor([1])
+    _, uv, vis, _ = m_full.backbone(x, side)
+    _, uv2, vis2, _ = m_part.backbone(x[:, [0, 1]], side)  # ap, lat
+    torch.testing.assert_close(uv2, uv[:, [0, 1]])
+    torch.testing.assert_close(vis2, vis[:, [0, 1]])
+
+
+def test_a_backbone_that_never_saw_a_view_or_changed_is_refused(tiny_store, landmark_run, tmp_path):
+    from xspine_model.policies import act
+    from xspine_model.training.train import train
+
+    eps = Episodes(tiny_store, split="train")
+    two = tmp_path / "lm2.toml"
+    two.write_text(
+        'name = "lm2"\n[model]\nkind = "landmarks"\nwidth = 4\nviews = ["ap", "lat"]\n'
+        "[train]\nbatch = 2\nepochs = 1\nsamples_per_epoch = 2\nval_samples = 2\nworkers = 0\n"
+    )
+    train(str(tiny_store), str(tmp_path / "lm2"), load_config(two), progress=False)
+    cfg = load_config(_act_config(tmp_path, tmp_path / "lm2", views=["ap", "ap-crop"], freeze_backbone=True))
+    with pytest.raises(ConfigError, match=r"include \['ap-crop'\], which it was never trained on"):
+        act.train_stats(eps, cfg)
+    copy = tmp_path / "copy"
+    shutil.copytree(landmark_run, copy)
+    cfg = load_config(_act_config(tmp_path, copy, freeze_backbone=True))
+    stats = act.train_stats(eps, cfg)
+    model = act.Policy(cfg.model, stats)
+    best = copy / "checkpoints" / "best.safetensors"
+    best.write_bytes(best.read_bytes() + b" ")  # not the file the statistics describe
+    with pytest.raises(checkpoint.CheckpointError, match="changed"):
+        act.initialise(model, cfg)
+    fine = dataclasses.replace(cfg.model, freeze_backbone=False)
+    assert any(n.startswith("backbone.") for n, p in act.Policy(fine, stats).named_parameters() if p.requires_grad)
