@@ -209,7 +209,7 @@ def test_a_backbone_that_never_saw_a_view_or_changed_is_refused(tiny_store, land
     model = act.Policy(cfg.model, stats)
     best = copy / "checkpoints" / "best.safetensors"
     best.write_bytes(best.read_bytes() + b" ")  # not the file the statistics describe
-    with pytest.raises(checkpoint.CheckpointError, match="changed"):
+    with pytest.raises(ConfigError, match="changed"):
         act.initialise(model, cfg)
     fine = dataclasses.replace(cfg.model, freeze_backbone=False)
     assert any(n.startswith("backbone.") for n, p in act.Policy(fine, stats).named_parameters() if p.requires_grad)

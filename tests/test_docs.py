@@ -36,5 +36,5 @@ def test_no_file_refers_outside_the_repository():
 
 def test_the_generated_files_are_ignored():
     ignored = (REPO / ".gitignore").read_text().split()
-    for entry in ("/runs/", "/eval/", "/report/", "/xspine-store*/"):
+    for entry in ("/runs/", "/eval/", "/report/", "/xspine-store*/", "/logs/", "/diagnose/"):
         assert entry in ignored

@@ -11,8 +11,8 @@ one to go for. Output: a chunk of H actions (H, 11), normalised.
   cameras were told apart by content alone). Or (``[model] backbone``) a
   trained landmark run's detector, frozen or fine-tuned: a backbone
   pretrained on the store's own labels (``backbone.py``), whose bottleneck
-  gives the image tokens and whose read-out gives per view one token per
-  landmark (``landmark_tokens``).
+  gives the image tokens and whose read-out of the landmarks gives a token
+  per view and one of all views (``landmark_tokens``).
 - Camera tokens (``camera_tokens``): per view its calibration, the rotation,
   intrinsics and source distance of its projection matrix (``tokens.py``).
 - Encoder: the image (landmark, camera) tokens plus a latent token and a side

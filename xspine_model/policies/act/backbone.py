@@ -22,6 +22,7 @@ from the run, refusing a checkpoint that changed since ``describe`` read it.
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import torch
@@ -45,28 +46,44 @@ def checkpoint_path(backbone: str) -> Path:
 
 
 def _read(backbone: str):
-    from ...training.checkpoint import CheckpointError, load  # the checkpoint format, read lazily
+    """(checkpoint path, the run's model config, its statistics, the detector's tensors). Read
+    with safetensors directly: policies sit below training in the package, so the checkpoint
+    module (which builds policies of any kind) is not theirs to import; its metadata are strings."""
+    from safetensors import SafetensorError, safe_open
+    from safetensors.torch import load_file
 
     path = checkpoint_path(backbone)
-    policy, stats, meta = load(path)
-    if policy.cfg.kind != "landmarks":
-        raise CheckpointError(f"{path}: a {policy.cfg.kind} checkpoint; ACT's backbone must be a landmark run")
-    return path, policy, stats
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ConfigError(f"{path}: not a readable safetensors checkpoint ({str(e).splitlines()[0]})") from None
+    if meta.get("kind") != "landmarks":
+        raise ConfigError(f"{path}: a {meta.get('kind')!r} checkpoint; ACT's backbone must be a landmark run")
+    try:
+        d = json.loads(meta["model"])
+        cfg = LandmarkConfig(**{**d, "views": tuple(d["views"])})
+        stats = LandmarkStats.from_dict(json.loads(meta["stats"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError(f"{path}: damaged metadata ({e})") from None
+    detector = {k.removeprefix("detector."): v for k, v in tensors.items() if k.startswith("detector.")}
+    return path, cfg, stats, detector
 
 
 def describe(backbone: str, views: tuple[str, ...]) -> dict:
     """What ``Stats.backbone`` records of the landmark run ``backbone`` (see the module docstring).
     ACT's views must be among the run's: a view-ablated ACT (AP only, say) runs the detector on
     its views alone, each with the run's conditioning for that view."""
-    path, policy, stats = _read(backbone)
-    missing = [v for v in views if v not in policy.cfg.views]
+    path, cfg, stats, _ = _read(backbone)
+    missing = [v for v in views if v not in cfg.views]
     if missing:
         raise ConfigError(
-            f"{path}: the landmark run sees views {list(policy.cfg.views)}; ACT's [model] views "
+            f"{path}: the landmark run sees views {list(cfg.views)}; ACT's [model] views "
             f"{list(views)} include {missing}, which it was never trained on"
         )
     return {
-        "model": {**policy.cfg.__dict__, "views": list(policy.cfg.views)},
+        "model": {**cfg.__dict__, "views": list(cfg.views)},
         "stats": stats.to_dict(),
         "checkpoint": str(path),
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
@@ -130,10 +147,7 @@ class LandmarkBackbone(nn.Module):
 def load_weights(backbone: LandmarkBackbone, info: dict) -> None:
     """Fill ``backbone`` with the weights of the run ``info`` records; refused when its checkpoint
     changed since (its sha256)."""
-    from ...training.checkpoint import CheckpointError
-
     path = Path(info["checkpoint"])
     if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != info["sha256"]:
-        raise CheckpointError(f"{path}: the backbone checkpoint is missing or changed since the statistics read it")
-    _, policy, _ = _read(str(path))
-    backbone.detector.load_state_dict(policy.detector.state_dict())
+        raise ConfigError(f"{path}: the backbone checkpoint is missing or changed since the statistics read it")
+    backbone.detector.load_state_dict(_read(str(path))[3])

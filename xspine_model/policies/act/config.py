@@ -27,9 +27,11 @@ class Config:
     freeze_backbone : keep that detector's weights as trained (its features are computed
         without gradients; on two cores the cheap and the stable choice); false fine-tunes it
         at ``[train] backbone_lr``. Needs ``backbone``.
-    landmark_tokens : per view and landmark (tip, shaft, entry, target) a token of the detector's
-        read-out: sub-pixel position, visibility probability and the heatmap's spread (its
-        confidence), with the landmark run's level prior. Needs ``backbone``.
+    landmark_tokens : tokens of the detector's read-out of each landmark (tip, shaft, entry,
+        target) in each view: sub-pixel position, visibility probability and the heatmap's spread
+        (its confidence), with the landmark run's level prior; one token per view (a two-layer
+        MLP of its landmarks) and one of all views together (with their calibration when
+        ``camera_tokens``). Needs ``backbone``.
     camera_tokens : per view a token of its projection matrix (``policies.act.tokens``: the
         view's rotation, intrinsics and source distance), so ACT can relate the views."""
 

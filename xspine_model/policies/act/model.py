@@ -49,6 +49,12 @@ def sine_1d(n: int, dim: int) -> torch.Tensor:
     return out
 
 
+def _mlp(n_in: int, d: int) -> nn.Sequential:
+    """Numbers -> a token: two layers, so that a token can hold differences of its inputs (a tip's
+    pixel minus the entry's), which attention between one-number-per-token inputs learns slowly."""
+    return nn.Sequential(nn.Linear(n_in, d), nn.ReLU(), nn.Linear(d, d))
+
+
 def _encoder(cfg: Config, layers: int) -> nn.TransformerEncoder:
     layer = nn.TransformerEncoderLayer(
         cfg.hidden, cfg.heads, cfg.feedforward, cfg.dropout, activation="relu", batch_first=True, norm_first=True
@@ -73,9 +79,11 @@ class ACT(nn.Module):
             self.backbone = ResNet18(cfg.backbone_width)
         self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
         self.view_embed = nn.Embedding(len(cfg.views), d)
-        if cfg.landmark_tokens:  # (u, v) in [-1, 1], visibility, spread / width
-            self.landmark_proj = nn.Linear(4, d)
-            self.landmark_embed = nn.Embedding(K, d)
+        if cfg.landmark_tokens:  # per landmark (u, v) in [-1, 1], visibility, spread / width
+            n_all = len(cfg.views) * K * 4 + (len(cfg.views) * CAMERA_FEATURES if cfg.camera_tokens else 0)
+            self.landmark_view = _mlp(K * 4, d)  # one token per view: its K landmarks
+            self.landmark_all = _mlp(n_all, d)  # one token of every view's read-out (and calibration)
+            self.landmark_pos = nn.Embedding(1, d)
         if cfg.camera_tokens:
             self.camera_proj = nn.Linear(CAMERA_FEATURES, d)
         self.side_embed = nn.Embedding(2, d)
@@ -140,13 +148,13 @@ class ACT(nn.Module):
         pos = sine_2d(fh, fw, d).to(tokens)
         tokens = tokens + pos[None, None] + self.view_embed.weight[None, :, None]
         tokens = [tokens.reshape(b, v * fh * fw, d)]
-        if marks is not None:  # (B, V, K, d): what the detector read, where, in which view
-            lm = self.landmark_proj(marks) + self.view_embed.weight[None, :, None]
-            lm = lm + self.landmark_embed.weight[None, None]
-            tokens.append(lm.flatten(1, 2))
+        if self.cfg.camera_tokens and cameras is None:
+            raise ValueError("Expected cameras (B, V, 14) for ACT with camera tokens. Got none.")
+        if marks is not None:  # what the detector read, per view and over all views
+            tokens.append(self.landmark_view(marks.flatten(2)) + self.view_embed.weight[None])
+            every = [marks.flatten(1)] + ([cameras.flatten(1)] if self.cfg.camera_tokens else [])
+            tokens.append(self.landmark_all(torch.cat(every, dim=1))[:, None] + self.landmark_pos.weight[None])
         if self.cfg.camera_tokens:
-            if cameras is None:
-                raise ValueError("Expected cameras (B, V, 14) for ACT with camera tokens. Got none.")
             tokens.append(self.camera_proj(cameras) + self.view_embed.weight[None])
         tokens = torch.cat(tokens, dim=1)
         if actions is not None:
