@@ -18,6 +18,7 @@ from pathlib import Path
 from xspine_data.errors import ConfigError
 
 from ..policies import kind_module
+from ..policies.weights import read
 
 FORMAT = "xspine-policy-1"
 LEGACY = {"xspine-act-1": "act"}  # format -> kind, for checkpoints that do not name theirs
@@ -60,18 +61,13 @@ def replace_stats(path: str | Path, stats) -> None:
 
 def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int | None = None):
     """(policy in eval mode, its stats, metadata) from a checkpoint, refusing mismatches."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file, safe_open
-
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"Expected a checkpoint file. Got {p}, which does not exist.")
     try:
-        with safe_open(str(p), framework="pt") as f:
-            meta = f.metadata() or {}
-        tensors = load_file(str(p))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{p}: not a readable safetensors checkpoint ({str(e).splitlines()[0]}).") from None
+        meta, tensors = read(p)
+    except ConfigError as e:
+        raise CheckpointError(str(e)) from None
     fmt = meta.get("format")
     if fmt != FORMAT and fmt not in LEGACY:
         raise CheckpointError(f"{p}: not an xspine policy checkpoint (format {fmt!r}, expected {FORMAT!r}).")

@@ -34,6 +34,7 @@ from ..landmarks import Config as LandmarkConfig
 from ..landmarks import Detector, K, log_prior, soft_argmax, spread
 from ..landmarks import Stats as LandmarkStats
 from ..landmarks.config import SIDES
+from ..weights import read
 
 
 def checkpoint_path(backbone: str) -> Path:
@@ -46,19 +47,11 @@ def checkpoint_path(backbone: str) -> Path:
 
 
 def _read(backbone: str):
-    """(checkpoint path, the run's model config, its statistics, the detector's tensors). Read
-    with safetensors directly: policies sit below training in the package, so the checkpoint
-    module (which builds policies of any kind) is not theirs to import; its metadata are strings."""
-    from safetensors import SafetensorError, safe_open
-    from safetensors.torch import load_file
-
+    """(checkpoint path, the run's model config, its statistics, the detector's tensors), from the
+    file itself (``policies.weights``): policies sit below training, whose checkpoint module
+    builds policies of any kind."""
     path = checkpoint_path(backbone)
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise ConfigError(f"{path}: not a readable safetensors checkpoint ({str(e).splitlines()[0]})") from None
+    meta, tensors = read(path)
     if meta.get("kind") != "landmarks":
         raise ConfigError(f"{path}: a {meta.get('kind')!r} checkpoint; ACT's backbone must be a landmark run")
     try:
