@@ -51,7 +51,7 @@ def sine_1d(n: int, dim: int) -> torch.Tensor:
 
 def _mlp(n_in: int, d: int) -> nn.Sequential:
     """Numbers -> a token: two layers, so that a token can hold differences of its inputs (a tip's
-    pixel minus the entry's), which attention between one-number-per-token inputs learns slowly."""
+    pixel minus the entry's) without attention having to form them between tokens."""
     return nn.Sequential(nn.Linear(n_in, d), nn.ReLU(), nn.Linear(d, d))
 
 
