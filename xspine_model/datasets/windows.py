@@ -185,9 +185,14 @@ class ChunkDataset(torch.utils.data.Dataset):
         ep = self.open(eid)
         acts, mask = ep.window(t, self.chunk)
         obs = self.observation(ep, t)
-        obs.pop("shifts")  # the actions do not depend on where a view sits
+        shifts = obs.pop("shifts")  # the actions do not depend on where a view sits
         return {
             **obs,
             "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
             "mask": torch.from_numpy(mask),
+            **self.extras(ep, shifts, tuple(obs["images"].shape[-2:])),
         }
+
+    def extras(self, ep, shifts: np.ndarray, size: tuple[int, int]) -> dict:
+        """What a subclass adds to a window (its views' (V, 2) shifts and (H, W) size given); nothing here."""
+        return {}

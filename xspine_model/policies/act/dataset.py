@@ -15,17 +15,8 @@ class ActDataset(ChunkDataset):
         super().__init__(*args, **kwargs)
         self.cameras = cameras
 
-    def item(self, eid: str, t: int) -> dict:
-        ep = self.open(eid)
-        acts, mask = ep.window(t, self.chunk)
-        obs = self.observation(ep, t)
-        shifts = obs.pop("shifts")
-        out = {
-            **obs,
-            "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
-            "mask": torch.from_numpy(mask),
-        }
-        if self.cameras:
-            P = shifted(ep.projections[self.view_index], shifts)
-            out["cameras"] = torch.from_numpy(camera_features(P, tuple(obs["images"].shape[-2:])))
-        return out
+    def extras(self, ep, shifts, size) -> dict:
+        if not self.cameras:
+            return {}
+        P = shifted(ep.projections[self.view_index], shifts)
+        return {"cameras": torch.from_numpy(camera_features(P, size))}
