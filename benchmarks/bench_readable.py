@@ -3,7 +3,9 @@
 On seeded random frames of one phase (train split to fit, val split to score), the inputs are
 what a landmark run reads in every view (each landmark's pixel and visibility, ``detected``)
 or the true landmark pixels and visibility projected from the stored poses and plan
-(``true``, the best any detector could give); the target is the stored expert action's motion
+(``true``, the best any detector could give), and the same two as ACT's geometry token
+(``geometry`` and ``geometry-true``: the landmarks triangulated through the views' matrices and
+seen in the cannula's frame, ``policies.act.geometry``); the target is the stored expert action's motion
 dims (dp, dw, dd). A two-layer MLP (256 units) is fitted with L1 on standardised targets; the
 score is the mean absolute error per dimension on the val frames, beside the
 predict-the-train-mean baseline. A dimension the probe cannot bring below the baseline is not
@@ -29,15 +31,24 @@ import torch
 from xspine_data.dataset import Episodes
 from xspine_data.motion import ACTION_NAMES, PHASES
 from xspine_data.threads import cap_threads
+from xspine_model.policies.act import geometry
 from xspine_model.training import checkpoint
+
+INPUTS = ("detected", "true", "geometry", "geometry-true")
+
+
+def _geometry(uv: np.ndarray, vis: np.ndarray, P: np.ndarray, views: tuple, shaft_mm: float) -> np.ndarray:
+    lat = next(i for i, v in enumerate(views) if v.startswith("lat"))
+    t = torch.from_numpy
+    return geometry.features(t(uv)[None], t(np.asarray(vis, float))[None], t(P)[None], lat, shaft_mm)[0].numpy()
 
 
 def frames(store: str, split: str, n: int, seed: int, phase: int, detector) -> dict[str, np.ndarray]:
     """n frames of ``phase``: detected and true read-outs (V K 2 pixels over the width, V K
-    visibilities), and the expert's motion dims."""
+    visibilities), their geometry features, and the expert's motion dims."""
     eps = Episodes(store, split=split)
     rng = np.random.default_rng([seed, phase])
-    out: dict[str, list] = {"detected": [], "true": [], "action": []}
+    out: dict[str, list] = {k: [] for k in (*INPUTS, "action")}
     while len(out["action"]) < n:
         ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
         idx = np.flatnonzero(ep.phase == phase)
@@ -50,6 +61,9 @@ def frames(store: str, split: str, n: int, seed: int, phase: int, detector) -> d
         tuv, tvis = ep.landmarks(t, detector.cfg.shaft_mm)
         out["detected"].append(np.concatenate([uv.ravel() / width, vis.ravel()]))
         out["true"].append(np.concatenate([tuv[sel].ravel() / width, tvis[sel].ravel()]))
+        P, shaft = ep.projections[sel], detector.cfg.shaft_mm
+        out["geometry"].append(_geometry(uv, vis, P, detector.views, shaft))
+        out["geometry-true"].append(_geometry(tuv[sel], tvis[sel], P, detector.views, shaft))
         out["action"].append(ep.actions[t, :7])
     return {k: np.asarray(v, np.float32) for k, v in out.items()}
 
@@ -95,7 +109,7 @@ def main() -> None:
               "dims": list(ACTION_NAMES[:7]), "rows": []}  # fmt: skip
     for budget in a.iters.split(","):
         iters, batch = (int(v) for v in budget.split("x"))
-        for inputs in ("detected", "true"):
+        for inputs in INPUTS:
             err, base = probe(train[inputs], train["action"], val[inputs], val["action"], iters, batch, 0)
             row = {"inputs": inputs, "iters": iters, "batch": batch, "mae": err.astype(float).round(4).tolist(),
                    "baseline": base.astype(float).round(4).tolist()}  # fmt: skip

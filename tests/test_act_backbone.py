@@ -138,7 +138,10 @@ def test_act_on_a_landmark_backbone_trains_checkpoints_and_rolls_out(tiny_store,
 
     backbone = tmp_path / "backbone"
     shutil.copytree(landmark_run, backbone)
-    cfg = _act_config(tmp_path, backbone, freeze_backbone=True, landmark_tokens=True, camera_tokens=True)
+    cfg = _act_config(
+        tmp_path, backbone, freeze_backbone=True, landmark_tokens=True, camera_tokens=True, geometry_tokens=True,
+        geometry_queries=True,
+    )  # fmt: skip
     run = tmp_path / "run"
     runner = CliRunner()
     args = ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"]

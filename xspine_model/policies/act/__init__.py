@@ -15,6 +15,8 @@ one to go for. Output: a chunk of H actions (H, 11), normalised.
   per view and one of all views (``landmark_tokens``).
 - Camera tokens (``camera_tokens``): per view its calibration, the rotation,
   intrinsics and source distance of its projection matrix (``tokens.py``).
+- A geometry token (``geometry_tokens``): the detected landmarks triangulated
+  through the matrices and seen in the cannula's frame (``geometry.py``).
 - Encoder: the image (landmark, camera) tokens plus a latent token and a side
   token, a transformer encoder (pre-norm).
 - Decoder: H learned queries attending to the encoder's memory, exactly
@@ -77,8 +79,8 @@ def dataset(
     training: bool = False,
 ) -> ActDataset:
     """Training windows: images, the action chunk and its mask, the side (and the views' calibration
-    with camera tokens); ``training``: the training set, with the run config's ``[augment]`` and
-    ``[train] corrections``."""
+    with camera tokens, their matrices with the geometry token); ``training``: the training set,
+    with the run config's ``[augment]`` and ``[train] corrections``."""
     views, chunk = cfg.model.views, cfg.model.chunk
     return ActDataset(
         store_root,
@@ -92,4 +94,5 @@ def dataset(
         cfg.augment if training else None,
         cfg.train.corrections if training else None,
         cameras=cfg.model.camera_tokens,
+        projections=cfg.model.geometry_tokens,
     )

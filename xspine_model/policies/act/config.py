@@ -33,7 +33,15 @@ class Config:
         MLP of its landmarks) and one of all views together (with their calibration when
         ``camera_tokens``). Needs ``backbone``.
     camera_tokens : per view a token of its projection matrix (``policies.act.tokens``: the
-        view's rotation, intrinsics and source distance), so ACT can relate the views."""
+        view's rotation, intrinsics and source distance), so ACT can relate the views.
+    geometry_tokens : one token of what the detected landmarks mean in 3-D, in the cannula's
+        frame (``policies.act.geometry``): each landmark triangulated through the views'
+        matrices, the entry and target seen from the tip, the planned axis and the turn onto
+        it. Needs ``backbone`` and at least one AP and one LAT view (two directions).
+    geometry_queries : also add the geometry token to every decoder query, so each predicted
+        step starts from the geometry instead of having to find it among the memory's tokens by
+        attention alone (which two cores' training budget does not teach a DETR-style decoder:
+        without it the sideways steps stay at their phase mean). Needs ``geometry_tokens``."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -52,6 +60,8 @@ class Config:
     freeze_backbone: bool = False
     landmark_tokens: bool = False
     camera_tokens: bool = False
+    geometry_tokens: bool = False
+    geometry_queries: bool = False
 
     def __post_init__(self):
         if self.kind != "act":
@@ -77,12 +87,21 @@ class Config:
             raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
         if not isinstance(self.backbone, str):
             raise ConfigError(f"Expected model backbone as a landmark run folder or checkpoint. Got {self.backbone!r}.")
-        for name in ("freeze_backbone", "landmark_tokens", "camera_tokens"):
+        for name in ("freeze_backbone", "landmark_tokens", "camera_tokens", "geometry_tokens", "geometry_queries"):
             v = getattr(self, name)
             if not isinstance(v, bool):
                 raise ConfigError(f"Expected true or false for model {name}. Got {v!r} instead.")
             if v and name != "camera_tokens" and not self.backbone:
                 raise ConfigError(f"Expected model backbone (a landmark run) with model {name} = true. Got none.")
+        if self.geometry_queries and not self.geometry_tokens:
+            raise ConfigError("Expected model geometry_tokens = true with model geometry_queries = true. Got false.")
+        if self.geometry_tokens and not (
+            any(v.startswith("ap") for v in self.views) and any(v.startswith("lat") for v in self.views)
+        ):
+            raise ConfigError(
+                f"Expected an AP and a LAT view with model geometry_tokens = true (a landmark is "
+                f"triangulated from two directions). Got views {list(self.views)} instead."
+            )
         if self.action_dim != ACTION_DIM:
             raise ConfigError(
                 f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead."

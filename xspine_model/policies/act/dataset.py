@@ -1,6 +1,7 @@
 """ACT's training windows: ``datasets.windows.ChunkDataset``'s (images, action chunk, mask, side),
 and with ``[model] camera_tokens`` each view's calibration (``tokens.camera_features``) of its
-projection matrix, moved with the view when the augmentation shifts it."""
+projection matrix, with ``geometry_tokens`` the matrices themselves ("projections", for the
+triangulation), both moved with the view when the augmentation shifts it."""
 
 from __future__ import annotations
 
@@ -11,12 +12,15 @@ from .tokens import camera_features, shifted
 
 
 class ActDataset(ChunkDataset):
-    def __init__(self, *args, cameras: bool = False, **kwargs):
+    def __init__(self, *args, cameras: bool = False, projections: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
-        self.cameras = cameras
+        self.cameras, self.projections = cameras, projections
 
     def extras(self, ep, shifts, size) -> dict:
-        if not self.cameras:
-            return {}
         P = shifted(ep.projections[self.view_index], shifts)
-        return {"cameras": torch.from_numpy(camera_features(P, size))}
+        out = {}
+        if self.cameras:
+            out["cameras"] = torch.from_numpy(camera_features(P, size))
+        if self.projections:
+            out["projections"] = torch.from_numpy(P)
+        return out

@@ -13,6 +13,8 @@ from ...datasets.windows import Stats
 from ..landmarks import K
 from .backbone import LandmarkBackbone
 from .config import Config
+from .geometry import GEOMETRY_FEATURES
+from .geometry import features as geometry_features
 from .resnet import ResNet18
 from .tokens import CAMERA_FEATURES, camera_features
 
@@ -86,6 +88,10 @@ class ACT(nn.Module):
             self.landmark_pos = nn.Embedding(1, d)
         if cfg.camera_tokens:
             self.camera_proj = nn.Linear(CAMERA_FEATURES, d)
+        if cfg.geometry_tokens:
+            self.lat_index = next(i for i, v in enumerate(cfg.views) if v.startswith("lat"))
+            self.geometry = _mlp(GEOMETRY_FEATURES, d)
+            self.geometry_pos = nn.Embedding(1, d)
         self.side_embed = nn.Embedding(2, d)
         self.latent_proj = nn.Linear(cfg.latent, d)
         self.extra_pos = nn.Embedding(2, d)  # positions of the latent and side tokens
@@ -125,15 +131,17 @@ class ACT(nn.Module):
         actions: torch.Tensor | None = None,
         mask: torch.Tensor | None = None,
         cameras: torch.Tensor | None = None,
+        projections: torch.Tensor | None = None,
     ):
         """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk);
-        cameras (B, V, 14) (``tokens.camera_features``) with ``camera_tokens``.
+        cameras (B, V, 14) (``tokens.camera_features``) with ``camera_tokens``; projections
+        (B, V, 3, 4), the views' matrices as the images sit, with ``geometry_tokens``.
 
         Returns (predicted actions (B, chunk, A), mu, logvar); mu, logvar are None at inference (z = 0)."""
         b, v, h, w = images.shape
         if v != len(self.cfg.views):
             raise ValueError(f"Expected {len(self.cfg.views)} views ({', '.join(self.cfg.views)}). Got {v} instead.")
-        marks = None
+        marks = geo = None
         if self.cfg.backbone:
             raw, uv, vis, spr = self.backbone(images, side)  # (B, V, C, h', w'), (B, V, K, ...)
             raw = nn.functional.avg_pool2d(raw.flatten(0, 1), 2)  # 1/16 -> 1/32 of the view, as the ResNet's
@@ -150,6 +158,11 @@ class ACT(nn.Module):
         tokens = [tokens.reshape(b, v * fh * fw, d)]
         if self.cfg.camera_tokens and cameras is None:
             raise ValueError("Expected cameras (B, V, 14) for ACT with camera tokens. Got none.")
+        if self.cfg.geometry_tokens:
+            if projections is None:
+                raise ValueError("Expected projections (B, V, 3, 4) for ACT with geometry tokens. Got none.")
+            geo = self.geometry(geometry_features(uv, vis, projections, self.lat_index, self.backbone.cfg.shaft_mm))
+            tokens.append(geo[:, None] + self.geometry_pos.weight[None])
         if marks is not None:  # what the detector read, per view and over all views
             tokens.append(self.landmark_view(marks.flatten(2)) + self.view_embed.weight[None])
             every = [marks.flatten(1)] + ([cameras.flatten(1)] if self.cfg.camera_tokens else [])
@@ -165,13 +178,23 @@ class ACT(nn.Module):
             z = torch.zeros(b, self.cfg.latent, device=images.device, dtype=tokens.dtype)
         extra = torch.stack([self.latent_proj(z), self.side_embed(side)], dim=1) + self.extra_pos.weight[None]
         memory = self.encoder(torch.cat([extra, tokens], dim=1))
-        out = self.decoder(self.queries.weight[None].expand(b, -1, -1), memory)
+        queries = self.queries.weight[None].expand(b, -1, -1)
+        if self.cfg.geometry_queries:
+            queries = queries + geo[:, None]
+        out = self.decoder(queries, memory)
         return self.head(out), mu, logvar
 
     # -- the policy interface (``xspine_model.policies``) --
     def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
         """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows."""
-        pred, mu, logvar = self(batch["images"], batch["side"], batch["actions"], batch["mask"], batch.get("cameras"))
+        pred, mu, logvar = self(
+            batch["images"],
+            batch["side"],
+            batch["actions"],
+            batch["mask"],
+            batch.get("cameras"),
+            batch.get("projections"),
+        )
         return act_loss(pred, batch["actions"], batch["mask"], mu, logvar, train.kl_weight)
 
     def parameter_groups(self, train) -> list[dict]:
@@ -194,7 +217,8 @@ class ACT(nn.Module):
         cams = None
         if self.cfg.camera_tokens:
             cams = torch.from_numpy(camera_features(obs.projections, obs.images.shape[-2:]))[None].to(device)
-        pred, _, _ = self(x.to(device), torch.tensor([obs.side], device=device), cameras=cams)
+        proj = torch.from_numpy(obs.projections)[None].to(device) if self.cfg.geometry_tokens else None
+        pred, _, _ = self(x.to(device), torch.tensor([obs.side], device=device), cameras=cams, projections=proj)
         return self.stats.denormalise_actions(pred[0].cpu().numpy())
 
 

@@ -1,0 +1,98 @@
+"""ACT's geometry token against hand-built bi-plane cameras: known points triangulate back, a point
+seen along one direction only is flagged, and the features are the cannula-frame vectors the
+expert's actions are made of, the same in any scan frame and for any scale of the matrices."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from xspine_data.errors import ConfigError
+from xspine_data.motion import frame
+from xspine_model.policies.act import geometry, tokens
+
+ISO = np.array([15.0, -30.0, 240.0])
+
+
+def _camera(K, R, C):
+    return K @ R @ np.c_[np.eye(3), -np.asarray(C, float)]
+
+
+def _views():
+    """AP, LAT and their 2x crops, sources 650 mm before the isocentre; the LAT beam is +x."""
+    K = np.array([[600.0, 0.0, 64.0], [0.0, 600.0, 64.0], [0.0, 0.0, 1.0]])
+    crop = np.array([[2.0, 0.0, -64.0], [0.0, 2.0, -64.0], [0.0, 0.0, 1.0]]) @ K
+    r_ap = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # beam +y (anterior)
+    r_lat = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # beam +x (right)
+    tilt = Rotation.from_euler("z", 7, degrees=True).as_matrix()  # a C-arm a little off the axes
+    r_ap, r_lat = r_ap @ tilt, r_lat @ tilt
+    return np.stack(
+        [_camera(k, r, ISO - 650.0 * r[2]) for k, r in ((K, r_ap), (K, r_lat), (crop, r_ap), (crop, r_lat))]
+    )
+
+
+def _project(P, pts):
+    h = np.c_[pts, np.ones(len(pts))] @ P.transpose(0, 2, 1)
+    return h[..., :2] / h[..., 2:3]
+
+
+def _features(P, pts, vis=None):
+    uv = _project(P, pts)
+    vis = np.ones(uv.shape[:2]) if vis is None else vis
+    t = torch.from_numpy
+    return geometry.features(t(uv)[None], t(vis)[None], t(P)[None], 1, 30.0)[0].numpy().astype(np.float64)
+
+
+def test_landmarks_seen_in_both_directions_triangulate_back_and_one_seen_once_is_flagged():
+    P = _views()
+    pts = ISO + np.array([[5.0, -60.0, 3.0], [8.0, -88.0, 1.0], [12.0, -20.0, -4.0], [10.0, 15.0, -2.0]])
+    t = torch.from_numpy
+    Pn = geometry.normalised(t(P)[None])
+    iso = geometry.isocentre(Pn)
+    np.testing.assert_allclose(iso[0].numpy(), ISO, atol=1e-3)
+    vis = np.ones((4, 4))
+    vis[[1, 3], 1] = 0.0  # the shaft point: the LAT views miss it
+    points, residual, strength = geometry.triangulate(t(_project(P, pts))[None], t(vis)[None], Pn, iso)
+    for k in (0, 2, 3):
+        np.testing.assert_allclose(points[0, k].numpy(), pts[k], atol=0.05)  # the ridge's pull: < 0.05 mm
+        assert float(residual[0, k]) < 0.05 and float(strength[0, k]) > 0.1
+    assert float(strength[0, 1]) < 1e-2  # one direction does not fix it
+    assert np.isfinite(points.numpy()).all()
+
+
+def test_geometry_features_are_the_cannula_frame_vectors_in_any_scan_frame_and_matrix_scale():
+    P = _views()
+    entry, target = ISO + [14.0, -18.0, 2.0], ISO + [8.0, 16.0, -1.0]
+    axis = Rotation.from_euler("xz", [12, -9], degrees=True).apply((target - entry) / np.linalg.norm(target - entry))
+    tip = entry - 22.0 * axis + [3.0, -2.0, 4.0]
+    right = tokens.decompose(P[1])[1][2]  # the LAT beam
+    pose = frame(tip, axis, right)  # the robot's start convention: x as near the LAT beam as can be
+    R = pose[:3, :3]
+    pts = np.stack([tip, tip - 30.0 * axis, entry, target])
+    f = _features(P, pts)
+    assert f.shape == (geometry.GEOMETRY_FEATURES,)
+    plan = R.T @ (target - entry) / np.linalg.norm(target - entry)
+    np.testing.assert_allclose(f[0:3], R.T @ (entry - tip) / 10.0, atol=5e-3)
+    np.testing.assert_allclose(f[3:6], R.T @ (target - tip) / 10.0, atol=5e-3)
+    np.testing.assert_allclose(f[6:9], plan, atol=1e-3)
+    np.testing.assert_allclose(f[9:12], np.cross([0.0, 0.0, 1.0], plan), atol=1e-3)
+    assert f[12] == pytest.approx(plan[2], abs=1e-3)
+    assert f[13] == pytest.approx(np.linalg.norm(entry - tip) / 10.0, abs=5e-3)
+    assert f[14] == pytest.approx(1.0, abs=1e-3)
+    # the scan's origin moved (x -> x - o), and the matrices scaled by any non-zero factor
+    o = np.array([-210.0, 95.0, 400.0])
+    moved = P @ np.block([[np.eye(3), o[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+    np.testing.assert_allclose(_features(moved, pts - o), f, atol=2e-3)
+    np.testing.assert_allclose(_features(-3.5 * P, pts), f, atol=1e-5)
+
+
+def test_geometry_options_need_tokens_a_backbone_and_two_directions():
+    from xspine_model.policies.act import Config
+
+    with pytest.raises(ConfigError, match="backbone"):
+        Config(geometry_tokens=True)
+    with pytest.raises(ConfigError, match="geometry_tokens"):
+        Config(backbone="runs/x", geometry_queries=True)
+    with pytest.raises(ConfigError, match="an AP and a LAT view"):
+        Config(backbone="runs/x", views=("ap", "ap-crop"), geometry_tokens=True)
+    Config(backbone="runs/x", views=("ap", "lat"), geometry_tokens=True, geometry_queries=True)

@@ -1,0 +1,125 @@
+"""What the landmarks a detector read mean in 3-D, in the cannula's own frame: ACT's geometry token.
+
+The expert's action is a move in the cannula's frame (``xspine_data.motion``): while navigating,
+a step along the entry minus the tip; while orienting, a turn about the shaft's axis crossed with
+the planned one; while inserting, the remaining depth. Those are nearly linear in a few 3-D
+vectors, but far from linear in the pixels the detector reads (a perspective division per view
+and a rotation into a frame that the views only give together). A landmark policy computes them
+by hand (``policies.landmarks.controller``); a transformer given pixels has to learn
+triangulation from a few thousand windows. This module computes them from exactly what the
+C-arm gives, the detected pixels and each view's projection matrix, so an ACT can be given them
+as a token:
+
+- each landmark is triangulated by visibility-weighted linear least squares over the views (the
+  rows of the direct linear transform, each view's scaled to millimetres at its depth), about
+  the isocentre with a weak pull to it, so a landmark seen along one direction only stays finite;
+  its reprojection residual and the smallest eigenvalue of its normal matrix (0 when no two
+  directions fix it) go in beside it;
+- the cannula's frame: +z from the shaft point to the tip, +x as near the LAT beam (the patient's
+  right) as is orthogonal, the robot's start convention and the landmark controller's frame;
+- in that frame: the entry and the target seen from the tip, the planned axis, the turn that
+  takes the shaft onto it (its sine times the axis, and its cosine), the tip's distance to the
+  entry and the shaft point's distance to the tip (a check of the frame).
+
+Torch, batched, differentiable (a fine-tuned detector gets gradients through it); float64 inside.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..landmarks.config import ENTRY, SHAFT, TARGET, TIP
+
+GEOMETRY_FEATURES = 23  # 3 + 3 + 3 + 3 + 1 + 1 + 1 + 4 residuals + 4 strengths
+_RIDGE = 1e-3  # pull to the isocentre, relative to one fully visible view's weight
+_CM = 10.0  # mm per unit of the features
+
+
+def normalised(P: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 4) projection matrices scaled so that det(M) > 0 and |P[2, :3]| = 1: P[2] . (X, 1)
+    is then the depth of X along the view's beam, in mm."""
+    P = P.to(torch.float64)
+    sign = torch.sign(torch.linalg.det(P[..., :3]))
+    P = P * sign[..., None, None]
+    return P / P[..., 2:3, :3].norm(dim=-1, keepdim=True)
+
+
+def isocentre(P: torch.Tensor) -> torch.Tensor:
+    """(B, V, 3, 4) normalised matrices -> (B, 3): the point nearest every view's principal axis
+    (least squares), with a weak pull to the sources' mean where the axes are parallel."""
+    M, p = P[..., :3], P[..., 3]
+    centres = -torch.linalg.solve(M, p[..., None])[..., 0]  # (B, V, 3)
+    beams = P[..., 2, :3]
+    proj = torch.eye(3, dtype=P.dtype, device=P.device) - beams[..., :, None] * beams[..., None, :]
+    lhs = proj.sum(1) + 1e-6 * torch.eye(3, dtype=P.dtype, device=P.device)
+    rhs = torch.einsum("bvij,bvj->bi", proj, centres) + 1e-6 * centres.mean(1)
+    return torch.linalg.solve(lhs, rhs[..., None])[..., 0]
+
+
+def triangulate(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, iso: torch.Tensor):
+    """uv (B, V, K, 2) pixels, vis (B, V, K) in [0, 1], P (B, V, 3, 4) normalised, iso (B, 3) ->
+    (points (B, K, 3) mm, residual (B, K) px, strength (B, K)): the visibility-weighted linear
+    triangulation of each landmark, its mean reprojection error over the views that see it,
+    and the smallest eigenvalue of its normal matrix over the sum of its weights."""
+    uv, vis = uv.to(P.dtype), vis.to(P.dtype)
+    beam = P[..., 2:3, :3]
+    rows2 = P[..., :2, :3]
+    focal = (rows2 - (rows2 * beam).sum(-1, keepdim=True) * beam).norm(dim=-1).mean(-1)  # (B, V) px: fx, fy
+    ph = P[..., None, :, :]  # (B, V, 1, 3, 4)
+    rows = torch.stack([ph[..., 0, :] - uv[..., 0:1] * ph[..., 2, :], ph[..., 1, :] - uv[..., 1:2] * ph[..., 2, :]], -2)
+    rows = rows / focal[..., None, None, None]  # (B, V, K, 2, 4): mm of error at the landmark's depth
+    w = vis[..., None, None]
+    a = rows[..., :3]
+    b = -(rows[..., :3] @ iso[:, None, None, :, None])[..., 0] - rows[..., 3]  # about the isocentre
+    eye = torch.eye(3, dtype=P.dtype, device=P.device)
+    normal = (w * a).transpose(-1, -2) @ a  # (B, V, K, 3, 3)
+    normal = normal.sum(1)  # (B, K, 3, 3)
+    rhs = ((w * a).transpose(-1, -2) @ b[..., None]).sum(1)[..., 0]  # (B, K, 3)
+    y = torch.linalg.solve(normal + _RIDGE * eye, rhs[..., None])[..., 0]
+    points = iso[:, None] + y
+    h = torch.einsum("bvij,bkj->bvki", P, torch.cat([points, torch.ones_like(points[..., :1])], -1))
+    proj = h[..., :2] / h[..., 2:3].clamp_min(1.0)
+    err = (proj - uv).norm(dim=-1)  # (B, V, K)
+    total = vis.sum(1)
+    residual = (vis * err).sum(1) / total.clamp_min(1e-6)
+    strength = torch.linalg.eigvalsh(normal)[..., 0] / total.clamp_min(1e-6)
+    return points, residual, strength
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+def features(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, lat: int, shaft_mm: float) -> torch.Tensor:
+    """uv (B, V, K, 2) detected pixels, vis (B, V, K), P (B, V, 3, 4) the views' matrices (as the
+    images were shifted), ``lat`` the index of a LAT view -> (B, 23) float32 (module docstring)."""
+    P = normalised(P)
+    iso = isocentre(P)
+    pts, residual, strength = triangulate(uv, vis, P, iso)
+    tip, shaft, entry, target = (pts[:, k] for k in (TIP, SHAFT, ENTRY, TARGET))
+    z = _unit(tip - shaft)
+    right = P[:, lat, 2, :3]
+    x = _unit(right - (right * z).sum(-1, keepdim=True) * z)
+    rot = torch.stack([x, torch.linalg.cross(z, x), z], dim=-1)  # columns: the frame's axes
+
+    def local(v: torch.Tensor) -> torch.Tensor:
+        return (rot.transpose(-1, -2) @ v[..., None])[..., 0]
+
+    axis = local(_unit(target - entry))
+    e_z = torch.zeros_like(axis)
+    e_z[:, 2] = 1.0
+    out = torch.cat(
+        [
+            local(entry - tip) / _CM,
+            local(target - tip) / _CM,
+            axis,
+            torch.linalg.cross(e_z, axis),  # sin(angle) x the turn's axis, in the cannula's frame
+            axis[:, 2:3],  # cos(angle)
+            (entry - tip).norm(dim=-1, keepdim=True) / _CM,
+            (tip - shaft).norm(dim=-1, keepdim=True) / shaft_mm,
+            residual / 10.0,
+            strength,
+        ],
+        dim=-1,
+    )
+    return out.to(torch.float32)
