@@ -1,10 +1,12 @@
 """The study's ablations, trained: ACT with all four views, AP only, LAT only and without crops,
 rolled out from random and from centre starts on the same test cases, the study's figures beside.
 
-Each variant is the base config (``--config``, default ``pipelines/act-landmarks.toml`` with
+Each variant is the base config (``--config``, default ``pipelines/act-geometry.toml`` with
 ``--backbone`` as its landmark run) with its ``[model] views`` replaced; everything else (data,
-schedule, seed, backbone) is the same. A view-ablated ACT runs the four-view backbone on its own
-views only (``policies.act.backbone``). Trained on the store's train split, graded on its test
+schedule, seed, backbone) is the same, except that a variant whose views all look along one
+direction (AP only, LAT only) cannot triangulate and so trains without the geometry token and
+queries (the table's ``geometry`` column says which did). A view-ablated ACT runs the four-view
+backbone on its own views only (``policies.act.backbone``). Trained on the store's train split, graded on its test
 split (``--repeats`` seeded cases per trajectory, the same for every variant and reference):
 
 | variant | views | the study (random start / centre start) |
@@ -21,6 +23,9 @@ rewritten after every point.
 
     XSPINE_THREADS=2 python benchmarks/bench_ablations.py --store STORE --backbone runs/landmarks \\
         --out bench-ablations --figure docs/ablations.png
+
+STORE: a cohort built with ``pipelines/cohort-constant.toml`` (the constant-speed labels the
+geometry recipe is made for), its landmark run trained on the same train split.
 """
 
 from __future__ import annotations
@@ -53,7 +58,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", required=True)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--config", default=str(REPO / "pipelines" / "act-landmarks.toml"))
+    ap.add_argument("--config", default=str(REPO / "pipelines" / "act-geometry.toml"))
     ap.add_argument("--backbone", default=None, help="the landmark run (replaces the config's [model] backbone)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
     ap.add_argument("--repeats", type=int, default=3, help="test cases per trajectory")
@@ -79,12 +84,11 @@ def main() -> None:
     for ref in REFERENCES:
         for init in ("random", "center"):
             figures = grade(a.store, out, f"{ref}-{init}", a.repeats, policy=ref, init=init)
-            record({"variant": ref, "views": "", "init": init, "study_pct": float("nan"), **figures})
+            record({"variant": ref, "views": "", "geometry": "", "init": init, "study_pct": float("nan"), **figures})
     for name in a.variants.split(","):
         if name not in VARIANTS:
             raise SystemExit(f"expected variants among {list(VARIANTS)}, got {name!r}")
-        cfg = dataclasses.replace(base, name=f"{base.name}-{name}",
-                                  model=dataclasses.replace(base.model, views=VARIANTS[name]))  # fmt: skip
+        cfg = dataclasses.replace(base, name=f"{base.name}-{name}", model=variant_model(base.model, VARIANTS[name]))
         run = out / "runs" / name
         t0 = time.perf_counter()
         seconds = trained(a.store, run, cfg)
@@ -92,13 +96,25 @@ def main() -> None:
         for init in ("random", "center"):
             figures = grade(a.store, out, f"{name}-{init}", a.repeats, run=str(run), init=init)
             study = STUDY.get((name, init), float("nan"))
-            row = {"variant": name, "views": ",".join(VARIANTS[name]), "init": init, "study_pct": study}
+            geometry = "yes" if cfg.model.geometry_tokens else "no"
+            row = {"variant": name, "views": ",".join(VARIANTS[name]), "geometry": geometry, "init": init,
+                   "study_pct": study}  # fmt: skip
             record({**row, "train_seconds": seconds, **figures})
 
 
+def variant_model(model, views: tuple[str, ...]):
+    """The base ``[model]`` on ``views``; the geometry token (and its queries) only where the views
+    see along two directions."""
+    two = any(v.startswith("ap") for v in views) and any(v.startswith("lat") for v in views)
+    geometry = model.geometry_tokens and two
+    return dataclasses.replace(
+        model, views=views, geometry_tokens=geometry, geometry_queries=model.geometry_queries and geometry
+    )
+
+
 def markdown(df: pd.DataFrame) -> str:
-    cols = ["variant", "views", "init", "rollouts", "acceptable_pct", "study_pct", "complete_pct", "entry_mm",
-            "angle_deg", "not_inserted_pct"]  # fmt: skip
+    cols = ["variant", "views", "geometry", "init", "rollouts", "acceptable_pct", "study_pct", "complete_pct",
+            "entry_mm", "angle_deg", "not_inserted_pct"]  # fmt: skip
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in df.itertuples():
         cells = [getattr(r, c) for c in cols]
