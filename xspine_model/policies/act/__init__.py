@@ -22,7 +22,8 @@ one to go for. Output: a chunk of H actions (H, 11), normalised.
 - Decoder: H learned queries attending to the encoder's memory, exactly
   ``decoder_layers`` layers, each one's output feeding the next and the
   last one's feeding the action head (ACT's original ran 7 and kept the
-  first; nothing here is computed and then ignored).
+  first; nothing here is computed and then ignored). With
+  ``geometry_queries`` each query also gets the geometry token added.
 - CVAE (training only): a transformer encoder over [CLS, side, a_1..a_H]
   (padded steps masked out) gives mu, log var of the latent z; z = mu +
   sigma eps is projected into the latent token. At inference z = 0.

@@ -40,8 +40,8 @@ class Config:
         it. Needs ``backbone`` and at least one AP and one LAT view (two directions).
     geometry_queries : also add the geometry token to every decoder query, so each predicted
         step starts from the geometry instead of having to find it among the memory's tokens by
-        attention alone (which two cores' training budget does not teach a DETR-style decoder:
-        without it the sideways steps stay at their phase mean). Needs ``geometry_tokens``."""
+        attention alone, which two cores' training budget does not teach a DETR-style decoder
+        (on the v7 val split: 6.2 % acceptable without, 35.4 % with). Needs ``geometry_tokens``."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES

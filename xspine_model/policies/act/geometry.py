@@ -22,6 +22,9 @@ as a token:
   entry and the shaft point's distance to the tip (a check of the frame).
 
 Torch, batched, differentiable (a fine-tuned detector gets gradients through it); float64 inside.
+``xspine_data.geometry.triangulate`` is the per-point numpy triangulation (with a nonlinear
+refinement) that the landmark policy uses; this linear one runs inside ACT's forward pass, on
+every window of a batch at once.
 """
 
 from __future__ import annotations
@@ -72,8 +75,7 @@ def triangulate(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, iso: torch
     a = rows[..., :3]
     b = -(rows[..., :3] @ iso[:, None, None, :, None])[..., 0] - rows[..., 3]  # about the isocentre
     eye = torch.eye(3, dtype=P.dtype, device=P.device)
-    normal = (w * a).transpose(-1, -2) @ a  # (B, V, K, 3, 3)
-    normal = normal.sum(1)  # (B, K, 3, 3)
+    normal = ((w * a).transpose(-1, -2) @ a).sum(1)  # (B, K, 3, 3), summed over the views
     rhs = ((w * a).transpose(-1, -2) @ b[..., None]).sum(1)[..., 0]  # (B, K, 3)
     y = torch.linalg.solve(normal + _RIDGE * eye, rhs[..., None])[..., 0]
     points = iso[:, None] + y
