@@ -17,6 +17,8 @@ class ActDataset(ChunkDataset):
         self.cameras, self.projections = cameras, projections
 
     def extras(self, ep, shifts, size) -> dict:
+        if not (self.cameras or self.projections):
+            return {}
         P = shifted(ep.projections[self.view_index], shifts)
         out = {}
         if self.cameras:
