@@ -103,12 +103,17 @@ def main() -> None:
 
 
 def variant_model(model, views: tuple[str, ...]):
-    """The base ``[model]`` on ``views``; the geometry token (and its queries) only where the views
-    see along two directions."""
+    """The base ``[model]`` on ``views``; the geometry token (its queries, directions and memory)
+    only where the views see along two directions."""
     two = any(v.startswith("ap") for v in views) and any(v.startswith("lat") for v in views)
     geometry = model.geometry_tokens and two
     return dataclasses.replace(
-        model, views=views, geometry_tokens=geometry, geometry_queries=model.geometry_queries and geometry
+        model,
+        views=views,
+        geometry_tokens=geometry,
+        geometry_queries=model.geometry_queries and geometry,
+        geometry_directions=model.geometry_directions and geometry,
+        geometry_memory=model.geometry_memory and geometry,
     )
 
 

@@ -110,6 +110,25 @@ def _act_config(tmp_path, backbone, **model):
     return cfg
 
 
+def _train_on_a_copy(tiny_store, landmark_run, tmp_path, **model):
+    """ACT with landmark, camera and geometry tokens (and ``model``) trained through the CLI on a
+    copy of the landmark run: (the copy, the run, the CLI runner, the train arguments)."""
+    from typer.testing import CliRunner
+
+    from xspine_model.cli import app
+
+    backbone = tmp_path / "backbone"
+    shutil.copytree(landmark_run, backbone)
+    tokens_on = dict(freeze_backbone=True, landmark_tokens=True, camera_tokens=True, geometry_tokens=True)
+    cfg = _act_config(tmp_path, backbone, **tokens_on, **model)
+    run = tmp_path / "run"
+    runner = CliRunner()
+    args = ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    return backbone, run, runner, args
+
+
 def test_landmark_tokens_are_the_landmark_policys_own_read_out(tiny_store, landmark_run, tmp_path):
     from xspine_model.policies import act
 
@@ -132,21 +151,10 @@ def test_landmark_tokens_are_the_landmark_policys_own_read_out(tiny_store, landm
 
 
 def test_act_on_a_landmark_backbone_trains_checkpoints_and_rolls_out(tiny_store, landmark_run, tmp_path):
-    from typer.testing import CliRunner
 
     from xspine_model.cli import app
 
-    backbone = tmp_path / "backbone"
-    shutil.copytree(landmark_run, backbone)
-    cfg = _act_config(
-        tmp_path, backbone, freeze_backbone=True, landmark_tokens=True, camera_tokens=True, geometry_tokens=True,
-        geometry_queries=True,
-    )  # fmt: skip
-    run = tmp_path / "run"
-    runner = CliRunner()
-    args = ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"]
-    r = runner.invoke(app, args)
-    assert r.exit_code == 0, r.output
+    backbone, run, runner, args = _train_on_a_copy(tiny_store, landmark_run, tmp_path, geometry_queries=True)
     policy, stats, meta = checkpoint.load(run / "checkpoints" / "last.safetensors")
     assert stats.backbone["checkpoint"] == str(backbone / "checkpoints" / "best.safetensors")
     # frozen: the detector inside the ACT checkpoint is the landmark run's, bit for bit
@@ -216,3 +224,69 @@ def test_a_backbone_that_never_saw_a_view_or_changed_is_refused(tiny_store, land
         act.initialise(model, cfg)
     fine = dataclasses.replace(cfg.model, freeze_backbone=False)
     assert any(n.startswith("backbone.") for n, p in act.Policy(fine, stats).named_parameters() if p.requires_grad)
+
+
+def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts(tiny_store, landmark_run, tmp_path):
+    """``geometry_memory``: training caches the frozen detector's outputs per stored frame; the
+    cached arrays are what the policy computes from the images, the cached running entry and
+    target are what a rollout folds in frame by frame, and a stale file is rebuilt."""
+
+    from xspine_model.cli import app
+    from xspine_model.policies import Observation, act
+    from xspine_model.policies.act import cache
+
+    options = dict(geometry_queries=True, geometry_directions=True, geometry_memory=True)
+    _, run, runner, _ = _train_on_a_copy(tiny_store, landmark_run, tmp_path, **options)
+    policy, stats, _ = checkpoint.load(run / "checkpoints" / "best.safetensors")
+    root = cache.folder(stats.backbone)
+    eps = Episodes(tiny_store, split="train")
+    assert {f"{eps.rows[i]['key']}.npz" for i in eps.ids} <= {p.name for p in root.iterdir()}
+    eid = eps.ids[0]
+    ep = eps.open(eid)
+    reader = cache.Reader(root, {eid: eps.rows[eid]["key"]}, policy.views, stats.backbone["sha256"], memory=True)
+    cached = reader.get(eid, ep.projections)
+    side = int(ep.actions[0, 10])
+    policy.reset()
+    for t in range(ep.steps):
+        x = torch.from_numpy(stats.normalise_images(ep.images_at(t)))[None]
+        enc = policy.encode(x, torch.tensor([side]))
+        for k in ("features", "uv", "vis", "spread"):
+            np.testing.assert_allclose(cached[k][t], enc[k][0].numpy(), atol=1e-5, err_msg=k)
+        obs = Observation(t, ep.images_at(t), ep.projections, tuple(policy.views), side)
+        chunk = policy.chunk(obs)  # folds frame t into the rollout's memory
+        np.testing.assert_allclose(policy.memory.sums / policy.memory.total[:, None], cached["memory"][t], atol=1e-4)
+    # the last query from the images equals the same query from the cache
+    batch = {
+        k: torch.from_numpy(np.ascontiguousarray(cached[k][-1]))[None] for k in ("features", "uv", "vis", "spread")
+    }
+    batch["image_size"] = torch.from_numpy(cached["size"])
+    P = torch.from_numpy(ep.projections)[None]
+    cams = torch.from_numpy(tokens.camera_features(ep.projections, ep.image_shape))[None]
+    memory = torch.from_numpy(cached["memory"][-1])[None]
+    with torch.no_grad():
+        pred, _, _ = policy(None, torch.tensor([side]), cameras=cams, projections=P, memory=memory, encoded=batch)
+    np.testing.assert_allclose(stats.denormalise_actions(pred[0].numpy()), chunk, atol=1e-4)
+    # a file another backbone wrote is rebuilt; a reader for another backbone refuses it
+    path = root / f"{eps.rows[eid]['key']}.npz"
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    np.savez(path, **{**arrays, "sha256": np.array("0" * 64)})
+    with pytest.raises(Exception, match="another backbone"):
+        cache.Reader(root, {eid: eps.rows[eid]["key"]}, policy.views, stats.backbone["sha256"], True).get(
+            eid, ep.projections
+        )
+    cache.build(policy.backbone, stats, eps, [eid], progress=False)
+    with np.load(path) as f:
+        assert str(f["sha256"]) == stats.backbone["sha256"]
+        np.testing.assert_array_equal(f["uv"], arrays["uv"])  # the same detector, the same arrays
+    # augmented images have no cached outputs: refused before training
+    aug = load_config(tmp_path / "act.toml")  # the config _train_on_a_copy wrote
+    aug = dataclasses.replace(aug, augment=dataclasses.replace(aug.augment, shift_px=2))
+    with pytest.raises(ConfigError, match="no \\[augment\\]"):
+        act.prepare(policy, aug, None, None)
+    # and it rolls out (its memory reset per rollout)
+    out = tmp_path / "eval.parquet"
+    r = runner.invoke(
+        app, ["eval", str(run), "--store", str(tiny_store), "--split", "all", "--limit", "1", "--out", str(out)]
+    )
+    assert r.exit_code == 0, r.output

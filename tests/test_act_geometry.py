@@ -36,11 +36,13 @@ def _project(P, pts):
     return h[..., :2] / h[..., 2:3]
 
 
-def _features(P, pts, vis=None):
+def _features(P, pts, vis=None, memory=None, directions=False):
     uv = _project(P, pts)
     vis = np.ones(uv.shape[:2]) if vis is None else vis
     t = torch.from_numpy
-    return geometry.features(t(uv)[None], t(vis)[None], t(P)[None], 1, 30.0)[0].numpy().astype(np.float64)
+    held = None if memory is None else t(np.asarray(memory, np.float64))[None]
+    f = geometry.features(t(uv)[None], t(vis)[None], t(P)[None], 1, 30.0, held, directions)
+    return f[0].numpy().astype(np.float64)
 
 
 def test_landmarks_seen_in_both_directions_triangulate_back_and_one_seen_once_is_flagged():
@@ -84,6 +86,54 @@ def test_geometry_features_are_the_cannula_frame_vectors_in_any_scan_frame_and_m
     moved = P @ np.block([[np.eye(3), o[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
     np.testing.assert_allclose(_features(moved, pts - o), f, atol=2e-3)
     np.testing.assert_allclose(_features(-3.5 * P, pts), f, atol=1e-5)
+    # the unit directions of the step to the entry and of the turn (``geometry_directions``)
+    g = _features(P, pts, directions=True)
+    assert g.shape == (geometry.GEOMETRY_FEATURES + geometry.DIRECTION_FEATURES,)
+    np.testing.assert_allclose(g[: geometry.GEOMETRY_FEATURES], f, atol=1e-12)
+    to_entry, turn = R.T @ (entry - tip), np.cross([0.0, 0.0, 1.0], plan)
+    np.testing.assert_allclose(g[23:26], to_entry / np.linalg.norm(to_entry), atol=1e-3)
+    np.testing.assert_allclose(g[26:29], turn / np.linalg.norm(turn), atol=1e-3)
+    # with a memory: the same features again, the held entry and target in place of this frame's
+    held = np.stack([entry + [1.5, -0.5, 0.0], target + [0.0, 2.0, 1.0]])
+    m = _features(P, pts, memory=held)
+    np.testing.assert_allclose(m[:23], f, atol=1e-12)
+    np.testing.assert_allclose(m[23:26], R.T @ (held[0] - tip) / 10.0, atol=5e-3)
+    np.testing.assert_allclose(m[26:29], R.T @ (held[1] - tip) / 10.0, atol=5e-3)
+    np.testing.assert_allclose(m[23:][13], np.linalg.norm(held[0] - tip) / 10.0, atol=5e-3)
+    np.testing.assert_allclose(m[23:][14:], f[14:], atol=1e-12)  # the frame check, residuals, strengths: this frame's
+
+
+def test_the_memory_is_the_weighted_mean_of_the_frames_so_far_in_training_and_in_a_rollout():
+    from xspine_model.policies.act.memory import Memory, running
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(7, 2, 3)) * 10.0
+    w = rng.uniform(0.1, 1.0, size=(7, 2))
+    w[:3, 1] = 0.0  # the target not fixed in 3-D by the first three frames
+    got = running(torch.from_numpy(points), torch.from_numpy(w)).numpy()
+    for t in range(7):
+        for k in range(2):
+            if w[: t + 1, k].sum() == 0:
+                np.testing.assert_array_equal(got[t, k], points[t, k])  # this frame's own, until one counts
+            else:
+                want = (w[: t + 1, k, None] * points[: t + 1, k]).sum(0) / w[: t + 1, k].sum()
+                np.testing.assert_allclose(got[t, k], want, rtol=1e-12)
+    mem = Memory()  # a rollout's, one frame at a time
+    for t in range(7):
+        np.testing.assert_allclose(
+            mem.add(torch.from_numpy(points[t]), torch.from_numpy(w[t])).numpy(), got[t], rtol=1e-12
+        )
+    # the weights: a point fixed by two directions counts, one seen along one direction does not
+    P = _views()
+    pts = ISO + np.array([[5.0, -60.0, 3.0], [8.0, -88.0, 1.0], [12.0, -20.0, -4.0], [10.0, 15.0, -2.0]])
+    vis = np.ones((4, 4))
+    vis[[1, 3], 3] = 0.0  # the target: only the AP views see it
+    from xspine_model.policies.act.memory import frame_estimates
+
+    t = torch.from_numpy
+    est, weight = frame_estimates(t(_project(P, pts))[None], t(vis)[None], t(P)[None])
+    np.testing.assert_allclose(est[0, 0].numpy(), pts[2], atol=0.05)
+    assert float(weight[0, 0]) > 0.1 and float(weight[0, 1]) < 1e-2
 
 
 def test_geometry_options_need_tokens_a_backbone_and_two_directions():
@@ -96,3 +146,10 @@ def test_geometry_options_need_tokens_a_backbone_and_two_directions():
     with pytest.raises(ConfigError, match="an AP and a LAT view"):
         Config(backbone="runs/x", views=("ap", "ap-crop"), geometry_tokens=True)
     Config(backbone="runs/x", views=("ap", "lat"), geometry_tokens=True, geometry_queries=True)
+    with pytest.raises(ConfigError, match="geometry_tokens"):
+        Config(backbone="runs/x", geometry_directions=True)
+    with pytest.raises(ConfigError, match="freeze_backbone = false"):
+        Config(backbone="runs/x", geometry_tokens=True, geometry_memory=True)
+    Config(
+        backbone="runs/x", freeze_backbone=True, geometry_tokens=True, geometry_directions=True, geometry_memory=True
+    )

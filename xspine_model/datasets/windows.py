@@ -157,11 +157,16 @@ class ChunkDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return self.samples
 
-    def __getitem__(self, i: int) -> dict:
-        epoch, i = divmod(int(i), self.samples)
+    def draw(self, k: int) -> tuple[str, int]:
+        """The (episode, step) of window index k."""
+        epoch, i = divmod(int(k), self.samples)
         rng = np.random.default_rng([self.seed, epoch, i])
         eid = self.ids[int(rng.integers(len(self.ids)))]
-        t = int(rng.integers(self.steps[eid]))
+        return eid, int(rng.integers(self.steps[eid]))
+
+    def __getitem__(self, i: int) -> dict:
+        eid, t = self.draw(i)
+        epoch, i = divmod(int(i), self.samples)
         self._augment_rng = np.random.default_rng([self.seed, epoch, i, 1])  # its own stream: windows unchanged
         return self.item(eid, t)
 

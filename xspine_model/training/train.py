@@ -166,6 +166,8 @@ def train(
         model.load_state_dict(start.state_dict())
     elif not resuming and hasattr(kind, "initialise"):  # a fresh run's pretrained parts (ACT's backbone)
         kind.initialise(model, cfg)
+    if hasattr(kind, "prepare"):  # what the kind computes once before its first epoch (ACT's backbone cache)
+        kind.prepare(model, cfg, train_ds, val_ds, progress=progress and rank == 0)
     model = model.to(device)
     opt = torch.optim.AdamW(model.parameter_groups(cfg.train), weight_decay=cfg.train.weight_decay)
     steps_per_epoch = math.ceil(cfg.train.samples_per_epoch / (cfg.train.batch * world))

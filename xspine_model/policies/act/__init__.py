@@ -36,7 +36,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+from xspine_data.dataset import Episodes
+from xspine_data.errors import ConfigError
+
 from ...datasets.windows import Stats, compute_stats
+from . import cache
 from .backbone import LandmarkBackbone, describe, load_weights
 from .config import Config
 from .dataset import ActDataset
@@ -47,7 +51,7 @@ Policy = ACT  # the kind interface's name (``policies.KINDS``)
 
 __all__ = [
     "ACT", "ActDataset", "Config", "LandmarkBackbone", "Policy", "Stats", "act_loss", "camera_features", "dataset",
-    "initialise", "sine_1d", "sine_2d", "train_stats",
+    "initialise", "prepare", "sine_1d", "sine_2d", "train_stats",
 ]  # fmt: skip
 
 
@@ -96,4 +100,26 @@ def dataset(
         cfg.train.corrections if training else None,
         cameras=cfg.model.camera_tokens,
         projections=cfg.model.geometry_tokens,
+        memory=cfg.model.geometry_memory,
     )
+
+
+def prepare(model: ACT, cfg, train_ds: ActDataset, val_ds: ActDataset | None, progress: bool = True) -> None:
+    """Before training (``training.train`` calls it): with ``geometry_memory``, run the frozen
+    detector once over every episode the windows draw from (``cache.build``: the train episodes,
+    and the val episodes of its fixed windows) and have both datasets read the cache."""
+    if not cfg.model.geometry_memory:
+        return
+    if cfg.augment.on:
+        raise ConfigError(
+            "Expected no [augment] with model geometry_memory = true (its windows read the frozen "
+            "detector's outputs cached per stored frame, which an augmented image would not have)."
+        )
+    for ds, ids in ((train_ds, train_ds.ids), (val_ds, None)):
+        if ds is None:
+            continue
+        ids = sorted({ds.draw(k)[0] for k in range(len(ds))}) if ids is None else ids
+        eps = Episodes(ds.store_root, split=ds.split, corrections=ds.corrections)
+        root = cache.build(model.backbone, model.stats, eps, ids, progress)
+        keys = {i: eps.rows[i]["key"] for i in ids}
+        ds.reader = cache.Reader(root, keys, ds.views, model.stats.backbone["sha256"], memory=True)

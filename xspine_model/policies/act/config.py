@@ -41,7 +41,16 @@ class Config:
     geometry_queries : also add the geometry token to every decoder query, so each predicted
         step starts from the geometry instead of having to find it among the memory's tokens by
         attention alone, which two cores' training budget does not teach a DETR-style decoder
-        (on the v7 val split: 6.2 % acceptable without, 35.4 % with). Needs ``geometry_tokens``."""
+        (on the v7 val split: 6.2 % acceptable without, 35.4 % with). Needs ``geometry_tokens``.
+    geometry_directions : also give the geometry token the unit directions of the step to the
+        entry and of the turn onto the planned axis (``policies.act.geometry``), which the
+        expert's constant-speed moves point along. Needs ``geometry_tokens``.
+    geometry_memory : also give the geometry token the same features with the entry and the
+        target averaged over every frame of the episode so far (``policies.act.memory``): they
+        are points of the patient, fixed while the cannula moves, and one frame's triangulation
+        of them is millimetres off. The policy then keeps state within a rollout (``reset``
+        clears it). Training caches the frozen detector's outputs on every stored frame
+        (``policies.act.cache``), so it needs ``freeze_backbone`` and no ``[augment]``."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -62,6 +71,8 @@ class Config:
     camera_tokens: bool = False
     geometry_tokens: bool = False
     geometry_queries: bool = False
+    geometry_directions: bool = False
+    geometry_memory: bool = False
 
     def __post_init__(self):
         if self.kind != "act":
@@ -87,7 +98,15 @@ class Config:
             raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
         if not isinstance(self.backbone, str):
             raise ConfigError(f"Expected model backbone as a landmark run folder or checkpoint. Got {self.backbone!r}.")
-        for name in ("freeze_backbone", "landmark_tokens", "camera_tokens", "geometry_tokens", "geometry_queries"):
+        for name in (
+            "freeze_backbone",
+            "landmark_tokens",
+            "camera_tokens",
+            "geometry_tokens",
+            "geometry_queries",
+            "geometry_directions",
+            "geometry_memory",
+        ):
             v = getattr(self, name)
             if not isinstance(v, bool):
                 raise ConfigError(f"Expected true or false for model {name}. Got {v!r} instead.")
@@ -95,6 +114,15 @@ class Config:
                 raise ConfigError(f"Expected model backbone (a landmark run) with model {name} = true. Got none.")
         if self.geometry_queries and not self.geometry_tokens:
             raise ConfigError("Expected model geometry_tokens = true with model geometry_queries = true. Got false.")
+        if self.geometry_directions and not self.geometry_tokens:
+            raise ConfigError("Expected model geometry_tokens = true with model geometry_directions = true. Got false.")
+        if self.geometry_memory and not (self.geometry_tokens and self.freeze_backbone):
+            raise ConfigError(
+                "Expected model geometry_tokens = true and freeze_backbone = true with model "
+                "geometry_memory = true (its training caches the frozen detector's outputs). Got "
+                f"geometry_tokens = {str(self.geometry_tokens).lower()}, "
+                f"freeze_backbone = {str(self.freeze_backbone).lower()}."
+            )
         if self.geometry_tokens and not (
             any(v.startswith("ap") for v in self.views) and any(v.startswith("lat") for v in self.views)
         ):

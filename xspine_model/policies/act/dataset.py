@@ -1,20 +1,51 @@
 """ACT's training windows: ``datasets.windows.ChunkDataset``'s (images, action chunk, mask, side),
 and with ``[model] camera_tokens`` each view's calibration (``tokens.camera_features``) of its
 projection matrix, with ``geometry_tokens`` the matrices themselves ("projections", for the
-triangulation), both moved with the view when the augmentation shifts it."""
+triangulation), both moved with the view when the augmentation shifts it.
+
+With ``geometry_memory`` a window carries, instead of its images, the frozen detector's cached
+outputs at its step ("features", "uv", "vis", "spread", "image_size": ``policies.act.cache``)
+and the entry and target averaged over its episode's steps so far ("memory")."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+from xspine_data.errors import InputError
 
 from ...datasets.windows import ChunkDataset
 from .tokens import camera_features, shifted
 
 
 class ActDataset(ChunkDataset):
-    def __init__(self, *args, cameras: bool = False, projections: bool = False, **kwargs):
+    def __init__(self, *args, cameras: bool = False, projections: bool = False, memory: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
-        self.cameras, self.projections = cameras, projections
+        self.cameras, self.projections, self.memory = cameras, projections, memory
+        self.reader = None  # a ``cache.Reader`` (``policies.act.prepare``): windows of cached detector outputs
+
+    def item(self, eid: str, t: int) -> dict:
+        if self.reader is None:
+            if self.memory:
+                raise InputError(
+                    f"episode {eid}: ACT with geometry_memory reads its windows from the backbone's cache, "
+                    "which was not built (policies.act.prepare)"
+                )
+            return super().item(eid, t)
+        ep = self.open(eid)
+        acts, mask = ep.window(t, self.chunk)
+        cached = self.reader.get(eid, ep.projections[self.view_index])
+        out = {
+            "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
+            "actions": torch.from_numpy(self.stats.normalise_actions(acts)),
+            "mask": torch.from_numpy(mask),
+            "image_size": torch.from_numpy(cached["size"]),
+            **{k: torch.from_numpy(np.ascontiguousarray(cached[k][t])) for k in ("features", "uv", "vis", "spread")},
+            **self.extras(ep, np.zeros((len(self.views), 2)), tuple(int(n) for n in cached["size"])),
+        }
+        if "memory" in cached:
+            out["memory"] = torch.from_numpy(np.ascontiguousarray(cached["memory"][t]))
+        return out
 
     def extras(self, ep, shifts, size) -> dict:
         if not (self.cameras or self.projections):

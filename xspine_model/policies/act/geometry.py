@@ -19,7 +19,11 @@ as a token:
   right) as is orthogonal, the robot's start convention and the landmark controller's frame;
 - in that frame: the entry and the target seen from the tip, the planned axis, the turn that
   takes the shaft onto it (its sine times the axis, and its cosine), the tip's distance to the
-  entry and the shaft point's distance to the tip (a check of the frame).
+  entry and the shaft point's distance to the tip (a check of the frame); with ``directions``
+  (``[model] geometry_directions``) also the unit directions of the step to the entry and of the
+  turn, which the expert's constant-speed moves point along, so that the network need not learn
+  a division (ACT given only the vectors shrank its steps towards the mean direction and ended
+  navigation millimetres off the entry).
 
 Torch, batched, differentiable (a fine-tuned detector gets gradients through it); float64 inside.
 ``xspine_data.geometry.triangulate`` is the per-point numpy triangulation (with a nonlinear
@@ -34,6 +38,7 @@ import torch
 from ..landmarks.config import ENTRY, SHAFT, TARGET, TIP
 
 GEOMETRY_FEATURES = 23  # 3 + 3 + 3 + 3 + 1 + 1 + 1 + 4 residuals + 4 strengths
+DIRECTION_FEATURES = 6  # with ``directions``: the two unit directions
 _RIDGE = 1e-3  # pull to the isocentre, relative to one fully visible view's weight
 _CM = 10.0  # mm per unit of the features
 
@@ -92,12 +97,21 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
 
-def features(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, lat: int, shaft_mm: float) -> torch.Tensor:
-    """uv (B, V, K, 2) detected pixels, vis (B, V, K), P (B, V, 3, 4) the views' matrices (as the
-    images were shifted), ``lat`` the index of a LAT view -> (B, 23) float32 (module docstring)."""
+def landmarks(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor):
+    """uv (B, V, K, 2) detected pixels, vis (B, V, K), P (B, V, 3, 4) the views' matrices ->
+    (normalised P, points (B, K, 3) mm in the scan's frame, residual (B, K) px, strength (B, K))."""
     P = normalised(P)
-    iso = isocentre(P)
-    pts, residual, strength = triangulate(uv, vis, P, iso)
+    return (P, *triangulate(uv, vis, P, isocentre(P)))
+
+
+def weights(residual: torch.Tensor, strength: torch.Tensor) -> torch.Tensor:
+    """How much one frame's triangulation of a landmark counts in an average over frames: its
+    strength (0 when no two directions fix it) over 1 + its reprojection residual squared (px)."""
+    return strength.clamp_min(0.0) / (1.0 + residual**2)
+
+
+def _describe(pts, residual, strength, P, lat: int, shaft_mm: float, directions: bool) -> torch.Tensor:
+    """The features (module docstring) of triangulated landmarks ``pts`` (B, K, 3)."""
     tip, shaft, entry, target = (pts[:, k] for k in (TIP, SHAFT, ENTRY, TARGET))
     z = _unit(tip - shaft)
     right = P[:, lat, 2, :3]
@@ -110,18 +124,44 @@ def features(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, lat: int, sha
     axis = local(_unit(target - entry))
     e_z = torch.zeros_like(axis)
     e_z[:, 2] = 1.0
-    out = torch.cat(
-        [
-            local(entry - tip) / _CM,
-            local(target - tip) / _CM,
-            axis,
-            torch.linalg.cross(e_z, axis),  # sin(angle) x the turn's axis, in the cannula's frame
-            axis[:, 2:3],  # cos(angle)
-            (entry - tip).norm(dim=-1, keepdim=True) / _CM,
-            (tip - shaft).norm(dim=-1, keepdim=True) / shaft_mm,
-            residual / 10.0,
-            strength,
-        ],
-        dim=-1,
-    )
-    return out.to(torch.float32)
+    to_entry = local(entry - tip)
+    turn = torch.linalg.cross(e_z, axis)  # sin(angle) x the turn's axis, in the cannula's frame
+    out = [
+        to_entry / _CM,
+        local(target - tip) / _CM,
+        axis,
+        turn,
+        axis[:, 2:3],  # cos(angle)
+        (entry - tip).norm(dim=-1, keepdim=True) / _CM,
+        (tip - shaft).norm(dim=-1, keepdim=True) / shaft_mm,
+        residual / 10.0,
+        strength,
+    ]
+    if directions:  # the directions of the expert's navigation step and of its turn
+        out += [_unit(to_entry), _unit(turn)]
+    return torch.cat(out, dim=-1)
+
+
+def features(
+    uv: torch.Tensor,
+    vis: torch.Tensor,
+    P: torch.Tensor,
+    lat: int,
+    shaft_mm: float,
+    memory: torch.Tensor | None = None,
+    directions: bool = False,
+) -> torch.Tensor:
+    """uv (B, V, K, 2) detected pixels, vis (B, V, K), P (B, V, 3, 4) the views' matrices (as the
+    images were shifted), ``lat`` the index of a LAT view -> (B, 23) float32 (module docstring;
+    (B, 29) with ``directions``).
+
+    ``memory`` (B, 2, 3): the entry and the target averaged over the episode's frames so far
+    (``policies.act.memory``, in the scan's frame); then twice as many: the same features again with
+    those in place of this frame's entry and target (the tip and the frame stay this frame's)."""
+    P, pts, residual, strength = landmarks(uv, vis, P)
+    out = [_describe(pts, residual, strength, P, lat, shaft_mm, directions)]
+    if memory is not None:
+        held = pts.clone()
+        held[:, ENTRY], held[:, TARGET] = memory[:, 0].to(pts.dtype), memory[:, 1].to(pts.dtype)
+        out.append(_describe(held, residual, strength, P, lat, shaft_mm, directions))
+    return torch.cat(out, dim=-1).to(torch.float32)

@@ -13,8 +13,9 @@ from ...datasets.windows import Stats
 from ..landmarks import K
 from .backbone import LandmarkBackbone
 from .config import Config
-from .geometry import GEOMETRY_FEATURES
+from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES
 from .geometry import features as geometry_features
+from .memory import Memory, frame_estimates
 from .resnet import ResNet18
 from .tokens import CAMERA_FEATURES, camera_features
 
@@ -90,7 +91,8 @@ class ACT(nn.Module):
             self.camera_proj = nn.Linear(CAMERA_FEATURES, d)
         if cfg.geometry_tokens:
             self.lat_index = next(i for i, v in enumerate(cfg.views) if v.startswith("lat"))
-            self.geometry = _mlp(GEOMETRY_FEATURES, d)
+            n_geo = GEOMETRY_FEATURES + (DIRECTION_FEATURES if cfg.geometry_directions else 0)
+            self.geometry = _mlp(n_geo * (2 if cfg.geometry_memory else 1), d)
             self.geometry_pos = nn.Embedding(1, d)
         self.side_embed = nn.Embedding(2, d)
         self.latent_proj = nn.Linear(cfg.latent, d)
@@ -109,6 +111,7 @@ class ACT(nn.Module):
         self.vae = _encoder(cfg, cfg.vae_layers)
         self.vae_out = nn.Linear(d, 2 * cfg.latent)
         self.register_buffer("vae_pos", sine_1d(cfg.chunk + 2, d), persistent=False)
+        self.memory = Memory()  # a rollout's running entry and target (``geometry_memory``)
 
     def encode_latent(
         self, actions: torch.Tensor, mask: torch.Tensor, side: torch.Tensor
@@ -132,24 +135,33 @@ class ACT(nn.Module):
         mask: torch.Tensor | None = None,
         cameras: torch.Tensor | None = None,
         projections: torch.Tensor | None = None,
+        memory: torch.Tensor | None = None,
+        encoded: dict | None = None,
     ):
         """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk);
         cameras (B, V, 14) (``tokens.camera_features``) with ``camera_tokens``; projections
-        (B, V, 3, 4), the views' matrices as the images sit, with ``geometry_tokens``.
+        (B, V, 3, 4), the views' matrices as the images sit, with ``geometry_tokens``; memory
+        (B, 2, 3), the running entry and target (``policies.act.memory``), with ``geometry_memory``.
+        ``encoded``: the landmark backbone's outputs already computed (``encode``; the cached
+        windows of ``geometry_memory``), in place of the images (then None).
 
         Returns (predicted actions (B, chunk, A), mu, logvar); mu, logvar are None at inference (z = 0)."""
-        b, v, h, w = images.shape
-        if v != len(self.cfg.views):
-            raise ValueError(f"Expected {len(self.cfg.views)} views ({', '.join(self.cfg.views)}). Got {v} instead.")
+        if encoded is None:
+            if images.shape[1] != len(self.cfg.views):
+                names = ", ".join(self.cfg.views)
+                raise ValueError(f"Expected {len(self.cfg.views)} views ({names}). Got {images.shape[1]} instead.")
+            encoded = self.encode(images, side)
+        b, v = side.shape[0], len(self.cfg.views)
         marks = geo = None
         if self.cfg.backbone:
-            raw, uv, vis, spr = self.backbone(images, side)  # (B, V, C, h', w'), (B, V, K, ...)
-            raw = nn.functional.avg_pool2d(raw.flatten(0, 1), 2)  # 1/16 -> 1/32 of the view, as the ResNet's
+            raw, uv, vis, spr = (encoded[k] for k in ("features", "uv", "vis", "spread"))
+            h, w = (int(n) for n in encoded["image_size"])
+            raw = raw.flatten(0, 1)
             if self.cfg.landmark_tokens:
                 scale = uv.new_tensor([w, h])
                 marks = torch.cat([uv / scale * 2 - 1, vis[..., None], (spr / w)[..., None]], dim=-1)
         else:
-            raw = self.backbone(images.reshape(b * v, 1, h, w))
+            raw = encoded["features"].flatten(0, 1)
         feats = self.input_proj(raw)  # (B V, d, h', w')
         _, d, fh, fw = feats.shape
         tokens = feats.flatten(2).transpose(1, 2).reshape(b, v, fh * fw, d)
@@ -161,7 +173,19 @@ class ACT(nn.Module):
         if self.cfg.geometry_tokens:
             if projections is None:
                 raise ValueError("Expected projections (B, V, 3, 4) for ACT with geometry tokens. Got none.")
-            geo = self.geometry(geometry_features(uv, vis, projections, self.lat_index, self.backbone.cfg.shaft_mm))
+            if self.cfg.geometry_memory and memory is None:
+                raise ValueError("Expected memory (B, 2, 3) for ACT with geometry_memory. Got none.")
+            geo = self.geometry(
+                geometry_features(
+                    uv,
+                    vis,
+                    projections,
+                    self.lat_index,
+                    self.backbone.cfg.shaft_mm,
+                    memory,
+                    self.cfg.geometry_directions,
+                )
+            )
             tokens.append(geo[:, None] + self.geometry_pos.weight[None])
         if marks is not None:  # what the detector read, per view and over all views
             tokens.append(self.landmark_view(marks.flatten(2)) + self.view_embed.weight[None])
@@ -175,25 +199,43 @@ class ACT(nn.Module):
             z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
         else:
             mu = logvar = None
-            z = torch.zeros(b, self.cfg.latent, device=images.device, dtype=tokens.dtype)
+            z = torch.zeros(b, self.cfg.latent, device=tokens.device, dtype=tokens.dtype)
         extra = torch.stack([self.latent_proj(z), self.side_embed(side)], dim=1) + self.extra_pos.weight[None]
-        memory = self.encoder(torch.cat([extra, tokens], dim=1))
+        context = self.encoder(torch.cat([extra, tokens], dim=1))
         queries = self.queries.weight[None].expand(b, -1, -1)
         if self.cfg.geometry_queries:
             queries = queries + geo[:, None]
-        out = self.decoder(queries, memory)
+        out = self.decoder(queries, context)
         return self.head(out), mu, logvar
+
+    def encode(self, images: torch.Tensor, side: torch.Tensor) -> dict:
+        """The image encoder's outputs on images (B, V, H, W): "features" (B, V, C, h, w) at 1/32 of
+        the view, and with a landmark backbone its read-out ("uv" (B, V, K, 2) px, "vis", "spread"
+        (B, V, K)) and "image_size" (H, W)."""
+        b, v, h, w = images.shape
+        if not self.cfg.backbone:
+            return {"features": self.backbone(images.reshape(b * v, 1, h, w)).unflatten(0, (b, v))}
+        raw, uv, vis, spr = self.backbone(images, side)  # (B, V, C, h', w'), (B, V, K, ...)
+        raw = nn.functional.avg_pool2d(raw.flatten(0, 1), 2)  # 1/16 -> 1/32 of the view, as the ResNet's
+        return {"features": raw.unflatten(0, (b, v)), "uv": uv, "vis": vis, "spread": spr, "image_size": (h, w)}
 
     # -- the policy interface (``xspine_model.policies``) --
     def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
-        """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows."""
+        """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows (of images, or of
+        the cached backbone outputs that ``geometry_memory`` trains on)."""
+        encoded = None
+        if "features" in batch:
+            encoded = {k: batch[k] for k in ("features", "uv", "vis", "spread")}
+            encoded["image_size"] = batch["image_size"][0]
         pred, mu, logvar = self(
-            batch["images"],
+            batch.get("images"),
             batch["side"],
             batch["actions"],
             batch["mask"],
             batch.get("cameras"),
             batch.get("projections"),
+            batch.get("memory"),
+            encoded,
         )
         return act_loss(pred, batch["actions"], batch["mask"], mu, logvar, train.kl_weight)
 
@@ -206,7 +248,9 @@ class ACT(nn.Module):
         return [g for g in groups if g["params"]]
 
     def reset(self) -> None:
-        """ACT keeps no state between queries (the rollout's ensembler does)."""
+        """A new rollout: ACT keeps no state between queries (the rollout's ensembler does), except
+        with ``geometry_memory`` its running entry and target, cleared here."""
+        self.memory = Memory()
 
     @torch.no_grad()
     def chunk(self, obs) -> np.ndarray:
@@ -218,7 +262,13 @@ class ACT(nn.Module):
         if self.cfg.camera_tokens:
             cams = torch.from_numpy(camera_features(obs.projections, obs.images.shape[-2:]))[None].to(device)
         proj = torch.from_numpy(obs.projections)[None].to(device) if self.cfg.geometry_tokens else None
-        pred, _, _ = self(x.to(device), torch.tensor([obs.side], device=device), cameras=cams, projections=proj)
+        side = torch.tensor([obs.side], device=device)
+        encoded = self.encode(x.to(device), side)
+        held = None
+        if self.cfg.geometry_memory:  # this frame's entry and target folded into the rollout's averages
+            points, w = frame_estimates(encoded["uv"], encoded["vis"], proj)
+            held = self.memory.add(points[0].cpu(), w[0].cpu())[None].to(device)
+        pred, _, _ = self(None, side, cameras=cams, projections=proj, memory=held, encoded=encoded)
         return self.stats.denormalise_actions(pred[0].cpu().numpy())
 
 
