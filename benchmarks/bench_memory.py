@@ -1,0 +1,104 @@
+"""How far a landmark run's detections, triangulated as ACT's geometry token triangulates them,
+put each landmark from where it is, per frame and averaged over the episode (ACT's memory).
+
+On seeded random episodes of one split, the frozen detector of a landmark run reads every frame
+(through ACT's backbone cache, ``policies.act.cache``, built for the episodes it lacks); each
+frame's landmarks are triangulated by ``policies.act.geometry`` through the episode's matrices
+and compared with the true points (the stored pose and plan, ``Episode.landmark_points``). Per
+episode: the median error over its frames of the tip, the shaft point, the entry and the target,
+and the error of the running entry and target (``policies.act.memory``) at its last step. The
+table is the median over episodes. A landmark whose memory error is not below its single-frame
+error has an error that does not average out (a bias of the detector on that anatomy).
+
+    XSPINE_THREADS=2 python benchmarks/bench_memory.py --store STORE --landmarks runs/landmarks \\
+        --split val --episodes 24 --out benchmarks/out/memory-STORE.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from xspine_data.dataset import Episodes
+from xspine_data.threads import cap_threads
+from xspine_model.policies.act import cache, geometry
+from xspine_model.policies.act.backbone import LandmarkBackbone, describe, load_weights
+from xspine_model.policies.act.memory import frame_estimates, running
+from xspine_model.policies.landmarks import Stats as LandmarkStats
+from xspine_model.policies.landmarks.config import ENTRY, SHAFT, TARGET, TIP
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--landmarks", required=True, help="a trained landmark run (folder or checkpoint)")
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--episodes", type=int, default=24)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    cap_threads()
+    info = describe(args.landmarks, tuple(_views(args.landmarks)))
+    detector = LandmarkBackbone(info, tuple(info["model"]["views"]), frozen=True)
+    load_weights(detector, info)
+    lm_stats = LandmarkStats.from_dict(info["stats"])
+    stats = _CacheStats(info, lm_stats.image_mean, lm_stats.image_std)
+    eps = Episodes(args.store, split=args.split)
+    rng = np.random.default_rng(args.seed)
+    ids = sorted(rng.choice(eps.ids, min(args.episodes, len(eps)), replace=False).tolist())
+    root = cache.build(detector, stats, eps, ids, progress=True)
+    names = ("tip", "shaft", "entry", "target")
+    rows = []
+    for eid in ids:
+        ep = eps.open(eid)
+        views = tuple(info["model"]["views"])
+        got = cache.Reader(root, {eid: eps.rows[eid]["key"]}, views, info["sha256"], memory=False).get(eid, None)
+        sel = [ep.views.index(v) for v in views]
+        P = torch.from_numpy(ep.projections[sel]).expand(ep.steps, -1, -1, -1)
+        uv, vis = torch.from_numpy(got["uv"]), torch.from_numpy(got["vis"])
+        _, pts, _, _ = geometry.landmarks(uv, vis, P)
+        held = running(*frame_estimates(uv, vis, P)).numpy()
+        truth = np.stack([ep.landmark_points(t, detector.cfg.shaft_mm) for t in range(ep.steps)])
+        err = np.linalg.norm(pts.numpy() - truth, axis=-1)  # (T, 4)
+        last = np.linalg.norm(held[-1] - truth[-1, [ENTRY, TARGET]], axis=-1)
+        row = {
+            "episode": eid,
+            **{f"{n}_mm": float(np.median(err[:, k])) for n, k in zip(names, (TIP, SHAFT, ENTRY, TARGET))},
+        }
+        row.update({"memory_entry_mm": float(last[0]), "memory_target_mm": float(last[1])})
+        rows.append(row)
+        print(" ".join(f"{k} {v:.2f}" if isinstance(v, float) else str(v) for k, v in row.items()), flush=True)
+    keys = [k for k in rows[0] if k != "episode"]
+    summary = {"store": args.store, "split": args.split, "episodes": len(rows),
+               "median": {k: round(float(np.median([r[k] for r in rows])), 3) for k in keys}, "rows": rows}  # fmt: skip
+    print("median over episodes:", summary["median"])
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _views(run: str) -> list[str]:
+    """The landmark run's own views (``describe`` checks a requested subset against them)."""
+    from xspine_model.policies.act.backbone import checkpoint_path
+    from xspine_model.training import checkpoint
+
+    return list(checkpoint.load(checkpoint_path(run))[0].cfg.views)
+
+
+class _CacheStats:
+    """What ``cache.build`` reads of ACT's statistics: the backbone's record and its image scaling."""
+
+    def __init__(self, info: dict, mean: float, std: float):
+        self.backbone, self.image_mean, self.image_std = info, mean, std
+
+    def normalise_images(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.image_mean) / self.image_std).astype(np.float32)
+
+
+if __name__ == "__main__":
+    main()
