@@ -114,6 +114,7 @@ def variant_model(model, views: tuple[str, ...]):
         geometry_queries=model.geometry_queries and geometry,
         geometry_directions=model.geometry_directions and geometry,
         geometry_memory=model.geometry_memory and geometry,
+        geometry_shaft_ray=model.geometry_shaft_ray and geometry,
     )
 
 

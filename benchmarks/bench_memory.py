@@ -10,6 +10,12 @@ and the error of the running entry and target (``policies.act.memory``) at its l
 table is the median over episodes. A landmark whose memory error is not below its single-frame
 error has an error that does not average out (a bias of the detector on that anatomy).
 
+And what the frame gives while navigating: the angle between the geometry token's unit direction
+to the entry (in the cannula's frame it builds) and the expert's stored step, over each
+episode's navigation steps, from the detections with and without the shaft point on its ray
+(``geometry_shaft_ray``) and from the true pixels without and with it ("_nav_deg": the episode's median;
+"_nav_within5": its share of steps within 5 deg; the summary gives their medians and means).
+
     XSPINE_THREADS=2 python benchmarks/bench_memory.py --store STORE --landmarks runs/landmarks \\
         --split val --episodes 24 --out benchmarks/out/memory-STORE.json
 """
@@ -24,6 +30,7 @@ import numpy as np
 import torch
 
 from xspine_data.dataset import Episodes
+from xspine_data.motion import NAVIGATION
 from xspine_data.threads import cap_threads
 from xspine_model.policies.act import cache, geometry
 from xspine_model.policies.act.backbone import LandmarkBackbone, describe, load_weights
@@ -70,16 +77,52 @@ def main(argv: list[str] | None = None) -> dict:
             **{f"{n}_mm": float(np.median(err[:, k])) for n, k in zip(names, (TIP, SHAFT, ENTRY, TARGET))},
         }
         row.update({"memory_entry_mm": float(last[0]), "memory_target_mm": float(last[1])})
+        row.update(_navigation(ep, sel, views, uv, vis, P, detector.cfg.shaft_mm))
         rows.append(row)
         print(" ".join(f"{k} {v:.2f}" if isinstance(v, float) else str(v) for k, v in row.items()), flush=True)
     keys = [k for k in rows[0] if k != "episode"]
     summary = {"store": args.store, "split": args.split, "episodes": len(rows),
-               "median": {k: round(float(np.median([r[k] for r in rows])), 3) for k in keys}, "rows": rows}  # fmt: skip
+               "median": {k: round(float(np.nanmedian([r[k] for r in rows])), 3) for k in keys},
+               "mean": {k: round(float(np.nanmean([r[k] for r in rows])), 3) for k in keys if "within" in k},
+               "rows": rows}  # fmt: skip
     print("median over episodes:", summary["median"])
+    print("mean over episodes:", summary["mean"])
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _navigation(ep, sel, views, uv, vis, P, shaft_mm: float) -> dict:
+    """The direction to the entry in the frame the geometry token builds against the expert's step,
+    over the episode's navigation steps (module docstring)."""
+    step = ep.actions[:, 0:3]
+    nav = np.flatnonzero((ep.phase == NAVIGATION) & (np.linalg.norm(step, axis=1) > 0.5))
+    lat = next(i for i, v in enumerate(views) if v.startswith("lat"))
+    true_uv, true_vis = zip(*(ep.landmarks(t, shaft_mm) for t in nav)) if len(nav) else ((), ())
+    sources = {
+        "frame": (uv[nav], vis[nav], False),
+        "frame_ray": (uv[nav], vis[nav], True),
+    }
+    if len(nav):
+        truth = (
+            torch.from_numpy(np.stack(true_uv)[:, sel]),
+            torch.from_numpy(np.stack(true_vis)[:, sel].astype(np.float64)),
+        )
+    else:
+        truth = uv[:0], vis[:0]
+    sources.update({"true": (*truth, False), "true_ray": (*truth, True)})
+    out = {}
+    for name, (u, v, ray) in sources.items():
+        if not len(nav):
+            out.update({f"{name}_nav_deg": float("nan"), f"{name}_nav_within5": float("nan")})
+            continue
+        first = geometry.GEOMETRY_FEATURES  # the unit direction to the entry (``directions``)
+        d = geometry.features(u, v, P[nav], lat, shaft_mm, None, True, ray)[:, first : first + 3].double().numpy()
+        cos = (d * step[nav]).sum(1) / np.linalg.norm(step[nav], axis=1)
+        deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        out.update({f"{name}_nav_deg": float(np.median(deg)), f"{name}_nav_within5": float((deg < 5.0).mean())})
+    return out
 
 
 def _views(run: str) -> list[str]:

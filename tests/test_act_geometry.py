@@ -36,12 +36,12 @@ def _project(P, pts):
     return h[..., :2] / h[..., 2:3]
 
 
-def _features(P, pts, vis=None, memory=None, directions=False):
+def _features(P, pts, vis=None, memory=None, directions=False, shaft_ray=False):
     uv = _project(P, pts)
     vis = np.ones(uv.shape[:2]) if vis is None else vis
     t = torch.from_numpy
     held = None if memory is None else t(np.asarray(memory, np.float64))[None]
-    f = geometry.features(t(uv)[None], t(vis)[None], t(P)[None], 1, 30.0, held, directions)
+    f = geometry.features(t(uv)[None], t(vis)[None], t(P)[None], 1, 30.0, held, directions, shaft_ray)
     return f[0].numpy().astype(np.float64)
 
 
@@ -103,6 +103,38 @@ def test_geometry_features_are_the_cannula_frame_vectors_in_any_scan_frame_and_m
     np.testing.assert_allclose(m[23:][14:], f[14:], atol=1e-12)  # the frame check, residuals, strengths: this frame's
 
 
+def test_a_shaft_point_seen_from_one_side_is_put_on_its_ray_at_the_shafts_length_from_the_tip():
+    P = _views()
+    entry, target = ISO + [14.0, -18.0, 2.0], ISO + [8.0, 16.0, -1.0]
+    axis = Rotation.from_euler("xz", [15, 20], degrees=True).apply((target - entry) / np.linalg.norm(target - entry))
+    tip = entry - 25.0 * axis + [4.0, -1.0, 3.0]
+    pts = np.stack([tip, tip - 30.0 * axis, entry, target])  # the shaft point: back towards the AP source
+    seen_twice = _features(P, pts, directions=True)  # the frame from a triangulated shaft point
+    vis = np.ones((4, 4))
+    vis[[1, 3], 1] = 0.0  # the LAT views miss the shaft point, as for most of an approach
+    vis[2, 1] = 0.3  # and the AP crop only half sees it: the full AP view's ray
+    t = torch.from_numpy
+    Pn = geometry.normalised(t(P)[None])
+    uv = t(_project(P, pts))[None]
+    points, _, strength = geometry.triangulate(uv, t(vis)[None], Pn, geometry.isocentre(Pn))
+    assert float(strength[0, 1]) < 1e-2 < float(strength[0, 0])
+    shaft, on_ray = geometry.shaft_on_ray(uv, t(vis)[None], Pn, points, strength, 30.0)
+    assert bool(on_ray[0])
+    shaft = shaft[0].numpy()
+    np.testing.assert_allclose(shaft, pts[1], atol=0.05)  # the nearer root of the ray and the sphere
+    assert np.linalg.norm(points[0, 1].numpy() - pts[1]) > 10.0  # the linear triangulation's guess
+    got = _features(P, pts, vis, directions=True, shaft_ray=True)
+    vectors = np.r_[0:15, 23:29]  # the cannula-frame vectors and directions; the residuals and strengths are the views'
+    np.testing.assert_allclose(got[vectors], seen_twice[vectors], atol=1e-2)
+    assert got[20] < 1e-2  # the shaft point's strength still says one direction saw it
+    off = _features(P, pts, vis, directions=True)
+    assert np.abs(off[vectors] - seen_twice[vectors]).max() > 0.1  # without it the frame, and the axis in it, are off
+    # a triangulated shaft point, or a tip seen from one side only: left as triangulated
+    np.testing.assert_array_equal(_features(P, pts, directions=True, shaft_ray=True), seen_twice)
+    vis[[1, 3], 0] = 0.0
+    np.testing.assert_array_equal(_features(P, pts, vis, shaft_ray=True), _features(P, pts, vis))
+
+
 def test_the_memory_is_the_weighted_mean_of_the_frames_so_far_in_training_and_in_a_rollout():
     from xspine_model.policies.act.memory import Memory, running
 
@@ -148,6 +180,8 @@ def test_geometry_options_need_tokens_a_backbone_and_two_directions():
     Config(backbone="runs/x", views=("ap", "lat"), geometry_tokens=True, geometry_queries=True)
     with pytest.raises(ConfigError, match="geometry_tokens"):
         Config(backbone="runs/x", geometry_directions=True)
+    with pytest.raises(ConfigError, match="geometry_shaft_ray"):
+        Config(backbone="runs/x", geometry_shaft_ray=True)
     with pytest.raises(ConfigError, match="freeze_backbone = false"):
         Config(backbone="runs/x", geometry_tokens=True, geometry_memory=True)
     Config(

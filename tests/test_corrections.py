@@ -266,6 +266,13 @@ def test_dagger_runs_rounds_resumes_and_refuses_other_settings(checkpoints, stor
     del record["config"]["train"]["subjects"]  # a run recorded before that option existed resumes
     (out / "dagger.json").write_text(json.dumps(record))
     assert CliRunner().invoke(app, args).exit_code == 0
+    longer = [*args[: args.index("--rounds") + 1], "2", *args[args.index("--rounds") + 2 :]]
+    r = CliRunner().invoke(app, longer)  # more rounds extend the run
+    assert r.exit_code == 0, r.output
+    assert (out / "round-1" / "log.csv").read_text() == log
+    extended = pd.read_parquet(out / "rounds.parquet")
+    assert list(extended["round"]) == [0, 1, 2] and extended[same].iloc[:2].equals(rounds[same])
+    assert json.loads((out / "dagger.json").read_text())["settings"]["rounds"] == 2
 
 
 def test_the_corrections_stage_is_a_plugin_the_runner_finds_but_build_never_runs(tiny_store):

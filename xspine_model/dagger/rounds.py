@@ -217,18 +217,22 @@ def _round_row(k, best, digests, store_root, beta, rcfg, train_seconds, corr_sec
 
 def _check_settings(path: Path, cfg: RunConfig, s: DaggerSettings) -> None:
     """Record the run's settings, or refuse other ones than those recorded (naming them, dotted).
-    A setting the record lacks (one a newer xspine added) is taken as given."""
+    A setting the record lacks (one a newer xspine added) is taken as given; ``rounds`` may change
+    (more rounds extend the run, the finished ones reused), and the record then says the new one."""
     record = {"config": cfg.to_dict(), "settings": dataclasses.asdict(s)}
     text = json.dumps(record, indent=1, sort_keys=True)
     if path.exists():
         earlier, now = _flat(json.loads(path.read_text())), _flat(json.loads(text))
-        changed = sorted(k for k in earlier if earlier[k] != now.get(k, earlier[k]) or k not in now)
+        changed = sorted(
+            k for k in earlier if k != "settings.rounds" and (earlier[k] != now.get(k, earlier[k]) or k not in now)
+        )
         if changed:
             raise ConfigError(
                 f"{path}: this DAgger run was started with other settings ({', '.join(changed)}); "
                 "give the same ones to resume, or a new --out"
             )
-        return
+        if earlier.get("settings.rounds") == s.rounds:
+            return
     path.write_text(text)
 
 

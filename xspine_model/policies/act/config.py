@@ -50,7 +50,11 @@ class Config:
         are points of the patient, fixed while the cannula moves, and one frame's triangulation
         of them is millimetres off. The policy then keeps state within a rollout (``reset``
         clears it). Training caches the frozen detector's outputs on every stored frame
-        (``policies.act.cache``), so it needs ``freeze_backbone`` and no ``[augment]``."""
+        (``policies.act.cache``), so it needs ``freeze_backbone`` and no ``[augment]``.
+    geometry_shaft_ray : a shaft point that one direction sees (the LAT views miss it for most
+        of the approach) is put on its ray at the shaft's length from the tip, as the landmark
+        controller does, instead of the linear triangulation's guess, so the cannula's frame holds
+        (``geometry.shaft_on_ray``). Needs ``geometry_tokens``."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -73,6 +77,7 @@ class Config:
     geometry_queries: bool = False
     geometry_directions: bool = False
     geometry_memory: bool = False
+    geometry_shaft_ray: bool = False
 
     def __post_init__(self):
         if self.kind != "act":
@@ -106,6 +111,7 @@ class Config:
             "geometry_queries",
             "geometry_directions",
             "geometry_memory",
+            "geometry_shaft_ray",
         ):
             v = getattr(self, name)
             if not isinstance(v, bool):
@@ -114,8 +120,9 @@ class Config:
                 raise ConfigError(f"Expected model backbone (a landmark run) with model {name} = true. Got none.")
         if self.geometry_queries and not self.geometry_tokens:
             raise ConfigError("Expected model geometry_tokens = true with model geometry_queries = true. Got false.")
-        if self.geometry_directions and not self.geometry_tokens:
-            raise ConfigError("Expected model geometry_tokens = true with model geometry_directions = true. Got false.")
+        for name in ("geometry_directions", "geometry_shaft_ray"):
+            if getattr(self, name) and not self.geometry_tokens:
+                raise ConfigError(f"Expected model geometry_tokens = true with model {name} = true. Got false.")
         if self.geometry_memory and not (self.geometry_tokens and self.freeze_backbone):
             raise ConfigError(
                 "Expected model geometry_tokens = true and freeze_backbone = true with model "

@@ -23,7 +23,14 @@ as a token:
   (``[model] geometry_directions``) also the unit directions of the step to the entry and of the
   turn, which the expert's constant-speed moves point along, so that the network need not learn
   a division (ACT given only the vectors shrank its steps towards the mean direction and ended
-  navigation millimetres off the entry).
+  navigation millimetres off the entry);
+- with ``shaft_ray`` (``[model] geometry_shaft_ray``), a shaft point seen along one direction only
+  is put where its ray meets the sphere of the shaft's length about a fixed tip (``shaft_on_ray``),
+  as the landmark controller does: the shaft point sits 30 mm back along the cannula, outside the
+  LAT field for most of the approach (on the v7 val episodes' true visibilities: 48 % of the
+  navigation steps see the tip from both directions but the shaft from the AP side only), and the
+  linear triangulation of a point seen once is pulled to the isocentre, so the cannula's frame,
+  and every feature in it, was tens of degrees off there.
 
 Torch, batched, differentiable (a fine-tuned detector gets gradients through it); float64 inside.
 ``xspine_data.geometry.triangulate`` is the per-point numpy triangulation (with a nonlinear
@@ -40,6 +47,8 @@ from ..landmarks.config import ENTRY, SHAFT, TARGET, TIP
 GEOMETRY_FEATURES = 23  # 3 + 3 + 3 + 3 + 1 + 1 + 1 + 4 residuals + 4 strengths
 DIRECTION_FEATURES = 6  # with ``directions``: the two unit directions
 _RIDGE = 1e-3  # pull to the isocentre, relative to one fully visible view's weight
+_FIXED = 0.05  # strength from which two directions fix a landmark (one direction: about 0, two: 0.3-0.5)
+_SEEN = 0.5  # visibility from which a view sees a landmark (the landmark policy's vis_threshold)
 _CM = 10.0  # mm per unit of the features
 
 
@@ -104,6 +113,42 @@ def landmarks(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor):
     return (P, *triangulate(uv, vis, P, isocentre(P)))
 
 
+def shaft_on_ray(
+    uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, points: torch.Tensor, strength: torch.Tensor, shaft_mm: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """uv (B, V, K, 2), vis (B, V, K), P (B, V, 3, 4) normalised, points (B, K, 3) and strength (B, K)
+    triangulated -> (shaft (B, 3), on_ray (B,) bool): where no two directions fix the
+    shaft point but some view sees it and the tip is fixed (``on_ray``), the point of its ray
+    through the finest view that sees it (a crop comes after its full view) at ``shaft_mm`` from
+    the tip, on the source's side (the shaft runs back out of the patient towards the source; the
+    nearest point of the ray if it misses the sphere); elsewhere the triangulation. A pixel's error
+    moves the point by that error over the sine of the ray's angle to the shaft, so on the v7 val
+    split the detector's frames fix the direction far less well this way than from two sides
+    (benchmarks/bench_memory.py)."""
+    b, v = vis.shape[:2]
+    seen = vis[:, :, SHAFT] > _SEEN
+    finest = (seen * torch.arange(1, v + 1, device=vis.device)).argmax(1)  # the last view that sees it
+    rows = torch.arange(b, device=vis.device)
+    M = P[rows, finest, :, :3]
+    pixel = torch.cat([uv[rows, finest, SHAFT].to(P.dtype), torch.ones_like(M[:, :1, 0])], -1)
+    ray = _unit(torch.linalg.solve(M, pixel[..., None])[..., 0])  # det M > 0: into the scene
+    source = -torch.linalg.solve(M, P[rows, finest, :, 3:])[..., 0]
+    rel = source - points[:, TIP]
+    near = (rel * ray).sum(-1)
+    disc = near**2 - ((rel * rel).sum(-1) - shaft_mm**2)
+    on_ray = source + (-near - disc.clamp_min(0.0).sqrt())[:, None] * ray
+    use = (strength[:, SHAFT] < _FIXED) & (strength[:, TIP] >= _FIXED) & seen.any(1)
+    return torch.where(use[:, None], on_ray, points[:, SHAFT]), use
+
+
+def cannula_frame(tip: torch.Tensor, shaft: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """(B, 3) each -> (B, 3, 3) whose columns are the cannula's axes: +z from the shaft point to the
+    tip, +x as near ``right`` (the LAT beam) as is orthogonal."""
+    z = _unit(tip - shaft)
+    x = _unit(right - (right * z).sum(-1, keepdim=True) * z)
+    return torch.stack([x, torch.linalg.cross(z, x), z], dim=-1)
+
+
 def weights(residual: torch.Tensor, strength: torch.Tensor) -> torch.Tensor:
     """How much one frame's triangulation of a landmark counts in an average over frames: its
     strength (0 when no two directions fix it) over 1 + its reprojection residual squared (px)."""
@@ -113,10 +158,7 @@ def weights(residual: torch.Tensor, strength: torch.Tensor) -> torch.Tensor:
 def _describe(pts, residual, strength, P, lat: int, shaft_mm: float, directions: bool) -> torch.Tensor:
     """The features (module docstring) of triangulated landmarks ``pts`` (B, K, 3)."""
     tip, shaft, entry, target = (pts[:, k] for k in (TIP, SHAFT, ENTRY, TARGET))
-    z = _unit(tip - shaft)
-    right = P[:, lat, 2, :3]
-    x = _unit(right - (right * z).sum(-1, keepdim=True) * z)
-    rot = torch.stack([x, torch.linalg.cross(z, x), z], dim=-1)  # columns: the frame's axes
+    rot = cannula_frame(tip, shaft, P[:, lat, 2, :3])
 
     def local(v: torch.Tensor) -> torch.Tensor:
         return (rot.transpose(-1, -2) @ v[..., None])[..., 0]
@@ -150,6 +192,7 @@ def features(
     shaft_mm: float,
     memory: torch.Tensor | None = None,
     directions: bool = False,
+    shaft_ray: bool = False,
 ) -> torch.Tensor:
     """uv (B, V, K, 2) detected pixels, vis (B, V, K), P (B, V, 3, 4) the views' matrices (as the
     images were shifted), ``lat`` the index of a LAT view -> (B, 23) float32 (module docstring;
@@ -157,8 +200,12 @@ def features(
 
     ``memory`` (B, 2, 3): the entry and the target averaged over the episode's frames so far
     (``policies.act.memory``, in the scan's frame); then twice as many: the same features again with
-    those in place of this frame's entry and target (the tip and the frame stay this frame's)."""
+    those in place of this frame's entry and target (the tip and the frame stay this frame's).
+    ``shaft_ray``: a shaft point seen along one direction only placed on its ray (``shaft_on_ray``)."""
     P, pts, residual, strength = landmarks(uv, vis, P)
+    if shaft_ray:
+        pts = pts.clone()
+        pts[:, SHAFT] = shaft_on_ray(uv, vis, P, pts, strength, shaft_mm)[0]
     out = [_describe(pts, residual, strength, P, lat, shaft_mm, directions)]
     if memory is not None:
         held = pts.clone()

@@ -184,6 +184,7 @@ class ACT(nn.Module):
                     self.backbone.cfg.shaft_mm,
                     memory,
                     self.cfg.geometry_directions,
+                    self.cfg.geometry_shaft_ray,
                 )
             )
             tokens.append(geo[:, None] + self.geometry_pos.weight[None])
