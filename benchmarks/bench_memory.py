@@ -98,25 +98,15 @@ def _navigation(ep, sel, views, uv, vis, P, shaft_mm: float) -> dict:
     over the episode's navigation steps (module docstring)."""
     step = ep.actions[:, 0:3]
     nav = np.flatnonzero((ep.phase == NAVIGATION) & (np.linalg.norm(step, axis=1) > 0.5))
+    names = ("frame", "frame_ray", "true", "true_ray")
+    if not len(nav):
+        return {f"{n}_{k}": float("nan") for n in names for k in ("nav_deg", "nav_within5")}
     lat = next(i for i, v in enumerate(views) if v.startswith("lat"))
-    true_uv, true_vis = zip(*(ep.landmarks(t, shaft_mm) for t in nav)) if len(nav) else ((), ())
-    sources = {
-        "frame": (uv[nav], vis[nav], False),
-        "frame_ray": (uv[nav], vis[nav], True),
-    }
-    if len(nav):
-        truth = (
-            torch.from_numpy(np.stack(true_uv)[:, sel]),
-            torch.from_numpy(np.stack(true_vis)[:, sel].astype(np.float64)),
-        )
-    else:
-        truth = uv[:0], vis[:0]
-    sources.update({"true": (*truth, False), "true_ray": (*truth, True)})
+    true_uv, true_vis = zip(*(ep.landmarks(t, shaft_mm) for t in nav))
+    truth = torch.from_numpy(np.stack(true_uv)[:, sel]), torch.from_numpy(np.stack(true_vis)[:, sel].astype(np.float64))
+    detected = uv[nav], vis[nav]
     out = {}
-    for name, (u, v, ray) in sources.items():
-        if not len(nav):
-            out.update({f"{name}_nav_deg": float("nan"), f"{name}_nav_within5": float("nan")})
-            continue
+    for name, (u, v), ray in zip(names, (detected, detected, truth, truth), (False, True, False, True)):
         first = geometry.GEOMETRY_FEATURES  # the unit direction to the entry (``directions``)
         d = geometry.features(u, v, P[nav], lat, shaft_mm, None, True, ray)[:, first : first + 3].double().numpy()
         cos = (d * step[nav]).sum(1) / np.linalg.norm(step[nav], axis=1)

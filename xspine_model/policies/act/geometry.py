@@ -61,11 +61,15 @@ def normalised(P: torch.Tensor) -> torch.Tensor:
     return P / P[..., 2:3, :3].norm(dim=-1, keepdim=True)
 
 
+def _sources(P: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 4) -> (..., 3): each view's source, the point its matrix maps to zero."""
+    return -torch.linalg.solve(P[..., :3], P[..., 3:])[..., 0]
+
+
 def isocentre(P: torch.Tensor) -> torch.Tensor:
     """(B, V, 3, 4) normalised matrices -> (B, 3): the point nearest every view's principal axis
     (least squares), with a weak pull to the sources' mean where the axes are parallel."""
-    M, p = P[..., :3], P[..., 3]
-    centres = -torch.linalg.solve(M, p[..., None])[..., 0]  # (B, V, 3)
+    centres = _sources(P)  # (B, V, 3)
     beams = P[..., 2, :3]
     proj = torch.eye(3, dtype=P.dtype, device=P.device) - beams[..., :, None] * beams[..., None, :]
     lhs = proj.sum(1) + 1e-6 * torch.eye(3, dtype=P.dtype, device=P.device)
@@ -132,7 +136,7 @@ def shaft_on_ray(
     M = P[rows, finest, :, :3]
     pixel = torch.cat([uv[rows, finest, SHAFT].to(P.dtype), torch.ones_like(M[:, :1, 0])], -1)
     ray = _unit(torch.linalg.solve(M, pixel[..., None])[..., 0])  # det M > 0: into the scene
-    source = -torch.linalg.solve(M, P[rows, finest, :, 3:])[..., 0]
+    source = _sources(P[rows, finest])
     rel = source - points[:, TIP]
     near = (rel * ray).sum(-1)
     disc = near**2 - ((rel * rel).sum(-1) - shaft_mm**2)
