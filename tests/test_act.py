@@ -12,9 +12,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
+from xspine_data.errors import ConfigError
 from xspine_model.config import RunConfig, load_config
 from xspine_model.datasets.windows import Stats
 from xspine_model.policies import parameter_count
@@ -136,7 +138,6 @@ def test_bad_checkpoints_are_refused_and_never_unpickled(tmp_path):
 
 
 def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
-    from xspine_data.errors import ConfigError
 
     for text, needle in (
         ("[model]\nwidth = 3\n", "unknown key"),
@@ -177,6 +178,27 @@ def test_training_overfits_one_episode(tiny_store, tmp_path):
         assert (run / f).exists(), f
     log = (run / "log.csv").read_text().splitlines()
     assert len(log) == 11 and float(log[1].split(",")[3]) > 0.5  # it started far off
+    val = pd.read_csv(run / "log.csv")["val_loss"]
+    assert json.loads(checkpoint.read(run / "checkpoints" / "best.safetensors")[0]["epoch"]) == int(val.idxmin())
+
+
+def test_keep_last_makes_the_final_epoch_the_policy(tiny_store, tmp_path):
+    from xspine_model.training.train import train
+
+    for keep in ("val", "last"):
+        cfg = dataclasses.replace(
+            TINY,
+            train=dataclasses.replace(
+                TINY.train, epochs=3, samples_per_epoch=16, val_samples=8, lr=0.05, schedule="constant", keep=keep
+            ),
+        )  # a learning rate too large for the val loss to be at its lowest in the last epoch (epoch 1 here)
+        run = tmp_path / keep
+        train(str(tiny_store), str(run), cfg, episodes=["tiny-01/L1/left/0"], progress=False)
+        epoch = json.loads(checkpoint.read(run / "checkpoints" / "best.safetensors")[0]["epoch"])
+        assert epoch == (2 if keep == "last" else int(pd.read_csv(run / "log.csv")["val_loss"].idxmin()))
+    assert int(pd.read_csv(tmp_path / "val" / "log.csv")["val_loss"].idxmin()) != 2
+    with pytest.raises(ConfigError, match="keep"):
+        dataclasses.replace(TINY.train, keep="best")
 
 
 def test_train_cli_and_resume(tiny_store, tmp_path):

@@ -1,5 +1,6 @@
 """DAgger's corrections: the corrective expert, the corrections stage, training on the union, dagger."""
 
+import dataclasses
 import math
 import shutil
 
@@ -12,6 +13,7 @@ from typer.testing import CliRunner
 from xspine_data.config import EpisodeParams
 from xspine_data.dataset import Episodes
 from xspine_data.episode_scene import Target, corrective_actions, path_mm
+from xspine_data.errors import ConfigError
 from xspine_data.motion import INSERTION, NAVIGATION, apply_action, frame, replay
 from xspine_data.store import Store
 from xspine_model.cli import app
@@ -290,3 +292,25 @@ def test_the_corrections_stage_is_a_plugin_the_runner_finds_but_build_never_runs
     with pytest.raises(ConfigError, match="from xspine-model corrections"):
         corrections.params(None)
     assert stages.stage_of_table("corrections") == "corrections"
+
+
+def test_a_round_after_the_first_keeps_the_epoch_it_is_told():
+    from xspine_model.config import load_config
+    from xspine_model.dagger.rounds import DaggerSettings, round_config
+
+    cfg = load_config(REPO / "pipelines" / "act-memory.toml")
+    digest = "ab" * 32
+    for keep in ("val", "last"):
+        s = DaggerSettings(round_epochs=4, round_lr=1e-4, round_keep=keep)
+        first, later = round_config(cfg, s, 0, [], None), round_config(cfg, s, 1, [digest], REPO / "best.safetensors")
+        assert first.train == cfg.train  # round 0 is the config's run
+        assert (later.train.keep, later.train.epochs, later.train.lr, later.train.corrections) == (
+            keep,
+            4,
+            1e-4,
+            (digest,),
+        )
+        cold = round_config(cfg, dataclasses.replace(s, warm=False), 1, [digest], None)
+        assert cold.train.keep == keep and cold.train.epochs == cfg.train.epochs and cold.train.init_from == ""
+    with pytest.raises(ConfigError, match="round_keep"):
+        DaggerSettings(round_keep="best")

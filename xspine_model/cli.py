@@ -130,6 +130,7 @@ def dagger(
     eval_repeats: int = typer.Option(1, "--eval-repeats", min=1, help="Val rollouts per trajectory and round."),
     seed: int = typer.Option(0, "--seed", help="Seeds the corrections' starts and the val cases."),
     start: str = typer.Option("", "--start", help="A trained run or checkpoint to take as round 0."),
+    round_keep: str = typer.Option("val", "--round-keep", help="A round's policy: val (lowest val loss) | last epoch."),
     workers: int = typer.Option(None, "--workers", "-j", min=1, help="Correction worker processes."),
     progress: bool = typer.Option(False, "--progress/--no-progress"),
 ):
@@ -141,7 +142,9 @@ def dagger(
     from .dagger.rounds import dagger as run_dagger
 
     cap_threads()
-    settings = DaggerSettings(rounds, repeats, beta, round_epochs, round_lr, warm, eval_repeats, seed, start)
+    settings = DaggerSettings(
+        rounds, repeats, beta, round_epochs, round_lr, warm, eval_repeats, seed, start, round_keep
+    )
     rows = run_dagger(store, load_config(config), out, settings, workers=workers, progress=progress, log=typer.echo)
     for r in rows:
         typer.echo(

@@ -34,7 +34,10 @@ class TrainConfig:
     (DAgger's warm start; "" for a fresh network); subjects : the share of the
     train split's subjects trained on (1: all; less: a learning curve's point,
     the subjects with the lowest sha256(seed/subject) draws, so a smaller
-    share is a subset of a larger one)."""
+    share is a subset of a larger one); keep : which epoch is the run's policy
+    (checkpoints/best.safetensors): "val" the lowest val loss, "last" the final
+    epoch (a DAgger round's choice: its val windows are the expert's states, not
+    the policy's own)."""
 
     batch: int = 8
     epochs: int = 2000
@@ -54,6 +57,7 @@ class TrainConfig:
     corrections: tuple = ()
     init_from: str = ""
     subjects: float = 1.0
+    keep: str = "val"
 
     def __post_init__(self):
         object.__setattr__(self, "corrections", tuple(self.corrections))
@@ -78,6 +82,8 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"Expected a whole number >= 0 for train {name}. Got {v!r} instead.")
+        if self.keep not in ("val", "last"):
+            raise ConfigError(f'Expected train keep = "val" or "last". Got {self.keep!r} instead.')
         if self.schedule not in ("cosine", "constant"):
             raise ConfigError(f'Expected schedule = "cosine" or "constant". Got {self.schedule!r} instead.')
         if self.device not in ("auto", "cpu", "cuda"):

@@ -64,7 +64,10 @@ class DaggerSettings:
     after the first (warm start); round_lr : their learning rate (0: the config's; a trained
     policy is fine-tuned, so lower is safer); warm : start each round from the last one's weights;
     eval_repeats : val rollouts per trajectory; seed : of the corrections' and eval's cases;
-    start : a checkpoint to take as round 0 instead of training it ("")."""
+    start : a checkpoint to take as round 0 instead of training it (""); round_keep : which
+    epoch of a round after the first is its policy ("val": the lowest loss on the val split's
+    expert windows, "last": the final epoch; those windows are the expert's states, which a
+    round's corrections are trained away from)."""
 
     rounds: int = 3
     repeats: int = 1
@@ -75,6 +78,7 @@ class DaggerSettings:
     eval_repeats: int = 1
     seed: int = 0
     start: str = ""
+    round_keep: str = "val"
 
     def __post_init__(self):
         for name, lo in (("rounds", 0), ("repeats", 1), ("round_epochs", 1), ("eval_repeats", 1), ("seed", 0)):
@@ -83,6 +87,10 @@ class DaggerSettings:
                 raise ConfigError(f"Expected a whole number >= {lo} for {name}. Got {v!r} instead.", option=name)
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ConfigError(f"Expected beta in [0, 1]. Got {self.beta!r} instead.", option="beta")
+        if self.round_keep not in ("val", "last"):
+            raise ConfigError(
+                f'Expected round_keep "val" or "last". Got {self.round_keep!r} instead.', option="round_keep"
+            )
         if isinstance(self.round_lr, bool) or not isinstance(self.round_lr, (int, float)) or self.round_lr < 0:
             raise ConfigError(f"Expected round_lr >= 0. Got {self.round_lr!r} instead.", option="round_lr")
 
@@ -90,6 +98,8 @@ class DaggerSettings:
 def round_config(cfg: RunConfig, s: DaggerSettings, k: int, digests: list[str], previous: Path | None) -> RunConfig:
     """Round k's run config: the corrections of ``digests``, warm-started from ``previous``."""
     train = dataclasses.replace(cfg.train, corrections=tuple(digests))
+    if k > 0:
+        train = dataclasses.replace(train, keep=s.round_keep)
     if k > 0 and s.warm:
         train = dataclasses.replace(train, init_from=str(previous), epochs=s.round_epochs)
         if s.round_lr:

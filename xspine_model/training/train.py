@@ -6,7 +6,7 @@
                              (ACT: l1, kl; landmarks: px, ce, vis), lr, seconds
     RUN/tensorboard/        the same scalars, when tensorboard is installed
     RUN/loss.png             the curves
-    RUN/checkpoints/last.safetensors, best.safetensors (lowest val loss)
+    RUN/checkpoints/last.safetensors, best.safetensors (lowest val loss; [train] keep = "last": the last epoch)
     RUN/checkpoints/state.pt weights, optimizer, scheduler, epoch, rngs in one file (read with
                              weights_only=True): a crash between writes cannot mix epochs
 
@@ -266,7 +266,7 @@ def train(
                     board.add_scalar(k, last[k], step)
             score = val["loss"] if math.isfinite(val["loss"]) else last["train_loss"]
             checkpoint.save(ckpt_dir / "last.safetensors", model, stats, digest, {"epoch": epoch, "step": step})
-            if score < best:
+            if score < best or cfg.train.keep == "last":
                 best = score
                 checkpoint.save(
                     ckpt_dir / "best.safetensors",
