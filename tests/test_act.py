@@ -138,7 +138,6 @@ def test_bad_checkpoints_are_refused_and_never_unpickled(tmp_path):
 
 
 def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
-
     for text, needle in (
         ("[model]\nwidth = 3\n", "unknown key"),
         ('[model]\nviews = ["top"]\n', "model views"),

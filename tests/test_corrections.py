@@ -279,7 +279,7 @@ def test_dagger_runs_rounds_resumes_and_refuses_other_settings(checkpoints, stor
 
 def test_the_corrections_stage_is_a_plugin_the_runner_finds_but_build_never_runs(tiny_store):
     from xspine_data import stages
-    from xspine_data.errors import ConfigError, NotFoundError
+    from xspine_data.errors import NotFoundError
     from xspine_data.pipeline import build_stage
     from xspine_model.dagger import corrections
 
