@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +59,7 @@ class TrainConfig:
     init_from: str = ""
     subjects: float = 1.0
     keep: str = "val"
+    phase_weights: tuple = (1.0, 1.0, 1.0)
 
     def __post_init__(self):
         object.__setattr__(self, "corrections", tuple(self.corrections))
@@ -84,6 +86,17 @@ class TrainConfig:
                 raise ConfigError(f"Expected a whole number >= 0 for train {name}. Got {v!r} instead.")
         if self.keep not in ("val", "last"):
             raise ConfigError(f'Expected train keep = "val" or "last". Got {self.keep!r} instead.')
+        w = self.phase_weights
+
+        def weight(x) -> bool:
+            return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0
+
+        if not isinstance(w, (list, tuple)) or len(w) != 3 or not all(map(weight, w)) or sum(w) <= 0:
+            raise ConfigError(
+                "Expected train phase_weights as 3 non-negative numbers (navigation, orientation, insertion) "
+                f"with a positive sum. Got {w!r} instead."
+            )
+        object.__setattr__(self, "phase_weights", tuple(float(x) for x in w))
         if self.schedule not in ("cosine", "constant"):
             raise ConfigError(f'Expected schedule = "cosine" or "constant". Got {self.schedule!r} instead.')
         if self.device not in ("auto", "cpu", "cuda"):
@@ -104,6 +117,7 @@ class RunConfig:
         d = dataclasses.asdict(self)
         d["model"]["views"] = list(self.model.views)
         d["train"]["corrections"] = list(self.train.corrections)
+        d["train"]["phase_weights"] = list(self.train.phase_weights)
         d["augment"] = self.augment.to_dict()
         return d
 

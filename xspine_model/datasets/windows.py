@@ -116,6 +116,9 @@ def subject_share(eps: Episodes, share: float, seed: int) -> list[str]:
     return [i for i in eps.ids if eps.rows[i]["subject"] in keep]
 
 
+KEEP_OPEN = 4096  # episodes a dataset keeps open per worker (zarr handles and a few small arrays each)
+
+
 class ChunkDataset(torch.utils.data.Dataset):
     """``samples`` random windows of one split per epoch. Index k stands for window
     i = k mod samples of epoch e = k // samples, drawn from a generator seeded by
@@ -133,9 +136,12 @@ class ChunkDataset(torch.utils.data.Dataset):
         episodes: list[str] | None = None,
         augment: AugmentConfig | None = None,
         corrections: tuple[str, ...] | None = None,
+        phase_weights: tuple[float, float, float] | None = None,
     ):
         self.store_root, self.split, self.views, self.chunk = store_root, split, tuple(views), chunk
         self.stats, self.samples, self.seed = stats, samples, seed
+        w = None if phase_weights is None else np.asarray(phase_weights, np.float64)
+        self.phase_weights = None if w is None or np.all(w == w[0]) else w  # equal: uniform steps, the same draws
         self.augment = augment if augment is not None and augment.on else None
         self.corrections = list(corrections or ())
         eps = Episodes(store_root, split=split, corrections=self.corrections)
@@ -158,11 +164,18 @@ class ChunkDataset(torch.utils.data.Dataset):
         return self.samples
 
     def draw(self, k: int) -> tuple[str, int]:
-        """The (episode, step) of window index k."""
+        """The (episode, step) of window index k: an episode uniformly, then a step uniformly, or
+        with ``phase_weights`` with probability proportional to the weight of its phase (uniformly
+        in an episode whose steps all weigh 0)."""
         epoch, i = divmod(int(k), self.samples)
         rng = np.random.default_rng([self.seed, epoch, i])
         eid = self.ids[int(rng.integers(len(self.ids)))]
-        return eid, int(rng.integers(self.steps[eid]))
+        if self.phase_weights is None:
+            return eid, int(rng.integers(self.steps[eid]))
+        w = self.phase_weights[np.asarray(self.open(eid).phase, np.int64)]
+        if w.sum() <= 0:
+            return eid, int(rng.integers(self.steps[eid]))
+        return eid, int(rng.choice(len(w), p=w / w.sum()))
 
     def __getitem__(self, i: int) -> dict:
         eid, t = self.draw(i)
@@ -171,9 +184,15 @@ class ChunkDataset(torch.utils.data.Dataset):
         return self.item(eid, t)
 
     def open(self, eid: str):
-        """The episode, from this worker's own lazily opened ``Episodes``."""
+        """The episode, from this worker's own lazily opened ``Episodes``, which keeps up to
+        ``KEEP_OPEN`` of them open (with their actions, matrices and labels read), so that a window
+        of an episode already seen reads no metadata again (with ``Episodes``' default of 16, each
+        window of a 684-episode split reopened its episode: 8 ms a window against 0.01 ms kept,
+        which on 2 cores took about half of a cached ACT epoch)."""
         if self._eps is None:
-            self._eps = Episodes(self.store_root, split=self.split, corrections=self.corrections)
+            self._eps = Episodes(
+                self.store_root, split=self.split, corrections=self.corrections, cache=min(len(self.ids), KEEP_OPEN)
+            )
         return self._eps.open(eid)
 
     def observation(self, ep, t: int) -> dict:

@@ -98,6 +98,7 @@ def dataset(
         ids,
         cfg.augment if training else None,
         cfg.train.corrections if training else None,
+        cfg.train.phase_weights if training else None,
         cameras=cfg.model.camera_tokens,
         projections=cfg.model.geometry_tokens,
         memory=cfg.model.geometry_memory,

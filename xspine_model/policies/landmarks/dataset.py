@@ -16,9 +16,21 @@ class LandmarkDataset(ChunkDataset):
     and each view's landmark pixels (V, K, 2) with their visibility (V, K)."""
 
     def __init__(
-        self, store_root, split, cfg, stats: Stats, samples: int, seed: int, ids, augment=None, corrections=None
+        self,
+        store_root,
+        split,
+        cfg,
+        stats: Stats,
+        samples: int,
+        seed: int,
+        ids,
+        augment=None,
+        corrections=None,
+        phase_weights=None,
     ):
-        super().__init__(store_root, split, cfg.model.views, 1, stats, samples, seed, ids, augment, corrections)
+        super().__init__(
+            store_root, split, cfg.model.views, 1, stats, samples, seed, ids, augment, corrections, phase_weights
+        )
         self.shaft_mm = cfg.model.shaft_mm
 
     def item(self, eid: str, t: int) -> dict:
@@ -43,4 +55,5 @@ def dataset(store_root, split, cfg, stats: Stats, samples, seed, ids, training: 
         ids,
         cfg.augment if training else None,
         cfg.train.corrections if training else None,
+        cfg.train.phase_weights if training else None,
     )
