@@ -1,7 +1,7 @@
 """The study's ablations, trained: ACT with all four views, AP only, LAT only and without crops,
 rolled out from random and from centre starts on the same test cases, the study's figures beside.
 
-Each variant is the base config (``--config``, default ``pipelines/act-geometry.toml`` with
+Each variant is the base config (``--config``, default ``pipelines/act-memory.toml`` with
 ``--backbone`` as its landmark run) with its ``[model] views`` replaced; everything else (data,
 schedule, seed, backbone) is the same, except that a variant whose views all look along one
 direction (AP only, LAT only) cannot triangulate and so trains without the geometry token and
@@ -23,6 +23,10 @@ rewritten after every point.
 
     XSPINE_THREADS=2 python benchmarks/bench_ablations.py --store STORE --backbone runs/landmarks \\
         --out bench-ablations --figure docs/ablations.png
+
+``--split val`` grades on the val split instead (to choose on; the test split is graded once,
+at the end), ``--references ''`` skips the reference policies, ``--inits random`` the centre
+starts.
 
 STORE: a cohort built with ``pipelines/cohort-constant.toml`` (the constant-speed labels the
 geometry recipe is made for), its landmark run trained on the same train split.
@@ -58,10 +62,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", required=True)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--config", default=str(REPO / "pipelines" / "act-geometry.toml"))
+    ap.add_argument("--config", default=str(REPO / "pipelines" / "act-memory.toml"))
     ap.add_argument("--backbone", default=None, help="the landmark run (replaces the config's [model] backbone)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
     ap.add_argument("--repeats", type=int, default=3, help="test cases per trajectory")
+    ap.add_argument("--split", default="test", help="the split graded (val: to choose on; test: once, at the end)")
+    ap.add_argument("--references", default=",".join(REFERENCES), help="comma-separated reference policies ('' none)")
+    ap.add_argument("--inits", default="random,center", help="comma-separated starts")
     ap.add_argument("--figure", default=None, help="PNG (default OUT/ablations.png)")
     a = ap.parse_args()
     cap_threads()
@@ -78,12 +85,13 @@ def main() -> None:
         df = pd.DataFrame(table)
         df.to_parquet(out / "ablations.parquet", index=False)
         (out / "ablations.md").write_text(markdown(df) + "\n")
-        plot(df, figure)
+        plot(df, figure, a.split)
         print(json.dumps({k: row[k] for k in ("variant", "init", "acceptable_pct", "rollouts")}), flush=True)
 
-    for ref in REFERENCES:
-        for init in ("random", "center"):
-            figures = grade(a.store, out, f"{ref}-{init}", a.repeats, policy=ref, init=init)
+    inits = [i for i in a.inits.split(",") if i]
+    for ref in [r for r in a.references.split(",") if r]:
+        for init in inits:
+            figures = grade(a.store, out, f"{ref}-{init}", a.repeats, policy=ref, init=init, split=a.split)
             record({"variant": ref, "views": "", "geometry": "", "init": init, "study_pct": float("nan"), **figures})
     for name in a.variants.split(","):
         if name not in VARIANTS:
@@ -93,8 +101,8 @@ def main() -> None:
         t0 = time.perf_counter()
         seconds = trained(a.store, run, cfg)
         print(f"{name}: trained ({time.perf_counter() - t0:.0f} s this time, {seconds:.0f} s in all)", flush=True)
-        for init in ("random", "center"):
-            figures = grade(a.store, out, f"{name}-{init}", a.repeats, run=str(run), init=init)
+        for init in inits:
+            figures = grade(a.store, out, f"{name}-{init}", a.repeats, run=str(run), init=init, split=a.split)
             study = STUDY.get((name, init), float("nan"))
             geometry = "yes" if cfg.model.geometry_tokens else "no"
             row = {"variant": name, "views": ",".join(VARIANTS[name]), "geometry": geometry, "init": init,
@@ -104,12 +112,15 @@ def main() -> None:
 
 def variant_model(model, views: tuple[str, ...]):
     """The base ``[model]`` on ``views``; the geometry token (its queries, directions and memory)
-    only where the views see along two directions."""
+    only where the views see along two directions. A variant whose memory is dropped still trains
+    from the frozen detector's cache (``backbone_cache``) when the base did, so every variant
+    reads the same detector outputs and none runs the detector per window."""
     two = any(v.startswith("ap") for v in views) and any(v.startswith("lat") for v in views)
     geometry = model.geometry_tokens and two
     return dataclasses.replace(
         model,
         views=views,
+        backbone_cache=model.backbone_cache or model.geometry_memory,
         geometry_tokens=geometry,
         geometry_queries=model.geometry_queries and geometry,
         geometry_directions=model.geometry_directions and geometry,
@@ -128,7 +139,7 @@ def markdown(df: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def plot(df: pd.DataFrame, path: Path) -> None:
+def plot(df: pd.DataFrame, path: Path, split: str = "test") -> None:
     """Acceptable % per variant and start, ours beside the study's, the references as lines."""
     import matplotlib
 
@@ -150,7 +161,7 @@ def plot(df: pd.DataFrame, path: Path) -> None:
         ax.axhline(r["acceptable_pct"], color="grey", ls=style, lw=1, label="noisy-expert:2, random start")
     ax.set_xticks(x, names)
     ax.set_ylim(0, 102)
-    ax.set_ylabel("acceptable on test subjects, %")
+    ax.set_ylabel(f"acceptable on {split} subjects, %")
     n = int(ours["rollouts"].max()) if len(ours) else 0
     ax.set_title(f"View and start ablations of ACT (n = {n} rollouts per bar)")
     ax.grid(True, axis="y", alpha=0.3)

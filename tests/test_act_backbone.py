@@ -290,3 +290,42 @@ def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts
         app, ["eval", str(run), "--store", str(tiny_store), "--split", "all", "--limit", "1", "--out", str(out)]
     )
     assert r.exit_code == 0, r.output
+
+
+def test_backbone_cache_trains_a_view_ablated_act_on_what_its_detector_reads(tiny_store, landmark_run, tmp_path):
+    """``backbone_cache`` without the memory (an AP-only ACT, which cannot triangulate): training
+    reads the cached detector outputs of its views, and a window's prediction from them equals the
+    one from that window's images; a fine-tuned backbone cannot be cached."""
+    from xspine_model.policies import act
+    from xspine_model.policies.act import Config, cache
+
+    backbone = tmp_path / "backbone"
+    shutil.copytree(landmark_run, backbone)
+    views = ["ap", "ap-crop"]
+    cfg_path = _act_config(tmp_path, backbone, views=views, freeze_backbone=True, landmark_tokens=True,
+                           camera_tokens=True, backbone_cache=True)  # fmt: skip
+    cfg = load_config(cfg_path)
+    from xspine_model.training.train import train
+
+    train(str(tiny_store), str(tmp_path / "run"), cfg, progress=False)
+    policy, stats, _ = checkpoint.load(tmp_path / "run" / "checkpoints" / "best.safetensors")
+    eps = Episodes(tiny_store, split="train")
+    root = cache.folder(stats.backbone)
+    assert {f"{eps.rows[i]['key']}.npz" for i in eps.ids} <= {p.name for p in root.iterdir()}
+    ds = act.dataset(str(tiny_store), "train", cfg, stats, 4, 0, eps.ids, training=True)
+    act.prepare(policy, cfg, ds, None, progress=False)
+    item = ds[0]
+    assert "features" in item and "memory" not in item and "images" not in item
+    eid, t = ds.draw(0)
+    ep = eps.open(eid)
+    images = torch.from_numpy(stats.normalise_images(ep.images_at(t)[[ep.views.index(v) for v in views]]))[None]
+    side = item["side"][None]
+    encoded = {k: item[k][None] for k in ("features", "uv", "vis", "spread")}
+    encoded["image_size"] = item["image_size"]
+    policy.eval()
+    with torch.no_grad():
+        from_cache, _, _ = policy(None, side, cameras=item["cameras"][None], encoded=encoded)
+        from_images, _, _ = policy(images, side, cameras=item["cameras"][None])
+    torch.testing.assert_close(from_cache, from_images, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ConfigError, match="freeze_backbone"):
+        Config(backbone=str(backbone), backbone_cache=True)

@@ -106,14 +106,15 @@ def dataset(
 
 
 def prepare(model: ACT, cfg, train_ds: ActDataset, val_ds: ActDataset | None, progress: bool = True) -> None:
-    """Before training (``training.train`` calls it): with ``geometry_memory``, run the frozen
-    detector once over every episode the windows draw from (``cache.build``: the train episodes,
-    and the val episodes of its fixed windows) and have both datasets read the cache."""
-    if not cfg.model.geometry_memory:
+    """Before training (``training.train`` calls it): with ``geometry_memory`` or ``backbone_cache``,
+    run the frozen detector once over every episode the windows draw from (``cache.build``: the
+    train episodes, and the val episodes of its fixed windows) and have both datasets read the cache."""
+    if not (cfg.model.geometry_memory or cfg.model.backbone_cache):
         return
     if cfg.augment.on:
+        name = "geometry_memory" if cfg.model.geometry_memory else "backbone_cache"
         raise ConfigError(
-            "Expected no [augment] with model geometry_memory = true (its windows read the frozen "
+            f"Expected no [augment] with model {name} = true (its windows read the frozen "
             "detector's outputs cached per stored frame, which an augmented image would not have)."
         )
     for ds, ids in ((train_ds, train_ds.ids), (val_ds, None)):
@@ -123,4 +124,4 @@ def prepare(model: ACT, cfg, train_ds: ActDataset, val_ds: ActDataset | None, pr
         eps = Episodes(ds.store_root, split=ds.split, corrections=ds.corrections)
         root = cache.build(model.backbone, model.stats, eps, ids, progress)
         keys = {i: eps.rows[i]["key"] for i in ids}
-        ds.reader = cache.Reader(root, keys, ds.views, model.stats.backbone["sha256"], memory=True)
+        ds.reader = cache.Reader(root, keys, ds.views, model.stats.backbone["sha256"], memory=cfg.model.geometry_memory)

@@ -54,7 +54,12 @@ class Config:
     geometry_shaft_ray : a shaft point that one direction sees (the LAT views miss it for most
         of the approach) is put on its ray at the shaft's length from the tip, as the landmark
         controller does, instead of the linear triangulation's guess, so the cannula's frame holds
-        (``geometry.shaft_on_ray``). Needs ``geometry_tokens``."""
+        (``geometry.shaft_on_ray``). Needs ``geometry_tokens``.
+    backbone_cache : train from the frozen detector's outputs cached once per stored frame
+        (``policies.act.cache``, as ``geometry_memory`` always does) instead of running the
+        detector on every window's images: the same inputs up to float rounding (the cache runs
+        it on batches of frames), far fewer detector passes over a run. Needs ``freeze_backbone``
+        and no ``[augment]``; rollouts run the detector as always."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -78,6 +83,7 @@ class Config:
     geometry_directions: bool = False
     geometry_memory: bool = False
     geometry_shaft_ray: bool = False
+    backbone_cache: bool = False
 
     def __post_init__(self):
         if self.kind != "act":
@@ -112,6 +118,7 @@ class Config:
             "geometry_directions",
             "geometry_memory",
             "geometry_shaft_ray",
+            "backbone_cache",
         ):
             v = getattr(self, name)
             if not isinstance(v, bool):
@@ -129,6 +136,11 @@ class Config:
                 "geometry_memory = true (its training caches the frozen detector's outputs). Got "
                 f"geometry_tokens = {str(self.geometry_tokens).lower()}, "
                 f"freeze_backbone = {str(self.freeze_backbone).lower()}."
+            )
+        if self.backbone_cache and not self.freeze_backbone:
+            raise ConfigError(
+                "Expected model freeze_backbone = true with model backbone_cache = true (a fine-tuned "
+                "detector's outputs change every step). Got false."
             )
         if self.geometry_tokens and not (
             any(v.startswith("ap") for v in self.views) and any(v.startswith("lat") for v in self.views)
