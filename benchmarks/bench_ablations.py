@@ -19,7 +19,8 @@ split (``--repeats`` seeded cases per trajectory, the same for every variant and
 Resumable like ``bench_learning.py``: every run folder and eval table lives under OUT, a
 finished one is reused, a killed training resumes from its last epoch and a killed eval from
 its last rollout; the table (OUT/ablations.parquet, OUT/ablations.md) and the figure are
-rewritten after every point.
+rewritten after every point, keeping the rows of earlier calls (so ``--inits center
+--variants all`` adds a row to a table of random starts).
 
     XSPINE_THREADS=2 python benchmarks/bench_ablations.py --store STORE --backbone runs/landmarks \\
         --out bench-ablations --figure docs/ablations.png
@@ -78,11 +79,13 @@ def main() -> None:
     base = load_config(a.config)
     if a.backbone is not None:
         base = dataclasses.replace(base, model=dataclasses.replace(base.model, backbone=a.backbone))
-    table: list[dict] = []
+    table: dict[tuple, dict] = {}  # (variant, init) -> row; an earlier call's rows are kept
+    if (out / "ablations.parquet").exists():
+        table = {(r["variant"], r["init"]): r for r in pd.read_parquet(out / "ablations.parquet").to_dict("records")}
 
     def record(row: dict) -> None:
-        table.append(row)
-        df = pd.DataFrame(table)
+        table[(row["variant"], row["init"])] = row
+        df = pd.DataFrame(list(table.values()))
         df.to_parquet(out / "ablations.parquet", index=False)
         (out / "ablations.md").write_text(markdown(df) + "\n")
         plot(df, figure, a.split)
