@@ -3,9 +3,10 @@ and with ``[model] camera_tokens`` each view's calibration (``tokens.camera_feat
 projection matrix, with ``geometry_tokens`` the matrices themselves ("projections", for the
 triangulation), both moved with the view when the augmentation shifts it.
 
-With ``geometry_memory`` a window carries, instead of its images, the frozen detector's cached
-outputs at its step ("features", "uv", "vis", "spread", "image_size": ``policies.act.cache``)
-and the entry and target averaged over its episode's steps so far ("memory")."""
+With ``geometry_memory`` or ``backbone_cache`` a window carries, instead of its images, the frozen
+detector's cached outputs at its step ("features", "uv", "vis", "spread", "image_size":
+``policies.act.cache``), and with ``geometry_memory`` the entry and target averaged over its
+episode's steps so far ("memory")."""
 
 from __future__ import annotations
 
