@@ -229,13 +229,14 @@ def test_a_backbone_that_never_saw_a_view_or_changed_is_refused(tiny_store, land
 def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts(tiny_store, landmark_run, tmp_path):
     """``geometry_memory``: training caches the frozen detector's outputs per stored frame; the
     cached arrays are what the policy computes from the images, the cached running entry and
-    target are what a rollout folds in frame by frame, and a stale file is rebuilt."""
+    target are what a rollout folds in frame by frame, and a stale file is rebuilt (with
+    ``geometry_actions``: its frames come from the same memory in training and in a rollout)."""
 
     from xspine_model.cli import app
     from xspine_model.policies import Observation, act
     from xspine_model.policies.act import cache
 
-    options = dict(geometry_queries=True, geometry_directions=True, geometry_memory=True)
+    options = dict(geometry_queries=True, geometry_directions=True, geometry_memory=True, geometry_actions=True)
     _, run, runner, _ = _train_on_a_copy(tiny_store, landmark_run, tmp_path, **options)
     policy, stats, _ = checkpoint.load(run / "checkpoints" / "best.safetensors")
     root = cache.folder(stats.backbone)

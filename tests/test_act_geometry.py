@@ -103,6 +103,64 @@ def test_geometry_features_are_the_cannula_frame_vectors_in_any_scan_frame_and_m
     np.testing.assert_allclose(m[23:][14:], f[14:], atol=1e-12)  # the frame check, residuals, strengths: this frame's
 
 
+def _action_frames(P, pts, memory=None):
+    t = torch.from_numpy
+    uv = _project(P, pts)
+    held = None if memory is None else t(np.asarray(memory, np.float64))[None]
+    f = geometry.action_frames(t(uv)[None], t(np.ones(uv.shape[:2]))[None], t(P)[None], 1, 30.0, held)
+    return f[0].numpy().astype(np.float64)
+
+
+def test_action_frames_point_along_the_step_to_the_entry_and_the_turns_axis():
+    P = _views()
+    entry, target = ISO + [14.0, -18.0, 2.0], ISO + [8.0, 16.0, -1.0]
+    axis = Rotation.from_euler("xz", [12, -9], degrees=True).apply((target - entry) / np.linalg.norm(target - entry))
+    tip = entry - 22.0 * axis + [3.0, -2.0, 4.0]
+    R = frame(tip, axis, tokens.decompose(P[1])[1][2])[:3, :3]
+    pts = np.stack([tip, tip - 30.0 * axis, entry, target])
+    held = np.stack([entry + [1.5, -0.5, 0.0], target + [0.0, 2.0, 1.0]])
+    e_z = np.array([0.0, 0.0, 1.0])
+    for memory, (e, g) in ((None, (entry, target)), (held, held)):
+        f = _action_frames(P, pts, memory)
+        for k in range(2):  # orthonormal and right-handed
+            np.testing.assert_allclose(f[k].T @ f[k], np.eye(3), atol=1e-5)
+            assert np.linalg.det(f[k]) == pytest.approx(1.0, abs=1e-5)
+        step = R.T @ (e - tip)
+        np.testing.assert_allclose(f[0][:, 0], step / np.linalg.norm(step), atol=1e-3)
+        assert f[0][:, 1] @ e_z > 0.0 and abs(f[0][:, 1] @ f[0][:, 0]) < 1e-5  # the shaft's axis, less the step's part
+        turn = np.cross(e_z, R.T @ (g - e) / np.linalg.norm(g - e))
+        np.testing.assert_allclose(f[1][:, 0], turn / np.linalg.norm(turn), atol=1e-3)
+        np.testing.assert_allclose(f[1][:, 1], e_z, atol=1e-5)  # a turn's axis is across the shaft
+    # degenerate: no turn left (the shaft on the planned axis) and a step along the shaft
+    on_axis = np.stack([entry - 22.0 * axis, entry - 52.0 * axis, entry, entry + 40.0 * axis])
+    R = frame(on_axis[0], axis, tokens.decompose(P[1])[1][2])[:3, :3]
+    f = _action_frames(P, on_axis)
+    np.testing.assert_allclose(f[0][:, 0], e_z, atol=1e-3)  # the step to the entry is along the shaft
+    for k in range(2):
+        np.testing.assert_allclose(f[k].T @ f[k], np.eye(3), atol=1e-5)
+        assert np.isfinite(f[k]).all()
+
+
+def test_geometry_actions_rotate_the_heads_output_into_the_cannulas_frame():
+    """``into_cannula_frame`` against the inverse done by hand: actions in the cannula's frame,
+    taken into each frame and scaled in numpy, come back as the labels' normalised actions."""
+    from xspine_model.policies.act.model import ACT
+
+    rng = np.random.default_rng(3)
+    std = rng.uniform(0.1, 0.6, 11)
+    std[3:6] = [0.0056, 0.0054, 0.0015]
+    stats = type("S", (), {"action_mean": tuple(rng.normal(0, 0.2, 11)), "action_std": tuple(std)})()
+    frames = Rotation.random(4, random_state=4).as_matrix().reshape(2, 2, 3, 3)  # (B = 2, 2, 3, 3)
+    a = rng.normal(0, 1, (2, 5, 11)) * std + np.asarray(stats.action_mean)  # physical, cannula's frame
+    head = a.copy()
+    for k, dims in enumerate((slice(0, 3), slice(3, 6))):
+        head[..., dims] = np.einsum("bji,bhj->bhi", frames[:, k], a[..., dims]) / std[dims].max()
+    head[..., 6:] = (a[..., 6:] - np.asarray(stats.action_mean)[6:]) / std[6:]
+    holder = type("A", (), {"stats": stats})()
+    out = ACT.into_cannula_frame(holder, torch.from_numpy(head), torch.from_numpy(frames))
+    np.testing.assert_allclose(out.numpy(), (a - np.asarray(stats.action_mean)) / std, atol=1e-9)
+
+
 def test_a_shaft_point_seen_from_one_side_is_put_on_its_ray_at_the_shafts_length_from_the_tip():
     P = _views()
     entry, target = ISO + [14.0, -18.0, 2.0], ISO + [8.0, 16.0, -1.0]
@@ -182,6 +240,8 @@ def test_geometry_options_need_tokens_a_backbone_and_two_directions():
         Config(backbone="runs/x", geometry_directions=True)
     with pytest.raises(ConfigError, match="geometry_shaft_ray"):
         Config(backbone="runs/x", geometry_shaft_ray=True)
+    with pytest.raises(ConfigError, match="geometry_actions"):
+        Config(backbone="runs/x", geometry_actions=True)
     with pytest.raises(ConfigError, match="freeze_backbone = false"):
         Config(backbone="runs/x", geometry_tokens=True, geometry_memory=True)
     Config(

@@ -59,7 +59,13 @@ class Config:
         (``policies.act.cache``, as ``geometry_memory`` always does) instead of running the
         detector on every window's images: the same inputs up to float rounding (the cache runs
         it on batches of frames), far fewer detector passes over a run. Needs ``freeze_backbone``
-        and no ``[augment]``; rollouts run the detector as always."""
+        and no ``[augment]``; rollouts run the detector as always.
+    geometry_actions : predict each translation and turn in frames built from the geometry token
+        (``geometry.action_frames``: the first axis along the direction to the entry, or along the
+        turn's axis) and rotate them into the cannula's frame, the actions' own, inside the
+        model; the loss, the checkpoint and the rollout are unchanged. The network then predicts
+        a length along a given direction, which L1 regression in the cannula's frame shrinks as
+        the direction grows uncertain. Needs ``geometry_tokens``."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -84,6 +90,7 @@ class Config:
     geometry_memory: bool = False
     geometry_shaft_ray: bool = False
     backbone_cache: bool = False
+    geometry_actions: bool = False
 
     def __post_init__(self):
         if self.kind != "act":
@@ -119,6 +126,7 @@ class Config:
             "geometry_memory",
             "geometry_shaft_ray",
             "backbone_cache",
+            "geometry_actions",
         ):
             v = getattr(self, name)
             if not isinstance(v, bool):
@@ -127,7 +135,7 @@ class Config:
                 raise ConfigError(f"Expected model backbone (a landmark run) with model {name} = true. Got none.")
         if self.geometry_queries and not self.geometry_tokens:
             raise ConfigError("Expected model geometry_tokens = true with model geometry_queries = true. Got false.")
-        for name in ("geometry_directions", "geometry_shaft_ray"):
+        for name in ("geometry_directions", "geometry_shaft_ray", "geometry_actions"):
             if getattr(self, name) and not self.geometry_tokens:
                 raise ConfigError(f"Expected model geometry_tokens = true with model {name} = true. Got false.")
         if self.geometry_memory and not (self.geometry_tokens and self.freeze_backbone):

@@ -188,6 +188,15 @@ def _describe(pts, residual, strength, P, lat: int, shaft_mm: float, directions:
     return torch.cat(out, dim=-1)
 
 
+def _read(uv: torch.Tensor, vis: torch.Tensor, P: torch.Tensor, shaft_mm: float, shaft_ray: bool):
+    """``landmarks``, with the shaft point put on its ray where one direction sees it (``shaft_ray``)."""
+    P, pts, residual, strength = landmarks(uv, vis, P)
+    if shaft_ray:
+        pts = pts.clone()
+        pts[:, SHAFT] = shaft_on_ray(uv, vis, P, pts, strength, shaft_mm)[0]
+    return P, pts, residual, strength
+
+
 def features(
     uv: torch.Tensor,
     vis: torch.Tensor,
@@ -206,13 +215,58 @@ def features(
     (``policies.act.memory``, in the scan's frame); then twice as many: the same features again with
     those in place of this frame's entry and target (the tip and the frame stay this frame's).
     ``shaft_ray``: a shaft point seen along one direction only placed on its ray (``shaft_on_ray``)."""
-    P, pts, residual, strength = landmarks(uv, vis, P)
-    if shaft_ray:
-        pts = pts.clone()
-        pts[:, SHAFT] = shaft_on_ray(uv, vis, P, pts, strength, shaft_mm)[0]
+    P, pts, residual, strength = _read(uv, vis, P, shaft_mm, shaft_ray)
     out = [_describe(pts, residual, strength, P, lat, shaft_mm, directions)]
     if memory is not None:
         held = pts.clone()
         held[:, ENTRY], held[:, TARGET] = memory[:, 0].to(pts.dtype), memory[:, 1].to(pts.dtype)
         out.append(_describe(held, residual, strength, P, lat, shaft_mm, directions))
     return torch.cat(out, dim=-1).to(torch.float32)
+
+
+def _basis(first: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """(B, 3) each, ``ref`` unit -> (B, 3, 3) orthonormal right-handed columns: ``first`` made unit
+    (+x where it is about zero), then ``ref`` less its part along it (+x or +y where the two are
+    about parallel), then their cross product."""
+    e = torch.eye(3, dtype=first.dtype, device=first.device)
+    n = first.norm(dim=-1, keepdim=True)
+    a = torch.where(n > 1e-9, first / n.clamp_min(1e-12), e[0].expand_as(first))
+    b = ref - (ref * a).sum(-1, keepdim=True) * a
+    alt = torch.where((a[:, :1]).abs() > 0.9, e[1].expand_as(a), e[0].expand_as(a))
+    b_alt = alt - (alt * a).sum(-1, keepdim=True) * a
+    b = _unit(torch.where(b.norm(dim=-1, keepdim=True) > 0.1, b, b_alt))
+    return torch.stack([a, b, torch.linalg.cross(a, b)], dim=-1)
+
+
+def action_frames(
+    uv: torch.Tensor,
+    vis: torch.Tensor,
+    P: torch.Tensor,
+    lat: int,
+    shaft_mm: float,
+    memory: torch.Tensor | None = None,
+    shaft_ray: bool = False,
+) -> torch.Tensor:
+    """(B, 2, 3, 3) float32, in the cannula's frame (``features``' arguments): the frame whose first
+    axis is the unit direction of the step to the entry (then the shaft's axis less its part
+    along it), and the frame whose first axis is the turn's axis, the shaft crossed with the
+    planned axis (then the shaft's axis itself); from ``memory``'s entry and target when given.
+
+    What ``[model] geometry_actions`` reads ACT's translations and turns in: the expert's
+    navigation step points along the first axis of the one and its turn about the first axis of
+    the other, so a network that predicts them in these frames predicts a length along a given
+    direction. In the cannula's own frame it must find the direction from the token as well, and
+    L1 regression of the three components shrinks the length as the direction gets uncertain:
+    runs/dagger-m40/round-1 turned 0.60 deg a step on val expert orientation steps where the
+    label turns 0.93, and switched to inserting about on schedule, so it went in about 5 deg short."""
+    P, pts, residual, strength = _read(uv, vis, P, shaft_mm, shaft_ray)
+    tip, shaft = pts[:, TIP], pts[:, SHAFT]
+    entry, target = (pts[:, ENTRY], pts[:, TARGET]) if memory is None else (memory[:, 0], memory[:, 1])
+    entry, target = entry.to(pts.dtype), target.to(pts.dtype)
+    rot = cannula_frame(tip, shaft, P[:, lat, 2, :3]).transpose(-1, -2)
+    to_entry = (rot @ (entry - tip)[..., None])[..., 0]
+    axis = (rot @ _unit(target - entry)[..., None])[..., 0]
+    e_z = torch.zeros_like(axis)
+    e_z[:, 2] = 1.0
+    turn = torch.linalg.cross(e_z, axis)
+    return torch.stack([_basis(to_entry, e_z), _basis(turn, e_z)], dim=1).to(torch.float32)

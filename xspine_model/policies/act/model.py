@@ -13,7 +13,7 @@ from ...datasets.windows import Stats
 from ..landmarks import K
 from .backbone import LandmarkBackbone
 from .config import Config
-from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES
+from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES, action_frames
 from .geometry import features as geometry_features
 from .memory import Memory, frame_estimates
 from .resnet import ResNet18
@@ -188,6 +188,16 @@ class ACT(nn.Module):
                 )
             )
             tokens.append(geo[:, None] + self.geometry_pos.weight[None])
+            if self.cfg.geometry_actions:
+                frames = action_frames(
+                    uv,
+                    vis,
+                    projections,
+                    self.lat_index,
+                    self.backbone.cfg.shaft_mm,
+                    memory,
+                    self.cfg.geometry_shaft_ray,
+                )
         if marks is not None:  # what the detector read, per view and over all views
             tokens.append(self.landmark_view(marks.flatten(2)) + self.view_embed.weight[None])
             every = [marks.flatten(1)] + ([cameras.flatten(1)] if self.cfg.camera_tokens else [])
@@ -206,8 +216,24 @@ class ACT(nn.Module):
         queries = self.queries.weight[None].expand(b, -1, -1)
         if self.cfg.geometry_queries:
             queries = queries + geo[:, None]
-        out = self.decoder(queries, context)
-        return self.head(out), mu, logvar
+        out = self.head(self.decoder(queries, context))
+        if self.cfg.geometry_actions:
+            out = self.into_cannula_frame(out, frames)
+        return out, mu, logvar
+
+    def into_cannula_frame(self, out: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """``geometry_actions``: the head's (B, H, A) normalised actions whose translation and turn
+        are in ``frames`` (B, 2, 3, 3) (``geometry.action_frames``), each in units of the largest of
+        its three action stds (the roll's is the std floor) -> the same actions in the cannula's
+        frame, normalised as the labels are."""
+        mean = out.new_tensor(self.stats.action_mean)
+        std = out.new_tensor(self.stats.action_std)
+        parts = []
+        for k, dims in enumerate((slice(0, 3), slice(3, 6))):
+            local = out[..., dims] * std[dims].max()  # physical units, in the frame
+            moved = torch.einsum("bij,bhj->bhi", frames[:, k].to(out), local)
+            parts.append((moved - mean[dims]) / std[dims])
+        return torch.cat([*parts, out[..., 6:]], dim=-1)
 
     def encode(self, images: torch.Tensor, side: torch.Tensor) -> dict:
         """The image encoder's outputs on images (B, V, H, W): "features" (B, V, C, h, w) at 1/32 of
