@@ -133,7 +133,6 @@ def test_action_frames_point_along_the_step_to_the_entry_and_the_turns_axis():
         np.testing.assert_allclose(f[1][:, 1], e_z, atol=1e-5)  # a turn's axis is across the shaft
     # degenerate: no turn left (the shaft on the planned axis) and a step along the shaft
     on_axis = np.stack([entry - 22.0 * axis, entry - 52.0 * axis, entry, entry + 40.0 * axis])
-    R = frame(on_axis[0], axis, tokens.decompose(P[1])[1][2])[:3, :3]
     f = _action_frames(P, on_axis)
     np.testing.assert_allclose(f[0][:, 0], e_z, atol=1e-3)  # the step to the entry is along the shaft
     for k in range(2):
