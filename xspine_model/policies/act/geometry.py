@@ -206,7 +206,8 @@ def features(
     memory: torch.Tensor | None = None,
     directions: bool = False,
     shaft_ray: bool = False,
-) -> torch.Tensor:
+    frames: bool = False,
+):
     """uv (B, V, K, 2) detected pixels, vis (B, V, K), P (B, V, 3, 4) the views' matrices (as the
     images were shifted), ``lat`` the index of a LAT view -> (B, 23) float32 (module docstring;
     (B, 29) with ``directions``).
@@ -214,14 +215,16 @@ def features(
     ``memory`` (B, 2, 3): the entry and the target averaged over the episode's frames so far
     (``policies.act.memory``, in the scan's frame); then twice as many: the same features again with
     those in place of this frame's entry and target (the tip and the frame stay this frame's).
-    ``shaft_ray``: a shaft point seen along one direction only placed on its ray (``shaft_on_ray``)."""
+    ``shaft_ray``: a shaft point seen along one direction only placed on its ray (``shaft_on_ray``).
+    ``frames``: also return ``action_frames``' (B, 2, 3, 3) from the same triangulation, as a pair."""
     P, pts, residual, strength = _read(uv, vis, P, shaft_mm, shaft_ray)
     out = [_describe(pts, residual, strength, P, lat, shaft_mm, directions)]
     if memory is not None:
         held = pts.clone()
         held[:, ENTRY], held[:, TARGET] = memory[:, 0].to(pts.dtype), memory[:, 1].to(pts.dtype)
         out.append(_describe(held, residual, strength, P, lat, shaft_mm, directions))
-    return torch.cat(out, dim=-1).to(torch.float32)
+    feats = torch.cat(out, dim=-1).to(torch.float32)
+    return (feats, _frames(pts, P, lat, memory)) if frames else feats
 
 
 def _basis(first: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -259,7 +262,12 @@ def action_frames(
     L1 regression of the three components shrinks the length as the direction gets uncertain:
     runs/dagger-m40/round-1 turned 0.60 deg a step on val expert orientation steps where the
     label turns 0.93, and switched to inserting about on schedule, so it went in about 5 deg short."""
-    P, pts, residual, strength = _read(uv, vis, P, shaft_mm, shaft_ray)
+    P, pts, _, _ = _read(uv, vis, P, shaft_mm, shaft_ray)
+    return _frames(pts, P, lat, memory)
+
+
+def _frames(pts: torch.Tensor, P: torch.Tensor, lat: int, memory: torch.Tensor | None) -> torch.Tensor:
+    """``action_frames`` of triangulated landmarks ``pts`` (B, K, 3) through normalised ``P``."""
     tip, shaft = pts[:, TIP], pts[:, SHAFT]
     entry, target = (pts[:, ENTRY], pts[:, TARGET]) if memory is None else (memory[:, 0], memory[:, 1])
     entry, target = entry.to(pts.dtype), target.to(pts.dtype)

@@ -13,7 +13,7 @@ from ...datasets.windows import Stats
 from ..landmarks import K
 from .backbone import LandmarkBackbone
 from .config import Config
-from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES, action_frames
+from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES
 from .geometry import features as geometry_features
 from .memory import Memory, frame_estimates
 from .resnet import ResNet18
@@ -175,29 +175,20 @@ class ACT(nn.Module):
                 raise ValueError("Expected projections (B, V, 3, 4) for ACT with geometry tokens. Got none.")
             if self.cfg.geometry_memory and memory is None:
                 raise ValueError("Expected memory (B, 2, 3) for ACT with geometry_memory. Got none.")
-            geo = self.geometry(
-                geometry_features(
-                    uv,
-                    vis,
-                    projections,
-                    self.lat_index,
-                    self.backbone.cfg.shaft_mm,
-                    memory,
-                    self.cfg.geometry_directions,
-                    self.cfg.geometry_shaft_ray,
-                )
+            read = geometry_features(
+                uv,
+                vis,
+                projections,
+                self.lat_index,
+                self.backbone.cfg.shaft_mm,
+                memory,
+                self.cfg.geometry_directions,
+                self.cfg.geometry_shaft_ray,
+                frames=self.cfg.geometry_actions,  # the action frames from the same triangulation
             )
+            read, frames = read if self.cfg.geometry_actions else (read, None)
+            geo = self.geometry(read)
             tokens.append(geo[:, None] + self.geometry_pos.weight[None])
-            if self.cfg.geometry_actions:
-                frames = action_frames(
-                    uv,
-                    vis,
-                    projections,
-                    self.lat_index,
-                    self.backbone.cfg.shaft_mm,
-                    memory,
-                    self.cfg.geometry_shaft_ray,
-                )
         if marks is not None:  # what the detector read, per view and over all views
             tokens.append(self.landmark_view(marks.flatten(2)) + self.view_embed.weight[None])
             every = [marks.flatten(1)] + ([cameras.flatten(1)] if self.cfg.camera_tokens else [])
