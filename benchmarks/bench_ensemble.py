@@ -9,7 +9,8 @@ newer ones (m = -1: the newest of 20 holds 63 % of the weight), which ACT did no
 - ``open``: queried every H steps, each chunk executed open loop (no ensembling).
 
 Every setting is graded on the same seeded cases (the split's trajectories x ``--repeats``).
-Resumable: each setting's table is OUT/NAME.parquet, continued where it stopped.
+Resumable: each setting's table is OUT/NAME.parquet, continued where it stopped; OUT/ensemble.md
+summarises every setting of the run and split in OUT, so a sweep may be run in parts.
 
     XSPINE_THREADS=1 python benchmarks/bench_ensemble.py runs/act-landmarks --store STORE \\
         --split val --repeats 1 --out benchmarks/out/ensemble
@@ -18,7 +19,10 @@ Resumable: each setting's table is OUT/NAME.parquet, continued where it stopped.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
+
+import pyarrow.parquet as pq
 
 from xspine_data.threads import cap_threads
 from xspine_model.evaluation.evaluate import evaluate, make_policy
@@ -40,18 +44,27 @@ def main() -> None:
     horizon = make_policy(None, a.run).horizon
     settings = {f"m-{m}": {"m": float(m)} for m in a.m.split(",") if m}
     settings["open"] = {"query_every": horizon}
-    paths = []
     for name, kw in settings.items():
         path = out / f"{name}.parquet"
         params = {"run": a.run, "split": a.split, "repeats": a.repeats, **kw}
         evaluate(a.store, None, split=a.split, run=a.run, repeats=a.repeats, out=str(path), resume=True, params=params,
                  **kw)  # fmt: skip
-        paths.append(str(path))
         print(f"{name}: done", flush=True)
-    table = summary(load(paths))
+    table = summary(load(_tables_of(out, a.run, a.split, a.repeats)))
     text = markdown(table[["n", "acceptable %", "complete %", "entry mm", "angle deg", "not inserted %"]])
     (out / "ensemble.md").write_text(text + "\n")
     print(text)
+
+
+def _tables_of(out: Path, run: str, split: str, repeats: int) -> list[str]:
+    """The settings' tables in ``out`` written for ``run`` on ``split`` (by any earlier part of the sweep)."""
+    paths = []
+    for path in sorted(out.glob("*.parquet")):
+        meta = pq.read_schema(path).metadata or {}
+        params = json.loads(meta.get(b"xspine.params", b"{}"))
+        if (params.get("run"), params.get("split"), params.get("repeats")) == (run, split, repeats):
+            paths.append(str(path))
+    return paths
 
 
 if __name__ == "__main__":

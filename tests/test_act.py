@@ -143,12 +143,16 @@ def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
         ('[model]\nviews = ["top"]\n', "model views"),
         ('[train]\nschedule = "step"\n', "schedule"),
         ("[model]\nhidden = 30\nheads = 4\n", "divisible"),
+        ("[model]\nensemble_m = true\n", "ensemble_m"),
+        ("[model]\nensemble_m = nan\n", "ensemble_m"),
+        ("[model]\nensemble_m = -40.0\n", "ensemble_m"),
     ):
         p = tmp_path / "c.toml"
         p.write_text(text)
         with pytest.raises(ConfigError, match=needle):
             load_config(p)
     assert RunConfig().model == ModelConfig()
+    assert ModelConfig().ensemble_m == 0.01  # ACT's, for every config that names none (runs trained before it)
 
 
 def test_training_overfits_one_episode(tiny_store, tmp_path):

@@ -80,7 +80,8 @@ def checkpoints(tiny_store, tmp_path_factory):
     (root / "lm.toml").write_text(LM_CONFIG)
     train(str(tiny_store), str(root / "lm"), load_config(root / "lm.toml"), progress=False)
     act = load_config(REPO / "pipelines" / "act-tiny.toml")
-    act = RunConfig(act.name, act.model, type(act.train)(**{**act.train.__dict__, "epochs": 1, "samples_per_epoch": 8}))
+    model = dataclasses.replace(act.model, ensemble_m=-0.5)  # its rollouts' own ensembling weight
+    act = RunConfig(act.name, model, type(act.train)(**{**act.train.__dict__, "epochs": 1, "samples_per_epoch": 8}))
     train(str(tiny_store), str(root / "act"), act, progress=False)
     return root
 
@@ -153,6 +154,28 @@ def _perturbed_copy(src, dest):
     name = next(k for k, v in tensors.items() if v.is_floating_point())
     tensors[name] = tensors[name] + 1e-3
     save_file(tensors, str(dest), metadata=meta)
+
+
+def test_corrections_roll_out_with_the_policys_own_m_unless_told_another(checkpoints, tiny_store, tmp_path):
+    from xspine_model.config import RunConfig, load_config
+    from xspine_model.dagger.corrections import make_params
+    from xspine_model.training.checkpoint import CheckpointError, load
+    from xspine_model.training.train import train
+
+    store = Store(str(tiny_store))
+    assert make_params(store, checkpoints / "act").m == -0.5  # the fixture's [model] ensemble_m
+    assert make_params(store, checkpoints / "act", m=0.2).m == 0.2
+    assert make_params(store, checkpoints / "lm").m == 0.01  # a policy that names none: ACT's
+    # a warm start (a DAgger round) may change the rollout's m, not the network
+    best = checkpoints / "act" / "checkpoints" / "best.safetensors"
+    start = load(best)[0].cfg
+    tiny = load_config(REPO / "pipelines" / "act-tiny.toml")
+    warm = dataclasses.replace(tiny.train, epochs=1, samples_per_epoch=8, val_samples=4, init_from=str(best))
+    other_m, other_net = dataclasses.replace(start, ensemble_m=0.2), dataclasses.replace(start, dropout=0.2)
+    train(str(tiny_store), str(tmp_path / "warm"), RunConfig("w", other_m, warm), progress=False)
+    assert make_params(store, tmp_path / "warm").m == 0.2
+    with pytest.raises(CheckpointError, match="another model"):
+        train(str(tiny_store), str(tmp_path / "other"), RunConfig("o", other_net, warm), progress=False)
 
 
 def test_with_beta_one_the_expert_drives_and_its_labels_reach_the_plan(checkpoints, store_copy):

@@ -52,6 +52,41 @@ def test_a_rollout_of_zero_steps_takes_none():
     assert res.steps == 0 and len(res.poses) == 1 and not res.reached_depth
 
 
+def test_a_rollout_ensembles_with_the_policys_own_m_unless_told_another(monkeypatch):
+    """A policy whose chunk queried at step q moves q + 1 mm along x at every one of its steps: the
+    step the rollout executes at t is then the ensembled mean of 1 .. t + 1 that ``offline`` gives."""
+    import xspine_model.evaluation.rollout as ro
+
+    monkeypatch.setattr(ro, "observe", lambda *a, **k: np.zeros((1, 4, 4)))
+
+    class Counting:
+        horizon, views = 4, ("ap",)
+
+        def __init__(self, m=None):
+            if m is not None:
+                self.ensemble_m = m
+
+        def reset(self):
+            pass
+
+        def chunk(self, obs):
+            out = np.zeros((4, 11))
+            out[:, 0], out[:, 7] = obs.t + 1.0, 1.0
+            return out
+
+    def moves(policy, m=None):
+        res = ro.rollout(None, ("ap",), policy, np.eye(4), None, steps=6, m=m, side="left")
+        return np.diff(res.poses[:, 0, 3])
+
+    chunks = {q: np.full((4, 11), q + 1.0) for q in range(6)}
+    for m in (-1.0, 0.01, 2.0):
+        want = [offline(chunks, t, m)[0] for t in range(6)]
+        assert np.allclose(moves(Counting(m)), want)
+        assert np.allclose(moves(Counting(0.5), m=m), want)  # told another
+    assert np.allclose(moves(Counting()), [offline(chunks, t, 0.01)[0] for t in range(6)])  # none: ACT's
+    assert not np.allclose(moves(Counting(-1.0)), moves(Counting(2.0)))
+
+
 def test_older_predictions_weigh_more_and_flags_are_hardened():
     chunks = {0: np.zeros((4, 11)), 1: np.ones((4, 11))}
     a = offline(chunks, 1, 0.5)  # weights 1 (oldest) and exp(-0.5)

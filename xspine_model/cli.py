@@ -241,7 +241,12 @@ def eval_(
         1, "--query-every", min=1, help="Query the policy every N steps (temporal ensembling in between)."
     ),
     m: float = typer.Option(
-        0.01, "--ensemble-m", help="Temporal ensembling weight exp(-m i), i = 0 the oldest prediction."
+        None,
+        "--ensemble-m",
+        help=(
+            "Temporal ensembling weight exp(-m i), i = 0 the oldest prediction. "
+            "Default: the policy's own (ACT's [model] ensemble_m; 0.01 for the others)."
+        ),
     ),
     lock_insertion: bool = typer.Option(
         False, "--lock-insertion", help="Freeze translation and rotation once insertion starts."

@@ -94,7 +94,8 @@ class CorrectionParams:
     expert's action; repeats : rollouts per trajectory; seed : of the starts; init : random |
     center; max_steps : the rollout budget (1.5 T of the store's episodes when 0); horizon :
     steps of each stored expert chunk (at least the policy's chunk); query_every and m : as in
-    eval; sim and episodes : the store's episode settings (``evaluation.evaluate.store_settings``)."""
+    eval (``make_params`` takes the policy's own m when given none); sim and episodes : the
+    store's episode settings (``evaluation.evaluate.store_settings``)."""
 
     checkpoint: str
     policy_digest: str
@@ -138,6 +139,7 @@ def make_params(store: Store, checkpoint: str | Path, **kw) -> CorrectionParams:
     """Params for ``checkpoint`` on ``store``, refusing (one line, before any work) a missing or
     unreadable checkpoint, and one whose views the store's episodes lack."""
     from ..evaluation.evaluate import store_settings
+    from ..evaluation.rollout import policy_m
     from ..training.checkpoint import load
 
     path = Path(checkpoint)
@@ -150,6 +152,8 @@ def make_params(store: Store, checkpoint: str | Path, **kw) -> CorrectionParams:
         from ..training.checkpoint import CheckpointError
 
         raise CheckpointError(f"{path}: the policy sees views {missing} that the store's episodes lack ({ep.views}).")
+    if kw.get("m") is None:
+        kw["m"] = policy_m(policy)
     p = CorrectionParams(str(path.resolve()), file_digest(path), sim=sim.to_dict(), episodes=ep.to_dict(), **kw)
     return replace(p, horizon=max(p.horizon, int(policy.horizon)))
 

@@ -7,7 +7,9 @@ rollouts on the train subjects from fresh starts, each visited pose
 labelled with the expert's chunk), then trains on the expert episodes plus
 the corrections of every earlier round, starting from round k-1's weights
 (``round_epochs`` epochs; ``warm = False`` trains each round from scratch
-for the config's epochs). Every round is evaluated on the val split.
+for the config's epochs). Every round is evaluated on the val split. The
+corrections' rollouts and the val evaluations ensemble with the run
+config's ``[model] ensemble_m`` (ACT), in every round, a given start too.
 
     RUN/dagger.json       the settings (a resumed run must be given the same)
     RUN/round-K/          round K's run folder (``train``), its val eval (val.parquet)
@@ -128,6 +130,7 @@ def dagger(
     done = {r["round"] for r in rows}
     digests: list[str] = []
     previous: Path | None = None
+    m = getattr(cfg.model, "ensemble_m", None)  # the run config's, for every round (None: each policy's own)
     for k in range(settings.rounds + 1):
         folder = run / f"round-{k}"
         best = folder / "checkpoints" / "best.safetensors"
@@ -136,7 +139,7 @@ def dagger(
             t0 = time.perf_counter()
             res = corr.build(
                 store_root, previous, workers=workers, round=k, beta=settings.beta, repeats=settings.repeats,
-                seed=settings.seed,
+                seed=settings.seed, m=m,
             )  # fmt: skip
             added_seconds = time.perf_counter() - t0
             failed = [u for u in res.plan.units if u.status == "failed"]
@@ -159,7 +162,7 @@ def dagger(
         if k not in done:
             evals = evaluate(
                 store_root, None, split="val", run=str(folder), seed=settings.seed, repeats=settings.eval_repeats,
-                out=str(folder / "val.parquet"), resume=True, progress=progress,
+                m=m, out=str(folder / "val.parquet"), resume=True, progress=progress,
                 params={"split": "val", "repeats": settings.eval_repeats, "seed": settings.seed},
             )  # fmt: skip
             rows.append(_round_row(k, best, digests, store_root, beta, rcfg, train_seconds, added_seconds, evals))

@@ -40,7 +40,7 @@ from xspine_data.store.tables import CAT, LEVEL, Categories, table_schema, to_ta
 
 from ..policies import KINDS
 from .grading import GRADES, grade
-from .rollout import ExpertPolicy, NoisyExpert, rollout
+from .rollout import ExpertPolicy, NoisyExpert, policy_m, rollout
 
 
 def make_policy(spec: str | None, run: str | None):
@@ -147,7 +147,7 @@ def evaluate(
     seed: int = 0,
     repeats: int = 1,
     query_every: int = 1,
-    m: float = 0.01,
+    m: float | None = None,
     lock_insertion: bool = False,
     limit: int | None = None,
     progress: bool = False,
@@ -160,7 +160,8 @@ def evaluate(
 ) -> list[dict]:
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
-    table already holds, if it was written with the same ``params``."""
+    table already holds, if it was written with the same ``params``. ``m`` None: the policy's own
+    ensembling weight (``rollout.policy_m``), which the table's params then record."""
     if init is not None and init not in ("random", "center"):
         raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
     if init is not None and replay:
@@ -201,7 +202,10 @@ def evaluate(
         return Target.of(r, frame_of(r))
 
     todo = replay_cases(store, rows, split) if replay else cases(store, rows, repeats, seed, init, sim, ep, target_of)
+    m = policy_m(policy) if m is None else m
     params = params or {}
+    if "ensemble_m" in params and params["ensemble_m"] is None:
+        params = {**params, "ensemble_m": m}
     done_rows = _resumed(out, params) if (resume and out) else []
     finished = {(r["trajectory"], int(r["repeat"])) for r in done_rows}
     todo = [c for c in todo if (c.row["trajectory"], c.repeat) not in finished]

@@ -86,6 +86,16 @@ class NoisyExpert(ExpertPolicy):
         self.actions = expert_actions(start, replace(tgt, entry=tgt.entry + shift, target=tgt.target + shift), ep)
 
 
+#: ACT's ensembling weight, for a policy that names none
+DEFAULT_M = 0.01
+
+
+def policy_m(policy) -> float:
+    """The ensembler weight ``policy``'s rollouts use when not told another: its own ``ensemble_m``
+    (an ACT's ``[model] ensemble_m``), else ACT's ``DEFAULT_M``."""
+    return float(getattr(policy, "ensemble_m", DEFAULT_M))
+
+
 @dataclass
 class RolloutResult:
     final_pose: np.ndarray
@@ -104,7 +114,7 @@ def rollout(
     tgt: Target | None,
     steps: int,
     query_every: int = 1,
-    m: float = 0.01,
+    m: float | None = None,
     lock_insertion: bool = False,
     tol: float = 1e-6,
     noise: np.random.Generator | None = None,
@@ -115,7 +125,9 @@ def rollout(
     ``tgt`` ends the rollout at the planned depth for policies that do not stop themselves
     and measures the depth reached; it never reaches the policy. Without a plan (``tgt``
     None, real X-rays with no registered CT) ``side`` names the side and only the policy
-    or the step budget ends the rollout."""
+    or the step budget ends the rollout. ``m``: the ensembler's weight (``policies.ensemble``);
+    None takes the policy's own (``ensemble_m``: ACT's ``[model] ensemble_m``), else ACT's 0.01."""
+    m = policy_m(policy) if m is None else m
     side = 0 if (tgt.side if tgt is not None else side) == "left" else 1
     stops_itself = hasattr(policy, "done")
     policy.reset()

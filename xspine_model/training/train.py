@@ -132,7 +132,7 @@ def train(
             )
     elif cfg.train.init_from:
         start, stats, _ = checkpoint.load(cfg.train.init_from, views=cfg.model.views)
-        if start.cfg != cfg.model:
+        if _network(start.cfg) != _network(cfg.model):
             raise checkpoint.CheckpointError(f"{cfg.train.init_from}: another model than this run's [model]")
     else:  # from the expert episodes only: every DAgger round normalises alike
         stats = kind.train_stats(expert_eps, cfg)
@@ -426,3 +426,10 @@ def restat(run_dir: str | Path, store_root: str | Path | None = None) -> dict:
         checkpoint.replace_stats(path, stats)
     (run / "stats.json").write_text(json.dumps(stats.to_dict(), indent=1))
     return stats.to_dict()
+
+
+def _network(model_cfg) -> dict:
+    """A ``[model]`` table less its rollout-only settings (the kind's ``ROLLOUT_ONLY``, e.g. ACT's
+    ensembling weight): what a warm start's checkpoint must match."""
+    skip = getattr(model_cfg, "ROLLOUT_ONLY", ())
+    return {k: v for k, v in model_cfg.__dict__.items() if k not in skip}

@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.errors import ConfigError
@@ -65,7 +67,12 @@ class Config:
         turn's axis) and rotate them into the cannula's frame, the actions' own, inside the
         model; the loss, the checkpoint and the rollout are unchanged. The network then predicts
         a length along a given direction, which L1 regression in the cannula's frame shrinks as
-        the direction grows uncertain. Needs ``geometry_tokens``."""
+        the direction grows uncertain. Needs ``geometry_tokens``.
+    ensemble_m : the temporal ensembler's weight exp(-m i), i = 0 the oldest prediction, that
+        this policy's rollouts use (``xspine-model eval``, the DAgger corrections, real X-rays)
+        unless told another (``--ensemble-m``): ACT's 0.01 by default, which gives a step's
+        oldest predictions the most weight; a negative m gives the newest the most
+        (``pipelines/act-actions.toml`` takes -0.3, chosen on val, docs/results.md)."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -91,6 +98,9 @@ class Config:
     geometry_shaft_ray: bool = False
     backbone_cache: bool = False
     geometry_actions: bool = False
+    ensemble_m: float = 0.01
+    #: settings of the rollout, not of the network: a warm start may change them
+    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m",)
 
     def __post_init__(self):
         if self.kind != "act":
@@ -110,6 +120,10 @@ class Config:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"Expected a whole number >= {lo} for model {name}. Got {v!r} instead.")
+        m = self.ensemble_m  # past |m| = 10 one prediction has all the weight; past ~37 the weights overflow
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or abs(m) > 10:
+            raise ConfigError(f"Expected model ensemble_m as a number in [-10, 10]. Got {m!r} instead.")
+        object.__setattr__(self, "ensemble_m", float(m))
         if self.hidden % self.heads:
             raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
         if not 0.0 <= float(self.dropout) < 1.0:

@@ -72,6 +72,7 @@ class ACT(nn.Module):
         super().__init__()
         self.cfg, self.stats = cfg, stats
         self.views, self.horizon = cfg.views, cfg.chunk
+        self.ensemble_m = cfg.ensemble_m  # what its rollouts ensemble with unless told otherwise
         self.loss_parts = ("l1", "kl")
         d = cfg.hidden
         if cfg.backbone:
