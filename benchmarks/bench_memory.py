@@ -8,7 +8,10 @@ and compared with the true points (the stored pose and plan, ``Episode.landmark_
 episode: the median error over its frames of the tip, the shaft point, the entry and the target,
 and the error of the running entry and target (``policies.act.memory``) at its last step. The
 table is the median over episodes. A landmark whose memory error is not below its single-frame
-error has an error that does not average out (a bias of the detector on that anatomy).
+error has an error that does not average out (a bias of the detector on that anatomy). The
+memory's planned axis (target minus entry) at the last step against the true one, in degrees,
+is the floor under the angle a policy reading it can reach; ``by_level`` averages the memory's
+errors per vertebral level (a level whose anatomy the detector reads with a bias stands out).
 
 And what the frame gives while navigating: the angle between the geometry token's unit direction
 to the entry (in the cannula's frame it builds) and the expert's stored step, over each
@@ -74,19 +77,31 @@ def main(argv: list[str] | None = None) -> dict:
         last = np.linalg.norm(held[-1] - truth[-1, [ENTRY, TARGET]], axis=-1)
         row = {
             "episode": eid,
+            "level": eps.rows[eid]["level"],
             **{f"{n}_mm": float(np.median(err[:, k])) for n, k in zip(names, (TIP, SHAFT, ENTRY, TARGET))},
         }
         row.update({"memory_entry_mm": float(last[0]), "memory_target_mm": float(last[1])})
+        axis, true_axis = held[-1, 1] - held[-1, 0], truth[-1, TARGET] - truth[-1, ENTRY]
+        cos = axis @ true_axis / (np.linalg.norm(axis) * np.linalg.norm(true_axis))
+        row["memory_axis_deg"] = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
         row.update(_navigation(ep, sel, views, uv, vis, P, detector.cfg.shaft_mm))
         rows.append(row)
         print(" ".join(f"{k} {v:.2f}" if isinstance(v, float) else str(v) for k, v in row.items()), flush=True)
-    keys = [k for k in rows[0] if k != "episode"]
+    keys = [k for k in rows[0] if k not in ("episode", "level")]
+    memory = ("memory_entry_mm", "memory_target_mm", "memory_axis_deg")
+    levels = sorted({r["level"] for r in rows})
+    by_level = {lv: {"episodes": sum(r["level"] == lv for r in rows),
+                     **{k: round(float(np.mean([r[k] for r in rows if r["level"] == lv])), 3) for k in memory}}
+                for lv in levels}  # fmt: skip
     summary = {"store": args.store, "split": args.split, "episodes": len(rows),
                "median": {k: round(float(np.nanmedian([r[k] for r in rows])), 3) for k in keys},
-               "mean": {k: round(float(np.nanmean([r[k] for r in rows])), 3) for k in keys if "within" in k},
-               "rows": rows}  # fmt: skip
+               "mean": {k: round(float(np.nanmean([r[k] for r in rows])), 3)
+                        for k in keys if "within" in k or k in memory},
+               "by_level": by_level, "rows": rows}  # fmt: skip
     print("median over episodes:", summary["median"])
     print("mean over episodes:", summary["mean"])
+    for lv, d in by_level.items():
+        print(f"{lv}: " + " ".join(f"{k} {v}" for k, v in d.items()))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(summary, indent=1))
