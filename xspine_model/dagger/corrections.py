@@ -49,6 +49,8 @@ from xspine_data.store import Store
 from xspine_data.store.hashing import artifact_key
 from xspine_data.store.tables import CAT, table_schema
 
+from ..policies.ensemble import ACT_M
+
 NAME = "corrections"
 VERSION = "1"
 
@@ -107,7 +109,7 @@ class CorrectionParams:
     max_steps: int = 0
     horizon: int = 20
     query_every: int = 1
-    m: float = 0.01
+    m: float = ACT_M
     sim: dict = field(default_factory=dict)
     episodes: dict = field(default_factory=dict)
 

@@ -42,7 +42,7 @@ from xspine_data.motion import (
 from xspine_data.scenes import observe
 
 from ..policies import Observation
-from ..policies.ensemble import TemporalEnsembler, harden
+from ..policies.ensemble import ACT_M, TemporalEnsembler, harden
 
 
 class ExpertPolicy:
@@ -86,14 +86,10 @@ class NoisyExpert(ExpertPolicy):
         self.actions = expert_actions(start, replace(tgt, entry=tgt.entry + shift, target=tgt.target + shift), ep)
 
 
-#: ACT's ensembling weight, for a policy that names none
-DEFAULT_M = 0.01
-
-
 def policy_m(policy) -> float:
     """The ensembler weight ``policy``'s rollouts use when not told another: its own ``ensemble_m``
-    (an ACT's ``[model] ensemble_m``), else ACT's ``DEFAULT_M``."""
-    return float(getattr(policy, "ensemble_m", DEFAULT_M))
+    (an ACT's ``[model] ensemble_m``), else ACT's ``ACT_M``."""
+    return float(getattr(policy, "ensemble_m", ACT_M))
 
 
 @dataclass

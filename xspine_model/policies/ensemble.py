@@ -16,6 +16,9 @@ import numpy as np
 
 from xspine_data.motion import ACTION_DIM
 
+#: ACT's ensembling weight (Zhao et al. 2023): the default of every rollout that is told none
+ACT_M = 0.01
+
 
 def offline(chunks: dict[int, np.ndarray], t: int, m: float, horizon: int | None = None) -> np.ndarray:
     """The ensembled action at step t from {query step q: chunk (H, A)}, each chunk cut at ``horizon`` if given."""
@@ -25,7 +28,7 @@ def offline(chunks: dict[int, np.ndarray], t: int, m: float, horizon: int | None
 
 
 class TemporalEnsembler:
-    def __init__(self, horizon: int, m: float = 0.01, action_dim: int = ACTION_DIM):
+    def __init__(self, horizon: int, m: float = ACT_M, action_dim: int = ACTION_DIM):
         self.h, self.m = horizon, m
         self.sum = np.zeros((horizon, action_dim))
         self.weight = np.zeros(horizon)

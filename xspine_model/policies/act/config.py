@@ -11,6 +11,8 @@ from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.errors import ConfigError
 from xspine_data.motion import ACTION_DIM
 
+from ..ensemble import ACT_M
+
 
 @dataclass(frozen=True)
 class Config:
@@ -98,7 +100,7 @@ class Config:
     geometry_shaft_ray: bool = False
     backbone_cache: bool = False
     geometry_actions: bool = False
-    ensemble_m: float = 0.01
+    ensemble_m: float = ACT_M
     #: settings of the rollout, not of the network: a warm start may change them
     ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m",)
 
