@@ -27,7 +27,8 @@ def main() -> None:
     for eid, t in frames:
         ep = eps.open(eid)
         sel = [ep.views.index(v) for v in policy.views]
-        obs = Observation(t, ep.images_at(t)[sel], ep.projections[sel], tuple(policy.views), int(ep.actions[0, 10]))
+        side, level = int(ep.actions[0, 10]), str(ep.attrs["level"])
+        obs = Observation(t, ep.images_at(t)[sel], ep.projections[sel], tuple(policy.views), side, level)
         points = ep.landmark_points(t, policy.cfg.shaft_mm)
         for crops in (True, False):
             policy.cfg = dataclasses.replace(policy.cfg, anatomy_from_crops=crops)

@@ -141,7 +141,7 @@ def main() -> None:
             for t in by_episode[eid]:
                 rendered = scene.render(ep.poses[t], np.random.default_rng([int(ep.attrs["seed"]), 1, t]))
                 images = np.stack([dequantise(quantise(rendered[v]), ep.scale) for v in ep.views])
-                found = policy.detect(images[sel], side)[0]
+                found = policy.detect(images[sel], side, str(ep.attrs["level"]))[0]
                 for landmark, view, px in detector_errors(policy, ep, t, found):
                     rows.append({"variant": name, "episode": eid, "t": t, "level": str(ep.attrs["level"]),
                                  "landmark": landmark, "view": view, "px": px})  # fmt: skip

@@ -33,7 +33,7 @@ def main() -> None:
         errs = {}
         for w in widen:
             policy.cfg, policy._prior = dataclasses.replace(base, prior_widen=w), {}
-            errs[w] = detector_errors(policy, ep, t, policy.detect(images, side)[0])
+            errs[w] = detector_errors(policy, ep, t, policy.detect(images, side, str(ep.attrs["level"]))[0])
         for i, (landmark, view, _) in enumerate(errs[widen[0]]):
             err = {f"widen {w:g}": errs[w][i][2] for w in widen}
             rows.append({"level": str(ep.attrs["level"]), "landmark": landmark, "view": view, **err})

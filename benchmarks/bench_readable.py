@@ -57,7 +57,7 @@ def frames(store: str, split: str, n: int, seed: int, phase: int, detector) -> d
         t = int(rng.choice(idx))
         sel = [ep.views.index(v) for v in detector.views]
         width = ep.images_at(t).shape[-1]
-        uv, vis = detector.detect(ep.images_at(t)[sel], int(ep.actions[0, 10]))
+        uv, vis = detector.detect(ep.images_at(t)[sel], int(ep.actions[0, 10]), str(ep.attrs["level"]))
         tuv, tvis = ep.landmarks(t, detector.cfg.shaft_mm)
         out["detected"].append(np.concatenate([uv.ravel() / width, vis.ravel()]))
         out["true"].append(np.concatenate([tuv[sel].ravel() / width, tvis[sel].ravel()]))

@@ -11,6 +11,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from xspine_data.anatomy.levels import procedure_index
 from xspine_data.dataset import Episodes
 from xspine_data.errors import ConfigError
 from xspine_model.config import load_config
@@ -86,12 +87,13 @@ def test_backbone_options_need_a_backbone():
 
 @pytest.fixture(scope="module")
 def landmark_run(tiny_store, tmp_path_factory):
-    """A landmark run on the tiny store (width 4, two short epochs): the backbone."""
+    """A landmark run on the tiny store (width 4, two short epochs), conditioned on the treated level
+    (its FiLM and its prior, as the recipe's): the backbone."""
     from xspine_model.training.train import train
 
     cfg = tmp_path_factory.mktemp("lmcfg") / "lm.toml"
     cfg.write_text(
-        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
+        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\nlevel_film = true\nlevel_prior = true\n'
         "[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
     )
     run = tmp_path_factory.mktemp("lm") / "run"
@@ -141,10 +143,11 @@ def test_landmark_tokens_are_the_landmark_policys_own_read_out(tiny_store, landm
     act.initialise(model, cfg)
     ep = eps.open(eps.ids[0])
     images = ep.images_at(3)
-    side = int(ep.actions[0, 10])
-    uv, vis = lm.detect(images, side)  # the landmark policy: float64, its level prior
+    side, level = int(ep.actions[0, 10]), str(ep.attrs["level"])
+    assert lm.cfg.level_film and lm.stats.level_prior[level]  # the treated level's FiLM and prior
+    uv, vis = lm.detect(images, side, level)  # the landmark policy: float64, its level prior
     x = torch.from_numpy(stats.normalise_images(images))[None]
-    _, uv2, vis2, spr = model.backbone(x, torch.tensor([side]))
+    _, uv2, vis2, spr = model.backbone(x, torch.tensor([side]), torch.tensor([procedure_index(level)]))
     np.testing.assert_allclose(uv2[0].numpy(), uv, atol=2e-3)
     np.testing.assert_allclose(vis2[0].numpy(), vis, atol=1e-5)
     assert spr.shape == vis2.shape and bool((spr >= 0).all())
@@ -246,14 +249,14 @@ def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts
     ep = eps.open(eid)
     reader = cache.Reader(root, {eid: eps.rows[eid]["key"]}, policy.views, stats.backbone["sha256"], memory=True)
     cached = reader.get(eid, ep.projections)
-    side = int(ep.actions[0, 10])
+    side, level = int(ep.actions[0, 10]), str(ep.attrs["level"])
     policy.reset()
     for t in range(ep.steps):
         x = torch.from_numpy(stats.normalise_images(ep.images_at(t)))[None]
-        enc = policy.encode(x, torch.tensor([side]))
+        enc = policy.encode(x, torch.tensor([side]), torch.tensor([procedure_index(level)]))
         for k in ("features", "uv", "vis", "spread"):
             np.testing.assert_allclose(cached[k][t], enc[k][0].numpy(), atol=1e-5, err_msg=k)
-        obs = Observation(t, ep.images_at(t), ep.projections, tuple(policy.views), side)
+        obs = Observation(t, ep.images_at(t), ep.projections, tuple(policy.views), side, level)
         chunk = policy.chunk(obs)  # folds frame t into the rollout's memory
         np.testing.assert_allclose(policy.memory.sums / policy.memory.total[:, None], cached["memory"][t], atol=1e-4)
     # the last query from the images equals the same query from the cache
@@ -326,7 +329,8 @@ def test_backbone_cache_trains_a_view_ablated_act_on_what_its_detector_reads(tin
     policy.eval()
     with torch.no_grad():
         from_cache, _, _ = policy(None, side, cameras=item["cameras"][None], encoded=encoded)
-        from_images, _, _ = policy(images, side, cameras=item["cameras"][None])
+        level = torch.tensor([procedure_index(ep.attrs["level"])])  # the cache read the episode's level
+        from_images, _, _ = policy(images, side, cameras=item["cameras"][None], level=level)
     torch.testing.assert_close(from_cache, from_images, atol=1e-4, rtol=1e-4)
     with pytest.raises(ConfigError, match="freeze_backbone"):
         Config(backbone=str(backbone), backbone_cache=True)

@@ -19,7 +19,7 @@ from xspine_data.store import Store
 from xspine_model.cli import app
 
 LM_CONFIG = (
-    'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
+    'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\nlevel_film = true\nlevel_prior = true\n'
     "[train]\nbatch = 4\nepochs = 1\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
 )
 

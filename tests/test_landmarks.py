@@ -123,11 +123,138 @@ def test_the_level_prior_picks_the_pedicle_of_the_framed_level():
     stats = Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior={"left": prior})
     policy = LandmarkPolicy(Config(width=4, views=("ap-crop", "lat-crop")), stats)
     two = heat.expand(2, -1, -1, -1)[None].clone()  # (1, V, K, h, w): both views alike
-    policy.heatmaps = lambda images, side: (two.float(), torch.zeros(1, 2, 4))
+    policy.heatmaps = lambda images, side, level=None: (two.float(), torch.zeros(1, 2, 4))
     left, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 0)
     right, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 1)
     assert abs(left[0, 2, 1] - 41.5) < 0.5 and abs(left[1, 2, 1] - 61.5) < 1e-3  # no lat-crop prior given
     assert abs(right[0, 2, 1] - 61.5) < 1e-3
+
+
+def test_treated_levels_are_indexed_with_the_transitional_ones_as_their_neighbours():
+    from xspine_data.anatomy.levels import procedure_index
+    from xspine_data.errors import ConfigError
+    from xspine_model.policies.landmarks.config import LEVELS, level_index
+
+    assert len(LEVELS) == 17 and (procedure_index("T1"), procedure_index("T12"), procedure_index("L5")) == (0, 11, 16)
+    assert procedure_index("T13") == 11 and procedure_index("L6") == 16  # planned as T12 and L5
+    for bad in ("S1", "C7", "L7", "t12"):
+        with pytest.raises(ConfigError, match="T1-L5"):
+            procedure_index(bad)
+    with pytest.raises(ConfigError, match="give the level"):
+        level_index(None)
+
+
+def test_the_level_prior_overrides_the_pooled_one_where_the_level_has_it():
+    """A level's prior replaces the pooled one landmark by landmark and view by view; a level, view
+    or landmark it lacks keeps the pooled one; ``by_level`` off or no level gives the pooled one."""
+    from xspine_model.policies.landmarks import Stats
+
+    pooled = {"left": {"ap-crop": {"entry": [60.0, 50.0, 4.0, 8.0], "target": [70.0, 50.0, 5.0, 9.0]},
+                       "lat-crop": {"entry": [40.0, 60.0, 4.0, 4.0]}}}  # fmt: skip
+    levels = {"T12": {"left": {"ap-crop": {"target": [58.0, 51.0, 2.0, 2.0]}}}}
+    stats = Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior=pooled, level_prior=levels)
+    got = stats.prior_of(0, "T12", True)
+    assert got["ap-crop"]["target"] == [58.0, 51.0, 2.0, 2.0]  # the level's
+    assert got["ap-crop"]["entry"] == pooled["left"]["ap-crop"]["entry"]  # the level has no entry prior
+    assert got["lat-crop"] == pooled["left"]["lat-crop"]
+    assert stats.prior_of(0, "T13", True) == got  # a transitional T13 is treated as T12
+    for side, level, by_level in ((0, "T12", False), (0, "L1", True), (0, None, True)):
+        assert stats.prior_of(side, level, by_level) == pooled["left"]
+    assert stats.prior_of(1, "T12", True) is None  # no right-side prior at all
+    back = Stats.from_dict(json.loads(json.dumps(stats.to_dict())))
+    assert back == stats
+    assert "level_prior" not in Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1)).to_dict()  # older statistics unchanged
+    # the read-out: of two look-alike pedicles the treated level's prior picks its own
+    from xspine_model.policies.landmarks import Config, LandmarkPolicy
+
+    heat = torch.full((1, 1, 4, 32, 32), -20.0)
+    heat[0, 0, 2, 10, 16] = heat[0, 0, 2, 20, 16] = 0.0  # two entries: pixel rows 41.5 and 81.5
+    one = {"left": {"ap-crop": {"entry": [65.5, 41.5, 4.0, 4.0]}}}
+    lower = {"T12": {"left": {"ap-crop": {"entry": [65.5, 81.5, 4.0, 4.0]}}}}
+    for by_level, level, row in ((True, "T12", 81.5), (True, "L1", 41.5), (False, "T12", 41.5), (True, None, 41.5)):
+        cfg = Config(width=4, views=("ap-crop", "lat-crop"), level_prior=by_level)
+        policy = LandmarkPolicy(cfg, Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior=one, level_prior=lower))
+        policy.views = ("ap-crop",)
+        policy.heatmaps = lambda images, side, level=None: (heat, torch.zeros(1, 1, 4))
+        uv, _ = policy.detect(np.zeros((1, 128, 128), np.float32), 0, level)
+        assert abs(uv[0, 2, 1] - row) < 0.5, (by_level, level)
+
+
+def test_each_levels_prior_is_the_mean_and_sd_of_that_levels_frames():
+    """Hand-built episodes whose entry and target sit at known pixels per level: ``level_priors``
+    gives each level's own mean (sd floored at 1 px), a transitional vertebra pooled with its
+    neighbour, and leaves out a landmark seen fewer than ``LEVEL_PRIOR_MIN`` times."""
+    from xspine_model.policies.landmarks.config import ENTRY, LEVEL_PRIOR_MIN, TARGET, level_priors
+
+    where = {"T11": (30.0, 40.0), "T12": (50.0, 40.0), "T13": (54.0, 40.0)}  # entry u, target u per level
+
+    class Ep:
+        views, steps = ["ap-crop"], 10
+
+        def __init__(self, level, k):
+            self.level, self.k = level, k
+            self.actions = np.zeros((10, 11))
+
+        def landmarks(self, t, shaft_mm):
+            uv = np.zeros((1, 4, 2))
+            uv[0, ENTRY] = [where[self.level][0] + (self.k % 2) * 2.0, 64.0]  # two subjects, 2 px apart
+            uv[0, TARGET] = [where[self.level][1], 64.0]
+            vis = np.zeros((1, 4), bool)
+            vis[0, [ENTRY, TARGET]] = True
+            return uv, vis
+
+    class Eps:
+        ids = [f"{lv}-{k}" for lv in ("T11", "T12", "T13") for k in range(2)]
+        rows = {i: {"level": i.split("-")[0]} for i in ids}
+
+        def open(self, i):
+            return Ep(i.split("-")[0], int(i.split("-")[1]))
+
+    out = level_priors(Eps(), ("ap-crop",), 30.0, 64, 0)
+    assert set(out) == {"T11", "T12"}  # T13 counted as T12
+    t11 = out["T11"]["left"]["ap-crop"]
+    assert abs(t11["entry"][0] - 31.0) < 0.5 and t11["entry"][2] == pytest.approx(1.0, abs=0.01)  # sd 1 px
+    assert t11["target"][:3] == [40.0, 64.0, 1.0]
+    t12 = out["T12"]["left"]["ap-crop"]["entry"]
+    assert 50.0 < t12[0] < 56.0 and t12[2] > 1.0  # T12's and T13's entries pooled
+    few = level_priors(Eps(), ("ap-crop",), 30.0, LEVEL_PRIOR_MIN // 2, 0)
+    assert few == {}
+
+
+def test_the_level_conditions_the_detector_from_the_identity():
+    """``level_film``: the (view, level) FiLM starts at zero, so the detector reads as the same
+    detector without it; once trained, two levels read differently; no level is refused."""
+    from xspine_model.policies.landmarks import Config, Detector
+    from xspine_model.policies.landmarks.detector import conditioning
+
+    torch.manual_seed(0)
+    plain = Detector(Config(width=4))
+    levels = Detector(Config(width=4, level_film=True))
+    missing = levels.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == ["level_high.weight", "level_low.weight"]
+    x = torch.randn(2, 1, 64, 64)
+    cond, lcond = conditioning(torch.arange(2), torch.tensor([1]), torch.tensor([11]))
+    assert cond.tolist() == [1, 3] and lcond.tolist() == [11, 17 + 11]  # view x 2 + side, view x 17 + level
+    with torch.no_grad():
+        h0, v0 = plain(x, cond)
+        h1, v1 = levels(x, cond, lcond)
+        assert torch.equal(h0, h1) and torch.equal(v0, v1)
+        levels.level_low.weight.normal_()
+        t12, _ = levels(x, cond, lcond)
+        l1, _ = levels(x, cond, conditioning(torch.arange(2), torch.tensor([1]), torch.tensor([12]))[1])
+    assert not torch.allclose(t12, l1)
+    with pytest.raises(ValueError, match="treated level"):
+        levels(x, cond)
+    from xspine_data.errors import ConfigError
+    from xspine_model.policies.landmarks import LandmarkPolicy, Stats
+
+    policy = LandmarkPolicy(
+        Config(width=4, views=("ap-crop", "lat-crop"), level_film=True), Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1))
+    )
+    with pytest.raises(ConfigError, match="conditioned on the treated level"):
+        policy.detect(np.zeros((2, 64, 64), np.float32), 0)
+    uv, vis = policy.detect(np.zeros((2, 64, 64), np.float32), 0, "T12")
+    assert uv.shape == (2, 4, 2) and vis.shape == (2, 4)
 
 
 def test_labels_come_from_the_stored_poses_plan_and_projections(tiny_store):

@@ -86,6 +86,15 @@ def planned_as(level: str) -> str:
     return TRANSITIONAL.get(level, level)
 
 
+def procedure_index(level: str) -> int:
+    """Position in :data:`PROCEDURE_LEVELS` (T1 = 0 ... L5 = 16) of the level ``level`` is planned
+    as (a transitional vertebra counts as its neighbour); refused outside T1-L5."""
+    name = planned_as(str(level))
+    if name not in PROCEDURE_LEVELS:
+        raise ConfigError(f"Expected a treated level in T1-L5. Got {level!r} instead.")
+    return PROCEDURE_LEVELS.index(name)
+
+
 def with_transitional(levels: tuple[str, ...]) -> tuple[str, ...]:
     """``levels`` plus the transitional vertebrae planned as one of them, cranial to caudal."""
     extra = [t for t, near in TRANSITIONAL.items() if near in levels and t not in levels]

@@ -220,7 +220,7 @@ def run(payload: dict, p: CorrectionParams, inputs: dict, key: str, store: Store
     _VOLUMES = _VOLUMES or Volumes()
     scene = episode_scene(vf, _VOLUMES.get(store, subject, inputs["import"]), sim, ep.views, start.offsets)
     steps = p.max_steps or (3 * ep.steps) // 2
-    roll = corrected_rollout(scene, ep, policy, start.pose, tgt, steps, p, seed)
+    roll = corrected_rollout(scene, ep, policy, start.pose, tgt, steps, p, seed, level)
     t = len(roll["poses"])
     names = list(ep.views)
     h, w = roll["images"].shape[-2:]
@@ -265,11 +265,14 @@ def run(payload: dict, p: CorrectionParams, inputs: dict, key: str, store: Store
     return {"corrections": [row]}
 
 
-def corrected_rollout(scene, ep: EpisodeParams, policy, start: np.ndarray, tgt, steps: int, p, seed: int) -> dict:
+def corrected_rollout(
+    scene, ep: EpisodeParams, policy, start: np.ndarray, tgt, steps: int, p, seed: int, ep_level: str | None = None
+) -> dict:
     """The policy from ``start`` (the expert's action instead with probability ``p.beta``), for at
-    most ``steps`` steps, recording at every visited pose all of ``ep.views`` (as episodes store
-    them) and the expert's corrective chunk. The policy sees its own views only (``rollout``'s
-    observation); it ends when the policy stops itself, at the planned depth, or at the budget."""
+    most ``steps`` steps on the treated level ``ep_level``, recording at every visited pose all of
+    ``ep.views`` (as episodes store them) and the expert's corrective chunk. The policy sees its
+    own views only (``rollout``'s observation); it ends when the policy stops itself, at the
+    planned depth, or at the budget."""
     from xspine_data.episode_scene import corrective_actions, path_mm
     from xspine_data.motion import INSERTION, apply_action
     from xspine_data.sim.quantise import dequantise, quantise
@@ -301,7 +304,7 @@ def corrected_rollout(scene, ep: EpisodeParams, policy, start: np.ndarray, tgt, 
         rec["chunks"].append(label)
         rec["chunk_steps"].append(min(len(expert), p.horizon))
         if t % p.query_every == 0:
-            ens.add(policy.chunk(Observation(t, dequantise(images[sel]), projections, seen, side)))
+            ens.add(policy.chunk(Observation(t, dequantise(images[sel]), projections, seen, side, ep_level)))
         if stops_itself and policy.done:
             stopped = "policy"
             rec["executed"].append(np.zeros(expert.shape[1]))

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from xspine_data.anatomy.levels import procedure_index
 from xspine_data.dataset import Episodes
 from xspine_data.errors import InputError
 from xspine_data.store import Store
@@ -197,11 +198,13 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def observation(self, ep, t: int) -> dict:
         """The inputs at step t: the model's views (augmented when training with ``[augment]``),
-        normalised, and the side; ``shifts`` (V, 2): each view's in-plane shift (du, dv) in pixels."""
+        normalised, the side and the treated level's index (``level``: ``procedure_index``: T1 0 ... L5 16);
+        ``shifts`` (V, 2): each view's in-plane shift (du, dv) in pixels."""
         images, shifts = augment_views(ep.images_at(t)[self.view_index], self.augment, self._augment_rng)
         return {
             "images": torch.from_numpy(self.stats.normalise_images(images)),
             "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
+            "level": torch.tensor(procedure_index(ep.attrs["level"]), dtype=torch.long),
             "shifts": shifts,
         }
 

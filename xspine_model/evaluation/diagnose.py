@@ -67,7 +67,7 @@ def diagnose(
             where = {"subject": str(ep.attrs["subject"]), "level": str(ep.attrs["level"])}
             sel = [ep.views.index(v) for v in policy.views]
             side = int(ep.actions[0, 10])
-            obs = Observation(t, ep.images_at(t)[sel], ep.projections[sel], tuple(policy.views), side)
+            obs = Observation(t, ep.images_at(t)[sel], ep.projections[sel], tuple(policy.views), side, where["level"])
             policy.reset()
             a = policy.chunk(obs)[0]
             truth = ep.actions[t]
@@ -107,7 +107,7 @@ def phase_means(eps: Episodes) -> np.ndarray:
 def _landmark_rows(policy, ep, t: int, sel: list[int], obs: Observation, split: str) -> list[dict]:
     uv_true, vis_true = ep.landmarks(t, policy.cfg.shaft_mm)
     uv_true, vis_true = uv_true[sel], vis_true[sel]
-    uv, p = policy.detect(obs.images, obs.side)
+    uv, p = policy.detect(obs.images, obs.side, obs.level)
     located = policy.locate(obs)
     points = ep.landmark_points(t, policy.cfg.shaft_mm)
     rows = []

@@ -241,6 +241,7 @@ def evaluate(
             m,
             lock_insertion,
             noise=np.random.default_rng(case.noise_seed),
+            level=r["level"],
         )
         g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
         result.append(

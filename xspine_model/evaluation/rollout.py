@@ -115,13 +115,15 @@ def rollout(
     tol: float = 1e-6,
     noise: np.random.Generator | None = None,
     side: str | None = None,
+    level: str | None = None,
 ) -> RolloutResult:
     """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
     ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered).
     ``tgt`` ends the rollout at the planned depth for policies that do not stop themselves
     and measures the depth reached; it never reaches the policy. Without a plan (``tgt``
     None, real X-rays with no registered CT) ``side`` names the side and only the policy
-    or the step budget ends the rollout. ``m``: the ensembler's weight (``policies.ensemble``);
+    or the step budget ends the rollout. ``level``: the treated vertebra, which the policy is
+    told as it is told the side (``Observation.level``). ``m``: the ensembler's weight (``policies.ensemble``);
     None takes the policy's own (``ensemble_m``: ACT's ``[model] ensemble_m``), else ACT's 0.01."""
     m = policy_m(policy) if m is None else m
     side = 0 if (tgt.side if tgt is not None else side) == "left" else 1
@@ -135,7 +137,7 @@ def rollout(
     taken = 0
     for t in range(steps):
         if t % query_every == 0:
-            obs = Observation(t, observe(scene, pose, views, noise), projections, tuple(views), side)
+            obs = Observation(t, observe(scene, pose, views, noise), projections, tuple(views), side, level)
             ens.add(policy.chunk(obs))
         if stops_itself and policy.done:
             break

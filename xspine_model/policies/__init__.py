@@ -17,8 +17,8 @@ A policy kind is one module (or package: ``policies/landmarks/``) plus one line 
   that ``Policy.loss`` takes batched.
 
 A policy sees what a calibrated bi-plane C-arm gives and nothing else:
-``Observation`` holds the images, each view's projection matrix and the
-target side. The plan and the cannula's true pose never reach it (the
+``Observation`` holds the images, each view's projection matrix, the
+target side and the treated level. The plan and the cannula's true pose never reach it (the
 reference policies in ``evaluation.rollout`` are scripted from the plan, and say so).
 """
 
@@ -44,13 +44,16 @@ class Observation:
 
     images : (V, H, W) float32 -ln(I/I0), as stored (``xspine_data.scenes.observe``);
     projections : (V, 3, 4) float64 world mm -> homogeneous pixels, per view;
-    views : the view names in that order; side : 0 left, 1 right."""
+    views : the view names in that order; side : 0 left, 1 right; level : the treated
+    vertebra ("T12"; a procedure knows it as it knows the side), None where unknown (only a
+    policy that does not read it, or that refuses, then runs)."""
 
     t: int
     images: np.ndarray
     projections: np.ndarray
     views: tuple[str, ...]
     side: int
+    level: str | None = None
 
 
 def kind_module(kind: str) -> ModuleType:

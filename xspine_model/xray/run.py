@@ -110,7 +110,7 @@ def run_xray(
         policy.script(start, tgt, ep, np.random.default_rng([case_seed or 0, 1]))
     steps = max_steps if max_steps is not None else (3 * ep.steps) // 2
     t0 = time.perf_counter()
-    res = rollout(scene, views, policy, start, tgt, steps, side=side)
+    res = rollout(scene, views, policy, start, tgt, steps, side=side, level=level)
     seconds = time.perf_counter() - t0
     result = {
         "run": Path(run).name if run else policy.name,

@@ -33,7 +33,8 @@ from xspine_data.errors import ConfigError
 from ..landmarks import Config as LandmarkConfig
 from ..landmarks import Detector, K, log_prior, soft_argmax, spread
 from ..landmarks import Stats as LandmarkStats
-from ..landmarks.config import SIDES
+from ..landmarks.config import LEVELS
+from ..landmarks.detector import conditioning
 from ..weights import read
 
 
@@ -101,33 +102,43 @@ class LandmarkBackbone(nn.Module):
         self.frozen = frozen
         if frozen:
             self.detector.requires_grad_(False)
-        self._prior: dict = {}  # (heatmap shape, device) -> (2 sides, V, K, h, w) log prior
+        self._prior: dict = {}  # (heatmap shape, device) -> (2 sides, levels + 1, V, K, h, w) log prior
 
     def prior(self, shape: tuple[int, ...], device) -> torch.Tensor | None:
-        """The level prior's log for both sides on heatmaps of ``shape`` (V, K, h, w), or None."""
-        prior = self.stats.prior if self.cfg.prior_widen > 0 else None
-        if not prior:
+        """The level prior's log on heatmaps of ``shape`` (V, K, h, w), (2 sides, len(LEVELS) + 1, V, K,
+        h, w): per treated level (the run's ``level_prior``, else the pooled one at every level), and the
+        pooled one last (for a level not given); None without a prior."""
+        if not (self.stats.prior and self.cfg.prior_widen > 0):
             return None
         key = (tuple(shape), str(device))
         if key not in self._prior:
             h, w = shape[-2:]
-            self._prior[key] = torch.stack(
-                [log_prior(prior.get(s, {}), self.views, K, h, w, self.cfg.stride, self.cfg.prior_widen) for s in SIDES]
-            ).to(device=device, dtype=torch.float32)
+
+            def one(side: int, level: str | None) -> torch.Tensor:
+                prior = self.stats.prior_of(side, level, self.cfg.level_prior) or {}
+                return log_prior(prior, self.views, K, h, w, self.cfg.stride, self.cfg.prior_widen)
+
+            self._prior[key] = torch.stack([torch.stack([one(s, lv) for lv in (*LEVELS, None)]) for s in (0, 1)]).to(
+                device=device, dtype=torch.float32
+            )
         return self._prior[key]
 
-    def forward(self, images: torch.Tensor, side: torch.Tensor):
-        """images (B, V, H, W) normalised as the landmark run normalised them, side (B,) ->
+    def forward(self, images: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None = None):
+        """images (B, V, H, W) normalised as the landmark run normalised them, side (B,), level (B,) the
+        treated level's index (``LEVELS``; needed by a ``level_film`` run, else the pooled prior) ->
         features (B, V, C, h', w'), landmark pixels (B, V, K, 2), visibility (B, V, K) and
         heatmap spread in pixels (B, V, K)."""
         b, v, h, w = images.shape
-        cond = (self.view_index[None] * 2 + side[:, None]).reshape(-1)  # the run's (view, side) conditioning
+        if self.cfg.level_film and level is None:
+            raise ValueError("this backbone's detector is conditioned on the treated level (level_film); none given")
+        cond, lcond = conditioning(self.view_index, side, level if self.cfg.level_film else None)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
-            heat, vis, feats = self.detector.encode(images.reshape(b * v, 1, h, w), cond)
+            heat, vis, feats = self.detector.encode(images.reshape(b * v, 1, h, w), cond, lcond)
             heat = heat.unflatten(0, (b, v))
             prior = self.prior(heat.shape[1:], heat.device)
             if prior is not None:
-                heat = heat + prior[side]
+                at = level if level is not None else torch.full_like(side, len(LEVELS))
+                heat = heat + prior[side, at]
             s = self.cfg.stride
             return (
                 feats.unflatten(0, (b, v)),

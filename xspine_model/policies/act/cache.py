@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from xspine_data.anatomy.levels import procedure_index
 from xspine_data.dataset import Episodes
 from xspine_data.errors import InputError
 
@@ -56,12 +57,14 @@ def _detector(backbone: LandmarkBackbone, info: dict) -> LandmarkBackbone:
 
 
 @torch.no_grad()
-def encode(detector: LandmarkBackbone, images: np.ndarray, side: int, stats) -> dict:
-    """images (T, V, H, W) of the detector's views, -ln(I/I0) -> the cache's arrays of one episode."""
+def encode(detector: LandmarkBackbone, images: np.ndarray, side: int, stats, level: str | None = None) -> dict:
+    """images (T, V, H, W) of the detector's views, -ln(I/I0), of the treated ``level`` -> the cache's
+    arrays of one episode."""
     out = {"features": [], "uv": [], "vis": [], "spread": []}
     for s in range(0, len(images), _FRAMES):
         x = torch.from_numpy(stats.normalise_images(images[s : s + _FRAMES]))
-        raw, uv, vis, spr = detector(x, torch.full((len(x),), side, dtype=torch.long))
+        lv = None if level is None else torch.full((len(x),), procedure_index(level), dtype=torch.long)
+        raw, uv, vis, spr = detector(x, torch.full((len(x),), side, dtype=torch.long), lv)
         pooled = torch.nn.functional.avg_pool2d(raw.flatten(0, 1), 2).unflatten(0, raw.shape[:2])
         for k, v in zip(out, (pooled, uv, vis, spr), strict=True):
             out[k].append(v.float().numpy())
@@ -87,7 +90,7 @@ def build(backbone: LandmarkBackbone, stats, eps: Episodes, ids: list[str], prog
             raise InputError(f"episode {eid} has no view(s) {missing} for the backbone's cache", file=str(root))
         sel = [ep.views.index(v) for v in views]
         images = ep.images()[:, sel]
-        arrays = encode(detector, images, int(ep.actions[0, 10]), stats)
+        arrays = encode(detector, images, int(ep.actions[0, 10]), stats, str(ep.attrs["level"]))
         path = root / f"{eps.rows[eid]['key']}.npz"
         tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
         np.savez(tmp, **arrays, sha256=info["sha256"], views=np.array(views), size=np.array(images.shape[-2:]))

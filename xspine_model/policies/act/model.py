@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from xspine_data.anatomy.levels import procedure_index
+
 from ...datasets.windows import Stats
 from ..landmarks import K
 from .backbone import LandmarkBackbone
@@ -138,8 +140,11 @@ class ACT(nn.Module):
         projections: torch.Tensor | None = None,
         memory: torch.Tensor | None = None,
         encoded: dict | None = None,
+        level: torch.Tensor | None = None,
     ):
-        """images (B, V, H, W) normalised; side (B,) long; training: actions (B, chunk, A), mask (B, chunk);
+        """images (B, V, H, W) normalised; side (B,) long; level (B,) long, the treated level's index
+        (what a level-conditioned landmark backbone reads; ACT's own tokens do not); training:
+        actions (B, chunk, A), mask (B, chunk);
         cameras (B, V, 14) (``tokens.camera_features``) with ``camera_tokens``; projections
         (B, V, 3, 4), the views' matrices as the images sit, with ``geometry_tokens``; memory
         (B, 2, 3), the running entry and target (``policies.act.memory``), with ``geometry_memory``.
@@ -151,7 +156,7 @@ class ACT(nn.Module):
             if images.shape[1] != len(self.cfg.views):
                 names = ", ".join(self.cfg.views)
                 raise ValueError(f"Expected {len(self.cfg.views)} views ({names}). Got {images.shape[1]} instead.")
-            encoded = self.encode(images, side)
+            encoded = self.encode(images, side, level)
         b, v = side.shape[0], len(self.cfg.views)
         marks = geo = None
         if self.cfg.backbone:
@@ -227,14 +232,14 @@ class ACT(nn.Module):
             parts.append((moved - mean[dims]) / std[dims])
         return torch.cat([*parts, out[..., 6:]], dim=-1)
 
-    def encode(self, images: torch.Tensor, side: torch.Tensor) -> dict:
+    def encode(self, images: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None = None) -> dict:
         """The image encoder's outputs on images (B, V, H, W): "features" (B, V, C, h, w) at 1/32 of
         the view, and with a landmark backbone its read-out ("uv" (B, V, K, 2) px, "vis", "spread"
         (B, V, K)) and "image_size" (H, W)."""
         b, v, h, w = images.shape
         if not self.cfg.backbone:
             return {"features": self.backbone(images.reshape(b * v, 1, h, w)).unflatten(0, (b, v))}
-        raw, uv, vis, spr = self.backbone(images, side)  # (B, V, C, h', w'), (B, V, K, ...)
+        raw, uv, vis, spr = self.backbone(images, side, level)  # (B, V, C, h', w'), (B, V, K, ...)
         raw = nn.functional.avg_pool2d(raw.flatten(0, 1), 2)  # 1/16 -> 1/32 of the view, as the ResNet's
         return {"features": raw.unflatten(0, (b, v)), "uv": uv, "vis": vis, "spread": spr, "image_size": (h, w)}
 
@@ -255,6 +260,7 @@ class ACT(nn.Module):
             batch.get("projections"),
             batch.get("memory"),
             encoded,
+            batch.get("level"),
         )
         return act_loss(pred, batch["actions"], batch["mask"], mu, logvar, train.kl_weight)
 
@@ -282,7 +288,8 @@ class ACT(nn.Module):
             cams = torch.from_numpy(camera_features(obs.projections, obs.images.shape[-2:]))[None].to(device)
         proj = torch.from_numpy(obs.projections)[None].to(device) if self.cfg.geometry_tokens else None
         side = torch.tensor([obs.side], device=device)
-        encoded = self.encode(x.to(device), side)
+        level = None if obs.level is None else torch.tensor([procedure_index(obs.level)], device=device)
+        encoded = self.encode(x.to(device), side, level)
         held = None
         if self.cfg.geometry_memory:  # this frame's entry and target folded into the rollout's averages
             points, w = frame_estimates(encoded["uv"], encoded["vis"], proj)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from xspine_data.anatomy.levels import PROCEDURE_LEVELS, procedure_index
 from xspine_data.config import VIEW_NAMES, canonical_views
 from xspine_data.dataset import LANDMARKS, Episodes
 from xspine_data.errors import ConfigError, InputError
@@ -14,6 +15,24 @@ from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
 
 K = len(LANDMARKS)  # tip, shaft, entry, target
 TIP, SHAFT, ENTRY, TARGET = range(K)
+LEVELS = PROCEDURE_LEVELS  # the treated levels a detector can be conditioned on, T1-L5
+
+
+def level_name(level: str) -> str:
+    """The procedure level ``level`` is treated as (a transitional T13 as T12, L6 as L5), refused
+    outside T1-L5."""
+    return LEVELS[procedure_index(level)]
+
+
+def level_index(level: str | None) -> int:
+    """The detector's index of the treated level ``level``; a level-conditioned detector needs it
+    (a procedure knows which vertebra it treats, as it knows the side)."""
+    if level is None:
+        raise ConfigError(
+            "this landmark detector is conditioned on the treated level (model level_film); "
+            "the observation names none (give the level, e.g. --level T12)"
+        )
+    return procedure_index(level)
 
 
 @dataclass(frozen=True)
@@ -53,7 +72,17 @@ class Config:
         the read-out: of two look-alike pedicles the one at this level wins. 0 turns it off; runs
         whose statistics have no prior (trained before it existed, see ``xspine-model restat``)
         read out as before. One prior per side, since the AP views tell the pedicles apart. The
-        widening was chosen on the val split (``docs/results.md``)."""
+        widening was chosen on the val split (``docs/results.md``).
+    level_prior : the prior of the treated level (``Stats.level_prior``: the train frames of that
+        level alone; the pooled one for a level with fewer than ``LEVEL_PRIOR_MIN`` of them) in
+        place of the prior pooled over levels. The pooled prior's mean is the levels' average,
+        which at T12, the one level whose pedicles diverge, lies towards the midline of where the
+        target is (``docs/results.md``).
+    level_film : the treated level conditions the detector too: a FiLM scale and shift per
+        (view, level), added to the (view, side) one at the bottleneck and before the heatmap
+        head, starting at zero (a level never trained reads as the pooled detector). The entry and
+        target are the plan's, and a plan follows its level's pedicle angles; without the level the
+        detector learns the levels' average pattern."""
 
     kind: str = "landmarks"
     views: tuple = VIEW_NAMES
@@ -74,6 +103,8 @@ class Config:
     anatomy_from_crops: bool = True
     probe_mm: float = 40.0
     prior_widen: float = 3.0
+    level_prior: bool = False
+    level_film: bool = False
     action_dim: int = ACTION_DIM
 
     def __post_init__(self):
@@ -111,10 +142,9 @@ class Config:
                     f"Expected model {name} in {'(0, 1]' if name == 'gain' else '[0, 1]'}. Got {v!r} instead."
                 )
             object.__setattr__(self, name, float(v))
-        if not isinstance(self.anatomy_from_crops, bool):
-            raise ConfigError(
-                f"Expected true or false for model anatomy_from_crops. Got {self.anatomy_from_crops!r} instead."
-            )
+        for name in ("anatomy_from_crops", "level_prior", "level_film"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"Expected true or false for model {name}. Got {getattr(self, name)!r} instead.")
         if self.action_dim != ACTION_DIM:
             raise ConfigError(f"Expected action_dim = {ACTION_DIM}. Got {self.action_dim} instead.")
 
@@ -127,7 +157,9 @@ class Stats:
     phase_steps : the longest navigation, orientation and insertion of them (moves);
     prior : where train frames put the entry and target in each view, per side, {"left" |
         "right": {view: {landmark: [mean u, mean v, sd u, sd v]}}} in pixels (the level check,
-        ``Config.prior_widen``); None for runs trained before it existed."""
+        ``Config.prior_widen``); None for runs trained before it existed;
+    level_prior : the same per treated level, {level: {side: {view: ...}}}, from that level's train
+        frames (``Config.level_prior``); None when the run does not use it."""
 
     image_mean: float
     image_std: float
@@ -136,12 +168,24 @@ class Stats:
     insert_mm: float
     phase_steps: tuple
     prior: dict | None = None
+    level_prior: dict | None = None
 
     def to_dict(self) -> dict:
         d = {**self.__dict__, "phase_steps": list(self.phase_steps)}
-        if d["prior"] is None:
-            del d["prior"]  # added later: older statistics read back unchanged
+        for key in ("prior", "level_prior"):
+            if d[key] is None:
+                del d[key]  # added later: older statistics read back unchanged
         return d
+
+    def prior_of(self, side: int, level: str | None, by_level: bool) -> dict | None:
+        """The prior ({view: {landmark: [...]}}) of ``side`` (0 left, 1 right): with ``by_level``
+        the treated ``level``'s where the statistics have it, the pooled one for the rest."""
+        pooled = (self.prior or {}).get(SIDES[int(side)])
+        if not (by_level and self.level_prior and level is not None):
+            return pooled
+        mine = self.level_prior.get(level_name(level), {}).get(SIDES[int(side)], {})
+        views = set(pooled or {}) | set(mine)
+        return {v: {**(pooled or {}).get(v, {}), **mine.get(v, {})} for v in sorted(views)} or None
 
     @classmethod
     def from_dict(cls, d: dict) -> Stats:
@@ -153,14 +197,16 @@ class Stats:
             float(d["insert_mm"]),
             tuple(int(x) for x in d["phase_steps"]),
             d.get("prior"),
+            d.get("level_prior"),
         )
 
     def normalise_images(self, x: np.ndarray) -> np.ndarray:
         return ((x - self.image_mean) / self.image_std).astype(np.float32)
 
 
-def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256) -> Stats:
-    """Image statistics, per-phase step bounds and the landmark prior of the train episodes."""
+def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256, level_frames: int = 96) -> Stats:
+    """Image statistics, per-phase step bounds and the landmark prior of the train episodes (and
+    with ``[model] level_prior`` each level's, from ``level_frames`` frames of it)."""
     if not len(eps):
         raise InputError(
             "the train split has no episodes (build episodes and splits first, or change [splits])",
@@ -190,21 +236,27 @@ def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256) -
         step_rad,
         insert_mm,
         tuple(int(n) for n in longest),
-        landmark_prior(eps, cfg.model.views, cfg.model.shaft_mm, prior_frames, cfg.train.seed),
+        landmark_prior(eps, eps.ids, cfg.model.views, cfg.model.shaft_mm, prior_frames, cfg.train.seed),
+        level_priors(eps, cfg.model.views, cfg.model.shaft_mm, level_frames, cfg.train.seed)
+        if cfg.model.level_prior
+        else None,
     )
 
 
 SIDES = ("left", "right")  # the action's side flag: 0, 1
 
 
-def landmark_prior(eps: Episodes, views, shaft_mm: float, frames: int, seed: int) -> dict:
+LEVEL_PRIOR_MIN = 8  # sightings a level's prior needs of a landmark in a view (else the pooled one is used)
+
+
+def landmark_prior(eps: Episodes, ids, views, shaft_mm: float, frames: int, seed: int, least: int = 2) -> dict:
     """{side: {view: {"entry" | "target": [mean u, mean v, sd u, sd v]}}} (pixels, sd at least 1)
-    of the entry and target where they are visible, over ``frames`` seeded random frames of
-    ``eps`` (``Stats.prior``)."""
+    of the entry and target where they are visible (in at least ``least`` frames), over ``frames``
+    seeded random frames of the episodes ``ids`` of ``eps`` (``Stats.prior``)."""
     rng = np.random.default_rng([seed, 1])
     seen: dict = {}
-    for _ in range(frames):
-        ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
+    for _ in range(frames if len(ids) else 0):
+        ep = eps.open(ids[int(rng.integers(len(ids)))])
         side = SIDES[int(ep.actions[0, 10])]
         uv, vis = ep.landmarks(int(rng.integers(ep.steps)), shaft_mm)
         for v in views:
@@ -214,8 +266,23 @@ def landmark_prior(eps: Episodes, views, shaft_mm: float, frames: int, seed: int
                     seen.setdefault((side, v, k), []).append(uv[i, k])
     out: dict = {}
     for (side, v, k), pts in sorted(seen.items()):
-        if len(pts) >= 2:
+        if len(pts) >= least:
             a = np.asarray(pts, float)
             mean, sd = a.mean(0).tolist(), np.maximum(a.std(0), 1.0).tolist()
             out.setdefault(side, {}).setdefault(v, {})[LANDMARKS[k]] = [*mean, *sd]
+    return out
+
+
+def level_priors(eps: Episodes, views, shaft_mm: float, frames: int, seed: int) -> dict:
+    """{level: ``landmark_prior``} of each treated level's train episodes (``Stats.level_prior``),
+    a transitional vertebra counted as the level it is planned as; a landmark seen fewer than
+    ``LEVEL_PRIOR_MIN`` times at a level is left out (its pooled prior stands in)."""
+    by_level: dict[str, list] = {}
+    for i in eps.ids:
+        by_level.setdefault(level_name(eps.rows[i]["level"]), []).append(i)
+    out = {}
+    for lv in LEVELS:
+        prior = landmark_prior(eps, by_level.get(lv, []), views, shaft_mm, frames, seed, LEVEL_PRIOR_MIN)
+        if prior:
+            out[lv] = prior
     return out

@@ -9,7 +9,7 @@ from torch.nn import functional as F
 
 from xspine_data.dataset import LANDMARKS
 
-from .config import Config, K
+from .config import LEVELS, Config, K
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -30,7 +30,8 @@ class Detector(nn.Module):
     """A small U-Net shared by the views: four stride-2 levels down (w, 2w, 4w, 8w
     channels), back up to ``stride`` with skip connections, one heatmap per landmark.
     The view and the side condition it by FiLM (a per-channel scale and shift) at the
-    bottleneck and again before the heatmap head; a global-context vector (the
+    bottleneck and again before the heatmap head (with ``level_film`` the sum of a
+    (view, side) and a (view, level) embedding); a global-context vector (the
     bottleneck's mean) is added at the bottleneck so every cell knows the whole view."""
 
     def __init__(self, cfg: Config):
@@ -48,7 +49,13 @@ class Detector(nn.Module):
         self.film_high = nn.Embedding(len(cfg.views) * 2, 2 * out)
         self.heat = nn.Conv2d(out, K, 1)
         self.vis = nn.Linear(8 * w, K)
-        for emb in (self.film_low, self.film_high):  # start as the identity (scale 1, shift 0)
+        films = [self.film_low, self.film_high]
+        self.level_low = self.level_high = None
+        if cfg.level_film:  # (view, level) -> scale, shift, added to the (view, side) ones
+            self.level_low = nn.Embedding(len(cfg.views) * len(LEVELS), 2 * 8 * w)
+            self.level_high = nn.Embedding(len(cfg.views) * len(LEVELS), 2 * out)
+            films += [self.level_low, self.level_high]
+        for emb in films:  # start as the identity (scale 1, shift 0)
             nn.init.zeros_(emb.weight)
 
     @staticmethod
@@ -56,30 +63,49 @@ class Detector(nn.Module):
         scale, shift = emb.chunk(2, dim=-1)
         return x * (1 + scale[..., None, None]) + shift[..., None, None]
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (N, 1, H, W) normalised; cond (N,) long = view index x 2 + side.
+    def forward(
+        self, x: torch.Tensor, cond: torch.Tensor, level: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (N, 1, H, W) normalised; cond (N,) long = view index x 2 + side; level (N,) long = view
+        index x ``len(LEVELS)`` + the treated level's index (``level_film`` only, else ignored).
         Returns heatmap logits (N, K, H / stride, W / stride) and visibility logits (N, K)."""
-        heat, vis, _ = self.encode(x, cond)
+        heat, vis, _ = self.encode(x, cond, level)
         return heat, vis
 
-    def encode(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def encode(
+        self, x: torch.Tensor, cond: torch.Tensor, level: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``forward``'s heatmap and visibility logits, and the conditioned bottleneck features
         (N, 8 w, H / 16, W / 16) they come from (what ACT's image tokens are made of when a
         landmark run is its backbone, ``policies.act``)."""
+        low, high = self.film_low(cond), self.film_high(cond)
+        if self.level_low is not None:
+            if level is None:
+                raise ValueError("a level-conditioned detector (level_film) needs the treated level")
+            low, high = low + self.level_low(level), high + self.level_high(level)
         skips = []
         for level in self.down:
             x = level(x)
             skips.append(x)
         x = x + self.context(x.mean(dim=(2, 3)))[..., None, None]  # (N, 8w, H/16, W/16)
-        x = bottleneck = self._film(x, self.film_low(cond))
+        x = bottleneck = self._film(x, low)
         vis = self.vis(x.mean(dim=(2, 3)))
         for block, skip in ((self.up3, skips[2]), (self.up2, skips[1]), (self.up1, skips[0])):
             if block is None:
                 break
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = block(torch.cat([x, skip], dim=1))
-        x = self._film(x, self.film_high(cond))
+        x = self._film(x, high)
         return self.heat(x), vis, bottleneck
+
+
+def conditioning(view_index: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None):
+    """view_index (V,) of the detector's views, side (B,), level (B,) or None -> the ``Detector``'s
+    (B V,) (view, side) and (view, level) indices of a batch's images, flattened batch-major."""
+    cond = (view_index[None] * 2 + side[:, None]).reshape(-1)
+    if level is None:
+        return cond, None
+    return cond, (view_index[None] * len(LEVELS) + level[:, None]).reshape(-1)
 
 
 def soft_argmax(logits: torch.Tensor, stride: int) -> torch.Tensor:

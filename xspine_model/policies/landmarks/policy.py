@@ -10,9 +10,9 @@ from torch.nn import functional as F
 
 from xspine_data.geometry.triangulate import DegenerateViews, baseline_deg, triangulate
 
-from .config import ENTRY, SIDES, TARGET, Config, K, Stats
+from .config import ENTRY, TARGET, Config, K, Stats, level_index, level_name
 from .controller import Controller, Sighting
-from .detector import Detector, gaussian_targets, log_prior, soft_argmax
+from .detector import Detector, conditioning, gaussian_targets, log_prior, soft_argmax
 
 
 class LandmarkPolicy(nn.Module):
@@ -25,21 +25,25 @@ class LandmarkPolicy(nn.Module):
         self.loss_parts = ("px", "ce", "vis")
         self.detector = Detector(cfg)
         self.controller: Controller | None = None
-        self._prior: dict = {}  # side -> (V, K, h, w) log prior, built at the first detect
+        self._prior: dict = {}  # (side, level, shape) -> (V, K, h, w) log prior, built at the first detect
 
-    def heatmaps(self, images: torch.Tensor, side: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """images (B, V, H, W) normalised, side (B,) -> logits (B, V, K, h, w), visibility logits (B, V, K)."""
+    def heatmaps(
+        self, images: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """images (B, V, H, W) normalised, side (B,), level (B,) the treated level's index (``level_film``
+        only) -> logits (B, V, K, h, w), visibility logits (B, V, K)."""
         b, v, h, w = images.shape
         if v != len(self.views):
             raise ValueError(f"Expected {len(self.views)} views ({', '.join(self.views)}). Got {v} instead.")
-        cond = (torch.arange(v, device=images.device)[None] * 2 + side[:, None]).reshape(-1)
-        heat, vis = self.detector(images.reshape(b * v, 1, h, w), cond)
+        views = torch.arange(v, device=images.device)
+        cond, lcond = conditioning(views, side, level if self.cfg.level_film else None)
+        heat, vis = self.detector(images.reshape(b * v, 1, h, w), cond, lcond)
         return heat.unflatten(0, (b, v)), vis.unflatten(0, (b, v))
 
     def loss(self, batch: dict, train=None) -> tuple[torch.Tensor, dict]:
         """L1 of the soft-argmax pixels (in heatmap cells) + ce_weight x cross-entropy against
         Gaussian heatmaps, both on visible landmarks, + vis_weight x visibility BCE."""
-        heat, vis_logit = self.heatmaps(batch["images"], batch["side"])
+        heat, vis_logit = self.heatmaps(batch["images"], batch["side"], batch.get("level"))
         s = self.cfg.stride
         uv = soft_argmax(heat, s)  # (B, V, K, 2)
         visible = batch["visible"]
@@ -64,17 +68,20 @@ class LandmarkPolicy(nn.Module):
         return [{"params": list(self.parameters()), "lr": train.lr}]
 
     @torch.no_grad()
-    def detect(self, images: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
-        """images (V, H, W) -ln(I/I0) -> (V, K, 2) pixels and (V, K) visibility probabilities;
-        the entry's and target's heatmaps weighed by the level prior (``Config.prior_widen``)."""
+    def detect(self, images: np.ndarray, side: int, level: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """images (V, H, W) -ln(I/I0) of the treated ``level`` -> (V, K, 2) pixels and (V, K)
+        visibility probabilities; the entry's and target's heatmaps weighed by the level prior
+        (``Config.prior_widen``, ``level_prior``). A ``level_film`` detector needs the level."""
         self.eval()
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(images))[None].to(device)
-        heat, vis = self.heatmaps(x, torch.tensor([side], device=device))
+        lv = torch.tensor([level_index(level)], device=device) if self.cfg.level_film else None
+        heat, vis = self.heatmaps(x, torch.tensor([side], device=device), lv)
         heat = heat[0].double().cpu()
-        prior = (self.stats.prior or {}).get(SIDES[int(side)]) if self.cfg.prior_widen > 0 else None
+        by_level = self.cfg.level_prior and level is not None
+        prior = self.stats.prior_of(side, level, by_level) if self.cfg.prior_widen > 0 else None
         if prior:
-            key = (int(side), heat.shape)
+            key = (int(side), level_name(level) if by_level else None, heat.shape)
             if key not in self._prior:
                 self._prior[key] = log_prior(
                     prior, self.views, K, *heat.shape[-2:], self.cfg.stride, self.cfg.prior_widen
@@ -89,7 +96,7 @@ class LandmarkPolicy(nn.Module):
         entry and target come from the crops alone when there are two (``anatomy_from_crops``). A
         landmark not fixed by the views above ``vis_threshold`` is tried with those above a fifth
         of it (the plan is in every view; the reprojection check then decides)."""
-        uv, p = self.detect(obs.images, obs.side)
+        uv, p = self.detect(obs.images, obs.side, obs.level)
         crops = np.array([v.endswith("-crop") for v in obs.views])
         out = []
         for k in range(K):
