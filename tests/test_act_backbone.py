@@ -195,9 +195,9 @@ def test_a_view_ablated_act_reads_its_views_as_the_full_backbone_does(tiny_store
     act.initialise(m_full, full)
     act.initialise(m_part, part)
     x = torch.from_numpy(stats.normalise_images(eps.open(eps.ids[0]).images_at(2)))[None]
-    side = torch.tensor([1])
-    _, uv, vis, _ = m_full.backbone(x, side)
-    _, uv2, vis2, _ = m_part.backbone(x[:, [0, 1]], side)  # ap, lat
+    side, level = torch.tensor([1]), torch.tensor([procedure_index("L1")])
+    _, uv, vis, _ = m_full.backbone(x, side, level)
+    _, uv2, vis2, _ = m_part.backbone(x[:, [0, 1]], side, level)  # ap, lat
     torch.testing.assert_close(uv2, uv[:, [0, 1]])
     torch.testing.assert_close(vis2, vis[:, [0, 1]])
 

@@ -289,7 +289,7 @@ class _Oracle:
     def __init__(self, policy, state, bad_view: int = 0, bad_px: float = 0.0):
         self.policy, self.state, self.bad_view, self.bad_px = policy, state, bad_view, bad_px
 
-    def __call__(self, images, side):
+    def __call__(self, images, side, level=None):
         pose, tgt, P = self.state["pose"], self.state["tgt"], self.state["P"]
         tip = pose[:3, 3]
         pts = np.stack([tip, tip - self.policy.cfg.shaft_mm * pose[:3, 2], tgt.entry, tgt.target])
@@ -485,7 +485,8 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
 
     from xspine_model.policies import Observation
 
-    assert {f.name for f in fields(Observation)} == {"t", "images", "projections", "views", "side"}
+    # the images, the calibration, and what the procedure knows (the side and the treated level)
+    assert {f.name for f in fields(Observation)} == {"t", "images", "projections", "views", "side", "level"}
 
 
 def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):

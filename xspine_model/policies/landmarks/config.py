@@ -74,8 +74,8 @@ class Config:
         read out as before. One prior per side, since the AP views tell the pedicles apart. The
         widening was chosen on the val split (``docs/results.md``).
     level_prior : the prior of the treated level (``Stats.level_prior``: the train frames of that
-        level alone; the pooled one for a level with fewer than ``LEVEL_PRIOR_MIN`` of them) in
-        place of the prior pooled over levels. The pooled prior's mean is the levels' average,
+        level alone; a landmark seen in a view fewer than ``LEVEL_PRIOR_MIN`` times there keeps the
+        pooled one) in place of the prior pooled over levels. The pooled prior's mean is the levels' average,
         which at T12, the one level whose pedicles diverge, lies towards the midline of where the
         target is (``docs/results.md``).
     level_film : the treated level conditions the detector too: a FiLM scale and shift per
