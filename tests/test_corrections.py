@@ -176,6 +176,20 @@ def test_corrections_roll_out_with_the_policys_own_m_unless_told_another(checkpo
     assert make_params(store, tmp_path / "warm").m == 0.2
     with pytest.raises(CheckpointError, match="another model"):
         train(str(tiny_store), str(tmp_path / "other"), RunConfig("o", other_net, warm), progress=False)
+    # a DAgger start, copied as round 0, takes the run config's rollout settings and keeps its network
+    import torch
+    from safetensors.torch import load_file
+
+    from xspine_model.dagger.rounds import _adopt
+
+    _adopt(checkpoints / "act", tmp_path / "round-0", other_net)
+    adopted = tmp_path / "round-0" / "checkpoints" / "best.safetensors"
+    assert load(adopted)[0].cfg == start and load(best)[0].cfg == start  # other_net differs in the network only
+    _adopt(checkpoints / "act", tmp_path / "round-0b", other_m)
+    adopted = tmp_path / "round-0b" / "checkpoints" / "best.safetensors"
+    assert load(adopted)[0].cfg == other_m and make_params(store, tmp_path / "round-0b").m == 0.2
+    theirs, ours = load_file(str(best)), load_file(str(adopted))
+    assert theirs.keys() == ours.keys() and all(torch.equal(theirs[k], ours[k]) for k in theirs)
 
 
 def test_with_beta_one_the_expert_drives_and_its_labels_reach_the_plan(checkpoints, store_copy):

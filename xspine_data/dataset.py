@@ -54,6 +54,14 @@ class Episode:
         return np.asarray(self._group["actions"][...])
 
     @cached_property
+    def executed(self) -> np.ndarray:
+        """(T, 11) float64 the action taken from each frame: a correction episode's executed
+        actions (zero where it stopped), an expert episode's own."""
+        if "executed" in self._group:
+            return np.asarray(self._group["executed"][...])
+        return self.actions
+
+    @cached_property
     def poses(self) -> np.ndarray:
         """(T, 4, 4) float64 cannula -> world RAS+ mm."""
         return np.asarray(self._group["poses"][...])

@@ -285,6 +285,7 @@ def corrected_rollout(
     projections = np.stack([scene.cameras[v].P for v in seen])
     side = 0 if tgt.side == "left" else 1
     stops_itself = hasattr(policy, "done")
+    told = getattr(policy, "executed", None)  # as in ``rollout``
     pace = path_mm(start, tgt, ep) / (ep.steps - 1)
     length = float(np.linalg.norm(tgt.target - tgt.entry))
     noise, mix = np.random.default_rng([seed, 1]), np.random.default_rng([seed, 3])
@@ -316,6 +317,8 @@ def corrected_rollout(
             a = expert[0].copy()
         rec["executed"].append(a.copy())
         rec["expert_executed"].append(use_expert)
+        if told is not None:
+            told(a)
         inserting = inserting or a[7 + INSERTION] == 1.0
         pose = apply_action(pose, a)
         if not stops_itself and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:

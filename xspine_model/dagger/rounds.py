@@ -8,8 +8,9 @@ labelled with the expert's chunk), then trains on the expert episodes plus
 the corrections of every earlier round, starting from round k-1's weights
 (``round_epochs`` epochs; ``warm = False`` trains each round from scratch
 for the config's epochs). Every round is evaluated on the val split. The
-corrections' rollouts and the val evaluations ensemble with the run
-config's ``[model] ensemble_m`` (ACT), in every round, a given start too.
+corrections' rollouts and the val evaluations run with the run config's
+rollout settings (ACT's ``[model] ensemble_m`` and ``probe_mm``), in every
+round, a given start too: its copy as round 0 takes them.
 
     RUN/dagger.json       the settings (a resumed run must be given the same)
     RUN/round-K/          round K's run folder (``train``), its val eval (val.parquet)
@@ -35,6 +36,7 @@ from xspine_data.errors import ConfigError, XspineError
 from xspine_data.store.tables import table_schema, to_table
 
 from ..config import RunConfig
+from ..training import checkpoint
 
 ROUNDS_SCHEMA = table_schema(
     "dagger_rounds",
@@ -154,7 +156,7 @@ def dagger(
             )
         rcfg = round_config(cfg, settings, k, digests, previous)
         if k == 0 and settings.start:
-            _adopt(Path(settings.start), folder)
+            _adopt(Path(settings.start), folder, cfg.model)
         elif not (folder / "summary.json").exists():
             log(f"round {k}: training {rcfg.train.epochs} epochs" + (f" from round {k - 1}" if previous else ""))
             train(store_root, str(folder), rcfg, resume=True, progress=progress)
@@ -178,15 +180,21 @@ def dagger(
     return rows
 
 
-def _adopt(start: Path, folder: Path) -> None:
-    """Take a trained checkpoint (or run folder) as round 0."""
+def _adopt(start: Path, folder: Path, model_cfg) -> None:
+    """Take a trained checkpoint (or run folder) as round 0, with the run config's rollout-only
+    model settings (``checkpoint.replace_rollout_settings``); a start whose network differs from
+    the config's is refused by round 1's warm start."""
     path = start / "checkpoints" / "best.safetensors" if start.is_dir() else start
     if not path.is_file():
         raise ConfigError(f"Expected a checkpoint or run folder to start from. Got {start}.", option="start")
     best = folder / "checkpoints" / "best.safetensors"
     if not best.exists():
         best.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, best)
+        tmp = best.with_name("adopted.tmp")
+        shutil.copyfile(path, tmp)
+        if getattr(model_cfg, "ROLLOUT_ONLY", ()):
+            checkpoint.replace_rollout_settings(tmp, model_cfg)
+        tmp.replace(best)
         (folder / "summary.json").write_text(json.dumps({"adopted": str(path.resolve())}))
 
 

@@ -7,7 +7,8 @@ anatomy is cached, the cannula composited, the image quantised and
 clipped as stored), query the policy every ``query_every`` steps for a
 chunk, combine the chunks' predictions for this step
 (``policies.ensemble.TemporalEnsembler``), apply the first aggregated action
-(``motion.apply_action``). It stops after ``steps`` steps (eval's
+(``motion.apply_action``), and tell a policy that asks (an ``executed``
+method: ACT's motion check) the action executed. It stops after ``steps`` steps (eval's
 ``--max-steps``, 1.5 T by default: the expert needs T - 1), when a policy
 that stops itself says it is done (the landmark policy, at its estimated
 depth), or, for the others, once the insertion reaches the planned depth.
@@ -128,6 +129,7 @@ def rollout(
     m = policy_m(policy) if m is None else m
     side = 0 if (tgt.side if tgt is not None else side) == "left" else 1
     stops_itself = hasattr(policy, "done")
+    told = getattr(policy, "executed", None)  # a policy that wants to know what was executed (ACT's motion check)
     policy.reset()
     ens = TemporalEnsembler(policy.horizon, m)
     projections = np.stack([scene.cameras[v].P for v in views]) if scene is not None else None
@@ -150,6 +152,8 @@ def rollout(
                 updates += 1
             if lock_insertion:
                 a[0:6] = 0.0
+        if told is not None:
+            told(a)
         pose = apply_action(pose, a)
         poses.append(pose.copy())
         taken = t + 1

@@ -9,6 +9,8 @@ A policy kind is one module (or package: ``policies/landmarks/``) plus one line 
   table; ``parts`` has at least ``loss``), ``parameter_groups(train) -> [...]``
   (AdamW groups), ``reset()`` (a new rollout), ``chunk(obs) -> (horizon, 11)``
   actions in physical units, and the attributes ``views`` and ``horizon``;
+  optionally ``executed(action)``, which every rollout calls with each action (11,) it
+  executes (a robot knows what it commanded: ACT's motion check);
 - ``Stats``: its statistics (``to_dict`` / ``from_dict``), computed from the
   train episodes by ``train_stats(episodes, run_cfg)``; they travel with
   the checkpoint;

@@ -45,18 +45,38 @@ def save(path: str | Path, model, stats, digest: str, extra: dict | None = None)
     tmp.replace(path)
 
 
-def replace_stats(path: str | Path, stats) -> None:
-    """Rewrite a checkpoint with new ``stats`` (the kind's ``Stats``): the same tensors and
-    other metadata, written under a temporary name and renamed into place."""
+def _rewrite(path: str | Path, change) -> None:
+    """Rewrite a checkpoint's metadata by ``change(meta)`` (in place): the same tensors, written
+    under a temporary name and renamed into place."""
     from safetensors import safe_open
     from safetensors.torch import load_file, save_file
 
     with safe_open(str(path), framework="pt") as f:
         meta = dict(f.metadata() or {})
-    meta["stats"] = json.dumps(stats.to_dict())
+    change(meta)
     tmp = Path(str(path) + ".tmp")
     save_file(load_file(str(path)), str(tmp), metadata=meta)
     tmp.replace(path)
+
+
+def replace_stats(path: str | Path, stats) -> None:
+    """Rewrite a checkpoint with new ``stats`` (the kind's ``Stats``)."""
+    _rewrite(path, lambda meta: meta.update(stats=json.dumps(stats.to_dict())))
+
+
+def replace_rollout_settings(path: str | Path, model_cfg) -> None:
+    """Rewrite a checkpoint's rollout-only model settings (the kind's ``ROLLOUT_ONLY``, e.g. ACT's
+    ``ensemble_m`` and ``probe_mm``) with ``model_cfg``'s, the network's untouched: what a DAgger
+    run that starts from a trained checkpoint rolls it out with."""
+    skip = getattr(model_cfg, "ROLLOUT_ONLY", ())
+
+    def change(meta: dict) -> None:
+        d = json.loads(meta["model"])
+        if d.get("kind", model_cfg.kind) != model_cfg.kind:
+            raise CheckpointError(f"{path}: a {d.get('kind')!r} checkpoint; the config's model is {model_cfg.kind!r}.")
+        meta["model"] = json.dumps({**d, **{k: getattr(model_cfg, k) for k in skip}})
+
+    _rewrite(path, change)
 
 
 def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int | None = None):

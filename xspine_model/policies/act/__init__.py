@@ -124,4 +124,7 @@ def prepare(model: ACT, cfg, train_ds: ActDataset, val_ds: ActDataset | None, pr
         eps = Episodes(ds.store_root, split=ds.split, corrections=ds.corrections)
         root = cache.build(model.backbone, model.stats, eps, ids, progress)
         keys = {i: eps.rows[i]["key"] for i in ids}
-        ds.reader = cache.Reader(root, keys, ds.views, model.stats.backbone["sha256"], memory=cfg.model.geometry_memory)
+        ghosts = model.backbone.cfg.vis_threshold if cfg.model.motion_check else None
+        ds.reader = cache.Reader(
+            root, keys, ds.views, model.stats.backbone["sha256"], memory=cfg.model.geometry_memory, ghosts=ghosts
+        )

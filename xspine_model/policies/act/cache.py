@@ -38,8 +38,10 @@ from xspine_data.anatomy.levels import procedure_index
 from xspine_data.dataset import Episodes
 from xspine_data.errors import InputError
 
+from ..landmarks.config import TIP
 from .backbone import LandmarkBackbone, checkpoint_path
 from .memory import frame_estimates, running
+from .sightings import mask
 
 _FRAMES = 32  # frames a detector batch
 
@@ -114,14 +116,26 @@ def _fresh(path: Path, sha: str) -> bool:
 class Reader:
     """An episode's cached arrays for ACT's views, read on first use and kept (in each data-loader
     worker: it holds paths only until then, so it travels to spawned workers). ``memory``: also
-    the running entry and target (``memory.running``) through the episode's matrices."""
+    the running entry and target (``memory.running``) through the episode's matrices;
+    ``ghosts``: the motion check's visibility threshold (``sightings.mask``, ``[model]
+    motion_check``), whose ghost tips get visibility 0; None leaves the visibilities as cached."""
 
-    def __init__(self, root: Path, keys: dict[str, str], views: tuple[str, ...], sha: str, memory: bool):
+    def __init__(
+        self,
+        root: Path,
+        keys: dict[str, str],
+        views: tuple[str, ...],
+        sha: str,
+        memory: bool,
+        ghosts: float | None = None,
+    ):
         self.root, self.keys, self.views, self.sha, self.memory = root, keys, tuple(views), sha, memory
+        self.ghosts = ghosts
         self._open: dict[str, dict] = {}
 
-    def get(self, eid: str, projections: np.ndarray) -> dict:
-        """The arrays of episode ``eid`` whose ACT views have matrices ``projections`` (V, 3, 4)."""
+    def get(self, eid: str, projections: np.ndarray, executed: np.ndarray | None = None) -> dict:
+        """The arrays of episode ``eid`` whose ACT views have matrices ``projections`` (V, 3, 4);
+        ``executed`` (T, 11): the actions taken from its frames (for ``ghosts``)."""
         if eid not in self._open:
             path = self.root / f"{self.keys[eid]}.npz"
             try:
@@ -135,6 +149,11 @@ class Reader:
                     arrays["size"] = f["size"].astype(np.int64)
             except (OSError, ValueError, KeyError) as e:
                 raise InputError(f"episode {eid}: unreadable backbone cache ({e})", file=str(path)) from None
+            if self.ghosts is not None:
+                if executed is None:
+                    raise ValueError("Expected the episode's executed actions for the motion check. Got none.")
+                ghost = mask(arrays["uv"][:, :, TIP], arrays["vis"][:, :, TIP], executed, self.ghosts)
+                arrays["vis"][:, :, TIP][ghost] = 0.0
             if self.memory:
                 uv, vis = torch.from_numpy(arrays["uv"]), torch.from_numpy(arrays["vis"])
                 P = torch.from_numpy(np.asarray(projections, np.float64)).expand(len(uv), -1, -1, -1)

@@ -74,7 +74,23 @@ class Config:
         this policy's rollouts use (``xspine-model eval``, the DAgger corrections, real X-rays)
         unless told another (``--ensemble-m``): ACT's 0.01 by default, which gives a step's
         oldest predictions the most weight; a negative m gives the newest the most
-        (``pipelines/act-actions.toml`` takes -0.3, chosen on val, docs/results.md)."""
+        (``pipelines/act-actions.toml`` takes -0.3, chosen on val, docs/results.md).
+    motion_check : a view's tip detection that stays on one pixel while the executed commands drive
+        the cannula is a ghost (a false positive on a fixed structure), and it and later
+        detections near it count as unseen: their visibility is zeroed in ACT's inputs
+        (``policies.act.sightings``), in the rollout and, from each episode's executed actions, in
+        the cached training windows alike. Needs ``backbone`` and the cache (``geometry_memory``
+        or ``backbone_cache``: the check needs the episode's frames before the window's).
+    probe_mm : until the tip has been seen from both directions in this rollout (an AP and a LAT
+        view above the landmark run's ``vis_threshold``, ghosts aside), each query's chunk
+        advances along the cannula's own shaft by half the expert's navigation step instead of
+        the network's prediction, up to this far; then the network acts. A start points into the
+        patient (on the cohort's train episodes whose tip starts in no view, the shaft points
+        4-53 deg from the entry, and so does the expert's first move), and one direction does
+        not place the tip in 3-D: every val rollout the recipe failed to insert started with the
+        tip out of one direction's views or all of them. The landmark policy's ``probe_mm``; 0
+        turns it off. Needs ``backbone``
+        (the detector's visibility). A rollout setting: a DAgger start takes the run config's."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -100,9 +116,11 @@ class Config:
     geometry_shaft_ray: bool = False
     backbone_cache: bool = False
     geometry_actions: bool = False
+    motion_check: bool = False
     ensemble_m: float = ACT_M
-    #: settings of the rollout, not of the network: a warm start may change them
-    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m",)
+    probe_mm: float = 0.0
+    #: settings of the rollout, not of the network: a warm start (a DAgger start too) may change them
+    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m", "probe_mm")
 
     def __post_init__(self):
         if self.kind != "act":
@@ -126,6 +144,15 @@ class Config:
         if isinstance(m, bool) or not isinstance(m, (int, float)) or not math.isfinite(m) or abs(m) > 10:
             raise ConfigError(f"Expected model ensemble_m as a number in [-10, 10]. Got {m!r} instead.")
         object.__setattr__(self, "ensemble_m", float(m))
+        p = self.probe_mm
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) or p < 0:
+            raise ConfigError(f"Expected model probe_mm as a distance >= 0 (mm). Got {p!r} instead.")
+        object.__setattr__(self, "probe_mm", float(p))
+        if self.probe_mm > 0 and not self.backbone:
+            raise ConfigError(
+                "Expected model backbone (a landmark run, whose detector says whether a view sees the tip) "
+                f"with model probe_mm = {self.probe_mm:g}. Got none."
+            )
         if self.hidden % self.heads:
             raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
         if not 0.0 <= float(self.dropout) < 1.0:
@@ -143,6 +170,7 @@ class Config:
             "geometry_shaft_ray",
             "backbone_cache",
             "geometry_actions",
+            "motion_check",
         ):
             v = getattr(self, name)
             if not isinstance(v, bool):
@@ -160,6 +188,11 @@ class Config:
                 "geometry_memory = true (its training caches the frozen detector's outputs). Got "
                 f"geometry_tokens = {str(self.geometry_tokens).lower()}, "
                 f"freeze_backbone = {str(self.freeze_backbone).lower()}."
+            )
+        if self.motion_check and not (self.geometry_memory or self.backbone_cache):
+            raise ConfigError(
+                "Expected model geometry_memory or backbone_cache = true with model motion_check = true "
+                "(its training windows need the detector's outputs on the frames before theirs, from the cache)."
             )
         if self.backbone_cache and not self.freeze_backbone:
             raise ConfigError(

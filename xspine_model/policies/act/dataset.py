@@ -35,7 +35,7 @@ class ActDataset(ChunkDataset):
             return super().item(eid, t)
         ep = self.open(eid)
         acts, mask = ep.window(t, self.chunk)
-        cached = self.reader.get(eid, ep.projections[self.view_index])
+        cached = self.reader.get(eid, ep.projections[self.view_index], ep.executed)
         out = {
             "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
             "actions": torch.from_numpy(self.stats.normalise_actions(acts)),

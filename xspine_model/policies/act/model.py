@@ -10,15 +10,18 @@ import torch
 from torch import nn
 
 from xspine_data.anatomy.levels import procedure_index
+from xspine_data.motion import NAVIGATION
 
 from ...datasets.windows import Stats
 from ..landmarks import K
+from ..landmarks.config import TIP
 from .backbone import LandmarkBackbone
 from .config import Config
 from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES
 from .geometry import features as geometry_features
 from .memory import Memory, frame_estimates
 from .resnet import ResNet18
+from .sightings import GHOST_STEPS, GhostCheck, navigating, tip_move
 from .tokens import CAMERA_FEATURES, camera_features
 
 
@@ -114,7 +117,9 @@ class ACT(nn.Module):
         self.vae = _encoder(cfg, cfg.vae_layers)
         self.vae_out = nn.Linear(d, 2 * cfg.latent)
         self.register_buffer("vae_pos", sine_1d(cfg.chunk + 2, d), persistent=False)
-        self.memory = Memory()  # a rollout's running entry and target (``geometry_memory``)
+        self.ap_views = [i for i, v in enumerate(cfg.views) if v.startswith("ap")]  # the tip's two directions
+        self.lat_views = [i for i, v in enumerate(cfg.views) if v.startswith("lat")]
+        self.reset()  # a rollout's state: the running entry and target, the probe
 
     def encode_latent(
         self, actions: torch.Tensor, mask: torch.Tensor, side: torch.Tensor
@@ -274,8 +279,54 @@ class ACT(nn.Module):
 
     def reset(self) -> None:
         """A new rollout: ACT keeps no state between queries (the rollout's ensembler does), except
-        with ``geometry_memory`` its running entry and target, cleared here."""
+        with ``geometry_memory`` its running entry and target, with ``motion_check`` the tip's
+        ghosts, and with ``probe_mm`` whether the tip has been seen and how far it probed."""
         self.memory = Memory()
+        self.ghosts = GhostCheck(self.backbone.cfg.vis_threshold) if self.cfg.motion_check else None
+        self.since = [np.zeros(3), True]  # the commanded tip move since the last query, all navigation
+        self.tip_seen, self.in_view, self.probed = False, 0, 0.0  # the probe's
+
+    def executed(self, action: np.ndarray) -> None:
+        """The rollout's word on the action it executed (after the ensembler; the expert's in a
+        DAgger round that mixes it in): what the motion check compares the tip's motion with."""
+        self.since[0] = self.since[0] + tip_move(action)
+        self.since[1] = self.since[1] and navigating(action)
+
+    def sightings(self, uv: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
+        """This frame's tip read-out uv (V, K, 2), vis (V, K) -> vis with ghost tips at 0
+        (``motion_check``; unchanged without it)."""
+        if self.ghosts is None:
+            return vis
+        move, nav = self.since
+        self.since = [np.zeros(3), True]
+        ghost = self.ghosts.add(uv[:, TIP].double().numpy(), vis[:, TIP].double().numpy(), move, nav)
+        vis = vis.clone()
+        vis[torch.from_numpy(ghost), TIP] = 0.0
+        return vis
+
+    def probe(self, vis: torch.Tensor, side: int) -> np.ndarray | None:
+        """``probe_mm``: this query's chunk (H, 11) in physical units while the tip is unseen from
+        one direction or both, from the visibilities ``vis`` (V, K) of this frame (ghosts zeroed):
+        every step half the expert's navigation step along the shaft (the action's z); None when
+        an AP and a LAT view see the tip (a view ablation's one direction), from the first
+        ``GHOST_STEPS`` frames in a row in which they did (a ghost can pass for a sighting until
+        the motion check has had a window to catch it) on, and once the probe has gone
+        ``probe_mm``."""
+        if self.cfg.probe_mm <= 0 or self.tip_seen:
+            return None
+        seen = (vis[:, TIP] > self.backbone.cfg.vis_threshold).numpy()
+        if all(seen[d].any() for d in (self.ap_views, self.lat_views) if d):  # each direction ACT has
+            self.in_view += 1
+            self.tip_seen = self.in_view >= GHOST_STEPS
+            return None
+        self.in_view = 0
+        if self.probed >= self.cfg.probe_mm:
+            return None
+        step = min(0.5 * float(self.backbone.stats.step_mm), self.cfg.probe_mm - self.probed)
+        self.probed += step
+        out = np.zeros((self.horizon, self.cfg.action_dim))
+        out[:, 2], out[:, 7 + NAVIGATION], out[:, 10] = step, 1.0, side
+        return out
 
     @torch.no_grad()
     def chunk(self, obs) -> np.ndarray:
@@ -290,10 +341,14 @@ class ACT(nn.Module):
         side = torch.tensor([obs.side], device=device)
         level = None if obs.level is None else torch.tensor([procedure_index(obs.level)], device=device)
         encoded = self.encode(x.to(device), side, level)
+        if self.cfg.motion_check:
+            encoded["vis"] = self.sightings(encoded["uv"][0].cpu(), encoded["vis"][0].cpu())[None].to(device)
         held = None
         if self.cfg.geometry_memory:  # this frame's entry and target folded into the rollout's averages
             points, w = frame_estimates(encoded["uv"], encoded["vis"], proj)
             held = self.memory.add(points[0].cpu(), w[0].cpu())[None].to(device)
+        if self.cfg.probe_mm > 0 and (probing := self.probe(encoded["vis"][0].cpu(), obs.side)) is not None:
+            return probing
         pred, _, _ = self(None, side, cameras=cams, projections=proj, memory=held, encoded=encoded)
         return self.stats.denormalise_actions(pred[0].cpu().numpy())
 
