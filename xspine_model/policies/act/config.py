@@ -81,16 +81,16 @@ class Config:
         (``policies.act.sightings``), in the rollout and, from each episode's executed actions, in
         the cached training windows alike. Needs ``backbone`` and the cache (``geometry_memory``
         or ``backbone_cache``: the check needs the episode's frames before the window's).
-    probe_mm : until the tip has been seen from both directions in this rollout (an AP and a LAT
-        view above the landmark run's ``vis_threshold``, ghosts aside), each query's chunk
-        advances along the cannula's own shaft by half the expert's navigation step instead of
-        the network's prediction, up to this far; then the network acts. A start points into the
-        patient (on the cohort's train episodes whose tip starts in no view, the shaft points
-        4-53 deg from the entry, and so does the expert's first move), and one direction does
-        not place the tip in 3-D: every val rollout the recipe failed to insert started with the
-        tip out of one direction's views or all of them. The landmark policy's ``probe_mm``; 0
-        turns it off. Needs ``backbone``
-        (the detector's visibility). A rollout setting: a DAgger start takes the run config's."""
+    probe_mm : while an AP or a LAT view fails to see the tip (the detector's visibility at most
+        the landmark run's ``vis_threshold``, ghosts aside), until both have seen it for 8 frames
+        in a row, each query's chunk advances along the cannula's own shaft by half the expert's
+        largest navigation step instead of the network's prediction, up to this far in a
+        rollout. A start points into the patient (on the cohort's train episodes whose tip
+        starts in no view, the shaft points 4-53 deg from the entry, and so does the expert's
+        first move), and one direction does not place the tip in 3-D: every val rollout that
+        the recipe before this option left uninserted started with the tip out of one
+        direction's views or all of them. The landmark policy's ``probe_mm``; 0 turns it off.
+        Needs ``backbone``. A rollout setting: a DAgger start takes the run config's."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES

@@ -305,13 +305,12 @@ class ACT(nn.Module):
         return vis
 
     def probe(self, vis: torch.Tensor, side: int) -> np.ndarray | None:
-        """``probe_mm``: this query's chunk (H, 11) in physical units while the tip is unseen from
-        one direction or both, from the visibilities ``vis`` (V, K) of this frame (ghosts zeroed):
-        every step half the expert's navigation step along the shaft (the action's z); None when
-        an AP and a LAT view see the tip (a view ablation's one direction), from the first
-        ``GHOST_STEPS`` frames in a row in which they did (a ghost can pass for a sighting until
-        the motion check has had a window to catch it) on, and once the probe has gone
-        ``probe_mm``."""
+        """``probe_mm``: this query's chunk (H, 11) in physical units, or None for the network's.
+        It probes (every step half the expert's largest navigation step, along the shaft: the
+        action's z) while an AP or a LAT view lacks the tip in this frame's visibilities ``vis``
+        (V, K) (ghosts zeroed), until both directions (a view ablation's one) have seen it for
+        ``GHOST_STEPS`` frames in a row (a ghost passes for a sighting until the motion check has
+        had a window to catch it), and for at most ``probe_mm`` in a rollout."""
         if self.cfg.probe_mm <= 0 or self.tip_seen:
             return None
         seen = (vis[:, TIP] > self.backbone.cfg.vis_threshold).numpy()
