@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file
 from scipy.spatial.transform import Rotation
 
 from xspine_data.anatomy.levels import procedure_index
@@ -240,8 +241,15 @@ def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts
     from xspine_model.policies.act import cache
 
     options = dict(geometry_queries=True, geometry_directions=True, geometry_memory=True, geometry_actions=True)
-    _, run, runner, _ = _train_on_a_copy(tiny_store, landmark_run, tmp_path, **options)
+    _, run, runner, args = _train_on_a_copy(tiny_store, landmark_run, tmp_path, **options)
     policy, stats, _ = checkpoint.load(run / "checkpoints" / "best.safetensors")
+    # a second run on the cache the first one built trains to the same weights, bit for bit
+    again = tmp_path / "again"
+    r = runner.invoke(app, [*args[:3], "--out", str(again), *args[5:]])
+    assert r.exit_code == 0, r.output
+    first, second = (load_file(p / "checkpoints" / "last.safetensors") for p in (run, again))
+    assert first.keys() == second.keys()
+    assert all(torch.equal(first[k], second[k]) for k in first)
     root = cache.folder(stats.backbone)
     eps = Episodes(tiny_store, split="train")
     assert {f"{eps.rows[i]['key']}.npz" for i in eps.ids} <= {p.name for p in root.iterdir()}

@@ -43,7 +43,10 @@ from .backbone import LandmarkBackbone, checkpoint_path
 from .memory import frame_estimates, running
 from .sightings import mask
 
-_FRAMES = 32  # frames a detector batch
+# Frames a detector batch (4 views each). On 2 cores the v7 cohort's 80-frame episodes took 0.8 s
+# each in batches of 8 against 1.4 s in batches of 32, whose activations outgrow the CPU's caches;
+# batches of 4, 8 and 32 gave the same arrays bit for bit there (1 and 2 did not).
+_FRAMES = 8
 
 
 def folder(info: dict) -> Path:
@@ -52,8 +55,11 @@ def folder(info: dict) -> Path:
 
 
 def _detector(backbone: LandmarkBackbone, info: dict) -> LandmarkBackbone:
-    """The same detector on all of its run's views (ACT's own may be fewer)."""
-    full = LandmarkBackbone(info, tuple(info["model"]["views"]), frozen=True)
+    """The same detector on all of its run's views (ACT's own may be fewer). Built without a draw
+    from torch's global generator (its fresh layers' initialisation, overwritten at once): a run
+    that builds its cache then trains exactly as a run that found it built."""
+    with torch.random.fork_rng(devices=[]):
+        full = LandmarkBackbone(info, tuple(info["model"]["views"]), frozen=True)
     full.detector.load_state_dict(backbone.detector.state_dict())
     return full.eval()
 
