@@ -19,10 +19,9 @@ renamed), so a killed build leaves no half file and resumes where it stopped. Wi
 these arrays and never the images, and a step runs without the detector: on 2 cores, 16 windows
 of act-memory.toml's model took 0.27 s a step from the cache against 0.33 s from the images, whose
 reads (about 15 ms a window) came on top. Building it costs the detector once per stored frame:
-on the v7 cohort's 684 train episodes (54,720 frames of 4 views) and the ~120 the val windows
-draw, about 55 min on a VM whose CPU time was 40-56 % stolen; at the detector's rate measured
-when the CPU was free (0.23 s for 64 view images, 1.2 s an episode) it would be about 17 min.
-Any later ACT run on the same backbone and store reuses it.
+on the v7 cohort's 684 train episodes (54,720 frames of 4 views) and the 99 the val windows
+draw, 13 min on 2 cores (1.0 s an episode, its read and write included; 2026-12-24). Any later
+ACT run on the same backbone and store reuses it.
 """
 
 from __future__ import annotations
@@ -45,7 +44,7 @@ from .sightings import mask
 
 # Frames a detector batch (4 views each). On 2 cores the v7 cohort's 80-frame episodes took 0.8 s
 # each in batches of 8 against 1.4 s in batches of 32, whose activations outgrow the CPU's caches;
-# batches of 4, 8 and 32 gave the same arrays bit for bit there (1 and 2 did not).
+# batches of 4, 8 and 32 gave the same arrays bit for bit there (benchmarks/bench_cache.py).
 _FRAMES = 8
 
 
@@ -65,12 +64,14 @@ def _detector(backbone: LandmarkBackbone, info: dict) -> LandmarkBackbone:
 
 
 @torch.no_grad()
-def encode(detector: LandmarkBackbone, images: np.ndarray, side: int, stats, level: str | None = None) -> dict:
+def encode(
+    detector: LandmarkBackbone, images: np.ndarray, side: int, stats, level: str | None = None, frames: int = _FRAMES
+) -> dict:
     """images (T, V, H, W) of the detector's views, -ln(I/I0), of the treated ``level`` -> the cache's
-    arrays of one episode."""
+    arrays of one episode, run ``frames`` frames a batch (``benchmarks/bench_cache.py``)."""
     out = {"features": [], "uv": [], "vis": [], "spread": []}
-    for s in range(0, len(images), _FRAMES):
-        x = torch.from_numpy(stats.normalise_images(images[s : s + _FRAMES]))
+    for s in range(0, len(images), frames):
+        x = torch.from_numpy(stats.normalise_images(images[s : s + frames]))
         lv = None if level is None else torch.full((len(x),), procedure_index(level), dtype=torch.long)
         raw, uv, vis, spr = detector(x, torch.full((len(x),), side, dtype=torch.long), lv)
         pooled = torch.nn.functional.avg_pool2d(raw.flatten(0, 1), 2).unflatten(0, raw.shape[:2])
