@@ -42,9 +42,9 @@ from .backbone import LandmarkBackbone, checkpoint_path
 from .memory import frame_estimates, running
 from .sightings import mask
 
-# Frames a detector batch (4 views each). On 2 cores the v7 cohort's 80-frame episodes took 0.8 s
-# each in batches of 8 against 1.4 s in batches of 32, whose activations outgrow the CPU's caches;
-# batches of 4, 8 and 32 gave the same arrays bit for bit there (benchmarks/bench_cache.py).
+# Frames a detector batch (4 views each). On 2 cores the v7 cohort's 80-frame episodes took 0.74 s
+# each in batches of 8 against 1.27 s in batches of 32, whose activations outgrow the CPU's caches;
+# batches of 4, 8, 16 and 32 gave the same arrays bit for bit there (benchmarks/bench_cache.py).
 _FRAMES = 8
 
 
