@@ -146,6 +146,10 @@ def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
         ("[model]\nensemble_m = true\n", "ensemble_m"),
         ("[model]\nensemble_m = nan\n", "ensemble_m"),
         ("[model]\nensemble_m = -40.0\n", "ensemble_m"),
+        ("[model]\nstop_steps = -1\n", "stop_steps"),
+        ("[model]\nstop_steps = 1.5\n", "stop_steps"),
+        ("[model]\nstop_mm = nan\n", "stop_mm"),
+        ("[model]\nstop_deg = -0.1\n", "stop_deg"),
     ):
         p = tmp_path / "c.toml"
         p.write_text(text)
@@ -153,6 +157,38 @@ def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
             load_config(p)
     assert RunConfig().model == ModelConfig()
     assert ModelConfig().ensemble_m == 0.01  # ACT's, for every config that names none (runs trained before it)
+
+
+def test_act_stops_itself_on_its_own_executed_stops_only():
+    """ACT's stop (``done``) counts the executed actions that stand still in the insertion phase:
+    ``stop_steps`` in a row end it; a moving, turning or navigating one resets the count; 0 never stops."""
+
+    def action(phase, dd=0.0, dp=(0.0, 0.0, 0.0), dw=(0.0, 0.0, 0.0)):
+        a = np.zeros(11)
+        a[0:3], a[3:6], a[6], a[7 + phase] = dp, dw, dd, 1.0
+        return a
+
+    nav, insert = 0, 2
+    m = ACT(dataclasses.replace(TINY.model, stop_mm=0.1, stop_deg=0.2, stop_steps=2))
+    m.reset()
+    for a, done in (
+        (action(insert, dd=0.5), False),
+        (action(insert, dd=0.05), False),  # one standing action: not yet
+        (action(insert, dp=(0.0, 0.0, 0.3)), False),  # moves 0.3 mm: the count starts again
+        (action(insert, dw=(np.radians(0.3), 0.0, 0.0)), False),  # turns 0.3 deg
+        (action(nav), False),  # standing, but not inserting
+        (action(insert, dp=(0.06, 0.0, 0.0), dd=0.06), False),  # the tip moves 0.085 mm: standing
+        (action(insert, dw=(0.0, np.radians(0.15), 0.0)), True),  # two in a row
+    ):
+        m.executed(a)
+        assert m.done == done
+    m.reset()
+    assert not m.done
+    never = ACT(dataclasses.replace(TINY.model, stop_steps=0))
+    never.reset()
+    for _ in range(5):
+        never.executed(action(insert))
+    assert not never.done
 
 
 def test_training_overfits_one_episode(tiny_store, tmp_path):

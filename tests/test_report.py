@@ -75,6 +75,12 @@ def test_summary_and_levels_match_hand_counts(tmp_path):
     assert s.loc["a", "not inserted %"] == pytest.approx(25.0) and s.loc["b", "% C"] == pytest.approx(100.0)
     assert s.loc["a", "complete %"] == pytest.approx(50.0)  # A (complete), A (8 mm short), B (complete), E
     assert s.loc["a", "target mm"] == pytest.approx(3.0) and s.loc["b", "complete %"] == 0.0  # inserted only
+    over = df.copy()  # the first rollout 7 mm past the target, after running to its 10-step budget
+    over.loc[0, "depth_error_mm"], over["max_steps"] = 7.0, [10, 40, 40, 40, 40, 40]
+    over.loc[0, "post_insertion_updates"] = 4
+    o = summary(over)
+    assert o.loc["a", "overshoot %"] == pytest.approx(25.0) and o.loc["b", "overshoot %"] == 0.0
+    assert o.loc["a", "to budget %"] == pytest.approx(25.0) and o.loc["a", "post-insertion updates"] == 1.0
     old = df.drop(columns=["complete", "target_mm", "depth_error_mm"])  # a table from before complete existed
     assert summary(old)["complete %"].isna().all() and summary(old).loc["a", "acceptable %"] == pytest.approx(75.0)
     lv = grades_by_level(df[df["eval"] == "a"])

@@ -120,6 +120,45 @@ def test_expert_rollouts_grade_a_and_noisy_experts_get_worse(tiny_store):
     assert all(r["grade"] == "A" and r["init"] == "center" for r in centre)
 
 
+def test_a_policy_that_never_stops_runs_to_the_budget_and_is_graded_past_the_target(tiny_store, monkeypatch):
+    """Nothing but the policy and the budget ends a rollout: a policy that replays the expert and
+    then keeps inserting at the expert's last pace (never done) runs every step of the budget,
+    and is graded where it ends, as far past the target as its extra moves carried it."""
+    import xspine_model.evaluation.evaluate as ev
+    from xspine_data.motion import INSERTION
+    from xspine_model.evaluation.rollout import ExpertPolicy
+
+    class Overrun(ExpertPolicy):
+        name = "overrun"
+        done = False  # a learned policy that never says it is done
+        gos: list = []  # each rollout's repeated move
+
+        def script(self, *a):
+            super().script(*a)
+            self.gos.append(self.actions[-2])
+
+        def chunk(self, obs):
+            out = super().chunk(obs)
+            go = self.actions[-2]  # the expert's last move, an insertion along the shaft
+            assert go[7 + INSERTION] == 1.0 and go[6] > 0
+            out[max(0, len(self.actions) - 1 - obs.t) :] = go  # its stop replaced by more of the same
+            return out
+
+    budget = 160
+    expert = ev.evaluate(str(tiny_store), "expert", split="all", max_steps=budget, limit=3)
+    stub = Overrun()
+    monkeypatch.setattr(ev, "make_policy", lambda spec, run: stub)
+    rows = ev.evaluate(str(tiny_store), None, split="all", max_steps=budget, limit=3)
+    assert len(rows) == len(expert) == len(stub.gos) == 3
+    for r, e, go in zip(rows, expert, stub.gos):
+        assert e["steps"] < budget and e["complete"]  # the expert's script ends it at the target
+        extra = budget - e["steps"]
+        assert r["steps"] == budget and r["reached_depth"] and r["post_insertion_updates"] == 0
+        # the extra moves (the last move's shaft translation dp_z + dd, on the axis) are the overshoot
+        assert abs(r["depth_error_mm"] - e["depth_error_mm"] - extra * (go[2] + go[6])) < 0.5
+        assert r["depth_error_mm"] > 5.0 and not r["complete"]
+
+
 def test_eval_cli_writes_the_table_for_expert_and_act(tiny_store, tmp_path):
     import pandas as pd
     from typer.testing import CliRunner

@@ -52,7 +52,7 @@ from xspine_data.store.tables import CAT, table_schema
 from ..policies.ensemble import ACT_M
 
 NAME = "corrections"
-VERSION = "1"
+VERSION = "2"  # 2: ends as every rollout does, by the policy or the budget (no stop at the planned depth)
 
 _EPISODE_COLUMNS = [
     f
@@ -69,7 +69,7 @@ SCHEMAS = {
             ("policy_digest", pa.string(), "sha256 of the checkpoint file that was rolled out"),
             ("beta", pa.float64(), "probability that a step executed the expert's action"),
             ("expert_fraction", pa.float64(), "share of the steps that executed the expert's action"),
-            ("stopped", CAT, "why the rollout ended: policy (it stopped itself) | depth (planned depth) | budget"),
+            ("stopped", CAT, "why the rollout ended: policy (it said it was done) | budget"),
             ("stale", pa.bool_(), "kept from an earlier build because this one failed for its subject"),
         ],
         "one row per correction rollout (stage corrections, xspine-model corrections)",
@@ -271,10 +271,11 @@ def corrected_rollout(
     """The policy from ``start`` (the expert's action instead with probability ``p.beta``), for at
     most ``steps`` steps on the treated level ``ep_level``, recording at every visited pose all of
     ``ep.views`` (as episodes store them) and the expert's corrective chunk. The policy sees its
-    own views only (``rollout``'s observation); it ends when the policy stops itself, at the
-    planned depth, or at the budget."""
+    own views only (``rollout``'s observation); as every rollout, it ends when the policy says it
+    is done or at the budget, never at the planned depth: past the target the expert's
+    correction takes the tip back to it and stops, which is how a policy learns to stop."""
     from xspine_data.episode_scene import corrective_actions, path_mm
-    from xspine_data.motion import INSERTION, apply_action
+    from xspine_data.motion import apply_action
     from xspine_data.sim.quantise import dequantise, quantise
 
     from ..policies import Observation
@@ -284,16 +285,14 @@ def corrected_rollout(
     sel = [views.index(v) for v in seen]
     projections = np.stack([scene.cameras[v].P for v in seen])
     side = 0 if tgt.side == "left" else 1
-    stops_itself = hasattr(policy, "done")
     told = getattr(policy, "executed", None)  # as in ``rollout``
     pace = path_mm(start, tgt, ep) / (ep.steps - 1)
-    length = float(np.linalg.norm(tgt.target - tgt.entry))
     noise, mix = np.random.default_rng([seed, 1]), np.random.default_rng([seed, 3])
     policy.reset()
     ens = TemporalEnsembler(policy.horizon, p.m)
     pose = start.copy()
     rec: dict[str, list] = {k: [] for k in ("images", "poses", "chunks", "chunk_steps", "executed", "expert_executed")}
-    stopped, inserting = "budget", False
+    stopped = "budget"
     for t in range(steps):
         frames = scene.render(pose, noise)
         images = np.stack([quantise(frames[v]) for v in views])
@@ -306,7 +305,7 @@ def corrected_rollout(
         rec["chunk_steps"].append(min(len(expert), p.horizon))
         if t % p.query_every == 0:
             ens.add(policy.chunk(Observation(t, dequantise(images[sel]), projections, seen, side, ep_level)))
-        if stops_itself and policy.done:
+        if getattr(policy, "done", False):
             stopped = "policy"
             rec["executed"].append(np.zeros(expert.shape[1]))
             rec["expert_executed"].append(False)
@@ -319,11 +318,7 @@ def corrected_rollout(
         rec["expert_executed"].append(use_expert)
         if told is not None:
             told(a)
-        inserting = inserting or a[7 + INSERTION] == 1.0
         pose = apply_action(pose, a)
-        if not stops_itself and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
-            stopped = "depth"
-            break
     return {
         "images": np.stack(rec["images"]),
         "poses": np.stack(rec["poses"]),

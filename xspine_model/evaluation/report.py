@@ -24,6 +24,8 @@ import pandas as pd
 
 from xspine_data.anatomy.levels import SPINE_LEVELS
 
+from .grading import COMPLETE_MM
+
 GRADES = list("ABCDE")
 
 
@@ -48,10 +50,17 @@ def load(paths: list[str]) -> pd.DataFrame:
 def summary(df: pd.DataFrame) -> pd.DataFrame:
     """The study's ablation table: per evaluation, n, acceptable %, complete % (acceptable and at the
     planned depth; NaN for tables written before it was graded), grade %, entry and angle (mean, sd;
-    inserted only), the tip's distance from the planned target (inserted only)."""
+    inserted only), the tip's distance from the planned target (inserted only), overshoot % (an
+    inserted tip more than ``COMPLETE_MM`` past the planned depth), the rollouts that ran to their
+    step budget (the policy never said it was done) and the mean post-insertion pose updates."""
     df = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
-    if "target_mm" not in df:
-        df = df.assign(target_mm=float("nan"))
+    for c in ("target_mm", "depth_error_mm", "steps", "max_steps", "post_insertion_updates"):
+        if c not in df:
+            df = df.assign(**{c: float("nan")})
+    df = df.assign(
+        overshoot=(df.inserted & (df.depth_error_mm > COMPLETE_MM)).astype(float).where(df.depth_error_mm.notna()),
+        budget=(df.steps >= df.max_steps).astype(float).where(df.max_steps.notna()),
+    )
     g = df.groupby("eval", sort=False)
     grades = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
     ins = df[df.inserted].groupby("eval", sort=False)
@@ -66,6 +75,9 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
             "angle sd": ins.angle_deg.std(),
             "target mm": ins.target_mm.mean(),
             "not inserted %": (1 - g.inserted.mean()) * 100,
+            "overshoot %": g.overshoot.mean() * 100,
+            "to budget %": g.budget.mean() * 100,
+            "post-insertion updates": g.post_insertion_updates.mean(),
         }
     )
     return out.join(grades.add_prefix("% ")).reindex(pd.unique(df["eval"]))  # the tables in the order given

@@ -7,11 +7,15 @@ anatomy is cached, the cannula composited, the image quantised and
 clipped as stored), query the policy every ``query_every`` steps for a
 chunk, combine the chunks' predictions for this step
 (``policies.ensemble.TemporalEnsembler``), apply the first aggregated action
-(``motion.apply_action``), and tell a policy that asks (an ``executed``
-method: ACT's motion check) the action executed. It stops after ``steps`` steps (eval's
-``--max-steps``, 1.5 T by default: the expert needs T - 1), when a policy
-that stops itself says it is done (the landmark policy, at its estimated
-depth), or, for the others, once the insertion reaches the planned depth.
+(``motion.apply_action``), and tell the policy the action it executed
+(``executed``, every policy has it: a robot knows what it commanded). It
+stops after ``steps`` steps (eval's ``--max-steps``, 1.5 T by default: the
+expert needs T - 1) or when the policy says it is done (``done``): the
+landmark policy at its estimated depth, ACT when its own commands have
+stood still (``[model] stop_mm``, ``stop_steps``), the reference policies
+when their script is played out. Nothing else ends a rollout: the plan and
+the true pose only grade it, so a policy that never stops runs to the
+budget and is graded where it ends (past the target, if it kept going).
 Options: lock translation and rotation once insertion starts (the study's
 proposed safeguard); pose updates after insertion started are counted
 either way.
@@ -59,7 +63,15 @@ class ExpertPolicy:
         self.actions = expert_actions(start, tgt, ep)
 
     def reset(self) -> None:
-        pass
+        self.moves = 0
+
+    def executed(self, action: np.ndarray) -> None:
+        self.moves += 1
+
+    @property
+    def done(self) -> bool:
+        """The script played out: every move before its final stop executed."""
+        return self.actions is not None and self.moves >= len(self.actions) - 1
 
     def chunk(self, obs: Observation) -> np.ndarray:
         t = obs.t
@@ -99,7 +111,7 @@ class RolloutResult:
     poses: np.ndarray
     steps: int
     post_insertion_updates: int
-    reached_depth: bool
+    reached_depth: bool  # the tip reached the planned depth at some step (measured, never a stop)
     phase: str = PHASES[0]  # the furthest phase the executed actions reached
 
 
@@ -120,16 +132,15 @@ def rollout(
 ) -> RolloutResult:
     """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
     ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered).
-    ``tgt`` ends the rollout at the planned depth for policies that do not stop themselves
-    and measures the depth reached; it never reaches the policy. Without a plan (``tgt``
-    None, real X-rays with no registered CT) ``side`` names the side and only the policy
-    or the step budget ends the rollout. ``level``: the treated vertebra, which the policy is
-    told as it is told the side (``Observation.level``). ``m``: the ensembler's weight (``policies.ensemble``);
-    None takes the policy's own (``ensemble_m``: ACT's ``[model] ensemble_m``), else ACT's 0.01."""
+    ``tgt`` (the plan) only measures whether the insertion reached the planned depth: it never
+    reaches the policy and never ends the rollout. Without a plan (``tgt`` None, real X-rays
+    with no registered CT) ``side`` names the side. ``level``: the treated vertebra, which the
+    policy is told as it is told the side (``Observation.level``). ``m``: the ensembler's weight
+    (``policies.ensemble``); None takes the policy's own (``ensemble_m``: ACT's ``[model]
+    ensemble_m``), else ACT's 0.01."""
     m = policy_m(policy) if m is None else m
     side = 0 if (tgt.side if tgt is not None else side) == "left" else 1
-    stops_itself = hasattr(policy, "done")
-    told = getattr(policy, "executed", None)  # a policy that wants to know what was executed (ACT's motion check)
+    told = getattr(policy, "executed", None)
     policy.reset()
     ens = TemporalEnsembler(policy.horizon, m)
     projections = np.stack([scene.cameras[v].P for v in views]) if scene is not None else None
@@ -141,7 +152,7 @@ def rollout(
         if t % query_every == 0:
             obs = Observation(t, observe(scene, pose, views, noise), projections, tuple(views), side, level)
             ens.add(policy.chunk(obs))
-        if stops_itself and policy.done:
+        if getattr(policy, "done", False):
             break
         a = harden(ens.pop(), side)
         furthest = max(furthest, int(np.argmax(a[7:10])))
@@ -157,8 +168,6 @@ def rollout(
         pose = apply_action(pose, a)
         poses.append(pose.copy())
         taken = t + 1
-        depth_reached = tgt is not None and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6
-        reached = reached or bool(depth_reached)
-        if depth_reached and not stops_itself:
-            break
+        if tgt is not None and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
+            reached = True
     return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest])

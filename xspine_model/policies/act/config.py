@@ -90,7 +90,14 @@ class Config:
         first move), and one direction does not place the tip in 3-D: every val rollout that
         the recipe before this option left uninserted started with the tip out of one
         direction's views or all of them. The landmark policy's ``probe_mm``; 0 turns it off.
-        Needs ``backbone``. A rollout setting: a DAgger start takes the run config's."""
+        Needs ``backbone``. A rollout setting: a DAgger start takes the run config's.
+    stop_mm, stop_deg, stop_steps : ACT's own stop. Every episode ends in a stop, an action with
+        no motion, and ACT learns it as it learns every other action: once ``stop_steps`` actions
+        in a row that the rollout executed in the insertion phase each move the tip at most
+        ``stop_mm`` and turn it at most ``stop_deg``, ACT says it is done (``ACT.done``) and the
+        rollout ends. It reads only its own commands, never the plan or the pose; ``stop_steps =
+        0`` never stops (the rollout then runs to its step budget). Rollout settings, chosen on
+        val (docs/results.md, "ACT ends its own rollout")."""
 
     kind: str = "act"
     views: tuple = VIEW_NAMES
@@ -119,8 +126,11 @@ class Config:
     motion_check: bool = False
     ensemble_m: float = ACT_M
     probe_mm: float = 0.0
+    stop_mm: float = 0.1
+    stop_deg: float = 0.1
+    stop_steps: int = 3
     #: settings of the rollout, not of the network: a warm start (a DAgger start too) may change them
-    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m", "probe_mm")
+    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m", "probe_mm", "stop_mm", "stop_deg", "stop_steps")
 
     def __post_init__(self):
         if self.kind != "act":
@@ -148,6 +158,14 @@ class Config:
         if isinstance(p, bool) or not isinstance(p, (int, float)) or not math.isfinite(p) or p < 0:
             raise ConfigError(f"Expected model probe_mm as a distance >= 0 (mm). Got {p!r} instead.")
         object.__setattr__(self, "probe_mm", float(p))
+        for name in ("stop_mm", "stop_deg"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"Expected model {name} as a number >= 0. Got {v!r} instead.")
+            object.__setattr__(self, name, float(v))
+        k = self.stop_steps
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ConfigError(f"Expected model stop_steps as a whole number >= 0 (0: never stop). Got {k!r} instead.")
         if self.probe_mm > 0 and not self.backbone:
             raise ConfigError(
                 "Expected model backbone (a landmark run, whose detector says whether a view sees the tip) "

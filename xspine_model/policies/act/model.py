@@ -21,7 +21,7 @@ from .geometry import DIRECTION_FEATURES, GEOMETRY_FEATURES
 from .geometry import features as geometry_features
 from .memory import Memory, frame_estimates
 from .resnet import ResNet18
-from .sightings import GHOST_STEPS, GhostCheck, navigating, tip_move
+from .sightings import GHOST_STEPS, GhostCheck, navigating, standing, tip_move
 from .tokens import CAMERA_FEATURES, camera_features
 
 
@@ -285,12 +285,20 @@ class ACT(nn.Module):
         self.ghosts = GhostCheck(self.backbone.cfg.vis_threshold) if self.cfg.motion_check else None
         self.since = [np.zeros(3), True]  # the commanded tip move since the last query, all navigation
         self.tip_seen, self.in_view, self.probed = False, 0, 0.0  # the probe's
+        self.still = 0  # executed insertion actions in a row without motion (the stop's)
 
     def executed(self, action: np.ndarray) -> None:
         """The rollout's word on the action it executed (after the ensembler; the expert's in a
-        DAgger round that mixes it in): what the motion check compares the tip's motion with."""
+        DAgger round that mixes it in): what the motion check compares the tip's motion with,
+        and what the stop counts (``[model] stop_mm``, ``stop_deg``, ``stop_steps``)."""
         self.since[0] = self.since[0] + tip_move(action)
         self.since[1] = self.since[1] and navigating(action)
+        self.still = self.still + 1 if standing(action, self.cfg.stop_mm, self.cfg.stop_deg) else 0
+
+    @property
+    def done(self) -> bool:
+        """ACT's own stop: ``stop_steps`` executed insertion actions in a row stood still."""
+        return self.cfg.stop_steps > 0 and self.still >= self.cfg.stop_steps
 
     def sightings(self, uv: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
         """This frame's tip read-out uv (V, K, 2), vis (V, K) -> vis with ghost tips at 0

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from xspine_data.motion import NAVIGATION
+from xspine_data.motion import INSERTION, NAVIGATION
 
 from ..landmarks.controller import GHOST_MM, GHOST_STEPS
 
@@ -49,6 +49,14 @@ def tip_move(action: np.ndarray) -> np.ndarray:
 
 def navigating(action: np.ndarray) -> bool:
     return int(np.argmax(np.asarray(action)[7:10])) == NAVIGATION
+
+
+def standing(action: np.ndarray, mm: float, deg: float) -> bool:
+    """Whether an action (11,) of the insertion phase moves the tip at most ``mm`` and turns it at
+    most ``deg``: the episodes' last action, the stop, has no motion at all."""
+    a = np.asarray(action, float)
+    inserting = int(np.argmax(a[7:10])) == INSERTION
+    return inserting and np.linalg.norm(tip_move(a)) <= mm and np.degrees(np.linalg.norm(a[3:6])) <= deg
 
 
 class GhostCheck:
