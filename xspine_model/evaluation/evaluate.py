@@ -157,16 +157,22 @@ def evaluate(
     out: str | None = None,
     resume: bool = False,
     params: dict | None = None,
+    policy=None,
+    on_rollout=None,
 ) -> list[dict]:
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
     table already holds, if it was written with the same ``params``. ``m`` None: the policy's own
-    ensembling weight (``rollout.policy_m``), which the table's params then record."""
+    ensembling weight (``rollout.policy_m``), which the table's params then record. ``policy``: a
+    policy object instead of ``policy_spec`` and ``run`` (a benchmark's variant of a trained one).
+    ``on_rollout(row, result, grade_at)``: called after every rollout with its table row, its
+    ``RolloutResult`` and ``grade_at(pose) -> dict``, which grades any (4, 4) pose of it as the row
+    was graded (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout)."""
     if init is not None and init not in ("random", "center"):
         raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
     if init is not None and replay:
         raise ConfigError("A replay starts from the stored episodes: give no init.", option="init")
-    policy = make_policy(policy_spec, run)  # a bad run fails before the store is read
+    policy = make_policy(policy_spec, run) if policy is None else policy  # a bad run fails before the store is read
     store = Store(store_root)
     sim, ep = store_settings(store)
     init = "replay" if replay else (init or ep.init)  # the start the store's episodes used, unless asked otherwise
@@ -243,7 +249,10 @@ def evaluate(
             noise=np.random.default_rng(case.noise_seed),
             level=r["level"],
         )
-        g = grade(surface, res.final_pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus)
+
+        def grade_at(pose, r=r, surface=surface, vpose=vpose, tgt=tgt, isthmus=isthmus):
+            return grade(surface, pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus).to_row()
+
         result.append(
             {
                 "run": run_name,
@@ -259,7 +268,7 @@ def evaluate(
                 "init": init,
                 "inputs": ",".join(views),
                 "seed": case.seed,
-                **g.to_row(),
+                **grade_at(res.final_pose),
                 "steps": res.steps,
                 "max_steps": steps,
                 "phase_reached": res.phase,
@@ -268,6 +277,8 @@ def evaluate(
                 "seconds": time.perf_counter() - t0,
             }
         )
+        if on_rollout is not None:
+            on_rollout(result[-1], res, grade_at)
         if out:
             write_table(result, out, params, store)
         if bar is not None:
