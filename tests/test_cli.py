@@ -77,6 +77,12 @@ def test_build_with_a_bad_row_exits_1_and_names_it(tmp_path):
     assert r.exit_code == 1
     assert "FAILED import/bad" in r.output and "nothere.nii.gz" in r.output and "does not exist" in r.output
     assert "import: 1 built, 0 reused, 1 failed" in r.output
+    dry = ["build", "--manifest", str(m), "--pipeline", TINY[3], "--store", str(tmp_path / "d"), "--dry-run"]
+    r = runner.invoke(app, dry)  # a dry run says what would fail, and its exit status says it too
+    assert r.exit_code == 1 and "FAILED import/bad" in r.output and "1 unit(s) would fail" in r.output
+    assert not (tmp_path / "d").exists()
+    m.write_text('subject,ct,seg\nok,"phantom:seed=1,levels=L1,inplane=1.5",\n')
+    assert runner.invoke(app, dry).exit_code == 0
 
 
 def test_config_errors_exit_1(tmp_path):
@@ -173,3 +179,23 @@ def test_a_build_without_a_terminal_prints_a_line_per_unit(tmp_path):
     r = runner.invoke(app, ["build", *TINY, "--store", str(tmp_path / "s"), "--workers", "1", "--until", "import"])
     assert r.exit_code == 0, r.output
     assert "  import 1/2 built tiny-01" in r.output and "  import 2/2 built tiny-02" in r.output
+
+
+@pytest.mark.parametrize("cli", [app, model_app], ids=["xspine-data", "xspine-model"])
+def test_every_option_has_help_and_help_prints_it_literally(cli):
+    """Every option of every command says what it does, and --help prints each text as written:
+    brackets too ("xspine[dask]", "[model] kind"), which rich markup would swallow."""
+    import click
+    import typer
+
+    group = typer.main.get_command(cli)
+    assert group.commands
+    for name, cmd in group.commands.items():
+        for p in cmd.params:
+            if isinstance(p, click.Option):
+                assert p.help and p.help.strip(), f"{name} {p.opts[0]} has no help"
+        out = " ".join(runner.invoke(cli, [name, "--help"], terminal_width=200).output.split())
+        for p in cmd.params:
+            text = " ".join((getattr(p, "help", None) or "").split())
+            for term in (w for w in text.split() if "[" in w):
+                assert term in out, f"{name} --help lost {term!r}"

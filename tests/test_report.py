@@ -238,3 +238,22 @@ def test_loss_plot_has_axis_labels_and_a_legend_of_every_curve():
         _legend_clear(fig, ax, [ax])
     finally:
         plt.close(fig)
+
+
+def test_report_on_a_damaged_or_foreign_table_is_one_line_naming_the_file(tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_model.cli import app
+
+    good = tmp_path / "good.parquet"
+    write_table(_rows("AB", ["L1", "L2"], [1.0, 2.0]), str(good), {})
+    cut = tmp_path / "cut.parquet"
+    cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])  # truncated
+    foreign = tmp_path / "foreign.parquet"
+    pd.DataFrame({"x": [1, 2]}).to_parquet(foreign)
+    runner = CliRunner()
+    for path, needle in ((cut, "unreadable file"), (foreign, "without grade, level, side")):
+        r = runner.invoke(app, ["report", str(good), str(path), "--out", str(tmp_path / "rep")])
+        assert r.exit_code == 1, r.output
+        lines = [ln for ln in r.output.splitlines() if ln.strip()]
+        assert len(lines) == 1 and needle in lines[0] and str(path) in lines[0] and "Traceback" not in r.output

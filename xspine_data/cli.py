@@ -16,7 +16,10 @@ from .cli_errors import fail as _fail
 from .cli_errors import friendly as _friendly
 
 app = typer.Typer(
-    add_completion=False, no_args_is_help=False, help="Build reproducible bi-plane X-ray datasets from CTs."
+    add_completion=False,
+    no_args_is_help=False,
+    help="Build reproducible bi-plane X-ray datasets from CTs.",
+    rich_markup_mode=None,  # help texts are plain: "xspine[dask]" and "[model] kind" keep their brackets
 )
 
 STORE_OPT = typer.Option("xspine-store", "--store", "-s", help="Store root: a local path or an s3:// URL.")
@@ -71,6 +74,7 @@ def build(
     bar = {}
     lines = not sys.stderr.isatty()  # no progress bar: one line per finished unit instead, with a running count
     counts: dict[str, list[int]] = {}
+    failing: list = []  # units the plan already knows will fail (bad inputs)
 
     def on_plan(plan, stage):
         units = plan.of(stage)
@@ -84,6 +88,7 @@ def build(
         )
         for u in units:
             if u.status == "failed":
+                failing.append(u)
                 _report_failure(u)
             elif dry_run:
                 typer.echo(f"  {u.status:7s} {u.stage}/{u.name} {u.key[:12]}")
@@ -131,7 +136,11 @@ def build(
         if "bar" in bar:
             bar["bar"].close()
     if dry_run:
-        typer.echo("dry run: nothing built, nothing written")
+        typer.echo(
+            "dry run: nothing built, nothing written" + (f"; {len(failing)} unit(s) would fail" if failing else "")
+        )
+        if failing:
+            raise typer.Exit(1)
         return
     rec = res.record
     for stage, s in rec["stages"].items():

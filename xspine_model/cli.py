@@ -10,7 +10,11 @@ import typer
 from xspine_data.cli_errors import fail, friendly
 from xspine_data.errors import ConfigError
 
-app = typer.Typer(add_completion=False, help="Train, roll out and grade policies on xspine stores.")
+app = typer.Typer(
+    add_completion=False,
+    help="Train, roll out and grade policies on xspine stores.",
+    rich_markup_mode=None,  # help texts are plain: "[model] kind" keeps its brackets
+)
 
 
 @app.callback()
@@ -132,7 +136,7 @@ def dagger(
     start: str = typer.Option("", "--start", help="A trained run or checkpoint to take as round 0."),
     round_keep: str = typer.Option("val", "--round-keep", help="A round's policy: val (lowest val loss) | last epoch."),
     workers: int = typer.Option(None, "--workers", "-j", min=1, help="Correction worker processes."),
-    progress: bool = typer.Option(False, "--progress/--no-progress"),
+    progress: bool = typer.Option(False, "--progress/--no-progress", help="Show a progress bar."),
 ):
     """DAgger: train, roll out, correct, retrain on the union; resumable, each round graded on val."""
     from xspine_data.threads import cap_threads
@@ -264,7 +268,7 @@ def eval_(
         "--resume",
         help="Continue an interrupted eval into the same --out (same settings): finished rollouts are kept.",
     ),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ):
     """Roll a policy out on a split's planned trajectories in the simulator and grade each rollout (Gertzbein-Robbins).
 

@@ -23,10 +23,33 @@ from pathlib import Path
 import pandas as pd
 
 from xspine_data.anatomy.levels import SPINE_LEVELS
+from xspine_data.errors import InputError
 
 from .grading import COMPLETE_MM
 
 GRADES = list("ABCDE")
+
+
+#: what the report reads of an evaluation table (docs/tables.md, "Evaluation table")
+NEEDED = ("grade", "level", "side", "acceptable", "inserted", "entry_mm", "angle_deg")
+
+
+def read_eval(path: str) -> pd.DataFrame:
+    """One evaluation table, or an ``InputError`` naming the file: unreadable as Parquet
+    (truncated, corrupt, not Parquet), or lacking the columns the report reads (another table)."""
+    try:
+        df = pd.read_parquet(path)
+    except Exception as e:  # pyarrow raises several types for a damaged file; each is one line here
+        cause = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"Expected an evaluation table (Parquet). Got an unreadable file instead ({cause})",
+                         file=str(path)) from None  # fmt: skip
+    missing = [c for c in NEEDED if c not in df.columns]
+    if missing:
+        raise InputError(
+            f"Expected an evaluation table from xspine-model eval. Got a table without {', '.join(missing)} instead",
+            file=str(path),
+        )
+    return df
 
 
 def load(paths: list[str]) -> pd.DataFrame:
@@ -38,7 +61,7 @@ def load(paths: list[str]) -> pd.DataFrame:
         names = [str(Path(p).with_suffix("")) for p in paths]
     frames = []
     for p, name in zip(paths, names):
-        df = pd.read_parquet(p)
+        df = read_eval(p)
         df["eval"] = name
         frames.append(df)
     out = pd.concat(frames, ignore_index=True)
