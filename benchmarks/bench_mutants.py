@@ -3,8 +3,12 @@ run the tests that guard it, and record whether they fail (they must). The code 
 
     python benchmarks/bench_mutants.py [--out benchmarks/out/mutants.json] [--only SUBSTRING]
 
-Each row: the mutation, the file, the tests run, whether they failed, pytest's last line. Exit 1 if a
-mutation survives (its tests pass on the broken copy).
+First every row is checked: its text must be in its file exactly once and its tests must exist
+(a stale row is an error naming the row), and the guarding tests must pass on the unmutated tree.
+Then each row: the mutation, the file, the tests run, pytest's exit status, whether it killed the
+mutant (exit 1: a test failed; a collection error is not a kill) and pytest's last line; the count
+and the runtime at the end. Exit 1 if a row is stale, a guard fails unmutated, or a mutation
+survives (its tests pass on the broken copy).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ import argparse
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -79,7 +84,7 @@ MUTATIONS = [
     (
         "lerobot: the tone map truncates",
         "xspine_data/export/lerobot.py",
-        "np.rint(255.0 * np.clip(p / p_max, 0.0, 1.0))",
+        "np.floor(255.0 * np.clip(p / p_max, 0.0, 1.0) + 0.5)",
         "np.floor(255.0 * np.clip(p / p_max, 0.0, 1.0))",
         "tests/test_lerobot.py::test_tone_map_by_hand",
     ),
@@ -272,7 +277,110 @@ MUTATIONS = [
         "y = y + t",
         "tests/test_augment.py::test_tissue_adds_a_water_layer_thicker_on_one_side",
     ),
+    (
+        "rollout: the oracle stop at the planned depth back",
+        "xspine_model/evaluation/rollout.py",
+        "            reached = True\n",
+        "            reached = True\n            break\n",
+        "tests/test_rollout.py::test_a_policy_that_never_stops_runs_to_the_budget_and_is_graded_past_the_target",
+    ),
+    (
+        "ACT's stop: a moving action does not reset the count",
+        "xspine_model/policies/act/model.py",
+        "self.still = self.still + 1 if standing(action, self.cfg.stop_mm, self.cfg.stop_deg) else 0",
+        "self.still = self.still + 1",
+        "tests/test_act.py::test_act_stops_itself_on_its_own_executed_stops_only",
+    ),
+    (
+        "ensembler: the newest predictions weigh most whatever m says",
+        "xspine_model/policies/ensemble.py",
+        "w = np.exp(-self.m * self.count[:n])",
+        "w = np.exp(self.m * self.count[:n])",
+        "tests/test_rollout.py::test_online_ensembling_equals_the_offline_formula",
+    ),
+    (
+        "ACT camera tokens: the isocentre as the sources' mean",
+        "xspine_model/policies/act/tokens.py",
+        'iso = np.linalg.solve(proj.sum(0), np.einsum("vij,vj->i", proj, centres))',
+        "iso = centres.mean(axis=0)",
+        "tests/test_act_backbone.py::test_camera_features_mean_the_same_in_every_scan_and_find_the_isocentre",
+    ),
+    (
+        "ACT geometry token: the entry seen from the tip in the scan's axes, not the cannula's",
+        "xspine_model/policies/act/geometry.py",
+        "    to_entry = local(entry - tip)\n",
+        "    to_entry = entry - tip\n",
+        "tests/test_act_geometry.py::test_geometry_features_are_the_cannula_frame_vectors_in_any_scan_frame_and_matrix_scale",
+    ),
+    (
+        "ACT action frames: the turn's axis reversed",
+        "xspine_model/policies/act/geometry.py",
+        "    turn = torch.linalg.cross(e_z, axis)\n    return",
+        "    turn = torch.linalg.cross(axis, e_z)\n    return",
+        "tests/test_act_geometry.py::test_action_frames_point_along_the_step_to_the_entry_and_the_turns_axis",
+    ),
+    (
+        "ACT motion check: the commands' lengths summed, not the commands (back and forth counts as motion)",
+        "xspine_model/policies/act/sightings.py",
+        "np.linalg.norm(np.sum(self.moves, axis=0)) >= GHOST_MM",
+        "np.sum(np.linalg.norm(self.moves, axis=1)) >= GHOST_MM",
+        "tests/test_act_sightings.py::test_a_detection_that_stays_put_while_the_cannula_is_driven_is_a_ghost",
+    ),
+    (
+        "DAgger corrections: the expert's label starts from rest (the first phase not linear)",
+        "xspine_data/episode_scene.py",
+        "first_linear=True, profile=ep.profile)",
+        "first_linear=False, profile=ep.profile)",
+        "tests/test_corrections.py::test_the_corrective_expert_reaches_the_plan_from_any_pose_at_the_given_pace",
+    ),
+    (
+        "landmark level FiLM: the treated level ignored",
+        "xspine_model/policies/landmarks/detector.py",
+        "low, high = low + self.level_low(level), high + self.level_high(level)",
+        "low, high = low, high",
+        "tests/test_landmarks.py::test_the_level_conditions_the_detector_from_the_identity",
+    ),
+    (
+        "landmark level prior: the pooled prior whatever the level",
+        "xspine_model/policies/landmarks/config.py",
+        "mine = self.level_prior.get(level_name(level), {}).get(SIDES[int(side)], {})",
+        "mine = {}",
+        "tests/test_landmarks.py::test_the_level_prior_overrides_the_pooled_one_where_the_level_has_it",
+    ),
+    (
+        "augment densities: a paraboloid, not an ellipsoid's projection",
+        "xspine_model/datasets/augment.py",
+        "return peak * np.sqrt(np.clip(1.0 - r2, 0.0, None))",
+        "return peak * np.clip(1.0 - r2, 0.0, None)",
+        "tests/test_augment.py::test_a_density_is_an_ellipsoids_projection_of_the_given_peak",
+    ),
 ]
+
+
+def stale(rows) -> list[str]:
+    """The rows whose original text is not in their file exactly once (the code moved on), or whose
+    tests do not exist: each named, with what was found."""
+    out = []
+    for name, file, old, _, tests in rows:
+        path = REPO / file
+        n = path.read_text().count(old) if path.is_file() else 0
+        if n != 1:
+            out.append(f"row {name!r}: expected its text in {file} once. Got {n} instead.")
+        for t in tests.split():
+            test_file, _, test = t.partition("::")
+            text = (REPO / test_file).read_text() if (REPO / test_file).is_file() else ""
+            if not text or (test and f"def {test}(" not in text):
+                out.append(f"row {name!r}: expected the test {t}. Got none.")
+    return out
+
+
+def pytest(tests: list[str], *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *extra, *tests]
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+
+
+def last_line(r: subprocess.CompletedProcess) -> str:
+    return ([line for line in r.stdout.splitlines() if line.strip()] or [""])[-1]
 
 
 def main() -> int:
@@ -280,26 +388,40 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "out" / "mutants.json"))
     ap.add_argument("--only", default="", help="run the mutations whose name contains this")
     args = ap.parse_args()
+    t0 = time.perf_counter()
+    chosen = [m for m in MUTATIONS if args.only in m[0]]
+    problems = stale(chosen)
+    if problems:
+        print("\n".join(problems), file=sys.stderr)
+        return 1
+    # the guarding tests must pass on the code as it is, or a failure would say nothing of a mutation
+    guards = sorted({t for m in chosen for t in m[4].split()})
+    base = pytest(guards)
+    if base.returncode != 0:
+        print(f"the guarding tests fail on the unmutated tree: {last_line(base)}", file=sys.stderr)
+        return 1
     rows = []
-    for name, file, old, new, tests in MUTATIONS:
-        if args.only not in name:
-            continue
+    for name, file, old, new, tests in chosen:
         path = REPO / file
         original = path.read_text()
-        if original.count(old) != 1:
-            raise SystemExit(f"{file}: expected the text of mutation {name!r} once. Got {original.count(old)}.")
         path.write_text(original.replace(old, new))
         try:
-            cmd = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-x", "-p", "no:cacheprovider", *tests.split()]
-            r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+            r = pytest(tests.split(), "-n", "0")
         finally:
             path.write_text(original)
-        last = ([line for line in r.stdout.splitlines() if line.strip()] or [""])[-1]
-        rows.append({"mutation": name, "file": file, "tests": tests, "failed": r.returncode != 0, "summary": last})
+        # killed: pytest ran the tests and one failed (exit 1); 2 (interrupted, a collection error),
+        # 4 (usage) or 5 (no tests) say nothing of the tests and count as survivors to look at
+        rows.append({"mutation": name, "file": file, "tests": tests, "exit": r.returncode, "killed": r.returncode == 1,
+                     "summary": last_line(r)})  # fmt: skip
         print(json.dumps(rows[-1]), flush=True)
+    seconds = time.perf_counter() - t0
+    killed = sum(r["killed"] for r in rows)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(rows, indent=1))
-    return 0 if all(r["failed"] for r in rows) else 1
+    Path(args.out).write_text(json.dumps({"killed": killed, "mutations": len(rows), "seconds": seconds,
+                                          "baseline": last_line(base), "rows": rows}, indent=1))  # fmt: skip
+    print(f"{killed} of {len(rows)} mutations killed, {seconds:.0f} s (guarding tests on the unmutated tree: "
+          f"{last_line(base)})")  # fmt: skip
+    return 0 if killed == len(rows) else 1
 
 
 if __name__ == "__main__":
