@@ -172,6 +172,7 @@ def main() -> None:
     ap.add_argument("--split", default="train", help="phantom subjects from this split ('' for all)")
     ap.add_argument("--subjects", type=int, default=4, help="phantoms per level")
     ap.add_argument("--out", default="benchmarks/out/realism")
+    ap.add_argument("--figure", default=None, help="PNG of the crops (default OUT/realism.png; docs/realism.png)")
     args = ap.parse_args()
     cap_threads()
     out = Path(args.out)

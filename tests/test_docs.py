@@ -38,3 +38,16 @@ def test_the_generated_files_are_ignored():
     ignored = (REPO / ".gitignore").read_text().split()
     for entry in ("/runs/", "/eval/", "/report/", "/xspine-store*/", "/logs/", "/diagnose/"):
         assert entry in ignored
+
+
+def test_every_figure_in_docs_is_written_there_by_a_documented_command():
+    """Each PNG (and table) in docs/ is the output of a command the docs or a benchmark's usage
+    show: ``--figure docs/NAME``, ``--out-png docs/NAME`` or a ``cp`` of a benchmark's table."""
+    texts = list(_docs().values()) + [p.read_text() for p in sorted((REPO / "benchmarks").glob("*.py"))]
+    written = re.compile(r"(?:--figure|--out-png|--replot \S+|cp \S+) docs/([\w.-]+\.(?:png|parquet))")
+    named = {m for text in texts for m in written.findall(text)}
+    files = {p.name for ext in ("png", "parquet") for p in (REPO / "docs").glob(f"*.{ext}")}
+    assert files and not files - named, sorted(files - named)
+    for name, text in _docs().items():  # and every figure the docs show is in docs/
+        shown = re.findall(r"!\[[^\]]*\]\(([\w.-]+\.png)\)", text)
+        assert all((REPO / "docs" / f).exists() for f in shown), (name, shown)
