@@ -363,7 +363,9 @@ class SplitParams:
         never changes when subjects are added) or "episode" (the study's
         random split over episodes, which lets one patient be in train and test).
     hold_out : manifest tags whose subjects are always test, whatever their draw (all their
-        episodes too): a real CT among phantoms, say, is never trained on or chosen by.
+        episodes too): a real CT among phantoms, say, is never trained on or chosen by. By
+        default ``held-out``: a subject tagged so is test in every pipeline (the real example
+        CTs' manifests and the fresh test cohort, ``manifests/test-cohort.csv``, carry it).
     """
 
     train: float = 0.7
@@ -371,7 +373,7 @@ class SplitParams:
     test: float = 0.1
     salt: str = "xspine"
     by: str = "subject"
-    hold_out: tuple = ()
+    hold_out: tuple = ("held-out",)
 
     def __post_init__(self):
         ok = isinstance(self.hold_out, (list, tuple)) and all(isinstance(t, str) and t.strip() for t in self.hold_out)
