@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -374,9 +375,14 @@ def stale(rows) -> list[str]:
     return out
 
 
+#: the tests' phantom atlas, shared by every run of this benchmark (tests/conftest.py)
+ATLAS = REPO / "benchmarks" / "out" / "mutants-atlas"
+
+
 def pytest(tests: list[str], *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *extra, *tests]
-    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    env = {**os.environ, "XSPINE_TEST_ATLAS_CACHE": str(ATLAS)}
+    return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, env=env)
 
 
 def last_line(r: subprocess.CompletedProcess) -> str:

@@ -15,13 +15,15 @@ from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
 def _atlas_cache(tmp_path_factory):
     """One phantom atlas per test session: every store the tests build takes its shape models from
     a session cache (``XSPINE_ATLAS_CACHE``) once one build has made them; the cache's own test
-    checks that they equal models built from scratch."""
+    checks that they equal models built from scratch. ``XSPINE_TEST_ATLAS_CACHE`` names a folder
+    that outlives the session instead (``benchmarks/bench_mutants.py``: one atlas for its many runs)."""
     from xspine_data.stages.ssm import CACHE_ENV
 
     old = os.environ.get(CACHE_ENV)
     run = os.environ.get("PYTEST_XDIST_TESTRUNUID")  # the workers of one run share it (writes are atomic)
     base = tmp_path_factory.getbasetemp()
-    os.environ[CACHE_ENV] = str(base.parent / f"atlas-cache-{run}" if run else base / "atlas-cache")
+    shared = os.environ.get("XSPINE_TEST_ATLAS_CACHE")
+    os.environ[CACHE_ENV] = shared or str(base.parent / f"atlas-cache-{run}" if run else base / "atlas-cache")
     yield
     if old is None:
         os.environ.pop(CACHE_ENV, None)

@@ -608,6 +608,22 @@ def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
     episodes = pd.read_parquet(tiny_store / "manifests" / "episodes.parquet")
     train = episodes[episodes["split"] == "train"]
     assert set(zip(lm["subject"], lm["level"])) <= set(zip(train["subject"], train["level"].astype(str)))
+    # a store of held-out subjects (every episode test, as [splits] hold_out makes a real CT's own
+    # store): diagnosed beside the train split of the store the run's config.json records
+    import shutil
+
+    held = tmp_path / "held"
+    shutil.copytree(tiny_store, held)
+    table = pd.read_parquet(held / "manifests" / "episodes.parquet")
+    table["split"] = "test"
+    table.to_parquet(held / "manifests" / "episodes.parquet")
+    base = ["diagnose", str(run), "--store", str(held), "--frames", "2", "--out", str(tmp_path / "d2")]
+    r = runner.invoke(app, [*base, "--split", "all"])
+    assert r.exit_code == 0, r.output
+    acts = pd.read_parquet(tmp_path / "d2" / "actions.parquet")
+    assert list(dict.fromkeys(acts["split"])) == ["train", "all"] and len(acts) == 2 * 2 * 7
+    r = runner.invoke(app, [*base, "--split", "all", "--train-store", str(held)])  # no train split there
+    assert r.exit_code == 1 and "--train-store" in r.output
 
 
 def test_diagnose_baseline_is_the_phase_mean():

@@ -334,10 +334,16 @@ def eval_(
 def diagnose(
     run: str = typer.Argument(..., help="Run folder (its best checkpoint) or a checkpoint file."),
     store: str = typer.Option(..., "--store", "-s", help="Store with episodes and splits."),
-    split: str = typer.Option("val", "--split", help="The held-out split to compare with train."),
+    split: str = typer.Option("val", "--split", help="The held-out split to compare with train; all: every subject."),
     out: str = typer.Option(..., "--out", "-o", help="Folder for the Parquet tables and PNGs."),
     frames: int = typer.Option(200, "--frames", min=1, help="Random frames per split."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the frames drawn."),
+    train_store: str = typer.Option(
+        None,
+        "--train-store",
+        help="The store whose train split the run is compared with. Default: --store when it has one, "
+        "else the store the run's config.json records (a store of held-out CTs has no train split).",
+    ),
 ):
     """Open-loop errors of a trained policy on a split.
 
@@ -348,7 +354,7 @@ def diagnose(
     from .evaluation.diagnose import summaries
 
     cap_threads()
-    tables = run_diagnose(run, store, split, out, frames, seed)
+    tables = run_diagnose(run, store, split, out, frames, seed, train_store)
     for name, df in summaries(tables).items():
         typer.echo(f"{name}:\n{df.round(3).to_string()}\n")
     typer.echo(f"wrote {out}")

@@ -14,16 +14,23 @@ SSM store (one Zarr group)::
     registration_rmse (n,) float64    template -> member surface RMSE, mm
     attrs: level, members, landmarks, frame, notes
 
-A shape model depends only on its key (atlas, import and SSM params), never on the
-subjects, so stores built on one machine can share them: with ``XSPINE_ATLAS_CACHE`` set
-to a folder, a level's model is taken from ``ssm-<key>.npz`` there when present (and put
-there when built), instead of generating and registering the atlas again (about 20 s per
-level at the tiny recipe, minutes at the cohort's). The file holds arrays only (read with
-``allow_pickle=False``); one that cannot be read is rebuilt over.
+A shape model depends only on its key (atlas, import and SSM params, the phantom and import
+code versions), never on the subjects, so it is the same for every user of a release:
+
+- the packaged ``demo`` pipeline's models ship with the package
+  (``xspine_data/recipes/ssm/ssm-<key>.npz``, written by ``python -m xspine_data.package_models``),
+  so the demo's first build does not generate and register the atlas (28-53 s of CPU a level);
+  a code or atlas change changes the key, and the level is built as before;
+- with ``XSPINE_ATLAS_CACHE`` set to a folder, a level's model is taken from ``ssm-<key>.npz``
+  there when present (and put there when built), so stores built on one machine share them.
+
+A file holds arrays only (read with ``allow_pickle=False``) and the sha256 of its arrays, checked
+on load: one that cannot be read or does not match is not used (the level is built instead).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import zipfile
@@ -99,6 +106,7 @@ def plan_units(plan: BuildPlan, store, cache: DigestCache) -> None:
 
 
 CACHE_ENV = "XSPINE_ATLAS_CACHE"
+PACKAGED = Path(__file__).resolve().parents[1] / "recipes" / "ssm"  # the models shipped with the package
 
 
 def _cache_file(key: str) -> Path | None:
@@ -106,28 +114,77 @@ def _cache_file(key: str) -> Path | None:
     return Path(folder) / f"ssm-{key}.npz" if folder else None
 
 
-def _from_cache(level: str, key: str) -> tuple[ShapeModel, list[str]] | None:
-    path = _cache_file(key)
-    if path is None or not path.exists():
+def arrays_digest(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over a model's arrays (names, dtypes, shapes and bytes, in name order)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def read_model(path: Path, level: str) -> tuple[ShapeModel, list[str]] | None:
+    """The model in ``path``, or None when it is missing, unreadable or its arrays do not match the
+    digest it records (files written before digests were recorded are taken as read)."""
+    if not path.is_file():
         return None
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k != "meta"}
             meta = json.loads(str(z["meta"]))
+        if "digest" in meta and meta["digest"] != arrays_digest(arrays):
+            return None
         return ShapeModel.from_arrays(level, list(meta["members"]), arrays), list(meta["notes"])
     except (OSError, ValueError, KeyError, zipfile.BadZipFile):
-        return None  # damaged: built again and written over
+        return None  # damaged: built again (and written over in the cache folder)
+
+
+def write_model(path: Path, model: ShapeModel, notes: list[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    arrays = model.to_arrays()
+    meta = json.dumps({"members": list(model.members), "notes": list(notes), "digest": arrays_digest(arrays)})
+    np.savez_compressed(tmp, meta=np.array(meta), **arrays)
+    os.replace(tmp, path)  # atomic: a reader sees the whole file or none
+
+
+def _from_cache(level: str, key: str) -> tuple[ShapeModel, list[str]] | None:
+    for path in (PACKAGED / f"ssm-{key}.npz", _cache_file(key)):
+        if path is not None and (found := read_model(path, level)) is not None:
+            return found
+    return None
 
 
 def _to_cache(key: str, model: ShapeModel, notes: list[str]) -> None:
     path = _cache_file(key)
-    if path is None:
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-    meta = json.dumps({"members": list(model.members), "notes": list(notes)})
-    np.savez(tmp, meta=np.array(meta), **model.to_arrays())
-    os.replace(tmp, path)  # atomic: a reader sees the whole file or none
+    if path is not None:
+        write_model(path, model, notes)
+
+
+def level_key(pipeline: Pipeline, level: str) -> str:
+    """The key of ``level``'s shape model under ``pipeline`` (what a build of it plans)."""
+    p = params(pipeline)
+    return key_for(p, atlas.inputs_for(p, pipeline.import_, level, DigestCache()))
+
+
+def package(pipeline: Pipeline, levels, folder: Path = PACKAGED) -> list[tuple[str, str, bool]]:
+    """Write the shape models of ``levels`` under ``pipeline`` (a phantom atlas) into ``folder``, as
+    the package ships them; a level whose file is there and reads back is kept. Returns (level,
+    key, built) per level."""
+    p = params(pipeline)
+    if not p.is_phantom:
+        raise InputError("only a phantom atlas's models ship with the package", file=p.atlas)
+    out = []
+    for level in levels:
+        key = level_key(pipeline, level)
+        path = Path(folder) / f"ssm-{key}.npz"
+        built = read_model(path, level) is None
+        if built:
+            members, notes = atlas.members_for(p, atlas.inputs_for(p, pipeline.import_, level, DigestCache()))
+            write_model(path, build_ssm(level, members, p.template_spacing_mm, p.variance_kept), notes)
+        out.append((level, key, built))
+    return out
 
 
 def run(level: str, params: SsmParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:

@@ -1,8 +1,11 @@
 """``xspine-model diagnose``: where a trained policy stands, open loop, on stored episodes.
 
 On seeded random frames of the train split and of a held-out split (each row names the frame's
-subject and level; ``--split train`` on a store of held-out CTs, such as the real example CT's own
-store, diagnoses its frames alone):
+subject and level). The train frames and the baseline come from the run's own training store:
+the store diagnosed when it has a train split, else ``train_store`` or the store the run's
+``config.json`` records. So a store of held-out CTs (the real example CT's own store, whose one
+subject is test by its ``hold_out`` tag) is diagnosed beside the run's training data whatever
+split its subjects drew (``--split all``: every subject of the store):
 
 - **actions** (any kind): the policy's first action for the frame (a fresh
   rollout state: stateful policies such as the landmark policy answer as at
@@ -21,6 +24,7 @@ store, diagnoses its frames alone):
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +33,7 @@ import pandas as pd
 from xspine_data.dataset import LANDMARKS, Episodes
 from xspine_data.errors import InputError
 from xspine_data.motion import ACTION_NAMES, PHASES
+from xspine_data.store import Store
 
 from ..policies import Observation
 
@@ -47,21 +52,34 @@ def _frames(eps: Episodes, n: int, seed: int) -> list[tuple[str, int]]:
 
 
 def diagnose(
-    run: str, store: str, split: str = "val", out: str = "diagnose", frames: int = 200, seed: int = 0
+    run: str,
+    store: str,
+    split: str = "val",
+    out: str = "diagnose",
+    frames: int = 200,
+    seed: int = 0,
+    train_store: str | None = None,
 ) -> dict[str, pd.DataFrame]:
-    """Write the tables and figures into ``out``; returns the tables."""
+    """Write the tables and figures into ``out``; returns the tables. ``split`` "all": every
+    episode of ``store``; ``train_store``: the store whose train split the policy is compared
+    with (see the module docstring for the default)."""
     from .evaluate import make_policy
 
     policy = make_policy(None, run)
-    train = Episodes(store, split="train")
-    held = Episodes(store, split=split)
-    if not len(train) or not len(held):
+    held = Episodes(store, split=None if split == "all" else split)
+    if not len(held):
+        raise InputError(f"diagnose needs episodes in the split {split!r}", file=held.store.table_path("episodes"))
+    train_root = training_store(run, store, train_store)
+    train = Episodes(train_root, split="train")
+    if not len(train):
         raise InputError(
-            f"diagnose needs episodes in the train split and in {split!r}", file=train.store.table_path("episodes")
+            "diagnose needs the train split the run is compared with (give --train-store, the run's own store)",
+            file=train.store.table_path("episodes"),
         )
     mean = phase_means(train)
     action_rows, mark_rows = [], []
-    for name, eps in [("train", train)] + ([(split, held)] if split != "train" else []):
+    same = train_root == store and split == "train"
+    for name, eps in [("train", train)] + ([] if same else [(split, held)]):
         for eid, t in _frames(eps, frames, seed):
             ep = eps.open(eid)
             where = {"subject": str(ep.attrs["subject"]), "level": str(ep.attrs["level"])}
@@ -94,6 +112,27 @@ def diagnose(
         df.to_parquet(folder / f"{key}.parquet", index=False)
     _plot(tables, folder)
     return tables
+
+
+def training_store(run: str, store: str, given: str | None) -> str:
+    """The store whose train split ``run`` is diagnosed beside: ``given``; else ``store`` when it has
+    train episodes; else the store the run's ``config.json`` records, when it still exists."""
+    if given:
+        return given
+    if len(Episodes(store, split="train")):
+        return store
+    folder = Path(run) if Path(run).is_dir() else Path(run).parent
+    try:
+        recorded = json.loads((folder / "config.json").read_text()).get("store")
+    except (OSError, ValueError):
+        recorded = None
+    if recorded and Store(recorded).exists():
+        return recorded
+    raise InputError(
+        "no train split to compare with: the store has none and the run records no store that exists "
+        "(give --train-store, the run's own store)",
+        file=str(Path(store) / "manifests" / "episodes.parquet"),
+    )
 
 
 def phase_means(eps: Episodes) -> np.ndarray:
