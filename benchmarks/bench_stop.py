@@ -8,8 +8,10 @@ the k-th executed insertion action in a row that moved the tip at most ``mm`` an
 most ``deg``. Each rule's pose is graded as ``eval`` grades (``evaluate``'s ``grade_at``), and so
 is the budget's end (the row "none": no stop). One long rollout per case grades every rule.
 
-Nothing here reads the plan or the pose to stop: the rules read ACT's executed actions, which a
-robot knows; the plan only grades.
+No rule reads the plan or the pose to stop: the rules read ACT's executed actions, which a
+robot knows; the plan only grades. One reference row does read them, labelled "oracle": the
+first pose whose tip reached the planned depth, where rollouts before 2026-12-24 stopped a
+policy without its own stop (the figures before that date were credited with it).
 
     XSPINE_THREADS=2 python benchmarks/bench_stop.py runs/dagger/round-1 --store STORE --split val \\
         --repeats 3 --mm 0.05,0.1,0.2,0.4 --deg 0.1,0.5 --k 1,2,3,5 --out benchmarks/out/stop-val
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from xspine_data.motion import INSERTION
 from xspine_data.threads import cap_threads
 from xspine_model.evaluation.evaluate import evaluate, make_policy
 from xspine_model.evaluation.grading import COMPLETE_MM
@@ -39,6 +42,19 @@ def stop_step(actions: np.ndarray, mm: float, deg: float, k: int) -> int | None:
     for i, a in enumerate(actions):
         run = run + 1 if standing(a, mm, deg) else 0
         if run >= k:
+            return i + 1
+    return None
+
+
+def oracle_step(poses: np.ndarray, actions: np.ndarray, plan) -> int | None:
+    """Where the rollout's old stop for policies without one would have ended it: the number of
+    actions executed when the insertion (an executed insertion action, then on) first put the tip
+    at the planned depth along the planned axis. poses (T + 1, 4, 4), actions (T, 11)."""
+    length = float(np.linalg.norm(plan.target - plan.entry))
+    inserting = False
+    for i, a in enumerate(actions):
+        inserting = inserting or a[7 + INSERTION] == 1.0
+        if inserting and (poses[i + 1][:3, 3] - plan.entry) @ plan.axis >= length - 1e-6:
             return i + 1
     return None
 
@@ -70,11 +86,15 @@ def main() -> None:
     policy.executed = lambda action: executed.append(np.asarray(action, float).copy()) or told(action)
     graded: list[dict] = []
 
-    def on_rollout(row, res, grade_at):
+    def on_rollout(row, res, grade_at, plan):
         acts = np.stack(executed) if executed else np.zeros((0, 11))
         executed.clear()
         case = {"subject": row["subject"], "level": row["level"], "side": row["side"], "repeat": row["repeat"]}
         graded.append({**case, "rule": "none", "steps": res.steps, "stopped": False, **_kept(grade_at(res.final_pose))})
+        s = oracle_step(res.poses, acts, plan)
+        pose = res.poses[s] if s is not None else res.final_pose
+        graded.append({**case, "rule": "oracle (the planned depth)", "steps": s if s is not None else res.steps,
+                       "stopped": s is not None, **_kept(grade_at(pose))})  # fmt: skip
         for mm, deg, k in rules:
             s = stop_step(acts, mm, deg, k)
             pose = res.poses[s] if s is not None else res.final_pose

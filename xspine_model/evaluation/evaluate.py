@@ -165,9 +165,10 @@ def evaluate(
     table already holds, if it was written with the same ``params``. ``m`` None: the policy's own
     ensembling weight (``rollout.policy_m``), which the table's params then record. ``policy``: a
     policy object instead of ``policy_spec`` and ``run`` (a benchmark's variant of a trained one).
-    ``on_rollout(row, result, grade_at)``: called after every rollout with its table row, its
-    ``RolloutResult`` and ``grade_at(pose) -> dict``, which grades any (4, 4) pose of it as the row
-    was graded (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout)."""
+    ``on_rollout(row, result, grade_at, plan)``: called after every rollout with its table row, its
+    ``RolloutResult``, ``grade_at(pose) -> dict``, which grades any (4, 4) pose of it as the row
+    was graded, and the plan (``episode_scene.Target``), for a benchmark to compare with
+    (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout)."""
     if init is not None and init not in ("random", "center"):
         raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
     if init is not None and replay:
@@ -278,7 +279,7 @@ def evaluate(
             }
         )
         if on_rollout is not None:
-            on_rollout(result[-1], res, grade_at)
+            on_rollout(result[-1], res, grade_at, tgt)
         if out:
             write_table(result, out, params, store)
         if bar is not None:
