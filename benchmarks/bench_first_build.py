@@ -44,7 +44,8 @@ def timed_build(args: list[str], store: Path, numba_cache: Path) -> dict:
             "reused": len(s.get("reused", [])),
             "unit_cpu_s": round(sum(float(u.get("seconds", 0.0)) for u in units if isinstance(u, dict)), 1),
         }
-    return {"args": args, "seconds": round(seconds, 1), "stages": stages}
+    size = sum(f.stat().st_size for f in store.rglob("*") if f.is_file())
+    return {"args": args, "seconds": round(seconds, 1), "store_mb": round(size / 2**20, 1), "stages": stages}
 
 
 def main() -> None:

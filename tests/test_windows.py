@@ -77,3 +77,26 @@ def test_a_dataset_reads_each_episode_once(tiny_store, monkeypatch):
             assert len(drawn) > 1 and len(opened) == 1 + len(drawn)  # the constructor's first episode, then each once
         else:
             assert len(opened) > 1 + len(drawn)
+
+
+def test_past_the_episodes_end_a_window_holds_the_stop_as_real_steps(tiny_store):
+    """The last window of an episode: its real actions, then the episode's final stop (no motion,
+    the insertion phase) repeated to the chunk's end, every step real; a window inside the
+    episode is as the store holds it."""
+    ds = ChunkDataset(str(tiny_store), "train", ("ap",), 8, STATS, 4, 0)
+    eid = ds.ids[0]
+    ep = ds.open(eid)
+    t = ep.steps - 3
+    item = ds.item(eid, t)
+    acts, mask = item["actions"].numpy(), item["mask"].numpy()
+    assert mask.all() and acts.shape == (8, 11)
+    np.testing.assert_allclose(acts[:3], ep.actions[t:], atol=1e-6)  # float32, as normalised
+    stop = ep.actions[-1]
+    assert np.all(stop[0:7] == 0) and stop[9] == 1.0  # the episode ends in a stop, inserting
+    np.testing.assert_allclose(acts[3:], np.repeat(stop[None], 5, axis=0), atol=1e-6)
+    inside = ds.item(eid, 2)
+    np.testing.assert_allclose(inside["actions"].numpy(), ep.actions[2:10], atol=1e-6)
+    assert inside["mask"].numpy().all()
+    # a window with no real step (never drawn) and a full one are left as they are
+    none = (np.zeros((4, 11)), np.zeros(4, bool))
+    assert windows.held(*none)[1].sum() == 0

@@ -1,8 +1,14 @@
 """Training data from episode stores: random (episode, t) windows, normalised.
 
 A sample is the images of the model's views at step t, the action chunk
-a[t : t + H] (zero past the episode's end) with its mask of real steps, and
-the target side. Statistics come from the train split only and travel with
+a[t : t + H] and its mask, and the target side. Past the episode's end (a
+correction's: past its label's end) the chunk holds the stop, the
+episode's last action, as real steps (``held``): a stopped cannula stays
+stopped, which is what a policy that ends its own rollout has to learn.
+ACT (Zhao et al.) pads with zeros and masks them out of the loss, so its
+chunks say nothing of what follows the end and a rollout that reaches the
+target goes on inserting; diffusion_policy's sequence sampler repeats the
+edge action past the end, as here. Statistics come from the train split only and travel with
 the checkpoint:
 
 - actions: mean and std per dimension over every step of every train
@@ -120,6 +126,18 @@ def subject_share(eps: Episodes, share: float, seed: int) -> list[str]:
 KEEP_OPEN = 4096  # episodes a dataset keeps open per worker (zarr handles and a few small arrays each)
 
 
+def held(acts: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A window (H, A) with its mask of real steps (H,), a prefix, -> the window with every step
+    past the last real one holding that one (the episode's or the label's final stop), and all
+    steps real (module docstring). A window with no real step is returned as it is."""
+    n = int(np.count_nonzero(mask))
+    if n == 0 or n == len(mask):
+        return acts, mask
+    out = np.array(acts, copy=True)
+    out[n:] = out[n - 1]
+    return out, np.ones_like(mask)
+
+
 class ChunkDataset(torch.utils.data.Dataset):
     """``samples`` random windows of one split per epoch. Index k stands for window
     i = k mod samples of epoch e = k // samples, drawn from a generator seeded by
@@ -210,7 +228,7 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def item(self, eid: str, t: int) -> dict:
         ep = self.open(eid)
-        acts, mask = ep.window(t, self.chunk)
+        acts, mask = held(*ep.window(t, self.chunk))
         obs = self.observation(ep, t)
         shifts = obs.pop("shifts")  # the actions do not depend on where a view sits
         return {

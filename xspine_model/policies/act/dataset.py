@@ -15,7 +15,7 @@ import torch
 
 from xspine_data.errors import InputError
 
-from ...datasets.windows import ChunkDataset
+from ...datasets.windows import ChunkDataset, held
 from .tokens import camera_features, shifted
 
 
@@ -34,7 +34,7 @@ class ActDataset(ChunkDataset):
                 )
             return super().item(eid, t)
         ep = self.open(eid)
-        acts, mask = ep.window(t, self.chunk)
+        acts, mask = held(*ep.window(t, self.chunk))
         cached = self.reader.get(eid, ep.projections[self.view_index], ep.executed)
         out = {
             "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
