@@ -68,6 +68,7 @@ def main() -> None:
     ap.add_argument("--mm", default="0.05,0.1,0.2,0.4", help="comma-separated stop_mm")
     ap.add_argument("--deg", default="0.1,0.5", help="comma-separated stop_deg")
     ap.add_argument("--k", default="1,2,3,5", help="comma-separated stop_steps")
+    ap.add_argument("--limit", type=int, default=None, help="the first N trajectories only")
     ap.add_argument("--out", default="benchmarks/out/stop")
     a = ap.parse_args()
     cap_threads()
@@ -103,7 +104,7 @@ def main() -> None:
             graded.append({**case, "rule": name, "steps": s if s is not None else res.steps, "stopped": s is not None,
                            **_kept(g)})  # fmt: skip
 
-    evaluate(a.store, None, split=a.split, repeats=a.repeats, policy=policy, on_rollout=on_rollout,
+    evaluate(a.store, None, split=a.split, repeats=a.repeats, policy=policy, on_rollout=on_rollout, limit=a.limit,
              out=str(out / "none.parquet"), params={"run": a.run, "split": a.split, "stop_steps": 0})  # fmt: skip
     df = pd.DataFrame(graded)
     df.to_parquet(out / "stop.parquet")

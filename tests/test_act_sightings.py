@@ -72,7 +72,8 @@ def test_the_rollouts_frame_by_frame_check_finds_the_episodes_ghosts():
     executed = _executed(0.5)
     executed[12:, :] = _executed(0.5, INSERTION, T - 12)  # the phase changes mid-episode
     expected = mask(uv, vis, executed, 0.5)
-    policy = SimpleNamespace(ghosts=GhostCheck(0.5), since=[np.zeros(3), True])  # ACT.reset's state
+    cfg = SimpleNamespace(stop_mm=0.1, stop_deg=0.1)
+    policy = SimpleNamespace(ghosts=GhostCheck(0.5), since=[np.zeros(3), True], still=0, cfg=cfg)  # ACT.reset's state
     seen = []
     for t in range(T):
         k = np.zeros((V, 4, 2), np.float32)

@@ -195,7 +195,7 @@ def test_corrections_roll_out_with_the_policys_own_m_unless_told_another(checkpo
 def test_with_beta_one_the_expert_drives_and_its_labels_reach_the_plan(checkpoints, store_copy):
     from xspine_model.dagger import corrections
 
-    act = checkpoints / "act" / "checkpoints" / "best.safetensors"  # ACT does not stop itself
+    act = checkpoints / "act" / "checkpoints" / "best.safetensors"
     res = corrections.build(str(store_copy), act, workers=1, beta=1.0)
     assert res.ok
     st = Store(store_copy)
@@ -204,8 +204,12 @@ def test_with_beta_one_the_expert_drives_and_its_labels_reach_the_plan(checkpoin
         ep = eps.open(row["episode"])
         g = st.open_object("corrections", row["key"])
         executed = np.asarray(g["executed"][...])
-        assert row["stopped"] == "depth" and row["expert_fraction"] == 1.0
-        assert np.array_equal(executed, np.asarray(g["chunks"][...])[:, 0])  # the expert's first action, every step
+        # no stop at the planned depth: the expert's stops, executed at the target, stood still for
+        # ACT's stop_steps, and ACT said it was done
+        assert row["stopped"] == "policy"
+        drove = np.asarray(g["expert_executed"][...])
+        assert drove[:-1].all() and not drove[-1] and not executed[-1].any()  # the last row: the policy's stop
+        assert np.array_equal(executed[:-1], np.asarray(g["chunks"][...])[:-1, 0])  # the expert's first action
         end = apply_action(ep.poses[-1], executed[-1])
         target = np.asarray(ep.attrs["target_mm"])
         axis = target - np.asarray(ep.attrs["entry_mm"])
@@ -269,7 +273,9 @@ def test_training_on_the_union_reads_the_expert_chunks_of_the_corrections(checkp
         item = windows.item(eid, t)  # the ACT windows: the expert's chunk from the visited pose, not the actions
         n = min(5, int(steps[t]))
         np.testing.assert_allclose(item["actions"][:n].numpy(), chunks[t, :n], atol=1e-6)
-        assert item["mask"].tolist() == [k < n for k in range(5)]
+        held = np.repeat(chunks[t, n - 1 : n], 5 - n, axis=0)  # past the label's end: its final stop, held
+        np.testing.assert_allclose(item["actions"][n:].numpy(), held, atol=1e-6)
+        assert item["mask"].numpy().all()
         labels = ds.item(eid, t)  # the landmark labels: the visited pose's tip, through the stored cameras
         h = P @ np.append(poses[t][:3, 3], 1.0)
         np.testing.assert_allclose(labels["uv"][:, 0].numpy(), h[:, :2] / h[:, 2:3], atol=1e-3)

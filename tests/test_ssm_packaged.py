@@ -47,6 +47,7 @@ def test_a_packaged_model_is_the_model_a_build_makes_and_a_damaged_one_is_not_re
         arrays = {k: z[k] for k in z.files}
     arrays["mean"] = arrays["mean"] + 0.5
     np.savez(path, **arrays)
+    monkeypatch.delenv(ssm.CACHE_ENV, raising=False)  # the session's atlas cache holds this level too
     assert ssm.read_model(path, "L1") is None and ssm._from_cache("L1", key) is None
     path.write_bytes(b"not a zip")
     assert ssm.read_model(path, "L1") is None
