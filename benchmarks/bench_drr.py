@@ -10,7 +10,7 @@ a frame <= 5 ms, peak memory <= 1.5 GB with the volume loaded. Also: one
 samples per second (counted exactly: every ray's stretch inside the volume
 over the step), and what the step costs in accuracy.
 
-    python benchmarks/bench_drr.py [--store benchmarks/out/plan-store] [--level T8] [--out-png docs/drr-cxr-T8.png]
+    python benchmarks/bench_drr.py [--store benchmarks/out/plan-store] [--level T8] [--figure docs/drr-cxr-T8.png]
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--px", type=int, default=256)
     ap.add_argument("--step", type=float, default=1.0)
     ap.add_argument("--out", default="benchmarks/out/drr.json")
-    ap.add_argument("--out-png", default="benchmarks/out/drr.png")
+    ap.add_argument("--figure", "--out-png", dest="out_png", default="benchmarks/out/drr.png", help="PNG of the views")
     args = ap.parse_args()
     st = Store(args.store)
     sim = SimParams(image_px=args.px, crop_px=args.px, step_mm=args.step)
