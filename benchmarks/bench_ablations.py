@@ -1,11 +1,11 @@
 """The study's ablations, trained: ACT with all four views, AP only, LAT only and without crops,
 rolled out from random and from centre starts on the same test cases, the study's figures beside.
 
-Each variant is the base config (``--config``, default ``pipelines/act-memory.toml`` with
+Each variant is the base config (``--config``, default ``pipelines/act.toml`` with
 ``--backbone`` as its landmark run) with its ``[model] views`` replaced; everything else (data,
 schedule, seed, backbone) is the same, except that a variant whose views all look along one
-direction (AP only, LAT only) cannot triangulate and so trains without the geometry token and
-queries (the table's ``geometry`` column says which did). A view-ablated ACT runs the four-view
+direction (AP only, LAT only) cannot triangulate and so has no geometry token (the table's
+``geometry`` column says which did). A view-ablated ACT runs the four-view
 backbone on its own views only (``policies.act.backbone``). Trained on the store's train split, graded on its test
 split (``--repeats`` seeded cases per trajectory, the same for every variant and reference):
 
@@ -63,7 +63,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", required=True)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--config", default=str(REPO / "pipelines" / "act-memory.toml"))
+    ap.add_argument("--config", default=str(REPO / "pipelines" / "act.toml"))
     ap.add_argument("--backbone", default=None, help="the landmark run (replaces the config's [model] backbone)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
     ap.add_argument("--repeats", type=int, default=3, help="test cases per trajectory")
@@ -107,29 +107,17 @@ def main() -> None:
         for init in inits:
             figures = grade(a.store, out, f"{name}-{init}", a.repeats, run=str(run), init=init, split=a.split)
             study = STUDY.get((name, init), float("nan"))
-            geometry = "yes" if cfg.model.geometry_tokens else "no"
+            geometry = "yes" if cfg.model.geometry else "no"
             row = {"variant": name, "views": ",".join(VARIANTS[name]), "geometry": geometry, "init": init,
                    "study_pct": study}  # fmt: skip
             record({**row, "train_seconds": seconds, **figures})
 
 
 def variant_model(model, views: tuple[str, ...]):
-    """The base ``[model]`` on ``views``; the geometry token (its queries, directions and memory)
-    only where the views see along two directions. A variant whose memory is dropped still trains
-    from the frozen detector's cache (``backbone_cache``) when the base did, so every variant
-    reads the same detector outputs and none runs the detector per window."""
-    two = any(v.startswith("ap") for v in views) and any(v.startswith("lat") for v in views)
-    geometry = model.geometry_tokens and two
-    return dataclasses.replace(
-        model,
-        views=views,
-        backbone_cache=model.backbone_cache or model.geometry_memory,
-        geometry_tokens=geometry,
-        geometry_queries=model.geometry_queries and geometry,
-        geometry_directions=model.geometry_directions and geometry,
-        geometry_memory=model.geometry_memory and geometry,
-        geometry_shaft_ray=model.geometry_shaft_ray and geometry,
-    )
+    """The base ``[model]`` on ``views``: the recipe keeps its geometry token (and what reads it)
+    only where the views see along two directions (``Config.geometry``); every variant trains from
+    the frozen detector's cache."""
+    return dataclasses.replace(model, views=views)
 
 
 def markdown(df: pd.DataFrame) -> str:

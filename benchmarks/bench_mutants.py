@@ -337,9 +337,9 @@ MUTATIONS = [
     (
         "landmark level FiLM: the treated level ignored",
         "xspine_model/policies/landmarks/detector.py",
-        "low, high = low + self.level_low(level), high + self.level_high(level)",
-        "low, high = low, high",
-        "tests/test_landmarks.py::test_the_level_conditions_the_detector_from_the_identity",
+        "low = self.film_low(cond) + self.level_low(level)",
+        "low = self.film_low(cond)",
+        "tests/test_presets.py::test_a_detector_trained_before_the_level_film_reads_as_trained",
     ),
     (
         "landmark level prior: the pooled prior whatever the level",

@@ -110,7 +110,7 @@ def main() -> None:
         if hasattr(pol, "script"):
             pol.script(start.pose, tgt, ep, np.random.default_rng(1))
         t = time.perf_counter()
-        res = rollout(scene, views, pol, start.pose, tgt, ep.steps)
+        res = rollout(scene, views, pol, start.pose, tgt, ep.steps, level=r["level"])
         step_ms = 1000 * (time.perf_counter() - t) / max(res.steps, 1)
         out[name] = {"train_samples_per_s": rate, "rollout_step_ms": step_ms, "rollout_steps": res.steps}
         print(name, out[name], flush=True)

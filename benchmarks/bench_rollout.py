@@ -69,7 +69,7 @@ def main() -> None:
                 if hasattr(pol, "script"):  # the expert is scripted from the plan
                     pol.script(start.pose, tgt, p.episodes, np.random.default_rng(1))
                 t = time.perf_counter()
-                res = rollout(scene, p.episodes.views, pol, start.pose, tgt, p.episodes.steps)
+                res = rollout(scene, p.episodes.views, pol, start.pose, tgt, p.episodes.steps, level=r["level"])
                 dt = time.perf_counter() - t
                 step_ms = 1000 * dt / res.steps
                 out[f"{name}@{px}"] = {

@@ -138,25 +138,26 @@ def test_bad_checkpoints_are_refused_and_never_unpickled(tmp_path):
 
 
 def test_configs_refuse_unknown_keys_and_bad_values(tmp_path):
+    study = '[model]\npreset = "study"\n'
     for text, needle in (
-        ("[model]\nwidth = 3\n", "unknown key"),
-        ('[model]\nviews = ["top"]\n', "model views"),
-        ('[train]\nschedule = "step"\n', "schedule"),
-        ("[model]\nhidden = 30\nheads = 4\n", "divisible"),
-        ("[model]\nensemble_m = true\n", "ensemble_m"),
-        ("[model]\nensemble_m = nan\n", "ensemble_m"),
-        ("[model]\nensemble_m = -40.0\n", "ensemble_m"),
-        ("[model]\nstop_steps = -1\n", "stop_steps"),
-        ("[model]\nstop_steps = 1.5\n", "stop_steps"),
-        ("[model]\nstop_mm = nan\n", "stop_mm"),
-        ("[model]\nstop_deg = -0.1\n", "stop_deg"),
+        (study + "width = 3\n", "unknown key"),
+        (study + 'views = ["top"]\n', "model views"),
+        (study + '[train]\nschedule = "step"\n', "schedule"),
+        (study + "hidden = 30\nheads = 4\n", "divisible"),
+        (study + "ensemble_m = true\n", "ensemble_m"),
+        (study + "ensemble_m = nan\n", "ensemble_m"),
+        (study + "ensemble_m = -40.0\n", "ensemble_m"),
+        (study + "stop_steps = -1\n", "stop_steps"),
+        (study + "stop_steps = 1.5\n", "stop_steps"),
+        (study + "stop_mm = nan\n", "stop_mm"),
+        (study + "stop_deg = -0.1\n", "stop_deg"),
     ):
         p = tmp_path / "c.toml"
         p.write_text(text)
         with pytest.raises(ConfigError, match=needle):
             load_config(p)
-    assert RunConfig().model == ModelConfig()
-    assert ModelConfig().ensemble_m == 0.01  # ACT's, for every config that names none (runs trained before it)
+    assert RunConfig().model == ModelConfig(preset="study")  # a config without [model] backbone cannot be the recipe
+    assert ModelConfig(preset="study").ensemble_m == 0.01  # ACT's own, in the study's preset
 
 
 def test_act_stops_itself_on_its_own_executed_stops_only():

@@ -75,17 +75,6 @@ def test_the_heatmap_spread_is_zero_for_one_cell_and_analytic_for_a_flat_map():
     assert flat == pytest.approx(s * np.sqrt((w * w - 1) / 12 + (h * h - 1) / 12), rel=1e-9)
 
 
-def test_backbone_options_need_a_backbone():
-    from xspine_model.policies.act import Config
-
-    for key in ("freeze_backbone", "landmark_tokens"):
-        with pytest.raises(ConfigError, match="backbone"):
-            Config(**{key: True})
-    with pytest.raises(ConfigError, match="true or false"):
-        Config(camera_tokens="yes")
-    Config(camera_tokens=True)  # camera tokens need no backbone
-
-
 @pytest.fixture(scope="module")
 def landmark_run(tiny_store, tmp_path_factory):
     """A landmark run on the tiny store (width 4, two short epochs), conditioned on the treated level
@@ -94,7 +83,7 @@ def landmark_run(tiny_store, tmp_path_factory):
 
     cfg = tmp_path_factory.mktemp("lmcfg") / "lm.toml"
     cfg.write_text(
-        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\nlevel_film = true\nlevel_prior = true\n'
+        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
         "[train]\nbatch = 4\nepochs = 2\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
     )
     run = tmp_path_factory.mktemp("lm") / "run"
@@ -114,7 +103,7 @@ def _act_config(tmp_path, backbone, **model):
 
 
 def _train_on_a_copy(tiny_store, landmark_run, tmp_path, **model):
-    """ACT with landmark, camera and geometry tokens (and ``model``) trained through the CLI on a
+    """ACT's recipe (and ``model``) trained through the CLI on a
     copy of the landmark run: (the copy, the run, the CLI runner, the train arguments)."""
     from typer.testing import CliRunner
 
@@ -122,8 +111,7 @@ def _train_on_a_copy(tiny_store, landmark_run, tmp_path, **model):
 
     backbone = tmp_path / "backbone"
     shutil.copytree(landmark_run, backbone)
-    tokens_on = dict(freeze_backbone=True, landmark_tokens=True, camera_tokens=True, geometry_tokens=True)
-    cfg = _act_config(tmp_path, backbone, **tokens_on, **model)
+    cfg = _act_config(tmp_path, backbone, **model)
     run = tmp_path / "run"
     runner = CliRunner()
     args = ["train", "--store", str(tiny_store), "--out", str(run), "--config", str(cfg), "--no-progress"]
@@ -136,7 +124,7 @@ def test_landmark_tokens_are_the_landmark_policys_own_read_out(tiny_store, landm
     from xspine_model.policies import act
 
     lm, lm_stats, _ = checkpoint.load(landmark_run / "checkpoints" / "best.safetensors")
-    cfg = load_config(_act_config(tmp_path, landmark_run, freeze_backbone=True, landmark_tokens=True))
+    cfg = load_config(_act_config(tmp_path, landmark_run))
     eps = Episodes(tiny_store, split="train")
     stats = act.train_stats(eps, cfg)
     assert (stats.image_mean, stats.image_std) == (lm_stats.image_mean, lm_stats.image_std)
@@ -145,7 +133,7 @@ def test_landmark_tokens_are_the_landmark_policys_own_read_out(tiny_store, landm
     ep = eps.open(eps.ids[0])
     images = ep.images_at(3)
     side, level = int(ep.actions[0, 10]), str(ep.attrs["level"])
-    assert lm.cfg.level_film and lm.stats.level_prior[level]  # the treated level's FiLM and prior
+    assert lm.stats.level_prior[level]  # the treated level's prior (and its FiLM, as every detector)
     uv, vis = lm.detect(images, side, level)  # the landmark policy: float64, its level prior
     x = torch.from_numpy(stats.normalise_images(images))[None]
     _, uv2, vis2, spr = model.backbone(x, torch.tensor([side]), torch.tensor([procedure_index(level)]))
@@ -158,7 +146,7 @@ def test_act_on_a_landmark_backbone_trains_checkpoints_and_rolls_out(tiny_store,
 
     from xspine_model.cli import app
 
-    backbone, run, runner, args = _train_on_a_copy(tiny_store, landmark_run, tmp_path, geometry_queries=True)
+    backbone, run, runner, args = _train_on_a_copy(tiny_store, landmark_run, tmp_path)
     policy, stats, meta = checkpoint.load(run / "checkpoints" / "last.safetensors")
     assert stats.backbone["checkpoint"] == str(backbone / "checkpoints" / "best.safetensors")
     # frozen: the detector inside the ACT checkpoint is the landmark run's, bit for bit
@@ -189,8 +177,8 @@ def test_a_view_ablated_act_reads_its_views_as_the_full_backbone_does(tiny_store
     from xspine_model.policies import act
 
     eps = Episodes(tiny_store, split="train")
-    full = load_config(_act_config(tmp_path, landmark_run, freeze_backbone=True))
-    part = load_config(_act_config(tmp_path, landmark_run, views=["ap", "lat"], freeze_backbone=True))
+    full = load_config(_act_config(tmp_path, landmark_run))
+    part = load_config(_act_config(tmp_path, landmark_run, views=["ap", "lat"]))
     stats = act.train_stats(eps, full)
     m_full, m_part = act.Policy(full.model, stats), act.Policy(part.model, act.train_stats(eps, part))
     act.initialise(m_full, full)
@@ -214,34 +202,33 @@ def test_a_backbone_that_never_saw_a_view_or_changed_is_refused(tiny_store, land
         "[train]\nbatch = 2\nepochs = 1\nsamples_per_epoch = 2\nval_samples = 2\nworkers = 0\n"
     )
     train(str(tiny_store), str(tmp_path / "lm2"), load_config(two), progress=False)
-    cfg = load_config(_act_config(tmp_path, tmp_path / "lm2", views=["ap", "ap-crop"], freeze_backbone=True))
+    cfg = load_config(_act_config(tmp_path, tmp_path / "lm2", views=["ap", "ap-crop"]))
     with pytest.raises(ConfigError, match=r"include \['ap-crop'\], which it was never trained on"):
         act.train_stats(eps, cfg)
     copy = tmp_path / "copy"
     shutil.copytree(landmark_run, copy)
-    cfg = load_config(_act_config(tmp_path, copy, freeze_backbone=True))
+    cfg = load_config(_act_config(tmp_path, copy))
     stats = act.train_stats(eps, cfg)
     model = act.Policy(cfg.model, stats)
     best = copy / "checkpoints" / "best.safetensors"
     best.write_bytes(best.read_bytes() + b" ")  # not the file the statistics describe
     with pytest.raises(ConfigError, match="changed"):
         act.initialise(model, cfg)
-    fine = dataclasses.replace(cfg.model, freeze_backbone=False)
-    assert any(n.startswith("backbone.") for n, p in act.Policy(fine, stats).named_parameters() if p.requires_grad)
+    # the recipe's detector is frozen: nothing of it is trained
+    assert not any(p.requires_grad for n, p in model.named_parameters() if n.startswith("backbone."))
 
 
 def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts(tiny_store, landmark_run, tmp_path):
-    """``geometry_memory``: training caches the frozen detector's outputs per stored frame; the
+    """The recipe's memory: training caches the frozen detector's outputs per stored frame; the
     cached arrays are what the policy computes from the images, the cached running entry and
-    target are what a rollout folds in frame by frame, and a stale file is rebuilt (with
-    ``geometry_actions``: its frames come from the same memory in training and in a rollout)."""
+    target are what a rollout folds in frame by frame, and a stale file is rebuilt (the action
+    frames come from the same memory in training and in a rollout)."""
 
     from xspine_model.cli import app
     from xspine_model.policies import Observation, act
     from xspine_model.policies.act import cache
 
-    options = dict(geometry_queries=True, geometry_directions=True, geometry_memory=True, geometry_actions=True)
-    _, run, runner, args = _train_on_a_copy(tiny_store, landmark_run, tmp_path, **options)
+    _, run, runner, args = _train_on_a_copy(tiny_store, landmark_run, tmp_path)
     policy, stats, _ = checkpoint.load(run / "checkpoints" / "best.safetensors")
     # a second run on the cache the first one built trains to the same weights, bit for bit
     again = tmp_path / "again"
@@ -304,18 +291,17 @@ def test_act_with_memory_trains_on_cached_detector_outputs_equal_to_its_rollouts
     assert r.exit_code == 0, r.output
 
 
-def test_backbone_cache_trains_a_view_ablated_act_on_what_its_detector_reads(tiny_store, landmark_run, tmp_path):
-    """``backbone_cache`` without the memory (an AP-only ACT, which cannot triangulate): training
-    reads the cached detector outputs of its views, and a window's prediction from them equals the
-    one from that window's images; a fine-tuned backbone cannot be cached."""
+def test_a_view_ablated_recipe_trains_on_what_its_detector_reads(tiny_store, landmark_run, tmp_path):
+    """The recipe without its geometry (an AP-only ACT, which cannot triangulate): training reads
+    the cached detector outputs of its views, and a window's prediction from them equals the one
+    from that window's images."""
     from xspine_model.policies import act
-    from xspine_model.policies.act import Config, cache
+    from xspine_model.policies.act import cache
 
     backbone = tmp_path / "backbone"
     shutil.copytree(landmark_run, backbone)
     views = ["ap", "ap-crop"]
-    cfg_path = _act_config(tmp_path, backbone, views=views, freeze_backbone=True, landmark_tokens=True,
-                           camera_tokens=True, backbone_cache=True)  # fmt: skip
+    cfg_path = _act_config(tmp_path, backbone, views=views)
     cfg = load_config(cfg_path)
     from xspine_model.training.train import train
 
@@ -326,8 +312,12 @@ def test_backbone_cache_trains_a_view_ablated_act_on_what_its_detector_reads(tin
     assert {f"{eps.rows[i]['key']}.npz" for i in eps.ids} <= {p.name for p in root.iterdir()}
     ds = act.dataset(str(tiny_store), "train", cfg, stats, 4, 0, eps.ids, training=True)
     act.prepare(policy, cfg, ds, None, progress=False)
+    assert "features" in ds[0] and "memory" not in ds[0] and "images" not in ds[0]
+    # the detector's outputs as cached, before the motion check masks ghost tips in them (the
+    # check's masking against the rollout's: tests/test_act_sightings.py)
+    keys = {i: eps.rows[i]["key"] for i in eps.ids}
+    ds.reader = cache.Reader(root, keys, ds.views, stats.backbone["sha256"], memory=False, ghosts=None)
     item = ds[0]
-    assert "features" in item and "memory" not in item and "images" not in item
     eid, t = ds.draw(0)
     ep = eps.open(eid)
     images = torch.from_numpy(stats.normalise_images(ep.images_at(t)[[ep.views.index(v) for v in views]]))[None]
@@ -340,5 +330,3 @@ def test_backbone_cache_trains_a_view_ablated_act_on_what_its_detector_reads(tin
         level = torch.tensor([procedure_index(ep.attrs["level"])])  # the cache read the episode's level
         from_images, _, _ = policy(images, side, cameras=item["cameras"][None], level=level)
     torch.testing.assert_close(from_cache, from_images, atol=1e-4, rtol=1e-4)
-    with pytest.raises(ConfigError, match="freeze_backbone"):
-        Config(backbone=str(backbone), backbone_cache=True)

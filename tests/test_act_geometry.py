@@ -7,7 +7,6 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from xspine_data.errors import ConfigError
 from xspine_data.motion import frame
 from xspine_model.policies.act import geometry, tokens
 
@@ -223,26 +222,3 @@ def test_the_memory_is_the_weighted_mean_of_the_frames_so_far_in_training_and_in
     est, weight = frame_estimates(t(_project(P, pts))[None], t(vis)[None], t(P)[None])
     np.testing.assert_allclose(est[0, 0].numpy(), pts[2], atol=0.05)
     assert float(weight[0, 0]) > 0.1 and float(weight[0, 1]) < 1e-2
-
-
-def test_geometry_options_need_tokens_a_backbone_and_two_directions():
-    from xspine_model.policies.act import Config
-
-    with pytest.raises(ConfigError, match="backbone"):
-        Config(geometry_tokens=True)
-    with pytest.raises(ConfigError, match="geometry_tokens"):
-        Config(backbone="runs/x", geometry_queries=True)
-    with pytest.raises(ConfigError, match="an AP and a LAT view"):
-        Config(backbone="runs/x", views=("ap", "ap-crop"), geometry_tokens=True)
-    Config(backbone="runs/x", views=("ap", "lat"), geometry_tokens=True, geometry_queries=True)
-    with pytest.raises(ConfigError, match="geometry_tokens"):
-        Config(backbone="runs/x", geometry_directions=True)
-    with pytest.raises(ConfigError, match="geometry_shaft_ray"):
-        Config(backbone="runs/x", geometry_shaft_ray=True)
-    with pytest.raises(ConfigError, match="geometry_actions"):
-        Config(backbone="runs/x", geometry_actions=True)
-    with pytest.raises(ConfigError, match="freeze_backbone = false"):
-        Config(backbone="runs/x", geometry_tokens=True, geometry_memory=True)
-    Config(
-        backbone="runs/x", freeze_backbone=True, geometry_tokens=True, geometry_directions=True, geometry_memory=True
-    )

@@ -130,17 +130,13 @@ def test_the_probe_advances_along_the_shaft_until_both_directions_see_the_tip():
     assert ACT.probe(p, _vis([0.9, 0.0]), side=0) is None
 
 
-def test_the_probe_and_the_check_need_a_landmark_backbone_and_the_check_the_cache():
-    with pytest.raises(ConfigError, match="probe_mm"):
-        Config(probe_mm=40.0)
+def test_the_probe_needs_the_recipes_detector():
+    with pytest.raises(ConfigError, match="probe_mm = 0"):
+        Config(preset="study", probe_mm=40.0)
     with pytest.raises(ConfigError, match="probe_mm as a distance"):
         Config(backbone="runs/lm", probe_mm=-1.0)
-    with pytest.raises(ConfigError, match="motion_check"):
-        Config(motion_check=True)
-    with pytest.raises(ConfigError, match="geometry_memory or backbone_cache"):
-        Config(backbone="runs/lm", freeze_backbone=True, motion_check=True)
-    ok = Config(backbone="runs/lm", freeze_backbone=True, backbone_cache=True, motion_check=True, probe_mm=40)
-    assert ok.probe_mm == 40.0 and "probe_mm" in Config.ROLLOUT_ONLY and "motion_check" not in Config.ROLLOUT_ONLY
+    ok = Config(backbone="runs/lm", probe_mm=40)
+    assert ok.probe_mm == 40.0 and "probe_mm" in Config.ROLLOUT_ONLY
 
 
 def test_the_training_windows_read_the_cache_with_the_ghosts_masked(tmp_path):

@@ -86,6 +86,7 @@ def test_ablation_recipes_and_the_fractured_manifest_parse():
 
     from xspine_data.manifest import read_manifest
     from xspine_model.config import load_config
+    from xspine_model.policies.act import Config as ActConfig
 
     views = {
         n: load_config(REPO / "pipelines" / f"act-paper-{n}.toml").model.views
@@ -93,8 +94,9 @@ def test_ablation_recipes_and_the_fractured_manifest_parse():
     }
     assert views == {"ap-only": ("ap", "ap-crop"), "lat-only": ("lat", "lat-crop"), "no-crops": ("ap", "lat")}
     assert load_config(REPO / "pipelines" / "act-small.toml").model.hidden == 128
-    geo = load_config(REPO / "pipelines" / "act-geometry.toml").model
-    assert geo.geometry_tokens and geo.geometry_queries and geo.backbone == "runs/landmarks"
+    act = load_config(REPO / "pipelines" / "act.toml").model
+    assert act.recipe and act.geometry and act.backbone == "runs/landmarks"
+    assert load_config(REPO / "pipelines" / "act-paper.toml").model == ActConfig(preset="study")
     assert load_pipeline(REPO / "pipelines" / "center.toml").episodes.init == "center"
     m = read_manifest(REPO / "manifests" / "fractures.csv")
     assert not m.errors and {s.dataset for s in m.subjects} == {"fractured"} and len(m.subjects) == 4

@@ -19,7 +19,7 @@ from xspine_data.store import Store
 from xspine_model.cli import app
 
 LM_CONFIG = (
-    'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\nlevel_film = true\nlevel_prior = true\n'
+    'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
     "[train]\nbatch = 4\nepochs = 1\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
 )
 
@@ -341,7 +341,7 @@ def test_a_round_after_the_first_keeps_the_epoch_it_is_told():
     from xspine_model.config import load_config
     from xspine_model.dagger.rounds import DaggerSettings, round_config
 
-    cfg = load_config(REPO / "pipelines" / "act-memory.toml")
+    cfg = load_config(REPO / "pipelines" / "act.toml")
     digest = "ab" * 32
     for keep in ("val", "last"):
         s = DaggerSettings(round_epochs=4, round_lr=1e-4, round_keep=keep)

@@ -15,10 +15,14 @@ def test_every_repository_file_the_docs_name_exists():
     pattern = re.compile(
         r"(?<![\w/.-])((?:manifests|pipelines|benchmarks|docs|xspine_data/recipes)/[\w./-]+\.(?:csv|toml|py|md|png))"
     )
+    policies = (REPO / "docs" / "policies.md").read_text()
+    table = policies[policies.index("## Removed variants") :].split("\n## ")[0]
+    removed = set(re.findall(r"^\| `(pipelines/[\w.-]+\.toml)` \|", table, re.M))  # named where to get them back
+    assert removed and not [p for p in removed if (REPO / p).exists()], removed
     missing = {}
     for name, text in _docs().items():
         for path in set(pattern.findall(text)):
-            if not (REPO / path).exists():
+            if not (REPO / path).exists() and path not in removed:
                 missing.setdefault(name, []).append(path)
     assert not missing, missing
 

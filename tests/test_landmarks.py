@@ -124,8 +124,8 @@ def test_the_level_prior_picks_the_pedicle_of_the_framed_level():
     policy = LandmarkPolicy(Config(width=4, views=("ap-crop", "lat-crop")), stats)
     two = heat.expand(2, -1, -1, -1)[None].clone()  # (1, V, K, h, w): both views alike
     policy.heatmaps = lambda images, side, level=None: (two.float(), torch.zeros(1, 2, 4))
-    left, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 0)
-    right, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 1)
+    left, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 0, "L1")
+    right, _ = policy.detect(np.zeros((2, 128, 128), np.float32), 1, "L1")
     assert abs(left[0, 2, 1] - 41.5) < 0.5 and abs(left[1, 2, 1] - 61.5) < 1e-3  # no lat-crop prior given
     assert abs(right[0, 2, 1] - 61.5) < 1e-3
 
@@ -146,21 +146,22 @@ def test_treated_levels_are_indexed_with_the_transitional_ones_as_their_neighbou
 
 def test_the_level_prior_overrides_the_pooled_one_where_the_level_has_it():
     """A level's prior replaces the pooled one landmark by landmark and view by view; a level, view
-    or landmark it lacks keeps the pooled one; ``by_level`` off or no level gives the pooled one."""
+    or landmark it lacks keeps the pooled one, and so does no level."""
     from xspine_model.policies.landmarks import Stats
 
     pooled = {"left": {"ap-crop": {"entry": [60.0, 50.0, 4.0, 8.0], "target": [70.0, 50.0, 5.0, 9.0]},
                        "lat-crop": {"entry": [40.0, 60.0, 4.0, 4.0]}}}  # fmt: skip
     levels = {"T12": {"left": {"ap-crop": {"target": [58.0, 51.0, 2.0, 2.0]}}}}
     stats = Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior=pooled, level_prior=levels)
-    got = stats.prior_of(0, "T12", True)
+    got = stats.prior_of(0, "T12")
     assert got["ap-crop"]["target"] == [58.0, 51.0, 2.0, 2.0]  # the level's
     assert got["ap-crop"]["entry"] == pooled["left"]["ap-crop"]["entry"]  # the level has no entry prior
     assert got["lat-crop"] == pooled["left"]["lat-crop"]
-    assert stats.prior_of(0, "T13", True) == got  # a transitional T13 is treated as T12
-    for side, level, by_level in ((0, "T12", False), (0, "L1", True), (0, None, True)):
-        assert stats.prior_of(side, level, by_level) == pooled["left"]
-    assert stats.prior_of(1, "T12", True) is None  # no right-side prior at all
+    assert stats.prior_of(0, "T13") == got  # a transitional T13 is treated as T12
+    for level in ("L1", None):
+        assert stats.prior_of(0, level) == pooled["left"]
+    assert Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior=pooled).prior_of(0, "T12") == pooled["left"]  # older runs
+    assert stats.prior_of(1, "T12") is None  # no right-side prior at all
     back = Stats.from_dict(json.loads(json.dumps(stats.to_dict())))
     assert back == stats
     assert "level_prior" not in Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1)).to_dict()  # older statistics unchanged
@@ -171,13 +172,13 @@ def test_the_level_prior_overrides_the_pooled_one_where_the_level_has_it():
     heat[0, 0, 2, 10, 16] = heat[0, 0, 2, 20, 16] = 0.0  # two entries: pixel rows 41.5 and 81.5
     one = {"left": {"ap-crop": {"entry": [65.5, 41.5, 4.0, 4.0]}}}
     lower = {"T12": {"left": {"ap-crop": {"entry": [65.5, 81.5, 4.0, 4.0]}}}}
-    for by_level, level, row in ((True, "T12", 81.5), (True, "L1", 41.5), (False, "T12", 41.5), (True, None, 41.5)):
-        cfg = Config(width=4, views=("ap-crop", "lat-crop"), level_prior=by_level)
-        policy = LandmarkPolicy(cfg, Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior=one, level_prior=lower))
+    for levels, level, row in ((lower, "T12", 81.5), (lower, "L1", 41.5), (None, "T12", 41.5)):
+        cfg = Config(width=4, views=("ap-crop", "lat-crop"))
+        policy = LandmarkPolicy(cfg, Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1), prior=one, level_prior=levels))
         policy.views = ("ap-crop",)
         policy.heatmaps = lambda images, side, level=None: (heat, torch.zeros(1, 1, 4))
         uv, _ = policy.detect(np.zeros((1, 128, 128), np.float32), 0, level)
-        assert abs(uv[0, 2, 1] - row) < 0.5, (by_level, level)
+        assert abs(uv[0, 2, 1] - row) < 0.5, (levels, level)
 
 
 def test_each_levels_prior_is_the_mean_and_sd_of_that_levels_frames():
@@ -221,36 +222,13 @@ def test_each_levels_prior_is_the_mean_and_sd_of_that_levels_frames():
     assert few == {}
 
 
-def test_the_level_conditions_the_detector_from_the_identity():
-    """``level_film``: the (view, level) FiLM starts at zero, so the detector reads as the same
-    detector without it; once trained, two levels read differently; no level is refused."""
-    from xspine_model.policies.landmarks import Config, Detector
-    from xspine_model.policies.landmarks.detector import conditioning
-
-    torch.manual_seed(0)
-    plain = Detector(Config(width=4))
-    levels = Detector(Config(width=4, level_film=True))
-    missing = levels.load_state_dict(plain.state_dict(), strict=False).missing_keys
-    assert sorted(missing) == ["level_high.weight", "level_low.weight"]
-    x = torch.randn(2, 1, 64, 64)
-    cond, lcond = conditioning(torch.arange(2), torch.tensor([1]), torch.tensor([11]))
-    assert cond.tolist() == [1, 3] and lcond.tolist() == [11, 17 + 11]  # view x 2 + side, view x 17 + level
-    with torch.no_grad():
-        h0, v0 = plain(x, cond)
-        h1, v1 = levels(x, cond, lcond)
-        assert torch.equal(h0, h1) and torch.equal(v0, v1)
-        levels.level_low.weight.normal_()
-        t12, _ = levels(x, cond, lcond)
-        l1, _ = levels(x, cond, conditioning(torch.arange(2), torch.tensor([1]), torch.tensor([12]))[1])
-    assert not torch.allclose(t12, l1)
-    with pytest.raises(ValueError, match="treated level"):
-        levels(x, cond)
+def test_the_landmark_policy_needs_the_treated_level():
+    """The detector is conditioned on the treated level (``tests/test_presets.py`` checks its FiLM):
+    an observation without one is refused in one line, one with it reads every view."""
     from xspine_data.errors import ConfigError
-    from xspine_model.policies.landmarks import LandmarkPolicy, Stats
+    from xspine_model.policies.landmarks import Config, LandmarkPolicy, Stats
 
-    policy = LandmarkPolicy(
-        Config(width=4, views=("ap-crop", "lat-crop"), level_film=True), Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1))
-    )
+    policy = LandmarkPolicy(Config(width=4, views=("ap-crop", "lat-crop")), Stats(0.0, 1.0, 1.0, 0.1, 1.0, (1, 1, 1)))
     with pytest.raises(ConfigError, match="conditioned on the treated level"):
         policy.detect(np.zeros((2, 64, 64), np.float32), 0)
     uv, vis = policy.detect(np.zeros((2, 64, 64), np.float32), 0, "T12")
@@ -477,8 +455,8 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
         rng.normal(size=3),
         rng.normal(size=3),
     )
-    a = rollout(scene, ep.views, policy, start, true, 12)
-    b = rollout(scene, ep.views, policy, start, scrambled, 12)
+    a = rollout(scene, ep.views, policy, start, true, 12, level=row["level"])
+    b = rollout(scene, ep.views, policy, start, scrambled, 12, level=row["level"])
     assert a.steps == b.steps and np.array_equal(a.poses, b.poses)
     assert not np.allclose(a.poses[-1], start)  # it did act
     from dataclasses import fields

@@ -348,7 +348,7 @@ def test_a_trained_policy_runs_on_the_images_without_a_plan(tiny_store, case, fo
     images, matrices = foreign
     cfg = tmp_path / "lm.toml"
     cfg.write_text(
-        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\nlevel_film = true\nlevel_prior = true\n'
+        'name = "lm"\n[model]\nkind = "landmarks"\nwidth = 4\n'
         "[train]\nbatch = 4\nepochs = 1\nsamples_per_epoch = 8\nval_samples = 4\nlr = 1e-3\nworkers = 0\n"
     )
     runner = CliRunner()

@@ -45,12 +45,12 @@ def train(
     store: str = typer.Option(..., "--store", "-s", help="Store with built episodes and splits."),
     out: str = typer.Option(..., "--out", "-o", help="Run folder (config, logs, checkpoints, loss plot)."),
     config: str = typer.Option(
-        None,
+        ...,
         "--config",
         "-c",
         help=(
             "Run config TOML; [model] kind picks the policy "
-            "(pipelines/landmarks.toml, act-tiny.toml, act-paper.toml; default: ACT at the study's sizes)."
+            "(pipelines/landmarks.toml, act.toml: the recipes; act-paper.toml: the study's ACT)."
         ),
     ),
     resume: bool = typer.Option(False, "--resume", help="Continue from RUN/checkpoints (last.safetensors + state.pt)."),

@@ -1,10 +1,10 @@
 """Run configs (TOML): ``[model]`` and ``[train]``, frozen and validated.
 
 ``[model] kind`` picks the policy (``policies.KINDS``: ``act`` by default,
-``landmarks``); the rest of ``[model]`` is that kind's ``Config``. Unknown
-keys are errors naming the file and the key. ACT's defaults are the
-study's / ACT's (see docs/policies.md); ``pipelines/act-paper.toml``
-spells them out and ``pipelines/act-tiny.toml`` is the CI size.
+``landmarks``); the rest of ``[model]`` is that kind's ``Config``, whose
+defaults are that kind's recipe (docs/policies.md). Unknown keys are errors
+naming the file and the key. ``pipelines/act-paper.toml`` is the study's ACT
+(``[model] preset = "study"``) and ``pipelines/act-tiny.toml`` the CI size.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ class RunConfig:
     images' augmentation (``datasets.augment.AugmentConfig``, off unless the config has an ``[augment]`` table)."""
 
     name: str = "act"
-    model: object = field(default_factory=ActConfig)
+    model: object = field(default_factory=lambda: ActConfig(preset="study"))  # the recipe needs a backbone
     train: TrainConfig = field(default_factory=TrainConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -142,6 +142,11 @@ class RunConfig:
             table = d.get(key, {})
             if key == "augment":  # TOML arrays -> the config's (lo, hi) pairs
                 table = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+            if hasattr(kind, "migrate"):  # switches removed since, at the values kept (a run's record)
+                try:
+                    table = kind.migrate(table)
+                except ConfigError as e:
+                    raise ConfigError(f"{source}: {e}") from None
             names = {f.name for f in dataclasses.fields(kind)}
             bad = set(table) - names
             if bad:
@@ -156,10 +161,8 @@ class RunConfig:
         return cls(name=str(d.get("name", "act")), **parts)
 
 
-def load_config(path: str | Path | None) -> RunConfig:
-    """A TOML config (None: the defaults, i.e. ACT at the study's sizes)."""
-    if path is None:
-        return RunConfig()
+def load_config(path: str | Path) -> RunConfig:
+    """A run config from its TOML file."""
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"Expected a config file. Got {p}, which does not exist.")

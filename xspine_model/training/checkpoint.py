@@ -18,6 +18,7 @@ from pathlib import Path
 from xspine_data.errors import ConfigError
 
 from ..policies import kind_module
+from ..policies.landmarks.detector import with_level_film
 from ..policies.weights import read
 
 FORMAT = "xspine-policy-1"
@@ -98,7 +99,13 @@ def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int
         raise CheckpointError(f"{p}: {e}") from None
     try:
         d = json.loads(meta["model"])
-        cfg = module.Config(**{**d, "kind": kind, "views": tuple(d["views"])})
+        d = module.Config.migrate({**d, "kind": kind, "views": tuple(d["views"])}, str(p))
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{p}: damaged metadata ({e}).") from None
+    except ConfigError as e:  # a variant removed since it was trained
+        raise CheckpointError(str(e)) from None
+    try:
+        cfg = module.Config(**d)
         stats = module.Stats.from_dict(json.loads(meta["stats"]))
     except (KeyError, TypeError, ValueError, ConfigError) as e:
         raise CheckpointError(f"{p}: damaged metadata ({e}).") from None
@@ -108,7 +115,7 @@ def load(path: str | Path, views: tuple[str, ...] | None = None, action_dim: int
         raise CheckpointError(f"{p}: predicts {cfg.action_dim}-D actions; asked for {action_dim}-D.")
     model = module.Policy(cfg, stats)
     try:
-        model.load_state_dict(tensors, strict=True)
+        model.load_state_dict(with_level_film(tensors), strict=True)
     except RuntimeError as e:
         raise CheckpointError(f"{p}: weights do not fit the recorded model ({str(e).splitlines()[0]}).") from None
     model.eval()

@@ -34,7 +34,7 @@ from ..landmarks import Config as LandmarkConfig
 from ..landmarks import Detector, K, log_prior, soft_argmax, spread
 from ..landmarks import Stats as LandmarkStats
 from ..landmarks.config import LEVELS
-from ..landmarks.detector import conditioning
+from ..landmarks.detector import conditioning, with_level_film
 from ..weights import read
 
 
@@ -57,7 +57,7 @@ def _read(backbone: str):
         raise ConfigError(f"{path}: a {meta.get('kind')!r} checkpoint; ACT's backbone must be a landmark run")
     try:
         d = json.loads(meta["model"])
-        cfg = LandmarkConfig(**{**d, "views": tuple(d["views"])})
+        cfg = LandmarkConfig(**LandmarkConfig.migrate({**d, "views": tuple(d["views"])}, str(path)))
         stats = LandmarkStats.from_dict(json.loads(meta["stats"]))
     except (KeyError, TypeError, ValueError) as e:
         raise ConfigError(f"{path}: damaged metadata ({e})") from None
@@ -88,10 +88,10 @@ class LandmarkBackbone(nn.Module):
     """The detector of a landmark run, rebuilt from ``describe``'s record ``info``, run on ACT's
     ``views`` (the run's or some of them)."""
 
-    def __init__(self, info: dict, views: tuple[str, ...], frozen: bool):
+    def __init__(self, info: dict, views: tuple[str, ...]):
         super().__init__()
         d = info["model"]
-        self.cfg = LandmarkConfig(**{**d, "views": tuple(d["views"])})
+        self.cfg = LandmarkConfig(**LandmarkConfig.migrate({**d, "views": tuple(d["views"])}))
         self.views = tuple(views)
         self.register_buffer(
             "view_index", torch.tensor([self.cfg.views.index(v) for v in self.views]), persistent=False
@@ -99,15 +99,13 @@ class LandmarkBackbone(nn.Module):
         self.stats = LandmarkStats.from_dict(info["stats"])
         self.detector = Detector(self.cfg)
         self.out_channels = 8 * self.cfg.width
-        self.frozen = frozen
-        if frozen:
-            self.detector.requires_grad_(False)
+        self.detector.requires_grad_(False)  # frozen: the recipe's cache and memory read its outputs as trained
         self._prior: dict = {}  # (heatmap shape, device) -> (2 sides, levels + 1, V, K, h, w) log prior
 
     def prior(self, shape: tuple[int, ...], device) -> torch.Tensor | None:
         """The level prior's log on heatmaps of ``shape`` (V, K, h, w), (2 sides, len(LEVELS) + 1, V, K,
-        h, w): per treated level (the run's ``level_prior``, else the pooled one at every level), and the
-        pooled one last (for a level not given); None without a prior."""
+        h, w): per treated level (the level's prior where the run's statistics have it, else the pooled
+        one), and the pooled one last; None without a prior."""
         if not (self.stats.prior and self.cfg.prior_widen > 0):
             return None
         key = (tuple(shape), str(device))
@@ -115,7 +113,7 @@ class LandmarkBackbone(nn.Module):
             h, w = shape[-2:]
 
             def one(side: int, level: str | None) -> torch.Tensor:
-                prior = self.stats.prior_of(side, level, self.cfg.level_prior) or {}
+                prior = self.stats.prior_of(side, level) or {}
                 return log_prior(prior, self.views, K, h, w, self.cfg.stride, self.cfg.prior_widen)
 
             self._prior[key] = torch.stack([torch.stack([one(s, lv) for lv in (*LEVELS, None)]) for s in (0, 1)]).to(
@@ -125,14 +123,14 @@ class LandmarkBackbone(nn.Module):
 
     def forward(self, images: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None = None):
         """images (B, V, H, W) normalised as the landmark run normalised them, side (B,), level (B,) the
-        treated level's index (``LEVELS``; needed by a ``level_film`` run, else the pooled prior) ->
+        treated level's index (``LEVELS``) ->
         features (B, V, C, h', w'), landmark pixels (B, V, K, 2), visibility (B, V, K) and
         heatmap spread in pixels (B, V, K)."""
         b, v, h, w = images.shape
-        if self.cfg.level_film and level is None:
-            raise ValueError("this backbone's detector is conditioned on the treated level (level_film); none given")
-        cond, lcond = conditioning(self.view_index, side, level if self.cfg.level_film else None)
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.frozen):
+        if level is None:
+            raise ValueError("the backbone's detector is conditioned on the treated level; none given")
+        cond, lcond = conditioning(self.view_index, side, level)
+        with torch.no_grad():  # frozen: ACT trains on its outputs, never into it
             heat, vis, feats = self.detector.encode(images.reshape(b * v, 1, h, w), cond, lcond)
             heat = heat.unflatten(0, (b, v))
             prior = self.prior(heat.shape[1:], heat.device)
@@ -154,4 +152,4 @@ def load_weights(backbone: LandmarkBackbone, info: dict) -> None:
     path = Path(info["checkpoint"])
     if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != info["sha256"]:
         raise ConfigError(f"{path}: the backbone checkpoint is missing or changed since the statistics read it")
-    backbone.detector.load_state_dict(_read(str(path))[3])
+    backbone.detector.load_state_dict(with_level_film(_read(str(path))[3]))

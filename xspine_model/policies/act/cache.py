@@ -1,6 +1,6 @@
 """A frozen landmark backbone's outputs on every frame of the episodes ACT trains on.
 
-With ``[model] geometry_memory`` a training window at step t needs the detector's read-out of
+With the recipe's memory a training window at step t needs the detector's read-out of
 every frame 0..t of its episode (``policies.act.memory``), which the detector cannot give per
 window on two cores (80 frames x 4 views a window). A frozen detector with no augmentation is a
 fixed function of the frame, so it is run once per frame before training and its outputs kept:
@@ -58,7 +58,7 @@ def _detector(backbone: LandmarkBackbone, info: dict) -> LandmarkBackbone:
     from torch's global generator (its fresh layers' initialisation, overwritten at once): a run
     that builds its cache then trains exactly as a run that found it built."""
     with torch.random.fork_rng(devices=[]):
-        full = LandmarkBackbone(info, tuple(info["model"]["views"]), frozen=True)
+        full = LandmarkBackbone(info, tuple(info["model"]["views"]))
     full.detector.load_state_dict(backbone.detector.state_dict())
     return full.eval()
 
@@ -124,8 +124,8 @@ class Reader:
     """An episode's cached arrays for ACT's views, read on first use and kept (in each data-loader
     worker: it holds paths only until then, so it travels to spawned workers). ``memory``: also
     the running entry and target (``memory.running``) through the episode's matrices;
-    ``ghosts``: the motion check's visibility threshold (``sightings.mask``, ``[model]
-    motion_check``), whose ghost tips get visibility 0; None leaves the visibilities as cached."""
+    ``ghosts``: the motion check's visibility threshold (``sightings.mask``, the recipe's motion
+    check), whose ghost tips get visibility 0; None leaves the visibilities as cached."""
 
     def __init__(
         self,

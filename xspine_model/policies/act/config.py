@@ -1,5 +1,5 @@
-"""ACT's ``[model]`` table (``kind = "act"``): the study's / ACT's sizes by default
-(``pipelines/act-paper.toml`` spells them out, ``pipelines/act-tiny.toml`` is the CI size)."""
+"""ACT's ``[model]`` table (``kind = "act"``): the recipe by default, the study's ACT as the
+preset ``"study"`` (``pipelines/act-paper.toml``); ``pipelines/act-tiny.toml`` is the CI size."""
 
 from __future__ import annotations
 
@@ -13,74 +13,68 @@ from xspine_data.motion import ACTION_DIM
 
 from ..ensemble import ACT_M
 
+#: each preset's defaults of the sizes and rollout settings a config leaves out
+PRESETS = {
+    "recipe": dict(hidden=128, feedforward=512, heads=4, encoder_layers=2, decoder_layers=1, vae_layers=2,
+                   latent=32, chunk=20, dropout=0.1, ensemble_m=-0.3, probe_mm=40.0),
+    "study": dict(backbone_width=64, hidden=512, feedforward=3200, heads=8, encoder_layers=4, decoder_layers=1,
+                  vae_layers=4, latent=32, chunk=20, dropout=0.1, ensemble_m=ACT_M, probe_mm=0.0),
+}  # fmt: skip
+
+#: switches removed on 2026-12-24 (issue 44): the recipe has each of them on, the study's ACT each off
+#: (the geometry's only where the views see two directions); docs/policies.md, "Removed variants"
+REMOVED = (
+    "freeze_backbone", "landmark_tokens", "camera_tokens", "geometry_tokens", "geometry_queries",
+    "geometry_directions", "geometry_memory", "geometry_shaft_ray", "geometry_actions", "backbone_cache",
+    "motion_check",
+)  # fmt: skip
+_GEOMETRY = {k for k in REMOVED if k.startswith("geometry_")}
+
+
+def _two_directions(views) -> bool:
+    return any(v.startswith("ap") for v in views) and any(v.startswith("lat") for v in views)
+
 
 @dataclass(frozen=True)
 class Config:
-    """views : input views (subset of ap, lat, ap-crop, lat-crop; the ablations).
-    backbone_width : ResNet18 base width (64: the standard network).
+    """preset : "recipe" (the default) or "study". Either names the network; the sizes and the
+        rollout settings a config leaves out are the preset's (``PRESETS``).
+
+        "recipe": ACT on a trained landmark run's frozen detector (``backbone``, required), chosen
+        on val (docs/results.md) and the only variant kept of it. Its encoder's memory holds, beside
+        the detector's image tokens, a token per view of the detector's read-out of each landmark
+        (sub-pixel position, visibility, the heatmap's spread, with the run's level prior), one of
+        all views' read-outs and calibrations, and per view a token of its calibration
+        (``policies.act.tokens``). Where the views see two directions (an AP and a LAT), one more
+        token holds what the detected landmarks mean in 3-D, in the cannula's frame
+        (``policies.act.geometry``): triangulated through the views' matrices, a shaft point that
+        one direction sees put on its ray, the entry and target also averaged over the rollout's
+        frames so far (``policies.act.memory``), with the unit directions of the step to the entry
+        and of the turn onto the axis. That token is added to every decoder query, and the head
+        predicts each translation and turn in frames built from it (``geometry.action_frames``).
+        A tip sighting that stays put while the commands drive the cannula is a ghost and counts
+        as unseen (``policies.act.sightings``). Training reads the frozen detector's outputs cached
+        once per stored frame (``policies.act.cache``), so it takes no ``[augment]``.
+
+        "study": the study's ACT (Zhao et al. 2023 as the study trains it): a ResNet18 trained
+        from scratch (``backbone_width``), image tokens only, ACT's sizes and ensembler.
+    views : input views (subset of ap, lat, ap-crop, lat-crop; the ablations). A recipe on views
+        of one direction (AP only, LAT only: the study's ablations) cannot triangulate and has no
+        geometry token.
+    backbone : the recipe's landmark run (its folder, whose best checkpoint is taken, or a
+        checkpoint file), trained on the same store (``policies.act.backbone``); ACT's views must be
+        among the run's. "" with the study's preset.
+    backbone_width : the study's ResNet18 base width (64: the standard network).
     hidden, feedforward, heads : transformer sizes; encoder_layers,
     decoder_layers, vae_layers : depths (one decoder layer: ACT's original
     computed 7 and used only the first's output; here every layer computed is used).
     latent : CVAE latent size; chunk : actions predicted per query (H).
     dropout : transformer dropout.
-    backbone : a trained landmark run (its folder, whose best checkpoint is taken, or a
-        checkpoint file) whose detector is ACT's image encoder instead of a ResNet18 trained from
-        scratch: a backbone pretrained on the store's own free labels (``policies.act.backbone``);
-        "" for the ResNet18. ACT's views must be among the run's (a view ablation runs the
-        detector on its own views only).
-    freeze_backbone : keep that detector's weights as trained (its features are computed
-        without gradients; on two cores the cheap and the stable choice); false fine-tunes it
-        at ``[train] backbone_lr``. Needs ``backbone``.
-    landmark_tokens : tokens of the detector's read-out of each landmark (tip, shaft, entry,
-        target) in each view: sub-pixel position, visibility probability and the heatmap's spread
-        (its confidence), with the landmark run's level prior; one token per view (a two-layer
-        MLP of its landmarks) and one of all views together (with their calibration when
-        ``camera_tokens``). Needs ``backbone``.
-    camera_tokens : per view a token of its projection matrix (``policies.act.tokens``: the
-        view's rotation, intrinsics and source distance), so ACT can relate the views.
-    geometry_tokens : one token of what the detected landmarks mean in 3-D, in the cannula's
-        frame (``policies.act.geometry``): each landmark triangulated through the views'
-        matrices, the entry and target seen from the tip, the planned axis and the turn onto
-        it. Needs ``backbone`` and at least one AP and one LAT view (two directions).
-    geometry_queries : also add the geometry token to every decoder query, so each predicted
-        step starts from the geometry instead of having to find it among the memory's tokens by
-        attention alone, which two cores' training budget does not teach a DETR-style decoder
-        (on the v7 val split: 6.2 % acceptable without, 35.4 % with). Needs ``geometry_tokens``.
-    geometry_directions : also give the geometry token the unit directions of the step to the
-        entry and of the turn onto the planned axis (``policies.act.geometry``), which the
-        expert's constant-speed moves point along. Needs ``geometry_tokens``.
-    geometry_memory : also give the geometry token the same features with the entry and the
-        target averaged over every frame of the episode so far (``policies.act.memory``): they
-        are points of the patient, fixed while the cannula moves, and one frame's triangulation
-        of them is millimetres off. The policy then keeps state within a rollout (``reset``
-        clears it). Training caches the frozen detector's outputs on every stored frame
-        (``policies.act.cache``), so it needs ``freeze_backbone`` and no ``[augment]``.
-    geometry_shaft_ray : a shaft point that one direction sees (the LAT views miss it for most
-        of the approach) is put on its ray at the shaft's length from the tip, as the landmark
-        controller does, instead of the linear triangulation's guess, so the cannula's frame holds
-        (``geometry.shaft_on_ray``). Needs ``geometry_tokens``.
-    backbone_cache : train from the frozen detector's outputs cached once per stored frame
-        (``policies.act.cache``, as ``geometry_memory`` always does) instead of running the
-        detector on every window's images: the same inputs up to float rounding (the cache runs
-        it on batches of frames), far fewer detector passes over a run. Needs ``freeze_backbone``
-        and no ``[augment]``; rollouts run the detector as always.
-    geometry_actions : predict each translation and turn in frames built from the geometry token
-        (``geometry.action_frames``: the first axis along the direction to the entry, or along the
-        turn's axis) and rotate them into the cannula's frame, the actions' own, inside the
-        model; the loss, the checkpoint and the rollout are unchanged. The network then predicts
-        a length along a given direction, which L1 regression in the cannula's frame shrinks as
-        the direction grows uncertain. Needs ``geometry_tokens``.
     ensemble_m : the temporal ensembler's weight exp(-m i), i = 0 the oldest prediction, that
         this policy's rollouts use (``xspine-model eval``, the DAgger corrections, real X-rays)
-        unless told another (``--ensemble-m``): ACT's 0.01 by default, which gives a step's
-        oldest predictions the most weight; a negative m gives the newest the most
-        (``pipelines/act-actions.toml`` takes -0.3, chosen on val, docs/results.md).
-    motion_check : a view's tip detection that stays on one pixel while the executed commands drive
-        the cannula is a ghost (a false positive on a fixed structure), and it and later
-        detections near it count as unseen: their visibility is zeroed in ACT's inputs
-        (``policies.act.sightings``), in the rollout and, from each episode's executed actions, in
-        the cached training windows alike. Needs ``backbone`` and the cache (``geometry_memory``
-        or ``backbone_cache``: the check needs the episode's frames before the window's).
+        unless told another (``--ensemble-m``): ACT's 0.01 in the study's preset, which gives a
+        step's oldest predictions the most weight; -0.3 in the recipe, the newest the most (chosen
+        on val: 93.8 % acceptable after the DAgger round against 82.3 % with 0.01, docs/results.md).
     probe_mm : while an AP or a LAT view fails to see the tip (the detector's visibility at most
         the landmark run's ``vis_threshold``, ghosts aside), until both have seen it for 8 frames
         in a row, each query's chunk advances along the cannula's own shaft by half the expert's
@@ -89,8 +83,9 @@ class Config:
         starts in no view, the shaft points 4-53 deg from the entry, and so does the expert's
         first move), and one direction does not place the tip in 3-D: every val rollout that
         the recipe before this option left uninserted started with the tip out of one
-        direction's views or all of them. The landmark policy's ``probe_mm``; 0 turns it off.
-        Needs ``backbone``. A rollout setting: a DAgger start takes the run config's.
+        direction's views or all of them. The landmark policy's ``probe_mm``; 0 turns it off
+        (the study's preset). Needs ``backbone``. A rollout setting: a DAgger start takes the run
+        config's.
     stop_mm, stop_deg, stop_steps : ACT's own stop. Every episode ends in a stop, an action with
         no motion, and ACT learns it as it learns every other action: once ``stop_steps`` actions
         in a row that the rollout executed in the insertion phase each move the tip at most
@@ -100,53 +95,99 @@ class Config:
         val (docs/results.md, "ACT ends its own rollout")."""
 
     kind: str = "act"
+    preset: str = "recipe"
     views: tuple = VIEW_NAMES
-    backbone_width: int = 64
-    hidden: int = 512
-    feedforward: int = 3200
-    heads: int = 8
-    encoder_layers: int = 4
-    decoder_layers: int = 1
-    vae_layers: int = 4
-    latent: int = 32
-    chunk: int = 20
-    dropout: float = 0.1
-    action_dim: int = ACTION_DIM
     backbone: str = ""
-    freeze_backbone: bool = False
-    landmark_tokens: bool = False
-    camera_tokens: bool = False
-    geometry_tokens: bool = False
-    geometry_queries: bool = False
-    geometry_directions: bool = False
-    geometry_memory: bool = False
-    geometry_shaft_ray: bool = False
-    backbone_cache: bool = False
-    geometry_actions: bool = False
-    motion_check: bool = False
-    ensemble_m: float = ACT_M
-    probe_mm: float = 0.0
+    backbone_width: int | None = None
+    hidden: int | None = None
+    feedforward: int | None = None
+    heads: int | None = None
+    encoder_layers: int | None = None
+    decoder_layers: int | None = None
+    vae_layers: int | None = None
+    latent: int | None = None
+    chunk: int | None = None
+    dropout: float | None = None
+    action_dim: int = ACTION_DIM
+    ensemble_m: float | None = None
+    probe_mm: float | None = None
     stop_mm: float = 0.1
     stop_deg: float = 0.1
     stop_steps: int = 3
     #: settings of the rollout, not of the network: a warm start (a DAgger start too) may change them
     ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m", "probe_mm", "stop_mm", "stop_deg", "stop_steps")
 
+    @property
+    def recipe(self) -> bool:
+        """The recipe's network (a landmark run's detector and its tokens), not the study's."""
+        return self.preset == "recipe"
+
+    @property
+    def geometry(self) -> bool:
+        """The recipe's geometry token (and what reads it): its views see two directions."""
+        return self.recipe and _two_directions(self.views)
+
+    @classmethod
+    def migrate(cls, table: dict, source: str = "") -> dict:
+        """A ``[model]`` table, or a run's recorded one, with the switches removed on 2026-12-24
+        (``REMOVED``) taken out where they hold what the recipe or the study's preset always has, so
+        runs made before load as they were trained; another value is refused in one line."""
+        table = dict(table)
+        present = [k for k in REMOVED if k in table]
+        if not present:
+            return table
+        preset = table.get("preset") or ("recipe" if table.get("backbone") else "study")
+        table["preset"] = preset
+        two = _two_directions(table.get("views", VIEW_NAMES))
+        for k in present:
+            v = table.pop(k)
+            keep = preset == "recipe" and (two or k not in _GEOMETRY)
+            if k == "backbone_cache" and preset == "recipe":
+                keep = v  # the recipe always trains from the cache; either value read the same inputs
+            if v is not keep:
+                where = f"{source}: " if source else ""
+                raise ConfigError(
+                    f"{where}[model] {k} = {str(v).lower()} is a variant removed on 2026-12-24: ACT's {preset} "
+                    f'always has {k} = {str(keep).lower()} (docs/policies.md, "Removed variants"). Drop the key '
+                    "(a run trained with it needs xspine before that date)."
+                )
+        if preset == "recipe":
+            table.pop("backbone_width", None)  # recorded by runs before the presets; the recipe has no ResNet
+        return table
+
     def __post_init__(self):
         if self.kind != "act":
             raise ConfigError(f'Expected kind = "act" for ACT\'s model config. Got {self.kind!r} instead.')
+        if self.preset not in PRESETS:
+            raise ConfigError(
+                f"Expected model preset = {' or '.join(map(repr, PRESETS))}. Got {self.preset!r} instead."
+            )
         object.__setattr__(self, "views", canonical_views(self.views, "model views"))
-        for name, lo in (
-            ("backbone_width", 4),
-            ("hidden", 8),
-            ("feedforward", 8),
-            ("heads", 1),
-            ("encoder_layers", 1),
-            ("decoder_layers", 1),
-            ("vae_layers", 1),
-            ("latent", 1),
-            ("chunk", 1),
-        ):
+        if not isinstance(self.backbone, str):
+            raise ConfigError(f"Expected model backbone as a landmark run folder or checkpoint. Got {self.backbone!r}.")
+        if self.recipe and not self.backbone:
+            raise ConfigError(
+                "Expected model backbone (a landmark run trained on the same store, e.g. "
+                "\"runs/landmarks\") for ACT's recipe, which reads that run's detector. Got none "
+                '(train one with pipelines/landmarks.toml, or set preset = "study" for the study\'s ACT).'
+            )
+        if not self.recipe and self.backbone:
+            raise ConfigError(
+                f'Expected no model backbone with preset = "study" (a ResNet18 trained from scratch). '
+                f'Got {self.backbone!r} (the recipe, preset = "recipe", reads a landmark run).'
+            )
+        if self.recipe and self.backbone_width is not None:
+            raise ConfigError(
+                "Expected no model backbone_width with the recipe (it sizes the study's ResNet18; the "
+                f"recipe's image encoder is the landmark run's detector). Got {self.backbone_width!r}."
+            )
+        for name, value in PRESETS[self.preset].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        sizes = [("hidden", 8), ("feedforward", 8), ("heads", 1), ("encoder_layers", 1), ("decoder_layers", 1),
+                 ("vae_layers", 1), ("latent", 1), ("chunk", 1)]  # fmt: skip
+        sizes += [] if self.recipe else [("backbone_width", 4)]
+        for name, lo in sizes:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"Expected a whole number >= {lo} for model {name}. Got {v!r} instead.")
@@ -166,64 +207,17 @@ class Config:
         k = self.stop_steps
         if isinstance(k, bool) or not isinstance(k, int) or k < 0:
             raise ConfigError(f"Expected model stop_steps as a whole number >= 0 (0: never stop). Got {k!r} instead.")
-        if self.probe_mm > 0 and not self.backbone:
+        if self.probe_mm > 0 and not self.recipe:
             raise ConfigError(
-                "Expected model backbone (a landmark run, whose detector says whether a view sees the tip) "
-                f"with model probe_mm = {self.probe_mm:g}. Got none."
+                'Expected model probe_mm = 0 with preset = "study" (the probe reads the recipe\'s '
+                f"detector, which says whether a view sees the tip). Got {self.probe_mm:g}."
             )
         if self.hidden % self.heads:
             raise ConfigError(f"Expected hidden divisible by heads. Got {self.hidden} and {self.heads} instead.")
-        if not 0.0 <= float(self.dropout) < 1.0:
-            raise ConfigError(f"Expected dropout in [0, 1). Got {self.dropout!r} instead.")
-        if not isinstance(self.backbone, str):
-            raise ConfigError(f"Expected model backbone as a landmark run folder or checkpoint. Got {self.backbone!r}.")
-        for name in (
-            "freeze_backbone",
-            "landmark_tokens",
-            "camera_tokens",
-            "geometry_tokens",
-            "geometry_queries",
-            "geometry_directions",
-            "geometry_memory",
-            "geometry_shaft_ray",
-            "backbone_cache",
-            "geometry_actions",
-            "motion_check",
-        ):
-            v = getattr(self, name)
-            if not isinstance(v, bool):
-                raise ConfigError(f"Expected true or false for model {name}. Got {v!r} instead.")
-            if v and name != "camera_tokens" and not self.backbone:
-                raise ConfigError(f"Expected model backbone (a landmark run) with model {name} = true. Got none.")
-        if self.geometry_queries and not self.geometry_tokens:
-            raise ConfigError("Expected model geometry_tokens = true with model geometry_queries = true. Got false.")
-        for name in ("geometry_directions", "geometry_shaft_ray", "geometry_actions"):
-            if getattr(self, name) and not self.geometry_tokens:
-                raise ConfigError(f"Expected model geometry_tokens = true with model {name} = true. Got false.")
-        if self.geometry_memory and not (self.geometry_tokens and self.freeze_backbone):
-            raise ConfigError(
-                "Expected model geometry_tokens = true and freeze_backbone = true with model "
-                "geometry_memory = true (its training caches the frozen detector's outputs). Got "
-                f"geometry_tokens = {str(self.geometry_tokens).lower()}, "
-                f"freeze_backbone = {str(self.freeze_backbone).lower()}."
-            )
-        if self.motion_check and not (self.geometry_memory or self.backbone_cache):
-            raise ConfigError(
-                "Expected model geometry_memory or backbone_cache = true with model motion_check = true "
-                "(its training windows need the detector's outputs on the frames before theirs, from the cache)."
-            )
-        if self.backbone_cache and not self.freeze_backbone:
-            raise ConfigError(
-                "Expected model freeze_backbone = true with model backbone_cache = true (a fine-tuned "
-                "detector's outputs change every step). Got false."
-            )
-        if self.geometry_tokens and not (
-            any(v.startswith("ap") for v in self.views) and any(v.startswith("lat") for v in self.views)
-        ):
-            raise ConfigError(
-                f"Expected an AP and a LAT view with model geometry_tokens = true (a landmark is "
-                f"triangulated from two directions). Got views {list(self.views)} instead."
-            )
+        d = self.dropout
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not 0.0 <= float(d) < 1.0:
+            raise ConfigError(f"Expected dropout in [0, 1). Got {d!r} instead.")
+        object.__setattr__(self, "dropout", float(d))
         if self.action_dim != ACTION_DIM:
             raise ConfigError(
                 f"Expected action_dim = {ACTION_DIM} (the episode stores' actions). Got {self.action_dim} instead."

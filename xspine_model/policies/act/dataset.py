@@ -1,12 +1,9 @@
-"""ACT's training windows: ``datasets.windows.ChunkDataset``'s (images, action chunk, mask, side),
-and with ``[model] camera_tokens`` each view's calibration (``tokens.camera_features``) of its
-projection matrix, with ``geometry_tokens`` the matrices themselves ("projections", for the
-triangulation), both moved with the view when the augmentation shifts it.
-
-With ``geometry_memory`` or ``backbone_cache`` a window carries, instead of its images, the frozen
-detector's cached outputs at its step ("features", "uv", "vis", "spread", "image_size":
-``policies.act.cache``), and with ``geometry_memory`` the entry and target averaged over its
-episode's steps so far ("memory")."""
+"""ACT's training windows: ``datasets.windows.ChunkDataset``'s (images, action chunk, mask, side);
+the recipe's carry, instead of their images, the frozen detector's cached outputs at their step
+("features", "uv", "vis", "spread", "image_size": ``policies.act.cache``) and each view's
+calibration (``tokens.camera_features``) of its projection matrix, and with its geometry the
+matrices themselves ("projections", for the triangulation) and the entry and target averaged
+over the episode's steps so far ("memory")."""
 
 from __future__ import annotations
 
@@ -27,9 +24,9 @@ class ActDataset(ChunkDataset):
 
     def item(self, eid: str, t: int) -> dict:
         if self.reader is None:
-            if self.memory:
+            if self.cameras:  # the recipe's
                 raise InputError(
-                    f"episode {eid}: ACT with geometry_memory reads its windows from the backbone's cache, "
+                    f"episode {eid}: ACT's recipe reads its windows from the backbone's cache, "
                     "which was not built (policies.act.prepare)"
                 )
             return super().item(eid, t)

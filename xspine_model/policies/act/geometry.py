@@ -20,11 +20,11 @@ as a token:
 - in that frame: the entry and the target seen from the tip, the planned axis, the turn that
   takes the shaft onto it (its sine times the axis, and its cosine), the tip's distance to the
   entry and the shaft point's distance to the tip (a check of the frame); with ``directions``
-  (``[model] geometry_directions``) also the unit directions of the step to the entry and of the
+  (the recipe's) also the unit directions of the step to the entry and of the
   turn, which the expert's constant-speed moves point along, so that the network need not learn
   a division (ACT given only the vectors shrank its steps towards the mean direction and ended
   navigation millimetres off the entry);
-- with ``shaft_ray`` (``[model] geometry_shaft_ray``), a shaft point seen along one direction only
+- with ``shaft_ray`` (the recipe's), a shaft point seen along one direction only
   is put where its ray meets the sphere of the shaft's length about a fixed tip (``shaft_on_ray``),
   as the landmark controller does: the shaft point sits 30 mm back along the cannula, outside the
   LAT field for most of the approach (on the v7 val episodes' true visibilities: 48 % of the
@@ -255,7 +255,7 @@ def action_frames(
     along it), and the frame whose first axis is the turn's axis, the shaft crossed with the
     planned axis (then the shaft's axis itself); from ``memory``'s entry and target when given.
 
-    What ``[model] geometry_actions`` reads ACT's translations and turns in: the expert's
+    What the recipe's head reads ACT's translations and turns in: the expert's
     navigation step points along the first axis of the one and its turn about the first axis of
     the other, so a network that predicts them in these frames predicts a length along a given
     direction. In the cannula's own frame it must find the direction from the token as well, and

@@ -1,4 +1,4 @@
-"""ACT's memory of the anatomy (``[model] geometry_memory``): the entry and the target averaged
+"""ACT's memory of the anatomy (the recipe's, with its geometry): the entry and the target averaged
 over every frame of the episode seen so far.
 
 The entry and the target are points of the patient: they stay put while the cannula moves, so

@@ -80,25 +80,23 @@ class ACT(nn.Module):
         self.ensemble_m = cfg.ensemble_m  # what its rollouts ensemble with unless told otherwise
         self.loss_parts = ("l1", "kl")
         d = cfg.hidden
-        if cfg.backbone:
+        if cfg.recipe:
             if stats is None or not stats.backbone:
-                raise ValueError("ACT with a landmark backbone needs statistics that describe it (train_stats).")
-            self.backbone = LandmarkBackbone(stats.backbone, cfg.views, cfg.freeze_backbone)
+                raise ValueError("ACT's recipe needs statistics that describe its landmark backbone (train_stats).")
+            self.backbone = LandmarkBackbone(stats.backbone, cfg.views)
         else:
             self.backbone = ResNet18(cfg.backbone_width)
         self.input_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
         self.view_embed = nn.Embedding(len(cfg.views), d)
-        if cfg.landmark_tokens:  # per landmark (u, v) in [-1, 1], visibility, spread / width
-            n_all = len(cfg.views) * K * 4 + (len(cfg.views) * CAMERA_FEATURES if cfg.camera_tokens else 0)
+        if cfg.recipe:  # per landmark (u, v) in [-1, 1], visibility, spread / width; per view its calibration
+            n_all = len(cfg.views) * (K * 4 + CAMERA_FEATURES)
             self.landmark_view = _mlp(K * 4, d)  # one token per view: its K landmarks
-            self.landmark_all = _mlp(n_all, d)  # one token of every view's read-out (and calibration)
+            self.landmark_all = _mlp(n_all, d)  # one token of every view's read-out and calibration
             self.landmark_pos = nn.Embedding(1, d)
-        if cfg.camera_tokens:
             self.camera_proj = nn.Linear(CAMERA_FEATURES, d)
-        if cfg.geometry_tokens:
+        if cfg.geometry:  # this frame's and the memory's features, with the step's and the turn's directions
             self.lat_index = next(i for i, v in enumerate(cfg.views) if v.startswith("lat"))
-            n_geo = GEOMETRY_FEATURES + (DIRECTION_FEATURES if cfg.geometry_directions else 0)
-            self.geometry = _mlp(n_geo * (2 if cfg.geometry_memory else 1), d)
+            self.geometry = _mlp(2 * (GEOMETRY_FEATURES + DIRECTION_FEATURES), d)
             self.geometry_pos = nn.Embedding(1, d)
         self.side_embed = nn.Embedding(2, d)
         self.latent_proj = nn.Linear(cfg.latent, d)
@@ -150,11 +148,11 @@ class ACT(nn.Module):
         """images (B, V, H, W) normalised; side (B,) long; level (B,) long, the treated level's index
         (what a level-conditioned landmark backbone reads; ACT's own tokens do not); training:
         actions (B, chunk, A), mask (B, chunk);
-        cameras (B, V, 14) (``tokens.camera_features``) with ``camera_tokens``; projections
-        (B, V, 3, 4), the views' matrices as the images sit, with ``geometry_tokens``; memory
-        (B, 2, 3), the running entry and target (``policies.act.memory``), with ``geometry_memory``.
-        ``encoded``: the landmark backbone's outputs already computed (``encode``; the cached
-        windows of ``geometry_memory``), in place of the images (then None).
+        the recipe's: cameras (B, V, 14) (``tokens.camera_features``); with its geometry (``Config.geometry``)
+        projections (B, V, 3, 4), the views' matrices as the images sit, and memory (B, 2, 3), the
+        running entry and target (``policies.act.memory``). ``encoded``: the landmark backbone's
+        outputs already computed (``encode``; the recipe's cached windows), in place of the images
+        (then None).
 
         Returns (predicted actions (B, chunk, A), mu, logvar); mu, logvar are None at inference (z = 0)."""
         if encoded is None:
@@ -164,13 +162,12 @@ class ACT(nn.Module):
             encoded = self.encode(images, side, level)
         b, v = side.shape[0], len(self.cfg.views)
         marks = geo = None
-        if self.cfg.backbone:
+        if self.cfg.recipe:
             raw, uv, vis, spr = (encoded[k] for k in ("features", "uv", "vis", "spread"))
             h, w = (int(n) for n in encoded["image_size"])
             raw = raw.flatten(0, 1)
-            if self.cfg.landmark_tokens:
-                scale = uv.new_tensor([w, h])
-                marks = torch.cat([uv / scale * 2 - 1, vis[..., None], (spr / w)[..., None]], dim=-1)
+            scale = uv.new_tensor([w, h])
+            marks = torch.cat([uv / scale * 2 - 1, vis[..., None], (spr / w)[..., None]], dim=-1)
         else:
             raw = encoded["features"].flatten(0, 1)
         feats = self.input_proj(raw)  # (B V, d, h', w')
@@ -179,32 +176,28 @@ class ACT(nn.Module):
         pos = sine_2d(fh, fw, d).to(tokens)
         tokens = tokens + pos[None, None] + self.view_embed.weight[None, :, None]
         tokens = [tokens.reshape(b, v * fh * fw, d)]
-        if self.cfg.camera_tokens and cameras is None:
-            raise ValueError("Expected cameras (B, V, 14) for ACT with camera tokens. Got none.")
-        if self.cfg.geometry_tokens:
-            if projections is None:
-                raise ValueError("Expected projections (B, V, 3, 4) for ACT with geometry tokens. Got none.")
-            if self.cfg.geometry_memory and memory is None:
-                raise ValueError("Expected memory (B, 2, 3) for ACT with geometry_memory. Got none.")
-            read = geometry_features(
+        if self.cfg.recipe and cameras is None:
+            raise ValueError("Expected cameras (B, V, 14) for ACT's recipe. Got none.")
+        if self.cfg.geometry:
+            if projections is None or memory is None:
+                raise ValueError("Expected projections (B, V, 3, 4) and memory (B, 2, 3) for ACT's geometry. Got none.")
+            read, frames = geometry_features(
                 uv,
                 vis,
                 projections,
                 self.lat_index,
                 self.backbone.cfg.shaft_mm,
                 memory,
-                self.cfg.geometry_directions,
-                self.cfg.geometry_shaft_ray,
-                frames=self.cfg.geometry_actions,  # the action frames from the same triangulation
+                directions=True,
+                shaft_ray=True,
+                frames=True,  # the action frames from the same triangulation
             )
-            read, frames = read if self.cfg.geometry_actions else (read, None)
             geo = self.geometry(read)
             tokens.append(geo[:, None] + self.geometry_pos.weight[None])
-        if marks is not None:  # what the detector read, per view and over all views
+        if marks is not None:  # what the detector read, per view and over all views (with their calibrations)
             tokens.append(self.landmark_view(marks.flatten(2)) + self.view_embed.weight[None])
-            every = [marks.flatten(1)] + ([cameras.flatten(1)] if self.cfg.camera_tokens else [])
-            tokens.append(self.landmark_all(torch.cat(every, dim=1))[:, None] + self.landmark_pos.weight[None])
-        if self.cfg.camera_tokens:
+            every = torch.cat([marks.flatten(1), cameras.flatten(1)], dim=1)
+            tokens.append(self.landmark_all(every)[:, None] + self.landmark_pos.weight[None])
             tokens.append(self.camera_proj(cameras) + self.view_embed.weight[None])
         tokens = torch.cat(tokens, dim=1)
         if actions is not None:
@@ -216,15 +209,15 @@ class ACT(nn.Module):
         extra = torch.stack([self.latent_proj(z), self.side_embed(side)], dim=1) + self.extra_pos.weight[None]
         context = self.encoder(torch.cat([extra, tokens], dim=1))
         queries = self.queries.weight[None].expand(b, -1, -1)
-        if self.cfg.geometry_queries:
+        if geo is not None:
             queries = queries + geo[:, None]
         out = self.head(self.decoder(queries, context))
-        if self.cfg.geometry_actions:
+        if geo is not None:
             out = self.into_cannula_frame(out, frames)
         return out, mu, logvar
 
     def into_cannula_frame(self, out: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        """``geometry_actions``: the head's (B, H, A) normalised actions whose translation and turn
+        """The recipe's geometry: the head's (B, H, A) normalised actions whose translation and turn
         are in ``frames`` (B, 2, 3, 3) (``geometry.action_frames``), each in units of the largest of
         its three action stds (the roll's is the std floor) -> the same actions in the cannula's
         frame, normalised as the labels are."""
@@ -242,7 +235,7 @@ class ACT(nn.Module):
         the view, and with a landmark backbone its read-out ("uv" (B, V, K, 2) px, "vis", "spread"
         (B, V, K)) and "image_size" (H, W)."""
         b, v, h, w = images.shape
-        if not self.cfg.backbone:
+        if not self.cfg.recipe:
             return {"features": self.backbone(images.reshape(b * v, 1, h, w)).unflatten(0, (b, v))}
         raw, uv, vis, spr = self.backbone(images, side, level)  # (B, V, C, h', w'), (B, V, K, ...)
         raw = nn.functional.avg_pool2d(raw.flatten(0, 1), 2)  # 1/16 -> 1/32 of the view, as the ResNet's
@@ -251,7 +244,7 @@ class ACT(nn.Module):
     # -- the policy interface (``xspine_model.policies``) --
     def loss(self, batch: dict, train) -> tuple[torch.Tensor, dict]:
         """Masked L1 + ``train.kl_weight`` x KL on a batch of ``dataset`` windows (of images, or of
-        the cached backbone outputs that ``geometry_memory`` trains on)."""
+        the cached backbone outputs that the recipe trains on)."""
         encoded = None
         if "features" in batch:
             encoded = {k: batch[k] for k in ("features", "uv", "vis", "spread")}
@@ -270,8 +263,8 @@ class ACT(nn.Module):
         return act_loss(pred, batch["actions"], batch["mask"], mu, logvar, train.kl_weight)
 
     def parameter_groups(self, train) -> list[dict]:
-        """The backbone at its own learning rate (ACT's recipe), the rest at ``lr``; a frozen
-        backbone is not optimised at all."""
+        """The backbone at its own learning rate (ACT's), the rest at ``lr``; the recipe's frozen
+        detector is not optimised at all."""
         backbone = [p for n, p in self.named_parameters() if n.startswith("backbone.") and p.requires_grad]
         others = [p for n, p in self.named_parameters() if not n.startswith("backbone.")]
         groups = [{"params": others, "lr": train.lr}, {"params": backbone, "lr": train.backbone_lr}]
@@ -279,10 +272,10 @@ class ACT(nn.Module):
 
     def reset(self) -> None:
         """A new rollout: ACT keeps no state between queries (the rollout's ensembler does), except
-        with ``geometry_memory`` its running entry and target, with ``motion_check`` the tip's
-        ghosts, and with ``probe_mm`` whether the tip has been seen and how far it probed."""
+        the recipe's running entry and target, the tip's ghosts, and with ``probe_mm`` whether the
+        tip has been seen and how far it probed."""
         self.memory = Memory()
-        self.ghosts = GhostCheck(self.backbone.cfg.vis_threshold) if self.cfg.motion_check else None
+        self.ghosts = GhostCheck(self.backbone.cfg.vis_threshold) if self.cfg.recipe else None
         self.since = [np.zeros(3), True]  # the commanded tip move since the last query, all navigation
         self.tip_seen, self.in_view, self.probed = False, 0, 0.0  # the probe's
         self.still = 0  # executed insertion actions in a row without motion (the stop's)
@@ -301,8 +294,8 @@ class ACT(nn.Module):
         return self.cfg.stop_steps > 0 and self.still >= self.cfg.stop_steps
 
     def sightings(self, uv: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
-        """This frame's tip read-out uv (V, K, 2), vis (V, K) -> vis with ghost tips at 0
-        (``motion_check``; unchanged without it)."""
+        """This frame's tip read-out uv (V, K, 2), vis (V, K) -> vis with ghost tips at 0 (the
+        recipe's motion check, ``policies.act.sightings``; the study's ACT reads no tip)."""
         if self.ghosts is None:
             return vis
         move, nav = self.since
@@ -342,16 +335,16 @@ class ACT(nn.Module):
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(obs.images))[None]
         cams = None
-        if self.cfg.camera_tokens:
+        if self.cfg.recipe:
             cams = torch.from_numpy(camera_features(obs.projections, obs.images.shape[-2:]))[None].to(device)
-        proj = torch.from_numpy(obs.projections)[None].to(device) if self.cfg.geometry_tokens else None
+        proj = torch.from_numpy(obs.projections)[None].to(device) if self.cfg.geometry else None
         side = torch.tensor([obs.side], device=device)
         level = None if obs.level is None else torch.tensor([procedure_index(obs.level)], device=device)
         encoded = self.encode(x.to(device), side, level)
-        if self.cfg.motion_check:
+        if self.cfg.recipe:
             encoded["vis"] = self.sightings(encoded["uv"][0].cpu(), encoded["vis"][0].cpu())[None].to(device)
         held = None
-        if self.cfg.geometry_memory:  # this frame's entry and target folded into the rollout's averages
+        if self.cfg.geometry:  # this frame's entry and target folded into the rollout's averages
             points, w = frame_estimates(encoded["uv"], encoded["vis"], proj)
             held = self.memory.add(points[0].cpu(), w[0].cpu())[None].to(device)
         if self.cfg.probe_mm > 0 and (probing := self.probe(encoded["vis"][0].cpu(), obs.side)) is not None:

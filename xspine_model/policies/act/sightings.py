@@ -1,4 +1,4 @@
-"""Which of the detector's tip sightings ACT may trust (``[model] motion_check``), and what it does
+"""Which of the detector's tip sightings ACT may trust (the recipe's motion check), and what it does
 before it has seen the tip at all (``[model] probe_mm``).
 
 A robot knows what it commanded. While the cannula is driven, its tip moves in every view that

@@ -14,6 +14,7 @@ from xspine_data.errors import ConfigError, InputError
 from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
 
 K = len(LANDMARKS)  # tip, shaft, entry, target
+REMOVED = ("level_prior", "level_film")  # switches removed on 2026-12-24, always on since
 TIP, SHAFT, ENTRY, TARGET = range(K)
 LEVELS = PROCEDURE_LEVELS  # the treated levels a detector can be conditioned on, T1-L5
 
@@ -29,7 +30,7 @@ def level_index(level: str | None) -> int:
     (a procedure knows which vertebra it treats, as it knows the side)."""
     if level is None:
         raise ConfigError(
-            "this landmark detector is conditioned on the treated level (model level_film); "
+            "the landmark detector is conditioned on the treated level; "
             "the observation names none (give the level, e.g. --level T12)"
         )
     return procedure_index(level)
@@ -73,16 +74,16 @@ class Config:
         whose statistics have no prior (trained before it existed, see ``xspine-model restat``)
         read out as before. One prior per side, since the AP views tell the pedicles apart. The
         widening was chosen on the val split (``docs/results.md``).
-    level_prior : the prior of the treated level (``Stats.level_prior``: the train frames of that
-        level alone; a landmark seen in a view fewer than ``LEVEL_PRIOR_MIN`` times there keeps the
-        pooled one) in place of the prior pooled over levels. The pooled prior's mean is the levels' average,
-        which at T12, the one level whose pedicles diverge, lies towards the midline of where the
-        target is (``docs/results.md``).
-    level_film : the treated level conditions the detector too: a FiLM scale and shift per
-        (view, level), added to the (view, side) one at the bottleneck and before the heatmap
-        head, starting at zero (a level never trained reads as the pooled detector). The entry and
-        target are the plan's, and a plan follows its level's pedicle angles; without the level the
-        detector learns the levels' average pattern."""
+    The treated level, which a procedure knows as it knows the side, is an input (the recipe, chosen
+    on val; its switches ``level_prior`` and ``level_film`` were removed on 2026-12-24, see
+    docs/policies.md, "Removed variants"). It picks the prior: the train frames of that level
+    alone (``Stats.level_prior``; a landmark seen in a view fewer than ``LEVEL_PRIOR_MIN`` times there
+    keeps the pooled one), since the pooled prior's mean is the levels' average, which at T12, the
+    one level whose pedicles diverge, lies towards the midline of where the target is. And it
+    conditions the detector: a FiLM scale and shift per (view, level), added to the (view, side)
+    one at the bottleneck and before the heatmap head, starting at zero (a level never trained
+    reads as the pooled detector). The entry and target are the plan's, and a plan follows its
+    level's pedicle angles; without the level the detector learns the levels' average pattern."""
 
     kind: str = "landmarks"
     views: tuple = VIEW_NAMES
@@ -103,9 +104,23 @@ class Config:
     anatomy_from_crops: bool = True
     probe_mm: float = 40.0
     prior_widen: float = 3.0
-    level_prior: bool = False
-    level_film: bool = False
     action_dim: int = ACTION_DIM
+
+    @classmethod
+    def migrate(cls, table: dict, source: str = "") -> dict:
+        """A ``[model]`` table, or a run's recorded one, without the switches removed on 2026-12-24
+        (``REMOVED``) where they hold the value kept, so runs made before load as they were
+        trained; the other value is refused in one line."""
+        table = dict(table)
+        for k in REMOVED:
+            if k in table and table.pop(k) is not True:
+                where = f"{source}: " if source else ""
+                raise ConfigError(
+                    f"{where}[model] {k} = false is a variant removed on 2026-12-24: the landmark policy always "
+                    f'has {k} = true (docs/policies.md, "Removed variants"). Drop the key (a run trained '
+                    "with it needs xspine before that date)."
+                )
+        return table
 
     def __post_init__(self):
         if self.kind != "landmarks":
@@ -142,7 +157,7 @@ class Config:
                     f"Expected model {name} in {'(0, 1]' if name == 'gain' else '[0, 1]'}. Got {v!r} instead."
                 )
             object.__setattr__(self, name, float(v))
-        for name in ("anatomy_from_crops", "level_prior", "level_film"):
+        for name in ("anatomy_from_crops",):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"Expected true or false for model {name}. Got {getattr(self, name)!r} instead.")
         if self.action_dim != ACTION_DIM:
@@ -159,7 +174,7 @@ class Stats:
         "right": {view: {landmark: [mean u, mean v, sd u, sd v]}}} in pixels (the level check,
         ``Config.prior_widen``); None for runs trained before it existed;
     level_prior : the same per treated level, {level: {side: {view: ...}}}, from that level's train
-        frames (``Config.level_prior``); None when the run does not use it."""
+        frames; None for runs trained before it existed (they read out with the pooled one)."""
 
     image_mean: float
     image_std: float
@@ -177,11 +192,11 @@ class Stats:
                 del d[key]  # added later: older statistics read back unchanged
         return d
 
-    def prior_of(self, side: int, level: str | None, by_level: bool) -> dict | None:
-        """The prior ({view: {landmark: [...]}}) of ``side`` (0 left, 1 right): with ``by_level``
-        the treated ``level``'s where the statistics have it, the pooled one for the rest."""
+    def prior_of(self, side: int, level: str | None) -> dict | None:
+        """The prior ({view: {landmark: [...]}}) of ``side`` (0 left, 1 right): the treated
+        ``level``'s where the statistics have it, the pooled one for the rest (and for no level)."""
         pooled = (self.prior or {}).get(SIDES[int(side)])
-        if not (by_level and self.level_prior and level is not None):
+        if not (self.level_prior and level is not None):
             return pooled
         mine = self.level_prior.get(level_name(level), {}).get(SIDES[int(side)], {})
         views = set(pooled or {}) | set(mine)
@@ -205,8 +220,8 @@ class Stats:
 
 
 def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256, level_frames: int = 96) -> Stats:
-    """Image statistics, per-phase step bounds and the landmark prior of the train episodes (and
-    with ``[model] level_prior`` each level's, from ``level_frames`` frames of it)."""
+    """Image statistics, per-phase step bounds and the landmark prior of the train episodes, pooled
+    and each level's (from ``level_frames`` frames of it)."""
     if not len(eps):
         raise InputError(
             "the train split has no episodes (build episodes and splits first, or change [splits])",
@@ -237,9 +252,7 @@ def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256, l
         insert_mm,
         tuple(int(n) for n in longest),
         landmark_prior(eps, eps.ids, cfg.model.views, cfg.model.shaft_mm, prior_frames, cfg.train.seed),
-        level_priors(eps, cfg.model.views, cfg.model.shaft_mm, level_frames, cfg.train.seed)
-        if cfg.model.level_prior
-        else None,
+        level_priors(eps, cfg.model.views, cfg.model.shaft_mm, level_frames, cfg.train.seed),
     )
 
 

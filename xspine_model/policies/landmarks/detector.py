@@ -30,8 +30,8 @@ class Detector(nn.Module):
     """A small U-Net shared by the views: four stride-2 levels down (w, 2w, 4w, 8w
     channels), back up to ``stride`` with skip connections, one heatmap per landmark.
     The view and the side condition it by FiLM (a per-channel scale and shift) at the
-    bottleneck and again before the heatmap head (with ``level_film`` the sum of a
-    (view, side) and a (view, level) embedding); a global-context vector (the
+    bottleneck and again before the heatmap head (the sum of a (view, side) and a (view,
+    treated level) embedding); a global-context vector (the
     bottleneck's mean) is added at the bottleneck so every cell knows the whole view."""
 
     def __init__(self, cfg: Config):
@@ -49,13 +49,10 @@ class Detector(nn.Module):
         self.film_high = nn.Embedding(len(cfg.views) * 2, 2 * out)
         self.heat = nn.Conv2d(out, K, 1)
         self.vis = nn.Linear(8 * w, K)
-        films = [self.film_low, self.film_high]
-        self.level_low = self.level_high = None
-        if cfg.level_film:  # (view, level) -> scale, shift, added to the (view, side) ones
-            self.level_low = nn.Embedding(len(cfg.views) * len(LEVELS), 2 * 8 * w)
-            self.level_high = nn.Embedding(len(cfg.views) * len(LEVELS), 2 * out)
-            films += [self.level_low, self.level_high]
-        for emb in films:  # start as the identity (scale 1, shift 0)
+        # (view, level) -> scale, shift, added to the (view, side) ones
+        self.level_low = nn.Embedding(len(cfg.views) * len(LEVELS), 2 * 8 * w)
+        self.level_high = nn.Embedding(len(cfg.views) * len(LEVELS), 2 * out)
+        for emb in (self.film_low, self.film_high, self.level_low, self.level_high):  # the identity (scale 1, shift 0)
             nn.init.zeros_(emb.weight)
 
     @staticmethod
@@ -63,26 +60,23 @@ class Detector(nn.Module):
         scale, shift = emb.chunk(2, dim=-1)
         return x * (1 + scale[..., None, None]) + shift[..., None, None]
 
-    def forward(
-        self, x: torch.Tensor, cond: torch.Tensor, level: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, level: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (N, 1, H, W) normalised; cond (N,) long = view index x 2 + side; level (N,) long = view
-        index x ``len(LEVELS)`` + the treated level's index (``level_film`` only, else ignored).
+        index x ``len(LEVELS)`` + the treated level's index (``conditioning``).
         Returns heatmap logits (N, K, H / stride, W / stride) and visibility logits (N, K)."""
         heat, vis, _ = self.encode(x, cond, level)
         return heat, vis
 
     def encode(
-        self, x: torch.Tensor, cond: torch.Tensor, level: torch.Tensor | None = None
+        self, x: torch.Tensor, cond: torch.Tensor, level: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``forward``'s heatmap and visibility logits, and the conditioned bottleneck features
         (N, 8 w, H / 16, W / 16) they come from (what ACT's image tokens are made of when a
         landmark run is its backbone, ``policies.act``)."""
-        low, high = self.film_low(cond), self.film_high(cond)
-        if self.level_low is not None:
-            if level is None:
-                raise ValueError("a level-conditioned detector (level_film) needs the treated level")
-            low, high = low + self.level_low(level), high + self.level_high(level)
+        if level is None:
+            raise ValueError("the landmark detector is conditioned on the treated level; none given")
+        low = self.film_low(cond) + self.level_low(level)
+        high = self.film_high(cond) + self.level_high(level)
         skips = []
         for level in self.down:
             x = level(x)
@@ -100,8 +94,9 @@ class Detector(nn.Module):
 
 
 def conditioning(view_index: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None):
-    """view_index (V,) of the detector's views, side (B,), level (B,) or None -> the ``Detector``'s
-    (B V,) (view, side) and (view, level) indices of a batch's images, flattened batch-major."""
+    """view_index (V,) of the detector's views, side (B,), level (B,) -> the ``Detector``'s (B V,)
+    (view, side) and (view, level) indices of a batch's images, flattened batch-major (the second
+    None without a level, which the detector refuses)."""
     cond = (view_index[None] * 2 + side[:, None]).reshape(-1)
     if level is None:
         return cond, None
@@ -158,3 +153,19 @@ def gaussian_targets(uv: torch.Tensor, h: int, w: int, stride: int, sigma: float
     gv = torch.exp(-0.5 * ((torch.arange(h, device=uv.device) - cv[..., None]) / sigma) ** 2)  # (..., h)
     g = gv[..., :, None] * gu[..., None, :]
     return g / g.sum(dim=(-2, -1), keepdim=True).clamp_min(1e-12)
+
+
+def with_level_film(tensors: dict) -> dict:
+    """A checkpoint's tensors with the (view, level) FiLM of every detector in them (keys ending
+    ``film_low.weight``) added at its start, zero, where the run was trained before the level
+    conditioned every detector (2026-12-24): such a detector then reads exactly as it was trained."""
+    out = dict(tensors)
+    for key, low in tensors.items():
+        if not key.endswith("film_low.weight"):
+            continue
+        stem = key[: -len("film_low.weight")]
+        views = low.shape[0] // 2  # (view, side) rows
+        for name, like in (("level_low.weight", low), ("level_high.weight", tensors[stem + "film_high.weight"])):
+            if stem + name not in out:
+                out[stem + name] = torch.zeros(views * len(LEVELS), like.shape[1], dtype=like.dtype)
+    return out

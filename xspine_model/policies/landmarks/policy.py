@@ -30,13 +30,13 @@ class LandmarkPolicy(nn.Module):
     def heatmaps(
         self, images: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """images (B, V, H, W) normalised, side (B,), level (B,) the treated level's index (``level_film``
-        only) -> logits (B, V, K, h, w), visibility logits (B, V, K)."""
+        """images (B, V, H, W) normalised, side (B,), level (B,) the treated level's index -> logits
+        (B, V, K, h, w), visibility logits (B, V, K)."""
         b, v, h, w = images.shape
         if v != len(self.views):
             raise ValueError(f"Expected {len(self.views)} views ({', '.join(self.views)}). Got {v} instead.")
         views = torch.arange(v, device=images.device)
-        cond, lcond = conditioning(views, side, level if self.cfg.level_film else None)
+        cond, lcond = conditioning(views, side, level)
         heat, vis = self.detector(images.reshape(b * v, 1, h, w), cond, lcond)
         return heat.unflatten(0, (b, v)), vis.unflatten(0, (b, v))
 
@@ -71,17 +71,16 @@ class LandmarkPolicy(nn.Module):
     def detect(self, images: np.ndarray, side: int, level: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """images (V, H, W) -ln(I/I0) of the treated ``level`` -> (V, K, 2) pixels and (V, K)
         visibility probabilities; the entry's and target's heatmaps weighed by the level prior
-        (``Config.prior_widen``, ``level_prior``). A ``level_film`` detector needs the level."""
+        (``Config.prior_widen``); the level is needed."""
         self.eval()
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(images))[None].to(device)
-        lv = torch.tensor([level_index(level)], device=device) if self.cfg.level_film else None
+        lv = torch.tensor([level_index(level)], device=device)
         heat, vis = self.heatmaps(x, torch.tensor([side], device=device), lv)
         heat = heat[0].double().cpu()
-        by_level = self.cfg.level_prior and level is not None
-        prior = self.stats.prior_of(side, level, by_level) if self.cfg.prior_widen > 0 else None
+        prior = self.stats.prior_of(side, level) if self.cfg.prior_widen > 0 else None
         if prior:
-            key = (int(side), level_name(level) if by_level else None, heat.shape)
+            key = (int(side), level_name(level), heat.shape)
             if key not in self._prior:
                 self._prior[key] = log_prior(
                     prior, self.views, K, *heat.shape[-2:], self.cfg.stride, self.cfg.prior_widen
