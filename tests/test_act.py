@@ -376,3 +376,16 @@ def test_resume_continues_exactly_and_refuses_other_data(tiny_store, tmp_path):
     assert len((tmp_path / "b" / "log.csv").read_text().splitlines()) == 3
     with pytest.raises(checkpoint.CheckpointError, match="trained on dataset"):
         train(str(tiny_store), str(tmp_path / "b"), two, resume=True, episodes=["tiny-01/L1/left/0"], progress=False)
+
+
+def test_eval_takes_acts_stop_rule_in_one_option_and_refuses_a_bad_one(tmp_path):
+    from typer.testing import CliRunner
+
+    from xspine_model.cli import _stop_rule, app
+
+    assert _stop_rule("0.2,0.5,1") == (0.2, 0.5, 1) and _stop_rule("0,0,0") == (0.0, 0.0, 0)
+    for bad in ("0.1,0.1", "0.1,0.1,1.5", "a,b,c", "-1,0,3", "0.1,0.1,3,4"):
+        r = CliRunner().invoke(
+            app, ["eval", "none", "--store", "none", "--out", str(tmp_path / "e.parquet"), "--stop", bad]
+        )
+        assert r.exit_code == 1 and "--stop MM,DEG,K" in r.output and "\n" not in r.output.strip(), (bad, r.output)

@@ -39,6 +39,21 @@ def info(store: str = typer.Option("xspine-store", "--store", "-s", help="Store 
     typer.echo(f"{df['subject'].nunique()} subjects, {len(df)} vertebrae")
 
 
+def _stop_rule(text: str) -> tuple[float, float, int]:
+    """``--stop MM,DEG,K`` -> (stop_mm, stop_deg, stop_steps), refused in one line otherwise."""
+    parts = text.split(",")
+    try:
+        mm, deg, k = float(parts[0]), float(parts[1]), int(parts[2])
+        ok = len(parts) == 3 and mm >= 0 and deg >= 0 and k >= 0
+    except (ValueError, IndexError):
+        ok = False
+    if not ok:
+        raise ConfigError(
+            f"Expected --stop MM,DEG,K (mm >= 0, deg >= 0, a whole K >= 0). Got {text!r} instead.", option="stop"
+        )
+    return mm, deg, k
+
+
 @app.command()
 @friendly
 def train(
@@ -255,6 +270,14 @@ def eval_(
     lock_insertion: bool = typer.Option(
         False, "--lock-insertion", help="Freeze translation and rotation once insertion starts."
     ),
+    stop: str = typer.Option(
+        None,
+        "--stop",
+        help=(
+            "MM,DEG,K: ACT's own stop in place of the run's [model] stop_mm, stop_deg, stop_steps "
+            "(K standing insertion actions in a row; K = 0 never stops)."
+        ),
+    ),
     seed: int = typer.Option(0, "--seed", help="Seeds the cases (views, start), the same for every policy."),
     limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
     max_steps: int = typer.Option(
@@ -313,7 +336,8 @@ def eval_(
         replay=replay,
         out=out,
         resume=resume,
-        params=params,
+        params=params if stop is None else {**params, "stop": stop},  # tables before --stop resume as they were
+        stop=None if stop is None else _stop_rule(stop),
     )
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)

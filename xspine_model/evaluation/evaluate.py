@@ -19,6 +19,7 @@ furthest phase reached, post-insertion updates, reached_depth.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -159,6 +160,7 @@ def evaluate(
     params: dict | None = None,
     policy=None,
     on_rollout=None,
+    stop: tuple[float, float, int] | None = None,
 ) -> list[dict]:
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
@@ -168,12 +170,18 @@ def evaluate(
     ``on_rollout(row, result, grade_at, plan)``: called after every rollout with its table row, its
     ``RolloutResult``, ``grade_at(pose) -> dict``, which grades any (4, 4) pose of it as the row
     was graded, and the plan (``episode_scene.Target``), for a benchmark to compare with
-    (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout)."""
+    (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout). ``stop``:
+    (stop_mm, stop_deg, stop_steps) in place of the ACT run's own stop (a rollout setting)."""
     if init is not None and init not in ("random", "center"):
         raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
     if init is not None and replay:
         raise ConfigError("A replay starts from the stored episodes: give no init.", option="init")
     policy = make_policy(policy_spec, run) if policy is None else policy  # a bad run fails before the store is read
+    if stop is not None:
+        if "stop_steps" not in getattr(getattr(policy, "cfg", None), "ROLLOUT_ONLY", ()):
+            raise ConfigError(f"--stop is ACT's own stop; policy {policy.name} has none.", option="stop")
+        mm, deg, k = stop
+        policy.cfg = dataclasses.replace(policy.cfg, stop_mm=mm, stop_deg=deg, stop_steps=k)
     store = Store(store_root)
     sim, ep = store_settings(store)
     init = "replay" if replay else (init or ep.init)  # the start the store's episodes used, unless asked otherwise
