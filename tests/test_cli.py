@@ -148,7 +148,7 @@ def test_typod_config_keys_suggest_the_closest_valid_one(tmp_path):
     with pytest.raises(ConfigError, match="Did you mean 'episodes'"):
         parse_pipeline("[episode]\nsteps = 10\n", "p.toml")
     with pytest.raises(ConfigError, match="Did you mean 'epochs'"):
-        RunConfig.from_dict({"train": {"epoch": 3}}, "r.toml")
+        RunConfig.from_dict({"model": {"preset": "study"}, "train": {"epoch": 3}}, "r.toml")
 
 
 def test_a_misspelt_manifest_column_suggests_the_right_one(tmp_path):
