@@ -160,11 +160,11 @@ def test_bad_ranges_are_config_errors(bad):
 def test_the_run_config_reads_augment_and_suggests_typos():
     from xspine_model.config import RunConfig
 
-    cfg = RunConfig.from_dict({"augment": {"gain": [0.8, 1.2], "shift_px": 4}}, "r.toml")
+    cfg = RunConfig.from_dict({"model": {"preset": "study"}, "augment": {"gain": [0.8, 1.2], "shift_px": 4}}, "r.toml")
     assert cfg.augment.gain == (0.8, 1.2) and cfg.augment.shift_px == 4 and cfg.augment.on
-    assert not RunConfig.from_dict({}, "r.toml").augment.on  # off unless asked
+    assert not RunConfig.from_dict({"model": {"preset": "study"}}, "r.toml").augment.on  # off unless asked
     with pytest.raises(ConfigError, match="Did you mean 'shift_px'"):
-        RunConfig.from_dict({"augment": {"shift": 4}}, "r.toml")
+        RunConfig.from_dict({"model": {"preset": "study"}, "augment": {"shift": 4}}, "r.toml")
 
 
 def test_loaders_augment_deterministically_and_keep_the_windows(tiny_store):
