@@ -92,7 +92,7 @@ class Config:
         ``stop_mm`` and turn it at most ``stop_deg``, ACT says it is done (``ACT.done``) and the
         rollout ends. It reads only its own commands, never the plan or the pose; ``stop_steps =
         0`` never stops (the rollout then runs to its step budget). Rollout settings, chosen on
-        val (docs/results.md, "ACT ends its own rollout")."""
+        val (docs/results.md, "ACT's stop chosen"): 0.4 mm, 0.1 deg, 3 steps."""
 
     kind: str = "act"
     preset: str = "recipe"
@@ -111,7 +111,7 @@ class Config:
     action_dim: int = ACTION_DIM
     ensemble_m: float | None = None
     probe_mm: float | None = None
-    stop_mm: float = 0.1
+    stop_mm: float = 0.4
     stop_deg: float = 0.1
     stop_steps: int = 3
     #: settings of the rollout, not of the network: a warm start (a DAgger start too) may change them
