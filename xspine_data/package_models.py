@@ -9,9 +9,9 @@ from pathlib import Path
 from .stages.ssm import PACKAGED, package
 
 #: the packaged pipelines whose shape models ship with the package, and the levels they cover: the
-#: demo's nine. The default pipeline's seventeen (T1-L5, 8 members meshed at 0.5 mm, about 40 min of
-#: CPU to build once) are not shipped yet: a first real CT still builds them (docs/store.md).
-PACKAGED_LEVELS = {"demo": "T6-T9,T11-L3"}
+#: demo's nine, and the default pipeline's seventeen (T1-L5, 8 members meshed at 0.5 mm: about 40 min
+#: of CPU to build once, which a user's first real CT would otherwise spend).
+PACKAGED_LEVELS = {"demo": "T6-T9,T11-L3", "default": "T1-L5"}
 
 
 def main(argv: list[str] | None = None) -> None:
