@@ -10,6 +10,7 @@ import pytest
 from xspine_model.evaluation.evaluate import EVAL_SCHEMA, write_table
 from xspine_model.evaluation.report import (
     entry_angle_figure,
+    figures_by_level,
     grades_by_level,
     grades_figure,
     levels_figure,
@@ -85,6 +86,11 @@ def test_summary_and_levels_match_hand_counts(tmp_path):
     assert summary(old)["complete %"].isna().all() and summary(old).loc["a", "acceptable %"] == pytest.approx(75.0)
     lv = grades_by_level(df[df["eval"] == "a"])
     assert list(lv.index) == ["L1", "L2"] and lv.loc["L1", "A"] == 100.0 and lv.loc["L2", "B"] == 50.0
+    f = figures_by_level(df[df["eval"] == "a"])  # L1: A, A (8 mm short); L2: B, E (not inserted)
+    assert list(f.index) == ["L1", "L2"] and list(f["n"]) == [2, 2]
+    assert list(f["acceptable %"]) == [100.0, 50.0] and list(f["complete %"]) == [50.0, 50.0]
+    assert list(f["entry mm"]) == [1.5, 3.0] and list(f["angle deg"]) == [3.0, 6.0]  # inserted only
+    assert list(f["not inserted %"]) == [0.0, 50.0]
     path = write_report([str(a), str(b)], str(tmp_path / "rep"))
     text = path.read_text()
     assert (
@@ -92,6 +98,7 @@ def test_summary_and_levels_match_hand_counts(tmp_path):
         and (tmp_path / "rep" / "grades.png").exists()
         and (tmp_path / "rep" / "levels-b.png").exists()
     )
+    assert "## a: figures per level" in text and "| L2 | 2 | 50.0 | 50.0 | 3.0 | 6.0 | 50.0 |" in text
     assert (
         isinstance(pd.read_parquet(a).grade.dtype, pd.CategoricalDtype)
         and EVAL_SCHEMA.field("seed").type == pa.uint64()

@@ -1,7 +1,7 @@
 """``xspine-model report``: the study's tables and figures from evaluation tables.
 
 Every number is a pandas group-by a user can repeat on the Parquet files
-(``summary``, ``grades_by_level``); the figures are PNGs beside a Markdown
+(``summary``, ``grades_by_level``, ``figures_by_level``); the figures are PNGs beside a Markdown
 report:
 
 - ``grades.png``: grade distribution per evaluation (grouped bars; n and
@@ -112,6 +112,26 @@ def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
     g = df.groupby("level")
     t = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
     t.insert(0, "n", g.size())
+    return t.reindex([lv for lv in SPINE_LEVELS if lv in t.index])
+
+
+def figures_by_level(df: pd.DataFrame) -> pd.DataFrame:
+    """Per vertebral level (cranial to caudal) for one evaluation: ``n`` rollouts, acceptable %,
+    complete %, the entry and angle means (inserted only) and not inserted %: the working view of a
+    real CT, whose misses gather at some levels."""
+    d = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
+    g = d.groupby("level", observed=True)
+    ins = d[d.inserted].groupby("level", observed=True)
+    t = pd.DataFrame(
+        {
+            "n": g.size(),
+            "acceptable %": g.acceptable.mean() * 100,
+            "complete %": g.complete.mean() * 100,
+            "entry mm": ins.entry_mm.mean(),
+            "angle deg": ins.angle_deg.mean(),
+            "not inserted %": (1 - g.inserted.mean()) * 100,
+        }
+    )
     return t.reindex([lv for lv in SPINE_LEVELS if lv in t.index])
 
 
@@ -318,6 +338,10 @@ def write_report(paths: list[str], out_dir: str) -> Path:
             markdown(lv, 1),
             "",
             f"![levels](levels-{name}.png)",
+            "",
+            f"## {name}: figures per level (entry and angle: inserted rollouts)",
+            "",
+            markdown(figures_by_level(part), 1),
             "",
         ]
     ins = df[df.inserted]
