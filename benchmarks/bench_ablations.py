@@ -99,7 +99,9 @@ def main() -> None:
     for name in a.variants.split(","):
         if name not in VARIANTS:
             raise SystemExit(f"expected variants among {list(VARIANTS)}, got {name!r}")
-        cfg = dataclasses.replace(base, name=f"{base.name}-{name}", model=variant_model(base.model, VARIANTS[name]))
+        cfg = dataclasses.replace(
+            base, name=f"{base.name}-{name}", model=dataclasses.replace(base.model, views=VARIANTS[name])
+        )
         run = out / "runs" / name
         t0 = time.perf_counter()
         seconds = trained(a.store, run, cfg)
@@ -111,13 +113,6 @@ def main() -> None:
             row = {"variant": name, "views": ",".join(VARIANTS[name]), "geometry": geometry, "init": init,
                    "study_pct": study}  # fmt: skip
             record({**row, "train_seconds": seconds, **figures})
-
-
-def variant_model(model, views: tuple[str, ...]):
-    """The base ``[model]`` on ``views``: the recipe keeps its geometry token (and what reads it)
-    only where the views see along two directions (``Config.geometry``); every variant trains from
-    the frozen detector's cache."""
-    return dataclasses.replace(model, views=views)
 
 
 def markdown(df: pd.DataFrame) -> str:

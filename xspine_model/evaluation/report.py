@@ -70,24 +70,36 @@ def load(paths: list[str]) -> pd.DataFrame:
     return out
 
 
+def _with_figure_columns(df: pd.DataFrame) -> pd.DataFrame:
+    """``df`` with the columns the figures read: complete as a float, NaN columns for tables written
+    before they existed, and each rollout's overshoot and whether it ran to its budget."""
+    df = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
+    for c in ("target_mm", "depth_error_mm", "steps", "max_steps", "post_insertion_updates"):
+        if c not in df:
+            df = df.assign(**{c: float("nan")})
+    return df.assign(
+        overshoot=(df.inserted & (df.depth_error_mm > COMPLETE_MM)).astype(float).where(df.depth_error_mm.notna()),
+        budget=(df.steps >= df.max_steps).astype(float).where(df.max_steps.notna()),
+    )
+
+
 def summary(df: pd.DataFrame) -> pd.DataFrame:
     """The study's ablation table: per evaluation, n, acceptable %, complete % (acceptable and at the
     planned depth; NaN for tables written before it was graded), grade %, entry and angle (mean, sd;
     inserted only), the tip's distance from the planned target (inserted only), overshoot % (an
     inserted tip more than ``COMPLETE_MM`` past the planned depth), the rollouts that ran to their
     step budget (the policy never said it was done) and the mean post-insertion pose updates."""
-    df = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
-    for c in ("target_mm", "depth_error_mm", "steps", "max_steps", "post_insertion_updates"):
-        if c not in df:
-            df = df.assign(**{c: float("nan")})
-    df = df.assign(
-        overshoot=(df.inserted & (df.depth_error_mm > COMPLETE_MM)).astype(float).where(df.depth_error_mm.notna()),
-        budget=(df.steps >= df.max_steps).astype(float).where(df.max_steps.notna()),
-    )
+    df = _with_figure_columns(df)
     g = df.groupby("eval", sort=False)
     grades = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
-    ins = df[df.inserted].groupby("eval", sort=False)
-    out = pd.DataFrame(
+    return _figures(df, "eval").join(grades.add_prefix("% ")).reindex(pd.unique(df["eval"]))  # in the order given
+
+
+def _figures(df: pd.DataFrame, by: str) -> pd.DataFrame:
+    """``summary``'s figures (without the grade shares) per value of column ``by``."""
+    g = df.groupby(by, sort=False, observed=True)
+    ins = df[df.inserted].groupby(by, sort=False, observed=True)
+    return pd.DataFrame(
         {
             "n": g.size(),
             "acceptable %": g.acceptable.mean() * 100,
@@ -103,7 +115,6 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
             "post-insertion updates": g.post_insertion_updates.mean(),
         }
     )
-    return out.join(grades.add_prefix("% ")).reindex(pd.unique(df["eval"]))  # the tables in the order given
 
 
 def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
@@ -119,19 +130,8 @@ def figures_by_level(df: pd.DataFrame) -> pd.DataFrame:
     """Per vertebral level (cranial to caudal) for one evaluation: ``n`` rollouts, acceptable %,
     complete %, the entry and angle means (inserted only) and not inserted %: the working view of a
     real CT, whose misses gather at some levels."""
-    d = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
-    g = d.groupby("level", observed=True)
-    ins = d[d.inserted].groupby("level", observed=True)
-    t = pd.DataFrame(
-        {
-            "n": g.size(),
-            "acceptable %": g.acceptable.mean() * 100,
-            "complete %": g.complete.mean() * 100,
-            "entry mm": ins.entry_mm.mean(),
-            "angle deg": ins.angle_deg.mean(),
-            "not inserted %": (1 - g.inserted.mean()) * 100,
-        }
-    )
+    t = _figures(_with_figure_columns(df), "level")
+    t = t[["n", "acceptable %", "complete %", "entry mm", "angle deg", "not inserted %"]]
     return t.reindex([lv for lv in SPINE_LEVELS if lv in t.index])
 
 

@@ -108,7 +108,6 @@ def dataset(
         cfg.train.phase_weights if training else None,
         cameras=cfg.model.recipe,
         projections=cfg.model.geometry,
-        memory=cfg.model.geometry,
     )
 
 

@@ -103,20 +103,20 @@ class LandmarkBackbone(nn.Module):
         self._prior: dict = {}  # (heatmap shape, device) -> (2 sides, levels + 1, V, K, h, w) log prior
 
     def prior(self, shape: tuple[int, ...], device) -> torch.Tensor | None:
-        """The level prior's log on heatmaps of ``shape`` (V, K, h, w), (2 sides, len(LEVELS) + 1, V, K,
-        h, w): per treated level (the level's prior where the run's statistics have it, else the pooled
-        one), and the pooled one last; None without a prior."""
+        """The level prior's log on heatmaps of ``shape`` (V, K, h, w), (2 sides, len(LEVELS), V, K, h,
+        w): per treated level (the level's prior where the run's statistics have it, else the pooled
+        one); None without a prior."""
         if not (self.stats.prior and self.cfg.prior_widen > 0):
             return None
         key = (tuple(shape), str(device))
         if key not in self._prior:
             h, w = shape[-2:]
 
-            def one(side: int, level: str | None) -> torch.Tensor:
+            def one(side: int, level: str) -> torch.Tensor:
                 prior = self.stats.prior_of(side, level) or {}
                 return log_prior(prior, self.views, K, h, w, self.cfg.stride, self.cfg.prior_widen)
 
-            self._prior[key] = torch.stack([torch.stack([one(s, lv) for lv in (*LEVELS, None)]) for s in (0, 1)]).to(
+            self._prior[key] = torch.stack([torch.stack([one(s, lv) for lv in LEVELS]) for s in (0, 1)]).to(
                 device=device, dtype=torch.float32
             )
         return self._prior[key]
@@ -135,8 +135,7 @@ class LandmarkBackbone(nn.Module):
             heat = heat.unflatten(0, (b, v))
             prior = self.prior(heat.shape[1:], heat.device)
             if prior is not None:
-                at = level if level is not None else torch.full_like(side, len(LEVELS))
-                heat = heat + prior[side, at]
+                heat = heat + prior[side, level]
             s = self.cfg.stride
             return (
                 feats.unflatten(0, (b, v)),

@@ -17,9 +17,9 @@ from .tokens import camera_features, shifted
 
 
 class ActDataset(ChunkDataset):
-    def __init__(self, *args, cameras: bool = False, projections: bool = False, memory: bool = False, **kwargs):
+    def __init__(self, *args, cameras: bool = False, projections: bool = False, **kwargs):
         super().__init__(*args, **kwargs)
-        self.cameras, self.projections, self.memory = cameras, projections, memory
+        self.cameras, self.projections = cameras, projections
         self.reader = None  # a ``cache.Reader`` (``policies.act.prepare``): windows of cached detector outputs
 
     def item(self, eid: str, t: int) -> dict:
