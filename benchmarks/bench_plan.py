@@ -8,8 +8,11 @@ Builds, with the default pipeline (0.5 mm import, 8-member phantom atlas),
    direction are compared with the phantom's ground truth, and every
    accepted trajectory's 2 mm cylinder is checked densely against the voxel
    mask (``geometry.voxels``), independently of the mesh and of fcl;
-2. the real example CT (T1-L3): share accepted, wall distances and the
-   planned transverse / sagittal angles per level beside the published morphometry (anatomy/morphometry.py).
+2. the two real val CTs (diffdrr's chest CT ``cxr``, T1-L3; TotalSegmentator's lumbar test CT,
+   T11-L5), each in a store of its own: pedicles accepted per level (the figure
+   ``tests/test_atlas_shapes.py`` keeps from moving with the phantoms), planned length, wall
+   distances and the transverse / sagittal angles beside the published morphometry
+   (anatomy/morphometry.py).
 
 Timings (SSM build per level, planning per vertebra) come from the build
 records. Writes benchmarks/out/plan.json and prints Markdown tables.
@@ -104,6 +107,59 @@ def stage_seconds(store: Store, stage: str, last_only: bool = False) -> pd.DataF
     return pd.DataFrame(rows, columns=["unit", "level", "seconds"])
 
 
+REAL_SUBJECTS = {"cxr": ("cxr.nii.gz", "mask.nii.gz", "diffdrr"), "lumbar": ("ct.nii.gz", "mask.nii.gz", "totalseg")}
+
+
+def real_per_level(traj: pd.DataFrame) -> pd.DataFrame:
+    """Per level of one real CT: pedicles accepted, and the plans beside the published morphometry."""
+    traj = traj.assign(level=traj["level"].astype(str))
+    per = traj.groupby("level", sort=False).agg(
+        accepted=("accepted", "sum"),
+        pedicles=("accepted", "size"),
+        length_mm=("length_mm", "mean"),
+        mean_wall_mm=("mean_wall_mm", "mean"),
+        transverse_deg=("transverse_deg", "mean"),
+        sagittal_deg=("sagittal_deg", "mean"),
+        isthmus_width_mm=("isthmus_width_mm", "mean"),
+        ssm_rmse_mm=("ssm_rmse_mm", "mean"),
+    )
+    per["ref_transverse_deg"] = [morphometry(lv).transverse_deg for lv in per.index]
+    per["ref_sagittal_deg"] = [morphometry(lv).sagittal_deg for lv in per.index]
+    per["ref_pedicle_width_mm"] = [morphometry(lv).pedicle_width for lv in per.index]
+    return per
+
+
+def real_ct(name: str, store_root: Path, workers: int) -> dict:
+    """Plan one of the two real val CTs with the default pipeline (in a store of its own beside the
+    phantoms'; the shape models are the packaged ones) and report it per level."""
+    files = fetch_example_ct(None, name)  # data/example-ct, data/example-lumbar (or $XSPINE_EXAMPLE_DIR)
+    ct, seg, dataset = REAL_SUBJECTS[name]
+    manifest = store_root.parent / f"plan-{name}.csv"
+    # absolute: a manifest's relative paths are read from its own folder
+    row = {"subject": name, "ct": str(files[ct].resolve()), "seg": str(files[seg].resolve()), "dataset": dataset}
+    pd.DataFrame([row]).to_csv(manifest, index=False)
+    root = store_root.parent / f"plan-{name}-store"
+    t = time.perf_counter()
+    build(str(manifest), None, str(root), until="plan", workers=workers)
+    seconds = time.perf_counter() - t
+    st = Store(root)
+    traj = st.read_table("trajectories").to_pandas()
+    per = real_per_level(traj)
+    print(f"\n## real CT {name}: {int(traj.accepted.sum())} of {len(traj)} pedicles accepted\n")
+    print(per.round(1).to_string())
+    reasons = traj.loc[~traj.accepted, ["level", "side", "reason"]]
+    print(reasons.to_string())
+    rp = stage_seconds(st, "plan", last_only=True)
+    return {
+        "per_level": per.round(2).reset_index().to_dict("records"),
+        "accepted": int(traj.accepted.sum()),
+        "pedicles": int(len(traj)),
+        "rejections": reasons.astype(str).to_dict("records"),
+        "build_s": seconds,
+        "plan_seconds_per_vertebra": {"median": float(rp.seconds.median()), "max": float(rp.seconds.max())},
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subjects", type=int, default=6)
@@ -119,7 +175,7 @@ def main() -> None:
     manifest = store_root.parent / "plan-phantoms.csv"
     phantom_manifest(manifest, args.subjects, levels)
     t = time.perf_counter()
-    res = build(str(manifest), None, str(store_root), workers=args.workers)
+    res = build(str(manifest), None, str(store_root), until="plan", workers=args.workers)
     wall_ph = time.perf_counter() - t
     st = Store(store_root)
     err = truth_errors(st)
@@ -165,44 +221,7 @@ def main() -> None:
         "plan_seconds_per_vertebra": {"median": float(plan_s.seconds.median()), "max": float(plan_s.seconds.max())},
     }
     if not args.skip_real:
-        files = fetch_example_ct(Path.home() / ".cache" / "xspine" / "example-ct")
-        real = store_root.parent / "plan-real.csv"
-        pd.DataFrame(
-            [{"subject": "cxr", "ct": str(files["cxr.nii.gz"]), "seg": str(files["mask.nii.gz"]), "dataset": "diffdrr"}]
-        ).to_csv(real, index=False)
-        t = time.perf_counter()
-        res = build(str(real), None, str(store_root), workers=args.workers)  # same store: shares the SSMs
-        out["real_build_s"] = time.perf_counter() - t
-        rs = st
-        traj = rs.read_table("trajectories").to_pandas()
-        traj["level"] = traj["level"].astype(str)
-        per = traj.groupby("level", sort=False).agg(
-            accepted=("accepted", "sum"),
-            pedicles=("accepted", "size"),
-            mean_wall_mm=("mean_wall_mm", "mean"),
-            transverse_deg=("transverse_deg", "mean"),
-            sagittal_deg=("sagittal_deg", "mean"),
-            isthmus_width_mm=("isthmus_width_mm", "mean"),
-            ssm_rmse_mm=("ssm_rmse_mm", "mean"),
-        )
-        per["ref_transverse_deg"] = [morphometry(lv).transverse_deg for lv in per.index]
-        per["ref_sagittal_deg"] = [morphometry(lv).sagittal_deg for lv in per.index]
-        per["ref_pedicle_width_mm"] = [morphometry(lv).pedicle_width for lv in per.index]
-        print("\n## real CT (diffdrr cxr, T1-L3)\n")
-        print(per.round(1).to_string())
-        reasons = traj.loc[~traj.accepted, ["level", "side", "reason"]]
-        print(reasons.to_string())
-        out["real"] = {
-            "per_level": per.round(2).reset_index().to_dict("records"),
-            "accepted": int(traj.accepted.sum()),
-            "pedicles": int(len(traj)),
-            "rejections": reasons.to_dict("records"),
-        }
-        rp = stage_seconds(rs, "plan", last_only=True)
-        out["real_plan_seconds_per_vertebra"] = {"median": float(rp.seconds.median()), "max": float(rp.seconds.max())}
-        out["real_ssm_seconds_per_level"] = (
-            stage_seconds(rs, "ssm", last_only=True).set_index("level")["seconds"].to_dict()
-        )
+        out["real"] = {name: real_ct(name, store_root, args.workers) for name in ("cxr", "lumbar")}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1, default=float))
     err.to_csv(Path(args.out).with_suffix(".phantoms.csv"), index=False)

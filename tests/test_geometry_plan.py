@@ -264,3 +264,57 @@ def test_bad_markups_are_one_line_errors_naming_the_file(tmp_path, doc, match):
     with pytest.raises(InputError, match=match) as e:
         read_trajectories(p, subject="case01")
     assert "bad.mrk.json" in str(e.value) and "case01" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_target_past_the_far_cortex_is_drawn_back_to_the_wall_clearance():
+    """Along a rod's axis the clearance at depth s from its bottom face is min(s, 60 - s, 5) mm."""
+    from xspine_data.planning import target_depth
+
+    rod = BoneSurface(*(lambda m: (m.vertices, m.faces))(_rod()))
+    entry, d = np.array([0.0, 0.0, -30.0]), np.array([0.0, 0.0, 1.0])
+    assert target_depth(rod, entry, d, 65.0, 3.0, 0.5) in (56.5, 57.0)  # 60 - 3, on the 0.5 mm steps
+    assert target_depth(rod, entry, d, 58.5, 3.0, 0.5) in (56.5, 57.0)  # in the bone but within 3 mm of it
+    assert target_depth(rod, entry, d, 40.0, 3.0, 0.5) == 40.0  # 5 mm of bone round it: kept
+    assert target_depth(rod, entry, d, 65.0, 0.0, 0.5) == 65.0  # the rule off
+    assert target_depth(rod, entry, d, 65.0, 6.0, 0.5) == 65.0  # no point has 6 mm: nothing to draw back to
+
+
+def test_field_of_view_is_the_image_box_less_a_voxel():
+    from xspine_data.geometry.ssm import FieldOfView
+
+    affine = np.diag([2.0, 2.0, 3.0, 1.0])
+    affine[:3, 3] = [10.0, 0.0, -30.0]
+    fov = FieldOfView(affine, (11, 11, 21))  # world x 10..30, y 0..20, z -30..30
+    pts = np.array([[20.0, 10.0, 0.0], [12.5, 10.0, 0.0], [11.5, 10.0, 0.0], [20.0, 10.0, 26.9], [20.0, 10.0, 27.5]])
+    assert fov.inside(pts).tolist() == [True, True, False, True, False]
+
+
+def test_a_vertebra_cut_by_the_image_edge_is_fitted_on_what_was_scanned():
+    """An ellipsoid scanned only up to z = 2.5 mm: its mesh has a flat cap there. Fitted on the
+    scanned part, the model's surface error is what a whole one gets; compared everywhere (the
+    cap against the model's dome above it), it is several times more."""
+    from xspine_data.geometry.ssm import FieldOfView
+
+    rng = np.random.default_rng(2)
+    members = []
+    for i in range(6):
+        a, b, c = rng.uniform(17, 23), rng.uniform(10, 13), rng.uniform(6, 8)
+        m = _ellipsoid(a, b, c)
+        members.append(AtlasShape(f"e{i}", m.vertices, m.faces, _marks(a, b, c)))
+    model = build_ssm("L1", members, template_spacing_mm=2.0, variance_kept=0.99)
+    a, b, c, h = 21.0, 11.2, 7.3, 0.5
+    x, y, z = np.arange(-24, 24.01, h), np.arange(-14, 14.01, h), np.arange(-10, 2.51, h)  # the image ends at 2.5
+    gx, gy, gz = np.meshgrid(x, y, z, indexing="ij")
+    mask = (gx / a) ** 2 + (gy / b) ** 2 + (gz / c) ** 2 <= 1.0
+    v, f, _, _ = measure.marching_cubes(np.pad(mask, 1).astype(np.float32), 0.5, spacing=(h,) * 3)
+    cut = trimesh.Trimesh(v - h + [x[0], y[0], z[0]], f)
+    if cut.volume < 0:
+        cut.invert()
+    affine = np.diag([h, h, h, 1.0])
+    affine[:3, 3] = [x[0], y[0], z[0]]
+    seen = FieldOfView(affine, mask.shape)
+    on_scan = fit_ssm(model, cut.vertices, cut.faces, residual_sigma_mm=0.0, seen=seen)
+    blind = fit_ssm(model, cut.vertices, cut.faces, residual_sigma_mm=0.0)
+    assert on_scan.rmse_mm < 0.4 and blind.rmse_mm > 2 * on_scan.rmse_mm, (on_scan.rmse_mm, blind.rmse_mm)
+    err = np.linalg.norm(on_scan.landmarks - _marks(a, b, c), axis=1)
+    assert err[:3].max() < 1.0, err  # the fourth lies in the part that was not scanned

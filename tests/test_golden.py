@@ -35,7 +35,7 @@ def test_tiny_keys_are_pinned():
 
 def test_tiny_ssm_and_plan_keys_are_pinned():
     """The L1 shape model of the tiny pipeline and tiny-01's L1 plan (keys only:
-    the SSM holds the atlas seeds, PHANTOM_VERSION and the import params)."""
+    the SSM holds the atlas seeds, ATLAS_VERSION and the import params)."""
     from xspine_data import atlas
     from xspine_data.stages import plan, ssm
 
@@ -43,7 +43,7 @@ def test_tiny_ssm_and_plan_keys_are_pinned():
     key = ssm.key_for(p.ssm, atlas.inputs_for(p.ssm, p.import_, "L1", DigestCache()))
     assert key == "dc810609821a1877c6e1c74728c8193684b49704843a42c92081db7d09615358"
     inputs = {"subject": "tiny-01", "level": "L1", "import": PINNED_KEYS["tiny-01"], "ssm": key}
-    assert plan.key_for(p.plan, inputs) == "015d051dd6b4da85da6338b5b6c30882805ef3094b27473b1dd7606d518047db"
+    assert plan.key_for(p.plan, inputs) == "2f9847ec58f052b00d21dd54794de5d527e68141c3e875fa170e76611e1ead14"
 
 
 def test_phantom_output_is_pinned():
@@ -68,10 +68,10 @@ def test_tiny_episode_key_is_pinned():
     p = load_pipeline(TINY_PIPELINE)
     inputs = {
         "trajectory": "tiny-01/L1/left",
-        "plan": "015d051dd6b4da85da6338b5b6c30882805ef3094b27473b1dd7606d518047db",
+        "plan": "2f9847ec58f052b00d21dd54794de5d527e68141c3e875fa170e76611e1ead14",
         "import": PINNED_KEYS["tiny-01"],
         "repeat": 0,
     }
     assert (
-        episodes.key_for(p.episode_stage, inputs) == "b4b6aa9707f22115e5bafed0d92dbaf4b250c4c0397ea4879ceb33df1aef433c"
+        episodes.key_for(p.episode_stage, inputs) == "76c4f40622e1d36861f1dad3cb2e321c4b3d193a348e13dc8ef9a1002fe6481c"
     )

@@ -51,6 +51,6 @@ def test_a_packaged_model_is_the_model_a_build_makes_and_a_damaged_one_is_not_re
     assert ssm.read_model(path, "L1") is None and ssm._from_cache("L1", key) is None
     path.write_bytes(b"not a zip")
     assert ssm.read_model(path, "L1") is None
-    # the phantom generator's version is in the key: a new generator misses the packaged model
-    monkeypatch.setattr(atlas, "PHANTOM_VERSION", "a-new-one")
+    # the atlas's shape version is in the key: a new one misses the packaged model
+    monkeypatch.setattr(atlas, "ATLAS_VERSION", "a-new-one")
     assert ssm.level_key(pipeline, "L1") != key

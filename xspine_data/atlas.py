@@ -33,13 +33,23 @@ from . import ctmesh
 from .anatomy import totalseg
 from .anatomy.levels import PROCEDURE_LEVELS
 from .anatomy.markups import read_trajectories
-from .anatomy.phantom import PHANTOM_VERSION, PhantomSpec, make_phantom
+from .anatomy.phantom import PhantomSpec, make_phantom
 from .config import ImportParams, SsmParams
 from .errors import ConfigError, InputError
 from .geometry.ssm import AtlasShape
 from .store.hashing import DigestCache
 
 ATLAS_COLUMNS = ("subject", "level", "mesh", "annotations")
+
+#: The version of the phantom atlas's shapes: the phantom generator version whose vertebrae it
+#: holds, kept apart from ``PHANTOM_VERSION``. Atlas meshes come from the phantoms' vertebra masks,
+#: never from their HU, so a change to the rendering (tissue, organs, contrast, noise, cortex HU)
+#: moves no shape model and no real CT's plans. ``tests/test_atlas_shapes.py`` pins the atlas's
+#: vertebrae and fails when a phantom change moves them; then bump this, re-package the shape
+#: models (``python -m xspine_data.package_models``) and check the real CTs' acceptance per level
+#: (``benchmarks/bench_plan.py``). The phantom generator was at "7" when it was set; the keys still
+#: name it ``phantom_version``, so that setting it moved no key.
+ATLAS_VERSION = "7"
 
 
 @dataclass(frozen=True)
@@ -109,7 +119,7 @@ def inputs_for(params: SsmParams, import_params: ImportParams, level: str, cache
             "level": level,
             "atlas": "phantom",
             "seeds": [s.seed for s in phantom_specs(params, level)],
-            "phantom_version": PHANTOM_VERSION,
+            "phantom_version": ATLAS_VERSION,
             "import_version": ctmesh.VERSION,  # the atlas meshes are made as the import stage makes them
             "import": import_params.to_dict(),
         }

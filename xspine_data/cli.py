@@ -338,6 +338,58 @@ def export(
     typer.echo(json.dumps({**res, "out": str(out)}))
 
 
+@app.command()
+@_friendly
+def segment(
+    ct: Path = typer.Argument(..., help="The CT (NIfTI, HU)."),
+    anchor: str = typer.Option(
+        ...,
+        "--anchor",
+        help="Where to start: LEVEL:X,Y,Z (a point near the vertebra's centre, world RAS mm as 3D Slicer "
+        "shows it) or LEVEL:MASK.nii.gz (that vertebra's mask on the CT's grid; a cut one will do).",
+    ),
+    levels: str = typer.Option("T1-L5", "--levels", help="Contiguous level range to walk, e.g. T4-L2."),
+    out: Path = typer.Option(..., "--out", "-o", help="The vertebra masks: TotalSegmentator v2 multilabel NIfTI."),
+    pipeline: str = typer.Option("default", "--pipeline", "-p", help="Whose shape models: a pipeline TOML or name."),
+):
+    """Vertebra masks for a CT that has none: the shape models fitted level by level from an anchor.
+    Writes a file the import reads as TotalSegmentator's (v2 ids and label table); exit status 1
+    when a level inside the volume could not be fitted (it is left out and named)."""
+    import os
+
+    from .anatomy import totalseg
+    from .anatomy.levels import parse_levels
+    from .config import load_pipeline
+    from .segment import Anchor
+    from .segment import segment as run_segment
+    from .stages.ssm import model_for
+
+    where = Anchor.parse(anchor)
+    wanted = tuple(parse_levels(levels))
+    volume = totalseg.load_volume(ct, ct.name)
+    pipe = load_pipeline(pipeline)
+    models = {lv: model_for(pipe, lv) for lv in wanted}
+    result = run_segment(volume, where, models, wanted)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp.nii.gz")
+    totalseg.write_multilabel(tmp, result.labels, result.affine)
+    os.replace(tmp, out)  # a failed run leaves an earlier file whole
+    failed = 0
+    for lv in wanted:
+        fit = result.fits.get(lv)
+        if fit is None:
+            continue
+        if fit.reason:
+            end = "in the volume" in fit.reason
+            failed += not end
+            typer.secho(f"{lv}: left out: {fit.reason}", fg=None if end else "yellow", err=True)
+        else:
+            typer.echo(f"{lv}: {fit.voxels} voxels, fit error {fit.rmse_mm:.2f} mm")
+    typer.echo(f"{len(result.kept)} levels written to {out}")
+    if failed:
+        raise typer.Exit(1)
+
+
 @app.command("fetch-example")
 @_friendly
 def fetch_example(

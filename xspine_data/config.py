@@ -154,6 +154,9 @@ class PlanParams:
     min_length_share : a trajectory shorter than this share of the level's
         atlas mean length is rejected (a fit gone wrong puts the target short).
     fit_regularisation, residual_sigma_mm : see geometry.ssm.fit_ssm.
+    target_wall_mm : the target keeps this clearance from the far cortex: a propagated target
+        closer to it (or past it) is drawn back along the axis to where the clearance is this
+        (the phantoms' ground truth keeps 3 mm; 0: the propagated depth as it is).
     """
 
     cannula_radius_mm: float = 1.0
@@ -172,6 +175,7 @@ class PlanParams:
     min_length_share: float = 0.5
     fit_regularisation: float = 1.0
     residual_sigma_mm: float = 4.0
+    target_wall_mm: float = 3.0
 
     def __post_init__(self):
         _coerce_floats(self)
@@ -191,6 +195,7 @@ class PlanParams:
         _positive(self, "min_length_share", 0.0, 1.0)
         _positive(self, "fit_regularisation", 0.0, 1e6)
         _positive(self, "residual_sigma_mm", 0.0, 50.0)
+        _positive(self, "target_wall_mm", 0.0, 10.0)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

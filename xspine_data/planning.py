@@ -2,6 +2,11 @@
 
 1. Fit the level's shape model to the vertebra mesh (pose, coefficients,
    RMSE); the fit carries the atlas's entry and target onto this vertebra.
+   Where the model puts the target within ``target_wall_mm`` of the far
+   cortex or past it (a shape the atlas cannot express: the coefficients
+   sit at their bound), the target is drawn back along the axis by the
+   vertebra's own bone, as the phantoms' ground truth is defined. A vertebra
+   cut by the image's edge is fitted on what was scanned (``FieldOfView``).
 2. Around each propagated trajectory, a bundle of candidates (entry offsets
    across the axis, small tilts) is ranked by its clearance profile; lines
    that leave the bone, never get the cannula fully in, or keep a mean wall
@@ -33,7 +38,7 @@ from .geometry.corridor import (
     refine_entry,
 )
 from .geometry.pedicle import Isthmus, find_isthmus
-from .geometry.ssm import ShapeModel, SsmFit, fit_ssm
+from .geometry.ssm import FieldOfView, ShapeModel, SsmFit, fit_ssm
 
 SIDES = ("left", "right")
 #: side -> sign of the patient-right axis (x) of the vertebra frame
@@ -79,9 +84,15 @@ def vertebra_angles(direction: np.ndarray, pose: np.ndarray, side: str) -> tuple
 
 
 def plan_vertebra(
-    model: ShapeModel, vertices: np.ndarray, faces: np.ndarray, params: PlanParams, seed: int = 0
+    model: ShapeModel,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    params: PlanParams,
+    seed: int = 0,
+    seen: FieldOfView | None = None,
 ) -> tuple[SsmFit, list[SidePlan]]:
-    """Fit, propagate, search and check both pedicles of one vertebra mesh."""
+    """Fit, propagate, search and check both pedicles of one vertebra mesh (``seen``: the image's
+    field of view, for a vertebra its edge cuts)."""
     fit = fit_ssm(
         model,
         vertices,
@@ -89,6 +100,7 @@ def plan_vertebra(
         regularisation=params.fit_regularisation,
         residual_sigma_mm=params.residual_sigma_mm,
         seed=seed,
+        seen=seen,
     )
     surface = BoneSurface(vertices, faces)
     rules = rules_of(params)
@@ -115,8 +127,8 @@ def _plan_side(
     surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, params: PlanParams, rules: CorridorRules
 ) -> SidePlan:
     axis = target0 - entry0
-    length = float(np.linalg.norm(axis))
-    d0 = axis / length
+    d0 = axis / np.linalg.norm(axis)
+    length = target_depth(surface, entry0, d0, float(np.linalg.norm(axis)), params.target_wall_mm, rules.step_mm)
     radius = params.offset_mm
     while True:  # widen the bundle only when nothing within the tighter one passes
         found = _search(surface, entry0, d0, length, radius, params, rules)
@@ -144,6 +156,17 @@ def _plan_side(
         sagittal_deg=sagittal,
         isthmus=isthmus,
     )
+
+
+def target_depth(surface: BoneSurface, entry, direction, length: float, wall_mm: float, step_mm: float) -> float:
+    """The propagated depth ``length``, or, where the target there has less than ``wall_mm`` of
+    bone round it, the deepest point walking back (no farther than half-way) that has it."""
+    if wall_mm <= 0:
+        return length
+    s = np.arange(length, length / 2, -step_mm)
+    c = surface.clearance_fast(entry + s[:, None] * direction)
+    ok = np.nonzero(c >= wall_mm)[0]
+    return float(s[ok[0]]) if len(ok) else length
 
 
 def _search(surface: BoneSurface, entry0, d0, length: float, radius: float, params: PlanParams, rules: CorridorRules):

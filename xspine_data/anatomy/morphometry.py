@@ -152,6 +152,13 @@ def morphometry(level: str) -> LevelMorphometry:
     return LevelMorphometry(level, *_PEDICLE[level], *body)
 
 
+def disc_height_mm(upper: str) -> float:
+    """Height (mm) of the disc below procedure level ``upper``: thin in the thorax, thick in the
+    lumbar spine (4 mm at T1, 6.5 at T12, 8 at L1, 11 at L5; linear between)."""
+    i = PROCEDURE_LEVELS.index(upper)
+    return float(np.interp(i, [0, 11, 12, 16], [4.0, 6.5, 8.0, 11.0]))
+
+
 # Cervical bodies (C3-C7 means; C1/C2 are atypical but of the same order) and S1.
 _OTHER_BODIES = {"C": (17.0, 16.0, 14.0), "S1": (50.0, 34.0, 28.0)}
 

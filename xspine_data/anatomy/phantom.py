@@ -34,7 +34,7 @@ from scipy import ndimage
 from ..errors import ConfigError
 from . import sdf, thorax, viscera
 from .levels import LABEL_MAPS, PROCEDURE_LEVELS, SPINAL_CORD_V2, parse_levels
-from .morphometry import morphometry, processes
+from .morphometry import disc_height_mm, morphometry, processes
 from .tissue import HU_AIR, HU_FAT, HU_MUSCLE, unit_noise
 
 #: Version of the generator's output: bump it whenever the same spec would give
@@ -429,12 +429,6 @@ def _lumbar_share(level: str) -> float:
     return 1.0 if level.startswith("L") else 0.0
 
 
-def _disc_height(upper: str) -> float:
-    """Disc height (mm) below a level: thin in the thorax, thick in the lumbar spine."""
-    i = PROCEDURE_LEVELS.index(upper)
-    return float(np.interp(i, [0, 11, 12, 16], [4.0, 6.5, 8.0, 11.0]))
-
-
 def _sagittal_tilt_deg(level: str, amplitude: float) -> float:
     """Tilt of the superior axis towards anterior (deg): kyphosis T1-T12, lordosis L1-L5."""
     i = PROCEDURE_LEVELS.index(level)
@@ -561,7 +555,7 @@ def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra
         upper.centre = (
             lower.centre
             + s_lo * lower.stack_height() / 2
-            + s_mid * _disc_height(upper.shape) * loss[upper.level]
+            + s_mid * disc_height_mm(upper.shape) * loss[upper.level]
             + s_up * upper.stack_height() / 2
         )
     return verts
@@ -576,6 +570,14 @@ def _torso(spec: PhantomSpec, rng: np.random.Generator) -> dict:
         "spine_depth": rng.uniform(75.0, 95.0),  # posterior skin to body centre
         "noise_hu": 8.0,
     }
+
+
+def vertebra_shapes(spec: PhantomSpec) -> dict[str, _Vertebra]:
+    """The requested levels' vertebrae of ``spec`` as ``make_phantom`` draws them first, before any
+    tissue (each in its own frame: ``sdf`` takes local mm). Their masks, and so the phantom atlas's
+    meshes, depend on these alone, not on the rendering (``tests/test_atlas_shapes.py``)."""
+    verts = _build_column(spec, np.random.default_rng(spec.seed))
+    return {v.level: v for v in verts if not v.context}
 
 
 def make_phantom(spec: PhantomSpec) -> Phantom:

@@ -38,6 +38,26 @@ from ..errors import XspineError
 LANDMARKS = ("left_entry", "left_target", "right_entry", "right_target")
 
 
+@dataclass(frozen=True)
+class FieldOfView:
+    """The scanned box of a subject's image: voxel index -> world ``affine`` (4, 4), ``shape`` (3,).
+
+    A vertebra cut by the image's edge has a mesh with a flat cap there and nothing beyond it. A
+    fit compares the model with the subject only where both can exist: ``inside`` is True for
+    points at least ``margin_vox`` voxels within the image (the cap lies on its last voxel centres,
+    blurred by the mask's smoothing)."""
+
+    affine: np.ndarray
+    shape: tuple[int, int, int]
+    margin_vox: float = 1.0
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        inv = np.linalg.inv(np.asarray(self.affine, np.float64))
+        ijk = points @ inv[:3, :3].T + inv[:3, 3]
+        m = self.margin_vox
+        return np.all((ijk >= m) & (ijk <= np.asarray(self.shape) - 1 - m), axis=1)
+
+
 @dataclass
 class AtlasShape:
     """One atlas member of a level.
@@ -189,11 +209,18 @@ def _start_poses(src: np.ndarray, dst: np.ndarray, tilts_deg=(-20.0, 0.0, 20.0))
     return out
 
 
-def surface_rmse(a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 2000, seed: int = 0) -> float:
-    """Symmetric RMS surface distance (mm), exact point-to-triangle, on ``n`` points of each."""
+def surface_rmse(
+    a: trimesh.Trimesh, b: trimesh.Trimesh, n: int = 2000, seed: int = 0, seen: FieldOfView | None = None
+) -> float:
+    """Symmetric RMS surface distance (mm), exact point-to-triangle, on ``n`` points of each.
+
+    seen : where the subject ``b`` was scanned; points of ``a`` outside it and points of ``b`` on
+        its cut face are left out (neither side has a counterpart there)."""
     rng = np.random.default_rng(seed)
     pa = a.vertices[rng.choice(len(a.vertices), min(n, len(a.vertices)), replace=False)]
     pb = b.vertices[rng.choice(len(b.vertices), min(n, len(b.vertices)), replace=False)]
+    if seen is not None:
+        pa, pb = pa[seen.inside(pa)], pb[seen.inside(pb)]
     _, da, _ = trimesh.proximity.closest_point(b, pa)
     _, db, _ = trimesh.proximity.closest_point(a, pb)
     return float(np.sqrt(np.mean(np.concatenate([da, db]) ** 2)))
@@ -296,6 +323,7 @@ def fit_ssm(
     iterations: int = 30,
     n_points: int = 6000,
     seed: int = 0,
+    seen: FieldOfView | None = None,
 ) -> SsmFit:
     """Fit ``model`` to a subject vertebra (vertices (V, 3) world mm, faces (F, 3)).
 
@@ -306,11 +334,16 @@ def fit_ssm(
         (0 turns it off).
     max_sd : coefficients are kept within +-max_sd standard deviations (the
         plausible shape space: a small atlas extrapolated far gives
-        nonsense landmarks even where the surface still fits)."""
+        nonsense landmarks even where the surface still fits).
+    seen : the subject image's field of view; for a vertebra cut by the image's edge, model
+        points beyond it and the mesh's cut face are not matched (None: the whole vertebra was
+        scanned)."""
     rng = np.random.default_rng(seed)
     subject = trimesh.Trimesh(vertices, faces, process=False)
     dense = np.asarray(vertices)
     sub = dense[rng.choice(len(dense), min(n_points, len(dense)), replace=False)]
+    if seen is not None:  # the cut face is the image's edge, not bone surface
+        dense, sub = dense[seen.inside(dense)], sub[seen.inside(sub)]
     tree = cKDTree(dense)
     n, k = model.n_vertices, len(model.stdev)
     basis = model.modes[:, :n] * model.stdev[:, None, None]  # (K, N, 3) mm per unit coefficient
@@ -324,9 +357,10 @@ def fit_ssm(
         world = apply(pose, shape)
         d1, j1 = tree.query(world)
         d2, j2 = cKDTree(world).query(sub)
-        idx = np.concatenate([np.arange(n), j2])
-        target = np.concatenate([dense[j1], sub])
-        dist = np.concatenate([d1, d2])
+        own = np.arange(n) if seen is None else np.nonzero(seen.inside(world))[0]  # model points that were scanned
+        idx = np.concatenate([own, j2])
+        target = np.concatenate([dense[j1[own]], sub])
+        dist = np.concatenate([d1[own], d2])
         keep = dist <= 3.0 * max(np.median(dist), 1e-6)
         idx, target = idx[keep], target[keep]
         pose = kabsch(shape[idx], target)
@@ -351,4 +385,4 @@ def fit_ssm(
             # a landmark far from the surface (a target deep in the body) gets a
             # damped share, not the full residual of the nearest patch
             marks_w[i] = p + (w @ resid) / max(w.sum(), 1.0)
-    return SsmFit(pose, coeffs, world, marks_w, surface_rmse(fitted, subject, seed=seed))
+    return SsmFit(pose, coeffs, world, marks_w, surface_rmse(fitted, subject, seed=seed, seen=seen))

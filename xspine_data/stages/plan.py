@@ -22,6 +22,7 @@ import pyarrow as pa
 from ..anatomy.levels import planned_as
 from ..config import Pipeline, PlanParams
 from ..errors import InputError
+from ..geometry.ssm import FieldOfView
 from ..manifest import SubjectInput
 from ..planning import SIDES, SidePlan, plan_vertebra
 from ..store.hashing import DigestCache, artifact_key
@@ -31,7 +32,7 @@ from . import ssm as ssm_stage
 from .base import BuildPlan, Unit, mark_cached
 
 NAME = "plan"
-VERSION = "1"
+VERSION = "2"  # 2: the target drawn back from the far cortex; cut vertebrae fitted on what was scanned
 
 SCHEMAS = {
     "trajectories": table_schema(
@@ -140,7 +141,9 @@ def run(subject: SubjectInput, params: PlanParams, inputs: dict, key: str, store
         return {"trajectories": rows}
     model = ssm_stage.load(store, inputs["ssm"])
     seed = int(key[:8], 16)  # the subsampling of the fit is seeded from the key
-    fit, sides = plan_vertebra(model, vertices, faces, params, seed=seed)
+    source = g.attrs.get("source")  # the input image's grid: a vertebra its edge cuts is fitted on what was scanned
+    seen = FieldOfView(np.asarray(source["affine"]), tuple(source["shape"])) if source else None
+    fit, sides = plan_vertebra(model, vertices, faces, params, seed=seed, seen=seen)
     rows = [_row(subject, level, inputs, key, fit.rmse_mm, sp) for sp in sides]
     arrays = {
         "pose": (fit.pose, None),

@@ -168,6 +168,27 @@ def level_key(pipeline: Pipeline, level: str) -> str:
     return key_for(p, atlas.inputs_for(p, pipeline.import_, level, DigestCache()))
 
 
+def model_for(pipeline: Pipeline, level: str) -> ShapeModel:
+    """``level``'s shape model under ``pipeline`` outside a build (``xspine-data segment``): the
+    packaged or cached one when there is one, else built from the atlas (and cached)."""
+    p = params(pipeline)
+    inputs = atlas.inputs_for(p, pipeline.import_, level, DigestCache())
+    key = key_for(p, inputs)
+    found = _from_cache(level, key)
+    if found is not None:
+        return found[0]
+    members, notes = atlas.members_for(p, inputs)
+    if len(members) < p.min_members:
+        raise InputError(
+            f"{len(members)} usable atlas member(s) for {level}, need {p.min_members}",
+            subject=f"atlas {level}",
+            file=None if p.is_phantom else p.atlas,
+        )
+    model = build_ssm(level, members, p.template_spacing_mm, p.variance_kept)
+    _to_cache(key, model, notes)
+    return model
+
+
 def package(pipeline: Pipeline, levels, folder: Path = PACKAGED) -> list[tuple[str, str, bool]]:
     """Write the shape models of ``levels`` under ``pipeline`` (a phantom atlas) into ``folder``, as
     the package ships them; a level whose file is there and reads back is kept. Returns (level,
