@@ -389,7 +389,7 @@ def segment(
                 )
                 break
             starts = [_tilt(guess, a, z) for a in (-8.0, 0.0, 8.0) for z in (-3.0, 0.0, 3.0)]
-            pose, world, err, why = _fit_level(fitter, starts, guess[:3, 3], 0.35 * abs(dz))
+            pose, world, err, why = _fit_level(fitter, starts, guess[:3, 3], 0.45 * abs(dz))
             _keep(out, lv, pose, world, fitter, err, params, None, why)
             before, prev = prev_pose, lv
             prev_pose = pose if not out.fits[lv].reason else guess
