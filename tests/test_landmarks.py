@@ -640,3 +640,21 @@ def test_landmark_configs_are_checked():
         RunConfig.from_dict({"model": {"kind": "diffusion"}}, "x.toml")
     with pytest.raises(ConfigError, match="unknown key"):
         RunConfig.from_dict({"model": {"kind": "landmarks", "hidden": 3}})
+
+
+def test_the_view_highpass_takes_a_smooth_density_away_and_keeps_an_edge():
+    """``[model] highpass_px``: a density 60 px across over a view changes the high-passed view by
+    a tenth of what it changes the raw one, while a 2 px wide bar keeps most of its contrast."""
+    from xspine_model.policies.landmarks.config import Stats, highpass
+
+    yy, xx = np.mgrid[:128, :128].astype(np.float32)
+    bar = np.where(np.abs(xx - 64) < 1.5, 1.0, 0.0).astype(np.float32)[None]
+    blob = np.exp(-((xx - 50) ** 2 + (yy - 70) ** 2) / (2 * 30.0**2)).astype(np.float32)[None]
+    base, covered = highpass(bar, 6.0), highpass(bar + blob, 6.0)
+    assert np.abs(covered - base).max() < 0.1 * np.abs(blob).max()
+    assert base[0, 64, 64] > 0.6
+    assert np.array_equal(highpass(bar, 0.0), bar)  # off
+    s = Stats(0.5, 2.0, 1.0, 0.1, 1.0, (1, 2, 3), highpass_px=6.0)
+    assert Stats.from_dict(s.to_dict()) == s
+    assert "highpass_px" not in Stats(0.5, 2.0, 1.0, 0.1, 1.0, (1, 2, 3)).to_dict()  # older runs read back alike
+    np.testing.assert_allclose(s.normalise_images(bar + blob), (covered - 0.5) / 2.0, atol=1e-6)

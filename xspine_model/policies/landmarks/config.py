@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from xspine_data.anatomy.levels import PROCEDURE_LEVELS, procedure_index
 from xspine_data.config import VIEW_NAMES, canonical_views
@@ -74,6 +75,11 @@ class Config:
         whose statistics have no prior (trained before it existed, see ``xspine-model restat``)
         read out as before. One prior per side, since the AP views tell the pedicles apart. The
         widening was chosen on the val split (``docs/results.md``).
+    highpass_px : display normalisation of each view, as a C-arm display's unsharp mask: the view's
+        line integrals less their Gaussian blur of this sd (pixels), in training and in rollouts
+        alike (``Stats.normalise_images``). A large smooth density over the column (the heart,
+        the aorta, contrast) becomes a near-constant offset, which it takes away. 0: off (the
+        recipe). A candidate of the thoracic issue, measured on val (docs/results.md).
     The treated level, which a procedure knows as it knows the side, is an input (the recipe, chosen
     on val; its switches ``level_prior`` and ``level_film`` were removed on 2026-12-24, see
     docs/policies.md, "Removed variants"). It picks the prior: the train frames of that level
@@ -104,6 +110,7 @@ class Config:
     anatomy_from_crops: bool = True
     probe_mm: float = 40.0
     prior_widen: float = 3.0
+    highpass_px: float = 0.0
     action_dim: int = ACTION_DIM
 
     @classmethod
@@ -140,7 +147,7 @@ class Config:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
             object.__setattr__(self, name, float(v))
-        for name in ("ce_weight", "vis_weight", "prior_widen"):
+        for name in ("ce_weight", "vis_weight", "prior_widen", "highpass_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"Expected a non-negative number for model {name}. Got {v!r} instead.")
@@ -174,7 +181,9 @@ class Stats:
         "right": {view: {landmark: [mean u, mean v, sd u, sd v]}}} in pixels (the level check,
         ``Config.prior_widen``); None for runs trained before it existed;
     level_prior : the same per treated level, {level: {side: {view: ...}}}, from that level's train
-        frames; None for runs trained before it existed (they read out with the pooled one)."""
+        frames; None for runs trained before it existed (they read out with the pooled one);
+    highpass_px : the model's ``highpass_px``, applied before the mean and sd (0: none; runs
+        trained before it existed read back 0)."""
 
     image_mean: float
     image_std: float
@@ -184,12 +193,15 @@ class Stats:
     phase_steps: tuple
     prior: dict | None = None
     level_prior: dict | None = None
+    highpass_px: float = 0.0
 
     def to_dict(self) -> dict:
         d = {**self.__dict__, "phase_steps": list(self.phase_steps)}
         for key in ("prior", "level_prior"):
             if d[key] is None:
                 del d[key]  # added later: older statistics read back unchanged
+        if not d["highpass_px"]:
+            del d["highpass_px"]
         return d
 
     def prior_of(self, side: int, level: str | None) -> dict | None:
@@ -213,10 +225,21 @@ class Stats:
             tuple(int(x) for x in d["phase_steps"]),
             d.get("prior"),
             d.get("level_prior"),
+            float(d.get("highpass_px", 0.0)),
         )
 
     def normalise_images(self, x: np.ndarray) -> np.ndarray:
-        return ((x - self.image_mean) / self.image_std).astype(np.float32)
+        """(..., H, W) -ln(I/I0) -> the detector's input: high-passed (``highpass_px``), then
+        standardised."""
+        return ((highpass(x, self.highpass_px) - self.image_mean) / self.image_std).astype(np.float32)
+
+
+def highpass(x: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Each image (the last two axes) less its Gaussian blur of ``sigma_px`` (unchanged at 0)."""
+    if sigma_px <= 0:
+        return x
+    x = np.asarray(x, np.float32)
+    return x - ndimage.gaussian_filter(x, [0.0] * (x.ndim - 2) + [sigma_px, sigma_px], mode="nearest")
 
 
 def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256, level_frames: int = 96) -> Stats:
@@ -242,7 +265,7 @@ def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256, l
     for _ in range(frames):
         ep = eps.open(eps.ids[int(rng.integers(len(eps)))])
         sel = [ep.views.index(v) for v in cfg.model.views]
-        px.append(ep.images_at(int(rng.integers(ep.steps)))[sel].ravel()[::7])
+        px.append(highpass(ep.images_at(int(rng.integers(ep.steps)))[sel], cfg.model.highpass_px).ravel()[::7])
     px = np.concatenate(px)
     return Stats(
         float(px.mean()),
@@ -253,6 +276,7 @@ def train_stats(eps: Episodes, cfg, frames: int = 64, prior_frames: int = 256, l
         tuple(int(n) for n in longest),
         landmark_prior(eps, eps.ids, cfg.model.views, cfg.model.shaft_mm, prior_frames, cfg.train.seed),
         level_priors(eps, cfg.model.views, cfg.model.shaft_mm, level_frames, cfg.train.seed),
+        cfg.model.highpass_px,
     )
 
 
