@@ -222,21 +222,28 @@ def test_training_overfits_one_episode(tiny_store, tmp_path):
     assert json.loads(checkpoint.read(run / "checkpoints" / "best.safetensors")[0]["epoch"]) == int(val.idxmin())
 
 
-def test_keep_last_makes_the_final_epoch_the_policy(tiny_store, tmp_path):
-    from xspine_model.training.train import train
+def test_keep_last_makes_the_final_epoch_the_policy(tiny_store, tmp_path, monkeypatch):
+    from xspine_model.training import train as train_module
 
+    real = train_module.evaluate
+    scripted = iter([3.0, 1.0, 2.0] * 2)  # the val loss per epoch, lowest in epoch 1, for each run
+
+    def evaluate(*args, **kwargs):  # the real val pass, its loss replaced: what is kept must not hang on the data
+        return {**real(*args, **kwargs), "loss": next(scripted)}
+
+    monkeypatch.setattr(train_module, "evaluate", evaluate)
     for keep in ("val", "last"):
         cfg = dataclasses.replace(
             TINY,
             train=dataclasses.replace(
                 TINY.train, epochs=3, samples_per_epoch=16, val_samples=8, lr=0.05, schedule="constant", keep=keep
             ),
-        )  # a learning rate too large for the val loss to be at its lowest in the last epoch (epoch 1 here)
+        )
         run = tmp_path / keep
-        train(str(tiny_store), str(run), cfg, episodes=["tiny-01/L1/left/0"], progress=False)
+        train_module.train(str(tiny_store), str(run), cfg, episodes=["tiny-01/L1/left/0"], progress=False)
         epoch = json.loads(checkpoint.read(run / "checkpoints" / "best.safetensors")[0]["epoch"])
-        assert epoch == (2 if keep == "last" else int(pd.read_csv(run / "log.csv")["val_loss"].idxmin()))
-    assert int(pd.read_csv(tmp_path / "val" / "log.csv")["val_loss"].idxmin()) != 2
+        assert epoch == (2 if keep == "last" else 1)
+        assert int(pd.read_csv(run / "log.csv")["val_loss"].idxmin()) == 1
     with pytest.raises(ConfigError, match="keep"):
         dataclasses.replace(TINY.train, keep="best")
 
