@@ -173,6 +173,17 @@ def _marks(a, b, c):
     return np.array([[-a, 0.0, 0.0], [0.0, b / 2, 0.0], [a, 0.0, 0.0], [0.0, 0.0, c / 2]])
 
 
+def _ellipsoid_model():
+    """A shape model of six seeded ellipsoids (semi-axes 17-23, 10-13 and 6-8 mm) with ``_marks``."""
+    rng = np.random.default_rng(2)
+    members = []
+    for i in range(6):
+        a, b, c = rng.uniform(17, 23), rng.uniform(10, 13), rng.uniform(6, 8)
+        m = _ellipsoid(a, b, c)
+        members.append(AtlasShape(f"e{i}", m.vertices, m.faces, _marks(a, b, c)))
+    return build_ssm("L1", members, template_spacing_mm=2.0, variance_kept=0.99)
+
+
 def test_kabsch_recovers_a_known_pose():
     rng = np.random.default_rng(1)
     src = rng.normal(size=(50, 3))
@@ -184,13 +195,7 @@ def test_kabsch_recovers_a_known_pose():
 
 
 def test_ssm_of_ellipsoids_predicts_the_landmarks_of_a_new_one():
-    rng = np.random.default_rng(2)
-    members = []
-    for i in range(6):
-        a, b, c = rng.uniform(17, 23), rng.uniform(10, 13), rng.uniform(6, 8)
-        m = _ellipsoid(a, b, c)
-        members.append(AtlasShape(f"e{i}", m.vertices, m.faces, _marks(a, b, c)))
-    model = build_ssm("L1", members, template_spacing_mm=2.0, variance_kept=0.99)
+    model = _ellipsoid_model()
     assert 2 <= len(model.stdev) <= 5 and model.registration_rmse.max() < 0.3
     # a new ellipsoid, rotated 12 deg about z and shifted
     a, b, c = 21.0, 11.2, 7.3
@@ -295,13 +300,7 @@ def test_a_vertebra_cut_by_the_image_edge_is_fitted_on_what_was_scanned():
     cap against the model's dome above it), it is several times more."""
     from xspine_data.geometry.ssm import FieldOfView
 
-    rng = np.random.default_rng(2)
-    members = []
-    for i in range(6):
-        a, b, c = rng.uniform(17, 23), rng.uniform(10, 13), rng.uniform(6, 8)
-        m = _ellipsoid(a, b, c)
-        members.append(AtlasShape(f"e{i}", m.vertices, m.faces, _marks(a, b, c)))
-    model = build_ssm("L1", members, template_spacing_mm=2.0, variance_kept=0.99)
+    model = _ellipsoid_model()
     a, b, c, h = 21.0, 11.2, 7.3, 0.5
     x, y, z = np.arange(-24, 24.01, h), np.arange(-14, 14.01, h), np.arange(-10, 2.51, h)  # the image ends at 2.5
     gx, gy, gz = np.meshgrid(x, y, z, indexing="ij")

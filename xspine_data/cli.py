@@ -380,9 +380,8 @@ def segment(
         if fit is None:
             continue
         if fit.reason:
-            end = "in the volume" in fit.reason
-            failed += not end
-            typer.secho(f"{lv}: left out: {fit.reason}", fg=None if end else "yellow", err=True)
+            failed += not fit.past_end
+            typer.secho(f"{lv}: left out: {fit.reason}", fg=None if fit.past_end else "yellow", err=True)
         else:
             typer.echo(f"{lv}: {fit.voxels} voxels, fit error {fit.rmse_mm:.2f} mm")
     typer.echo(f"{len(result.kept)} levels written to {out}")

@@ -127,8 +127,9 @@ def _plan_side(
     surface: BoneSurface, fit: SsmFit, side: str, entry0, target0, params: PlanParams, rules: CorridorRules
 ) -> SidePlan:
     axis = target0 - entry0
-    d0 = axis / np.linalg.norm(axis)
-    length = target_depth(surface, entry0, d0, float(np.linalg.norm(axis)), params.target_wall_mm, rules.step_mm)
+    propagated = float(np.linalg.norm(axis))
+    d0 = axis / propagated
+    length = target_depth(surface, entry0, d0, propagated, params.target_wall_mm, rules.step_mm)
     radius = params.offset_mm
     while True:  # widen the bundle only when nothing within the tighter one passes
         found = _search(surface, entry0, d0, length, radius, params, rules)

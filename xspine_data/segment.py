@@ -42,7 +42,7 @@ from scipy import ndimage, sparse
 from scipy.spatial import cKDTree
 
 from .anatomy import totalseg
-from .anatomy.levels import PROCEDURE_LEVELS, STORE_IDS, parse_levels
+from .anatomy.levels import PROCEDURE_LEVELS, STORE_IDS
 from .anatomy.morphometry import disc_height_mm, morphometry
 from .errors import ConfigError, InputError
 from .geometry.mesh import mask_to_mesh
@@ -103,7 +103,8 @@ class Anchor:
 @dataclass
 class LevelFit:
     """One level's outcome: the fitted surface (world mm, the model's faces), its fit error, and
-    why it was left out ('' when kept)."""
+    why it was left out ('' when kept); ``past_end``: left out for lying beyond the volume, which
+    is no failure."""
 
     level: str
     vertices: np.ndarray
@@ -112,6 +113,10 @@ class LevelFit:
     rmse_mm: float
     reason: str = ""
     voxels: int = 0
+    past_end: bool = False
+
+    def leave_out_past_end(self, seen: float) -> None:
+        self.reason, self.past_end = f"{seen:.0%} of it in the volume (its end)", True
 
 
 @dataclass
@@ -329,7 +334,7 @@ def segment(
     params: SegmentParams = SegmentParams(),
 ) -> Segmentation:
     """Masks of ``levels`` in ``ct`` from ``anchor`` (its level among them), one model per level."""
-    levels = tuple(parse_levels(",".join(levels))) if not isinstance(levels, tuple) else levels
+    levels = tuple(levels)
     if anchor.level not in levels:
         raise ConfigError(f"Expected the anchor's level {anchor.level} among the levels {levels}.", option="anchor")
     missing = [lv for lv in levels if lv not in models]
@@ -384,9 +389,8 @@ def segment(
             fitter = _Fitter(models[lv], bone, params)
             seen = bone.seen.inside(fitter.surface(guess, np.zeros(fitter.k))).mean()
             if seen < params.min_seen:
-                out.fits[lv] = LevelFit(
-                    lv, np.zeros((0, 3)), models[lv].faces, guess, np.inf, f"{seen:.0%} of it in the volume (its end)"
-                )
+                out.fits[lv] = LevelFit(lv, np.zeros((0, 3)), models[lv].faces, guess, np.inf)
+                out.fits[lv].leave_out_past_end(seen)
                 break
             starts = [_tilt(guess, a, z) for a in (-8.0, 0.0, 8.0) for z in (-3.0, 0.0, 3.0)]
             pose, world, err, why = _fit_level(fitter, starts, guess[:3, 3], 0.45 * abs(dz))
@@ -408,7 +412,7 @@ def _keep(out: Segmentation, level: str, pose, world, fitter: _Fitter, err: floa
             fit.reason = f"fit error {err:.2f} mm over {params.max_rmse_mm:g} mm (unlike the level's model)"
         seen = fitter.bone.seen.inside(world).mean()
         if not fit.reason and seen < params.min_seen:
-            fit.reason = f"{seen:.0%} of it in the volume (its end)"
+            fit.leave_out_past_end(seen)
         taken = out.labels[mask]
         if not fit.reason and mask.any() and np.count_nonzero(taken) > params.max_overlap * mask.sum():
             other = _level_of(int(np.bincount(taken[taken > 0]).argmax()))

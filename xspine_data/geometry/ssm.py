@@ -27,6 +27,7 @@ returns the pose that maps model coordinates to the subject's world RAS+ mm.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import trimesh
@@ -51,8 +52,12 @@ class FieldOfView:
     shape: tuple[int, int, int]
     margin_vox: float = 1.0
 
+    @cached_property
+    def _inverse(self) -> np.ndarray:
+        return np.linalg.inv(np.asarray(self.affine, np.float64))
+
     def inside(self, points: np.ndarray) -> np.ndarray:
-        inv = np.linalg.inv(np.asarray(self.affine, np.float64))
+        inv = self._inverse
         ijk = points @ inv[:3, :3].T + inv[:3, 3]
         m = self.margin_vox
         return np.all((ijk >= m) & (ijk <= np.asarray(self.shape) - 1 - m), axis=1)

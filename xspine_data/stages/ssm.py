@@ -173,20 +173,26 @@ def model_for(pipeline: Pipeline, level: str) -> ShapeModel:
     packaged or cached one when there is one, else built from the atlas (and cached)."""
     p = params(pipeline)
     inputs = atlas.inputs_for(p, pipeline.import_, level, DigestCache())
-    key = key_for(p, inputs)
-    found = _from_cache(level, key)
-    if found is not None:
-        return found[0]
-    members, notes = atlas.members_for(p, inputs)
-    if len(members) < p.min_members:
+    return _cached_or_built(level, p, inputs, key_for(p, inputs))[0]
+
+
+def _cached_or_built(level: str, params: SsmParams, inputs: dict, key: str) -> tuple[ShapeModel, list[str]]:
+    """The model of ``key`` from the package or the machine's cache, else built from the atlas
+    (and put in the cache); with the notes on atlas members left out."""
+    cached = _from_cache(level, key)
+    if cached is not None:
+        return cached
+    members, notes = atlas.members_for(params, inputs)
+    if len(members) < params.min_members:
+        why = f"{len(members)} usable atlas member(s) for {level}, need {params.min_members}"
         raise InputError(
-            f"{len(members)} usable atlas member(s) for {level}, need {p.min_members}",
+            why + (f" ({'; '.join(notes)})" if notes else ""),
             subject=f"atlas {level}",
-            file=None if p.is_phantom else p.atlas,
+            file=None if params.is_phantom else params.atlas,
         )
-    model = build_ssm(level, members, p.template_spacing_mm, p.variance_kept)
+    model = build_ssm(level, members, params.template_spacing_mm, params.variance_kept)
     _to_cache(key, model, notes)
-    return model
+    return model, notes
 
 
 def package(pipeline: Pipeline, levels, folder: Path = PACKAGED) -> list[tuple[str, str, bool]]:
@@ -209,20 +215,7 @@ def package(pipeline: Pipeline, levels, folder: Path = PACKAGED) -> list[tuple[s
 
 
 def run(level: str, params: SsmParams, inputs: dict, key: str, store) -> dict[str, list[dict]]:
-    cached = _from_cache(level, key)
-    if cached is not None:
-        model, notes = cached
-    else:
-        members, notes = atlas.members_for(params, inputs)
-        if len(members) < params.min_members:
-            why = f"{len(members)} usable atlas member(s) for {level}, need {params.min_members}"
-            raise InputError(
-                why + (f" ({'; '.join(notes)})" if notes else ""),
-                subject=f"atlas {level}",
-                file=None if params.is_phantom else params.atlas,
-            )
-        model = build_ssm(level, members, params.template_spacing_mm, params.variance_kept)
-        _to_cache(key, model, notes)
+    model, notes = _cached_or_built(level, params, inputs, key)
     frame = (
         "vertebra frame: x right, y anterior, z superior, mm"
         if params.is_phantom
