@@ -658,3 +658,25 @@ def test_the_view_highpass_takes_a_smooth_density_away_and_keeps_an_edge():
     assert Stats.from_dict(s.to_dict()) == s
     assert "highpass_px" not in Stats(0.5, 2.0, 1.0, 0.1, 1.0, (1, 2, 3)).to_dict()  # older runs read back alike
     np.testing.assert_allclose(s.normalise_images(bar + blob), (covered - 0.5) / 2.0, atol=1e-6)
+
+
+def test_the_highpass_channel_is_scipys_highpass_beside_the_view():
+    """``[model] highpass_channel_px``: the detector's blur in torch agrees with scipy's (a second
+    formulation) at the border too, and the detector then reads two channels."""
+
+    from xspine_model.policies.landmarks import Config, Detector
+    from xspine_model.policies.landmarks.config import highpass
+    from xspine_model.policies.landmarks.detector import gaussian_blur
+
+    x = np.random.default_rng(0).standard_normal((2, 1, 40, 52)).astype(np.float32)
+    ours = x - gaussian_blur(torch.from_numpy(x), 3.5).numpy()
+    np.testing.assert_allclose(ours, highpass(x, 3.5), atol=1e-5)
+    det = Detector(Config(width=4, views=("ap", "lat"), highpass_channel_px=3.5))
+    assert det.down[0][0].in_channels == 2
+    assert Detector(Config(width=4, views=("ap", "lat"))).down[0][0].in_channels == 1
+    heat, vis = det(torch.from_numpy(x[:, :, :32, :32]), torch.tensor([0, 1]), torch.tensor([0, 1]))
+    assert heat.shape == (2, 4, 8, 8) and vis.shape == (2, 4)
+    from xspine_data.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="highpass_channel_px"):
+        Config(highpass_channel_px=-1.0)

@@ -80,6 +80,10 @@ class Config:
         alike (``Stats.normalise_images``). A large smooth density over the column (the heart,
         the aorta, contrast) becomes a near-constant offset, which it takes away. 0: off (the
         recipe). A candidate of the thoracic issue, measured on val (docs/results.md).
+    highpass_channel_px : the same high-pass (the standardised view less its Gaussian blur of this
+        sd, pixels) given to the detector as a second input channel beside the view itself
+        (``Detector``), so that it may read the fine detail where a smooth density covers it and
+        the whole view elsewhere. 0: off (the recipe: one channel).
     The treated level, which a procedure knows as it knows the side, is an input (the recipe, chosen
     on val; its switches ``level_prior`` and ``level_film`` were removed on 2026-12-24, see
     docs/policies.md, "Removed variants"). It picks the prior: the train frames of that level
@@ -111,6 +115,7 @@ class Config:
     probe_mm: float = 40.0
     prior_widen: float = 3.0
     highpass_px: float = 0.0
+    highpass_channel_px: float = 0.0
     action_dim: int = ACTION_DIM
 
     @classmethod
@@ -147,7 +152,7 @@ class Config:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
             object.__setattr__(self, name, float(v))
-        for name in ("ce_weight", "vis_weight", "prior_widen", "highpass_px"):
+        for name in ("ce_weight", "vis_weight", "prior_widen", "highpass_px", "highpass_channel_px"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"Expected a non-negative number for model {name}. Got {v!r} instead.")

@@ -37,8 +37,10 @@ class Detector(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         w, self.stride = cfg.width, cfg.stride
+        self.highpass_px = cfg.highpass_channel_px  # > 0: the view's high-pass as a second channel
+        cin = 2 if self.highpass_px > 0 else 1
         self.down = nn.ModuleList(
-            [_block(1, w, 2), _block(w, 2 * w, 2), _block(2 * w, 4 * w, 2), _block(4 * w, 8 * w, 2)]
+            [_block(cin, w, 2), _block(w, 2 * w, 2), _block(2 * w, 4 * w, 2), _block(4 * w, 8 * w, 2)]
         )
         self.context = nn.Linear(8 * w, 8 * w)
         self.film_low = nn.Embedding(len(cfg.views) * 2, 2 * 8 * w)  # (view, side) -> scale, shift
@@ -75,6 +77,8 @@ class Detector(nn.Module):
         landmark run is its backbone, ``policies.act``)."""
         if level is None:
             raise ValueError("the landmark detector is conditioned on the treated level; none given")
+        if self.highpass_px > 0:
+            x = torch.cat([x, x - gaussian_blur(x, self.highpass_px)], dim=1)
         low = self.film_low(cond) + self.level_low(level)
         high = self.film_high(cond) + self.level_high(level)
         skips = []
@@ -91,6 +95,19 @@ class Detector(nn.Module):
             x = block(torch.cat([x, skip], dim=1))
         x = self._film(x, high)
         return self.heat(x), vis, bottleneck
+
+
+def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(N, 1, H, W) blurred by a Gaussian of sd ``sigma`` pixels, the border extended (scipy's
+    ``ndimage.gaussian_filter(mode="nearest")``, truncated at 4 sd as it is; tested against it).
+    Separable, in the model, so that training and rollouts, the landmark policy and ACT's backbone
+    give the detector the same channel."""
+    r = max(1, int(4.0 * sigma + 0.5))
+    t = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
+    g = torch.exp(-0.5 * (t / sigma) ** 2)
+    g = g / g.sum()
+    x = F.conv2d(F.pad(x, (r, r, 0, 0), mode="replicate"), g.view(1, 1, 1, -1))
+    return F.conv2d(F.pad(x, (0, 0, r, r), mode="replicate"), g.view(1, 1, -1, 1))
 
 
 def conditioning(view_index: torch.Tensor, side: torch.Tensor, level: torch.Tensor | None):
