@@ -109,6 +109,10 @@ def test_expert_rollouts_grade_a_and_noisy_experts_get_worse(tiny_store):
     assert len(rows) >= 6 and all(r["grade"] == "A" and r["reached_depth"] and r["inserted"] for r in rows)
     assert max(r["entry_mm"] for r in rows) < 0.3 and max(r["angle_deg"] for r in rows) < 0.01
     assert all(r["post_insertion_updates"] == 0 for r in rows)
+    # a shot at every step it took, and one at the step its script ran out (it saw it, then stopped)
+    assert all(r["shots"] == r["steps"] + 1 and r["images"] == r["shots"] * len(r["inputs"].split(",")) for r in rows)
+    per_shot = [r["dap_gycm2"] / r["shots"] for r in rows]
+    assert min(per_shot) > 0 and all(r["kar_mgy"] > 0 for r in rows)
     # complete: at the planned target (the expert stops at the planned depth, within the 1 mm step)
     assert all(r["complete"] and abs(r["depth_error_mm"]) < 1.0 and r["target_mm"] < 1.0 for r in rows)
     acceptance = [

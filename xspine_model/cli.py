@@ -9,6 +9,7 @@ import typer
 
 from xspine_data.cli_errors import fail, friendly
 from xspine_data.errors import ConfigError
+from xspine_data.sim.dose import DETECTOR_UGY
 
 app = typer.Typer(
     add_completion=False,
@@ -279,6 +280,13 @@ def eval_(
         ),
     ),
     seed: int = typer.Option(0, "--seed", help="Seeds the cases (views, start), the same for every policy."),
+    detector_ugy: float = typer.Option(
+        DETECTOR_UGY,
+        "--detector-ugy",
+        min=1e-6,
+        help="Dose of a noise-free store: the exposure control's detector air kerma a frame, uGy "
+        "(0.05: pulsed fluoroscopy; docs/simulator.md, Dose).",
+    ),
     limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
     max_steps: int = typer.Option(
         None, "--max-steps", min=0, help="Step budget per rollout (default 1.5 T; the expert uses T - 1)."
@@ -316,6 +324,7 @@ def eval_(
         "limit": limit,
         "max_steps": max_steps,
         "replay": replay,
+        "detector_ugy": detector_ugy,
     }
     cap_threads()
     rows = evaluate(
@@ -338,6 +347,7 @@ def eval_(
         resume=resume,
         params=params if stop is None else {**params, "stop": stop},  # tables before --stop resume as they were
         stop=None if stop is None else _stop_rule(stop),
+        detector_ugy=detector_ugy,
     )
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)
@@ -349,7 +359,9 @@ def eval_(
         + ", ".join(f"{g} {100 * v:.1f}" for g, v in dist.items())
         + f"), complete {100 * df.complete.mean():.1f} %; "
         f"entry {ok.entry_mm.mean():.2f} +- {ok.entry_mm.std():.2f} mm, "
-        f"angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; wrote {out}"
+        f"angle {ok.angle_deg.mean():.2f} +- {ok.angle_deg.std():.2f} deg; "
+        f"{df.shots.median():.0f} shots (median), DAP {1e3 * df.dap_gycm2.mean():.1f} mGy cm^2, "
+        f"K_a,r {df.kar_mgy.mean():.2f} mGy a rollout (mean); wrote {out}"
     )
 
 

@@ -14,7 +14,10 @@ checkpoint digest, policy, split, subject, dataset, level, side,
 trajectory, repeat, init, inputs (views), seed, grade, acceptable,
 breach_mm, breach direction, extra_pedicular, inserted, entry_mm,
 angle_deg, depth_mm, steps (used) and max_steps (the budget), the
-furthest phase reached, post-insertion updates, reached_depth.
+furthest phase reached, post-insertion updates, reached_depth, and what
+the imaging cost: shots (bi-plane acquisitions the policy received), images
+(views rendered for it) and the dose (``xspine_data.sim.dose``: dose-area
+product and reference air kerma, both planes summed).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from xspine_data.episode_scene import Target, Volumes, draw_start, episode_scene
 from xspine_data.errors import ConfigError, InputError, closest
 from xspine_data.geometry.corridor import BoneSurface
 from xspine_data.scenes import vertebra_frame
+from xspine_data.sim.dose import DETECTOR_UGY, beam_exposures
 from xspine_data.store import Store
 from xspine_data.store.tables import CAT, LEVEL, Categories, table_schema, to_table
 
@@ -161,6 +165,7 @@ def evaluate(
     policy=None,
     on_rollout=None,
     stop: tuple[float, float, int] | None = None,
+    detector_ugy: float = DETECTOR_UGY,
 ) -> list[dict]:
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
@@ -171,7 +176,9 @@ def evaluate(
     ``RolloutResult``, ``grade_at(pose) -> dict``, which grades any (4, 4) pose of it as the row
     was graded, and the plan (``episode_scene.Target``), for a benchmark to compare with
     (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout). ``stop``:
-    (stop_mm, stop_deg, stop_steps) in place of the ACT run's own stop (a rollout setting)."""
+    (stop_mm, stop_deg, stop_steps) in place of the ACT run's own stop (a rollout setting).
+    ``detector_ugy``: the automatic exposure control's detector air kerma per frame, for the dose
+    of noise-free stores (``xspine_data.sim.dose``)."""
     if init is not None and init not in ("random", "center"):
         raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
     if init is not None and replay:
@@ -259,6 +266,8 @@ def evaluate(
             level=r["level"],
         )
 
+        shot = beam_exposures(scene, views, sim, detector_ugy).values()
+
         def grade_at(pose, r=r, surface=surface, vpose=vpose, tgt=tgt, isthmus=isthmus):
             return grade(surface, pose, r["side"], vpose, tgt.entry, tgt.target, isthmus=isthmus).to_row()
 
@@ -283,6 +292,10 @@ def evaluate(
                 "phase_reached": res.phase,
                 "post_insertion_updates": res.post_insertion_updates,
                 "reached_depth": res.reached_depth,
+                "shots": res.shots,
+                "images": res.shots * len(views),
+                "dap_gycm2": res.shots * sum(e.dap_gycm2 for e in shot),
+                "kar_mgy": res.shots * sum(e.kar_mgy for e in shot),
                 "seconds": time.perf_counter() - t0,
             }
         )
@@ -384,6 +397,14 @@ EVAL_SCHEMA = table_schema(
         ("phase_reached", _cat, "furthest phase the executed actions reached: navigation | orientation | insertion"),
         ("post_insertion_updates", pa.int32(), "translation or rotation updates after insertion began"),
         ("reached_depth", pa.bool_(), "the insertion reached the planned depth"),
+        ("shots", pa.int32(), "bi-plane acquisitions the policy received"),
+        ("images", pa.int32(), "views rendered for the policy (a crop is a window of its shot, no new exposure)"),
+        (
+            "dap_gycm2",
+            pa.float64(),
+            "dose-area product of the rollout's shots, both planes, Gy cm^2 (docs/simulator.md)",
+        ),
+        ("kar_mgy", pa.float64(), "reference air kerma (IEC 60601-2-43) of the rollout's shots, both planes, mGy"),
         ("seconds", pa.float64(), "wall time of the rollout and its grading, seconds"),
     ],
     "one row per graded rollout (xspine-model eval)",

@@ -74,7 +74,8 @@ def _with_figure_columns(df: pd.DataFrame) -> pd.DataFrame:
     """``df`` with the columns the figures read: complete as a float, NaN columns for tables written
     before they existed, and each rollout's overshoot and whether it ran to its budget."""
     df = df.assign(complete=df["complete"].astype(float) if "complete" in df else float("nan"))
-    for c in ("target_mm", "depth_error_mm", "steps", "max_steps", "post_insertion_updates"):
+    for c in ("target_mm", "depth_error_mm", "steps", "max_steps", "post_insertion_updates", "shots", "dap_gycm2",
+              "kar_mgy"):  # fmt: skip
         if c not in df:
             df = df.assign(**{c: float("nan")})
     return df.assign(
@@ -88,7 +89,9 @@ def summary(df: pd.DataFrame) -> pd.DataFrame:
     planned depth; NaN for tables written before it was graded), grade %, entry and angle (mean, sd;
     inserted only), the tip's distance from the planned target (inserted only), overshoot % (an
     inserted tip more than ``COMPLETE_MM`` past the planned depth), the rollouts that ran to their
-    step budget (the policy never said it was done) and the mean post-insertion pose updates."""
+    step budget (the policy never said it was done), the mean post-insertion pose updates, and
+    the imaging: shots a rollout (median), its dose-area product (mGy cm^2) and reference air kerma
+    (mGy), means (NaN for tables written before they were counted)."""
     df = _with_figure_columns(df)
     g = df.groupby("eval", sort=False)
     grades = g.grade.value_counts(normalize=True).unstack(fill_value=0.0).reindex(columns=GRADES, fill_value=0.0) * 100
@@ -113,6 +116,9 @@ def _figures(df: pd.DataFrame, by: str) -> pd.DataFrame:
             "overshoot %": g.overshoot.mean() * 100,
             "to budget %": g.budget.mean() * 100,
             "post-insertion updates": g.post_insertion_updates.mean(),
+            "shots": g.shots.median(),
+            "DAP mGy cm2": g.dap_gycm2.mean() * 1e3,
+            "K_a,r mGy": g.kar_mgy.mean(),
         }
     )
 
@@ -128,10 +134,10 @@ def grades_by_level(df: pd.DataFrame) -> pd.DataFrame:
 
 def figures_by_level(df: pd.DataFrame) -> pd.DataFrame:
     """Per vertebral level (cranial to caudal) for one evaluation: ``n`` rollouts, acceptable %,
-    complete %, the entry and angle means (inserted only) and not inserted %: the working view of a
-    real CT, whose misses gather at some levels."""
+    complete %, the entry and angle means (inserted only), not inserted %, the median shots and the
+    mean dose-area product: the working view of a real CT, whose misses gather at some levels."""
     t = _figures(_with_figure_columns(df), "level")
-    t = t[["n", "acceptable %", "complete %", "entry mm", "angle deg", "not inserted %"]]
+    t = t[["n", "acceptable %", "complete %", "entry mm", "angle deg", "not inserted %", "shots", "DAP mGy cm2"]]
     return t.reindex([lv for lv in SPINE_LEVELS if lv in t.index])
 
 

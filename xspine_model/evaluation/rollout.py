@@ -113,6 +113,7 @@ class RolloutResult:
     post_insertion_updates: int
     reached_depth: bool  # the tip reached the planned depth at some step (measured, never a stop)
     phase: str = PHASES[0]  # the furthest phase the executed actions reached
+    shots: int = 0  # bi-plane acquisitions the policy received (each renders its views once)
 
 
 def rollout(
@@ -147,10 +148,11 @@ def rollout(
     pose, poses = start.copy(), [start.copy()]
     inserting, updates, reached, furthest = False, 0, False, 0
     length = float(np.linalg.norm(tgt.target - tgt.entry)) if tgt is not None else np.inf
-    taken = 0
+    taken = shots = 0
     for t in range(steps):
         if t % query_every == 0:
             obs = Observation(t, observe(scene, pose, views, noise), projections, tuple(views), side, level)
+            shots += 1
             ens.add(policy.chunk(obs))
         if getattr(policy, "done", False):
             break
@@ -170,4 +172,4 @@ def rollout(
         taken = t + 1
         if tgt is not None and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
             reached = True
-    return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest])
+    return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest], shots)
