@@ -320,7 +320,7 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
     policy.locate = recorded
     monkeypatch.setattr(rollout, "observe", spy)
     monkeypatch.setattr(evaluate, "rollout", with_target)
-    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: policy)
+    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run, *mode: policy)
     rows = evaluate.evaluate(str(tiny_store), None, split="all", run="oracle", limit=4)
     assert all(r["grade"] == "A" and r["inserted"] for r in rows), [(r["grade"], r["entry_mm"]) for r in rows]
     assert max(r["entry_mm"] for r in rows) < 1.0 and max(r["angle_deg"] for r in rows) < 1.0
@@ -332,6 +332,42 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
     triangulated = [s for s in sightings if s.tri is not None]
     assert sum(0 not in s.views for s in triangulated) > 0.5 * len(triangulated)  # the bad AP tip was dropped
     assert any(s.tri is None and s.views for s in sightings)  # steps with the tip on one ray only
+
+
+def test_with_check_shots_the_control_law_finishes_a_pedicle_on_a_few_shots(tiny_store, monkeypatch):
+    """Perfect landmarks, and a shot only where the controller asks for one (``check_shots``): between
+    shots it moves on its own commands, so it still grades A and stops at the target depth, on a
+    handful of shots; a budget below what it asks for ends every rollout short of complete."""
+    import xspine_model.evaluation.evaluate as evaluate
+    import xspine_model.evaluation.rollout as rollout
+
+    state = {}
+    observe = rollout.observe
+
+    def spy(scene, pose, views, noise=None):
+        state["pose"], state["P"] = pose.copy(), np.stack([scene.cameras[v].P for v in views])
+        return observe(scene, pose, views, noise)
+
+    real_rollout = rollout.rollout
+
+    def with_target(scene, views, policy, start, tgt, *a, **k):
+        state["tgt"] = tgt
+        return real_rollout(scene, views, policy, start, tgt, *a, **k)
+
+    policy = _landmark_policy(tiny_store, check_shots=True)
+    policy.detect = _Oracle(policy, state)
+    policy.name, policy.meta = "oracle", {}
+    monkeypatch.setattr(rollout, "observe", spy)
+    monkeypatch.setattr(evaluate, "rollout", with_target)
+    rows = evaluate.evaluate(str(tiny_store), None, split="all", policy=policy, limit=4)
+    assert all(r["grade"] == "A" and r["complete"] for r in rows), [(r["grade"], r["depth_error_mm"]) for r in rows]
+    assert all(4 <= r["shots"] <= 10 and 3 * r["shots"] < r["steps"] for r in rows), [
+        (r["shots"], r["steps"]) for r in rows
+    ]
+    assert all(r["images"] == 4 * r["shots"] and not r["out_of_shots"] for r in rows)
+    short = evaluate.evaluate(str(tiny_store), None, split="all", policy=policy, limit=4, shots=2)
+    assert all(r["out_of_shots"] and r["shots"] == 2 and not r["complete"] for r in short)
+    assert all(r["max_shots"] == 2 for r in short) and all(r["max_shots"] == 0 for r in rows)
 
 
 def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray():

@@ -124,6 +124,59 @@ def test_expert_rollouts_grade_a_and_noisy_experts_get_worse(tiny_store):
     assert all(r["grade"] == "A" and r["init"] == "center" for r in centre)
 
 
+def test_a_shot_budget_ends_a_rollout_and_a_policy_may_act_without_a_new_shot(monkeypatch):
+    """The rollout renders views only for the shots a policy asks for (``wants_shot``), hands it an
+    observation without images otherwise, and ends where it stands at the first shot past the budget."""
+    import xspine_model.evaluation.rollout as ro
+    from xspine_data.episode_scene import Target
+
+    rendered = []
+    monkeypatch.setattr(ro, "observe", lambda *a, **k: rendered.append(1) or np.zeros((1, 4, 4)))
+
+    class EveryThird:
+        horizon, done = 1, False
+
+        def reset(self):
+            self.t, self.seen = 0, []
+
+        def executed(self, a):
+            self.t += 1
+
+        @property
+        def wants_shot(self):
+            return self.t % 3 == 0
+
+        def chunk(self, obs):
+            self.seen.append(obs.images is not None)
+            a = np.zeros((1, 11))
+            a[0, 0], a[0, 7] = 1.0, 1.0  # 1 mm along x, navigating
+            return a
+
+    z = np.zeros(3)
+    tgt = Target("s/L1/left", "left", z, np.array([0.0, 0.0, 30.0]), np.array([0.0, 0.0, 1.0]), z, np.eye(3)[1])
+    p = EveryThird()
+    res = ro.rollout(None, ("ap",), p, np.eye(4), tgt, steps=10)
+    assert res.steps == 10 and res.shots == 4 == len(rendered) and not res.out_of_shots
+    assert p.seen == [t % 3 == 0 for t in range(10)]
+    rendered.clear()
+    res = ro.rollout(None, ("ap",), p, np.eye(4), tgt, steps=10, shots=2)
+    assert res.out_of_shots and res.shots == 2 == len(rendered) and res.steps == 6  # the third shot was at step 6
+    assert res.final_pose[0, 3] == pytest.approx(6.0)
+
+
+def test_the_experts_phase_schedule_takes_a_shot_a_phase(tiny_store):
+    """The expert's ``phases`` schedule: one shot at the start and one where each later phase begins
+    (3 with navigation, orientation and insertion), its motion unchanged (grade A, complete)."""
+    from xspine_model.evaluation.evaluate import evaluate
+
+    rows = evaluate(str(tiny_store), "expert", split="all", limit=3, shot_mode="checks")
+    assert all(r["shots"] == 3 and r["grade"] == "A" and r["complete"] for r in rows)
+    assert all(r["policy"] == "expert@phases" for r in rows)
+    every = evaluate(str(tiny_store), "expert", split="all", limit=3)
+    assert [r["steps"] for r in every] == [r["steps"] for r in rows]
+    assert all(e["dap_gycm2"] / e["shots"] == pytest.approx(r["dap_gycm2"] / r["shots"]) for e, r in zip(every, rows))
+
+
 def test_a_policy_that_never_stops_runs_to_the_budget_and_is_graded_past_the_target(tiny_store, monkeypatch):
     """Nothing but the policy and the budget ends a rollout: a policy that replays the expert and
     then keeps inserting at the expert's last pace (never done) runs every step of the budget,
@@ -151,7 +204,7 @@ def test_a_policy_that_never_stops_runs_to_the_budget_and_is_graded_past_the_tar
     budget = 160
     expert = ev.evaluate(str(tiny_store), "expert", split="all", max_steps=budget, limit=3)
     stub = Overrun()
-    monkeypatch.setattr(ev, "make_policy", lambda spec, run: stub)
+    monkeypatch.setattr(ev, "make_policy", lambda spec, run, *mode: stub)
     rows = ev.evaluate(str(tiny_store), None, split="all", max_steps=budget, limit=3)
     assert len(rows) == len(expert) == len(stub.gos) == 3
     for r, e, go in zip(rows, expert, stub.gos):
@@ -300,7 +353,7 @@ def test_rollout_frames_are_the_stored_frames_and_replay_starts_where_episodes_d
             a[0, 7] = 1.0
             return a
 
-    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: Recorder())
+    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run, *mode: Recorder())
     rows = evaluate.evaluate(str(tiny_store), None, split="all", run="x", replay=True, max_steps=1)
     eps = Episodes(tiny_store)
     assert len(rows) == len(eps) and all(r["init"] == "replay" for r in rows)

@@ -296,7 +296,7 @@ def test_run_xray_drives_an_image_reading_policy_to_a_bead_drawn_in_the_images(c
     pose[:3, :3], pose[:3, 3] = np.stack([x, np.cross(z, x), z], axis=1), goal + 45.0 * away
     (tmp_path / "start.json").write_text(json.dumps(pose.tolist()))
     policy = _MarkerFollower(pose)
-    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run: policy)
+    monkeypatch.setattr(evaluate, "make_policy", lambda spec, run, *mode: policy)
     res = xray.run_xray(
         None, dotted, matrices, str(r["level"]), r["side"], str(tmp_path / "out"), store=str(st.root),
         subject=r["subject"], start_pose=str(tmp_path / "start.json"), i0=60000.0, max_steps=60,

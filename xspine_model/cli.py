@@ -287,6 +287,18 @@ def eval_(
         help="Dose of a noise-free store: the exposure control's detector air kerma a frame, uGy "
         "(0.05: pulsed fluoroscopy; docs/simulator.md, Dose).",
     ),
+    shots: int = typer.Option(
+        None,
+        "--shots",
+        min=1,
+        help="Shot budget: bi-plane acquisitions a rollout may take; one more asked for ends it where it stands.",
+    ),
+    shot_mode: str = typer.Option(
+        "every",
+        "--shot-mode",
+        help="every: a shot at every query | checks: only where the policy asks for one (landmarks: its start, "
+        "phase ends and error bound; expert, noisy-expert: each phase's start).",
+    ),
     limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
     max_steps: int = typer.Option(
         None, "--max-steps", min=0, help="Step budget per rollout (default 1.5 T; the expert uses T - 1)."
@@ -325,6 +337,8 @@ def eval_(
         "max_steps": max_steps,
         "replay": replay,
         "detector_ugy": detector_ugy,
+        "shots": shots,
+        "shot_mode": shot_mode,
     }
     cap_threads()
     rows = evaluate(
@@ -348,6 +362,8 @@ def eval_(
         params=params if stop is None else {**params, "stop": stop},  # tables before --stop resume as they were
         stop=None if stop is None else _stop_rule(stop),
         detector_ugy=detector_ugy,
+        shots=shots,
+        shot_mode=shot_mode,
     )
     df = pd.DataFrame(rows)
     dist = df.grade.value_counts(normalize=True).reindex(list("ABCDE"), fill_value=0.0)

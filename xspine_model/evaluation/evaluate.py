@@ -47,19 +47,26 @@ from ..policies import KINDS
 from .grading import GRADES, grade
 from .rollout import ExpertPolicy, NoisyExpert, policy_m, rollout
 
+SHOT_MODES = ("every", "checks")
 
-def make_policy(spec: str | None, run: str | None):
+
+def make_policy(spec: str | None, run: str | None, shot_mode: str = "every"):
     """A reference policy (expert, noisy-expert:K) or the trained policy of ``run``
     (a run folder: its best checkpoint, or a checkpoint file); a kind named in
-    ``spec`` must be the checkpoint's."""
+    ``spec`` must be the checkpoint's. ``shot_mode`` ``checks``: the policy asks for a shot only
+    where it needs one (the landmark policy's ``check_shots``; the reference policies' ``phases``
+    schedule); ``every``: a shot at every query."""
+    if shot_mode not in SHOT_MODES:
+        raise ConfigError(f"Expected a shot mode in {SHOT_MODES}. Got {shot_mode!r} instead.", option="shot-mode")
+    schedule = "phases" if shot_mode == "checks" else "every"
     if spec == "expert":
-        return ExpertPolicy()
+        return ExpertPolicy(schedule=schedule)
     if spec and spec.startswith("noisy-expert:"):
         try:
             k = float(spec.split(":", 1)[1])
         except ValueError:
             raise ConfigError(f"Expected noisy-expert:K with K in mm. Got {spec!r} instead.", option="policy") from None
-        return NoisyExpert(k)
+        return NoisyExpert(k, schedule=schedule)
     if spec is not None and spec not in KINDS:
         known = [*KINDS, "expert", "noisy-expert:K"]
         raise ConfigError(
@@ -79,6 +86,14 @@ def make_policy(spec: str | None, run: str | None):
     if spec is not None and policy.cfg.kind != spec:
         raise CheckpointError(f"{path}: a {policy.cfg.kind} checkpoint; asked for policy {spec!r}")
     policy.name, policy.meta = policy.cfg.kind, meta
+    if shot_mode == "checks":
+        if "check_shots" not in {f.name for f in dataclasses.fields(policy.cfg)}:
+            raise ConfigError(
+                f"--shot-mode checks: a {policy.cfg.kind} policy asks for a shot at every query (it has no checks).",
+                option="shot-mode",
+            )
+        policy.cfg = dataclasses.replace(policy.cfg, check_shots=True)
+        policy.name = f"{policy.name}@checks"
     return policy
 
 
@@ -166,6 +181,8 @@ def evaluate(
     on_rollout=None,
     stop: tuple[float, float, int] | None = None,
     detector_ugy: float = DETECTOR_UGY,
+    shots: int | None = None,
+    shot_mode: str = "every",
 ) -> list[dict]:
     """Roll out and grade; returns the rows. With ``out`` the table is rewritten after every
     rollout (an interrupted eval keeps what it finished) and ``resume`` skips the cases the
@@ -178,12 +195,16 @@ def evaluate(
     (``benchmarks/bench_stop.py`` grades each stop rule's pose from one long rollout). ``stop``:
     (stop_mm, stop_deg, stop_steps) in place of the ACT run's own stop (a rollout setting).
     ``detector_ugy``: the automatic exposure control's detector air kerma per frame, for the dose
-    of noise-free stores (``xspine_data.sim.dose``)."""
+    of noise-free stores (``xspine_data.sim.dose``). ``shots``: the shot budget of every rollout
+    (None: unlimited); ``shot_mode``: see ``make_policy``."""
     if init is not None and init not in ("random", "center"):
         raise ConfigError(f"Expected init random or center. Got {init!r} instead.", option="init")
     if init is not None and replay:
         raise ConfigError("A replay starts from the stored episodes: give no init.", option="init")
-    policy = make_policy(policy_spec, run) if policy is None else policy  # a bad run fails before the store is read
+    if shots is not None and (isinstance(shots, bool) or not isinstance(shots, int) or shots < 1):
+        raise ConfigError(f"Expected a shot budget of at least 1. Got {shots!r} instead.", option="shots")
+    # a bad run fails before the store is read
+    policy = make_policy(policy_spec, run, shot_mode) if policy is None else policy
     if stop is not None:
         if "stop_steps" not in getattr(getattr(policy, "cfg", None), "ROLLOUT_ONLY", ()):
             raise ConfigError(f"--stop is ACT's own stop; policy {policy.name} has none.", option="stop")
@@ -264,6 +285,7 @@ def evaluate(
             lock_insertion,
             noise=np.random.default_rng(case.noise_seed),
             level=r["level"],
+            shots=shots,
         )
 
         shot = beam_exposures(scene, views, sim, detector_ugy).values()
@@ -293,6 +315,8 @@ def evaluate(
                 "post_insertion_updates": res.post_insertion_updates,
                 "reached_depth": res.reached_depth,
                 "shots": res.shots,
+                "max_shots": shots or 0,
+                "out_of_shots": res.out_of_shots,
                 "images": res.shots * len(views),
                 "dap_gycm2": res.shots * sum(e.dap_gycm2 for e in shot),
                 "kar_mgy": res.shots * sum(e.kar_mgy for e in shot),
@@ -398,6 +422,8 @@ EVAL_SCHEMA = table_schema(
         ("post_insertion_updates", pa.int32(), "translation or rotation updates after insertion began"),
         ("reached_depth", pa.bool_(), "the insertion reached the planned depth"),
         ("shots", pa.int32(), "bi-plane acquisitions the policy received"),
+        ("max_shots", pa.int32(), "its shot budget (0: unlimited)"),
+        ("out_of_shots", pa.bool_(), "it asked for a shot past the budget, which ended it where it stood"),
         ("images", pa.int32(), "views rendered for the policy (a crop is a window of its shot, no new exposure)"),
         (
             "dap_gycm2",

@@ -20,6 +20,15 @@ Options: lock translation and rotation once insertion starts (the study's
 proposed safeguard); pose updates after insertion started are counted
 either way.
 
+Shots: at each query step the rollout asks the policy whether it wants a new
+bi-plane acquisition (``wants_shot``; a policy without it takes one every
+time, as every policy did before shots were counted). If it does, the views
+are rendered and counted; if not, the policy gets an ``Observation`` whose
+``images`` is None and acts on what it last saw and the commands it has
+executed. With a shot budget (``shots``), a policy that asks for a shot once
+the budget is spent ends its rollout where it stands (``out_of_shots``), and
+is graded there.
+
 A learned policy sees a ``policies.Observation`` only (images, projection
 matrices, side): never the plan or the pose. The reference policies are
 scripted from the plan, which ``script`` hands them before the rollout:
@@ -29,6 +38,11 @@ scripted from the plan, which ``script`` hands them before the rollout:
   without learning;
 - ``NoisyExpert(k)``: the expert aiming at a plan shifted sideways by k mm
   (a parallel path), so acceptance must fall as k grows.
+
+Both follow a shot ``schedule``: ``every`` step (the baseline: the images a
+learned policy needed before shots were counted), or ``phases``: one at the
+start and one at the first step of each later phase of their script, what a
+surgeon checks with before going on. Their motion never reads the images.
 """
 
 from __future__ import annotations
@@ -49,21 +63,36 @@ from xspine_data.scenes import observe
 from ..policies import Observation
 from ..policies.ensemble import ACT_M, TemporalEnsembler, harden
 
+SCHEDULES = ("every", "phases")
+
 
 class ExpertPolicy:
     """The scripted expert (a reference, not a learned policy: it is given the plan)."""
 
     name = "expert"
 
-    def __init__(self, horizon: int = 20):
-        self.horizon = horizon
+    def __init__(self, horizon: int = 20, schedule: str = "every"):
+        if schedule not in SCHEDULES:
+            raise ValueError(f"Expected a shot schedule in {SCHEDULES}. Got {schedule!r} instead.")
+        self.horizon, self.schedule = horizon, schedule
         self.actions: np.ndarray | None = None
+        if schedule != "every":
+            self.name = f"{self.name}@{schedule}"
 
     def script(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
         self.actions = expert_actions(start, tgt, ep)
 
     def reset(self) -> None:
         self.moves = 0
+
+    @property
+    def wants_shot(self) -> bool:
+        """Every step, or (``phases``) at the start and where the script's phase changes."""
+        if self.schedule == "every" or self.moves == 0:
+            return True
+        a = self.actions
+        t = min(self.moves, len(a) - 1)
+        return bool(np.argmax(a[t, 7:10]) != np.argmax(a[t - 1, 7:10]))
 
     def executed(self, action: np.ndarray) -> None:
         self.moves += 1
@@ -84,10 +113,10 @@ class ExpertPolicy:
 class NoisyExpert(ExpertPolicy):
     """The expert aiming at the plan moved ``offset_mm`` sideways (random direction across the axis)."""
 
-    def __init__(self, offset_mm: float, horizon: int = 20):
-        super().__init__(horizon)
+    def __init__(self, offset_mm: float, horizon: int = 20, schedule: str = "every"):
+        super().__init__(horizon, schedule)
         self.offset_mm = float(offset_mm)
-        self.name = f"noisy-expert:{offset_mm:g}"
+        self.name = f"noisy-expert:{offset_mm:g}" + ("" if schedule == "every" else f"@{schedule}")
 
     def script(self, start: np.ndarray, tgt: Target, ep: EpisodeParams, rng: np.random.Generator) -> None:
         a = tgt.axis
@@ -114,6 +143,7 @@ class RolloutResult:
     reached_depth: bool  # the tip reached the planned depth at some step (measured, never a stop)
     phase: str = PHASES[0]  # the furthest phase the executed actions reached
     shots: int = 0  # bi-plane acquisitions the policy received (each renders its views once)
+    out_of_shots: bool = False  # it asked for a shot past its budget, which ended it
 
 
 def rollout(
@@ -130,6 +160,7 @@ def rollout(
     noise: np.random.Generator | None = None,
     side: str | None = None,
     level: str | None = None,
+    shots: int | None = None,
 ) -> RolloutResult:
     """Run ``policy`` from ``start`` for at most ``steps`` steps (see the module docstring);
     ``noise`` draws the quantum noise when the scene has photons (as episodes were rendered).
@@ -138,7 +169,7 @@ def rollout(
     with no registered CT) ``side`` names the side. ``level``: the treated vertebra, which the
     policy is told as it is told the side (``Observation.level``). ``m``: the ensembler's weight
     (``policies.ensemble``); None takes the policy's own (``ensemble_m``: ACT's ``[model]
-    ensemble_m``), else ACT's 0.01."""
+    ensemble_m``), else ACT's 0.01. ``shots``: the shot budget (None: unlimited)."""
     m = policy_m(policy) if m is None else m
     side = 0 if (tgt.side if tgt is not None else side) == "left" else 1
     told = getattr(policy, "executed", None)
@@ -148,12 +179,18 @@ def rollout(
     pose, poses = start.copy(), [start.copy()]
     inserting, updates, reached, furthest = False, 0, False, 0
     length = float(np.linalg.norm(tgt.target - tgt.entry)) if tgt is not None else np.inf
-    taken = shots = 0
+    taken = taken_shots = 0
+    out_of_shots = False
     for t in range(steps):
         if t % query_every == 0:
-            obs = Observation(t, observe(scene, pose, views, noise), projections, tuple(views), side, level)
-            shots += 1
-            ens.add(policy.chunk(obs))
+            images = None
+            if getattr(policy, "wants_shot", True):
+                if shots is not None and taken_shots >= shots:
+                    out_of_shots = True
+                    break
+                images = observe(scene, pose, views, noise)
+                taken_shots += 1
+            ens.add(policy.chunk(Observation(t, images, projections, tuple(views), side, level)))
         if getattr(policy, "done", False):
             break
         a = harden(ens.pop(), side)
@@ -172,4 +209,4 @@ def rollout(
         taken = t + 1
         if tgt is not None and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
             reached = True
-    return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest], shots)
+    return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest], taken_shots, out_of_shots)

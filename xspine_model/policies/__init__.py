@@ -44,7 +44,8 @@ KINDS: dict[str, str] = {
 class Observation:
     """What the C-arm gives at step ``t``.
 
-    images : (V, H, W) float32 -ln(I/I0), as stored (``xspine_data.scenes.observe``);
+    images : (V, H, W) float32 -ln(I/I0), as stored (``xspine_data.scenes.observe``), or None
+        where the policy asked for no new shot (its ``wants_shot``, ``evaluation.rollout``);
     projections : (V, 3, 4) float64 world mm -> homogeneous pixels, per view;
     views : the view names in that order; side : 0 left, 1 right; level : the treated
     vertebra ("T12"; a procedure knows it as it knows the side), None where unknown (only a

@@ -84,6 +84,13 @@ class Config:
         sd, pixels) given to the detector as a second input channel beside the view itself
         (``Detector``), so that it may read the fine detail where a smooth density covers it and
         the whole view elsewhere. 0: off (the recipe: one channel).
+    check_shots : ask for a bi-plane shot only where the policy needs one (``LandmarkPolicy.wants_shot``),
+        and move open-loop in between on its own commands: at its start, while it does not see the
+        tip, where its estimate says a phase has ended (each phase is left only on a measured tip or
+        shaft), and where the tip's predicted error since the last shot, ``motion_error`` times the
+        distance commanded, exceeds ``check_mm``. A rollout setting (false: a shot at every step).
+    check_mm, motion_error : that bound (mm) and the robot's relative error per mm of commanded
+        tip motion (the simulator's motion is exact: the bound is what a real robot would need).
     The treated level, which a procedure knows as it knows the side, is an input (the recipe, chosen
     on val; its switches ``level_prior`` and ``level_film`` were removed on 2026-12-24, see
     docs/policies.md, "Removed variants"). It picks the prior: the train frames of that level
@@ -116,6 +123,9 @@ class Config:
     prior_widen: float = 3.0
     highpass_px: float = 0.0
     highpass_channel_px: float = 0.0
+    check_shots: bool = False
+    check_mm: float = 1.0
+    motion_error: float = 0.02
     action_dim: int = ACTION_DIM
 
     @classmethod
@@ -147,12 +157,13 @@ class Config:
             raise ConfigError(f"Expected a whole number >= 4 for model width. Got {self.width!r} instead.")
         if self.stride not in (2, 4):
             raise ConfigError(f"Expected model stride 2 or 4. Got {self.stride!r} instead.")
-        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px", "probe_mm"):
+        for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px", "probe_mm",
+                     "check_mm"):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")
             object.__setattr__(self, name, float(v))
-        for name in ("ce_weight", "vis_weight", "prior_widen", "highpass_px", "highpass_channel_px"):
+        for name in ("ce_weight", "vis_weight", "prior_widen", "highpass_px", "highpass_channel_px", "motion_error"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
                 raise ConfigError(f"Expected a non-negative number for model {name}. Got {v!r} instead.")
@@ -169,7 +180,7 @@ class Config:
                     f"Expected model {name} in {'(0, 1]' if name == 'gain' else '[0, 1]'}. Got {v!r} instead."
                 )
             object.__setattr__(self, name, float(v))
-        for name in ("anatomy_from_crops",):
+        for name in ("anatomy_from_crops", "check_shots"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"Expected true or false for model {name}. Got {getattr(self, name)!r} instead.")
         if self.action_dim != ACTION_DIM:

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from xspine_data.geometry.triangulate import camera_centres
 from xspine_data.motion import ACTION_DIM, INSERTION, NAVIGATION, ORIENTATION
 
-from .config import ENTRY, SHAFT, TARGET, TIP, Config, Stats
+from .config import ENTRY, SHAFT, TARGET, TIP, Config, K, Stats
 
 
 @dataclass
@@ -48,6 +48,10 @@ class Controller:
         self.probed = 0.0  # mm advanced along the shaft while no view saw the tip
         self.trail: list = []  # per step: (triangulated tip or None, the tip's commanded world move into it)
         self.ghost: np.ndarray | None = None  # (V, 2) pixels of a tip detection that ignored the commands
+        self.blind_steps = 0  # steps since the last shot (``Config.check_shots``)
+        self.blind_mm = 0.0  # tip motion commanded since the last shot, mm
+        self.last_worst = np.inf  # the last shot's worst residual, which blind steps keep
+        self.insertion_checked = False
 
     # estimates
     def _point(self, k: int) -> np.ndarray | None:
@@ -121,7 +125,8 @@ class Controller:
         a = self.last
         if self.rot is not None:
             rot_pred = self.rot @ Rotation.from_rotvec(a[3:6]).as_matrix()
-            self.rot = rot_pred if d_meas is None else _align(rot_pred, _blend(rot_pred[:, 2], d_meas, self.cfg.filter))
+            w = self.cfg.filter if self.blind_steps == 0 else 0.0  # after moving blind, the shot decides
+            self.rot = rot_pred if d_meas is None else _align(rot_pred, _blend(rot_pred[:, 2], d_meas, w))
         elif d_meas is not None:
             self.rot = _frame(d_meas, self.right)
         elif entry is not None and target is not None:
@@ -136,7 +141,8 @@ class Controller:
         )
         if tip_tri is not None:
             meas = tip_tri.point
-            self.tip = meas if tip_pred is None else self.cfg.filter * tip_pred + (1 - self.cfg.filter) * meas
+            w = self.cfg.filter if self.blind_steps == 0 else 0.0
+            self.tip = meas if tip_pred is None else w * tip_pred + (1 - w) * meas
             return max(worst, tip_tri.residual_mm), True
         if seen[TIP].views:
             source, ray = self._ray(seen[TIP])
@@ -196,9 +202,58 @@ class Controller:
         approach = -self.anterior + self.right * (1.0 if self.side == 1 else -1.0)
         return first if (first - entry) @ approach >= (last - entry) @ approach else last
 
+    # shots
+    def _predicted(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(tip, rotation) after the last command, as the next step's update will predict them."""
+        a = self.last
+        rot = None if self.rot is None else self.rot @ Rotation.from_rotvec(a[3:6]).as_matrix()
+        if self.tip is None:
+            return None, rot
+        return self.tip + (rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if rot is not None else 0.0), rot
+
+    @property
+    def wants_shot(self) -> bool:
+        """Whether the next step needs a shot (``Config.check_shots``): nothing to act on yet or the tip
+        not seen, the predicted error past ``check_mm``, or the prediction at a phase's end (a phase is
+        left on a measured tip or shaft only, so that is checked; the insertion's end once)."""
+        entry, target = self._point(ENTRY), self._point(TARGET)
+        if self.phase == "done":
+            return False
+        if self.tip is None or self.rot is None or entry is None or target is None:
+            return True
+        c, budget = self.cfg, self.stats.phase_steps
+        if self.blind_mm * c.motion_error > c.check_mm:
+            return True
+        tip, rot = self._predicted()
+        axis = (target - entry) / np.linalg.norm(target - entry)
+        err = float(np.linalg.norm(entry - tip))
+        if self.phase == "navigation":
+            return err <= c.tol_mm * (1.0 + (self.in_phase + 1) / max(budget[0], 1))
+        if self.phase == "orientation":
+            slack = 1.0 + (self.in_phase + 1) / max(budget[1], 1)
+            angle = float(np.arccos(np.clip(rot[:, 2] @ axis, -1.0, 1.0)))
+            return angle <= np.deg2rad(c.tol_deg) * slack and err <= 2 * c.tol_mm * slack
+        left = float(np.linalg.norm(target - entry) - (tip - entry) @ axis)
+        return not self.insertion_checked and left <= 0.25
+
     # control
-    def step(self, seen: list) -> np.ndarray:
-        worst, measured = self._update(seen)
+    def step(self, seen: list | None) -> np.ndarray:
+        """The next action from this step's sightings, or (None: no new shot) from the estimates moved by
+        the policy's own last command alone."""
+        if seen is None:
+            seen = [Sighting(None, [], np.full((len(self.P), 2), np.nan)) for _ in range(K)]
+            a = self.last
+            self.blind_mm += float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]])))
+            worst, measured = self._update(seen)
+            worst = self.last_worst if self.tip is not None else worst  # the motion is known: as sure as the shot
+            self.blind_steps += 1
+        else:
+            worst, measured = self._update(seen)
+            self.last_worst, self.blind_steps, self.blind_mm = worst, 0, 0.0
+            self.insertion_checked = self.insertion_checked or self.phase == "insertion"
+        return self._act(worst, measured)
+
+    def _act(self, worst: float, measured: bool) -> np.ndarray:
         entry, target = self._point(ENTRY), self._point(TARGET)
         a = np.zeros(ACTION_DIM)
         a[10] = self.side
