@@ -177,6 +177,24 @@ def test_the_experts_phase_schedule_takes_a_shot_a_phase(tiny_store):
     assert all(e["dap_gycm2"] / e["shots"] == pytest.approx(r["dap_gycm2"] / r["shots"]) for e, r in zip(every, rows))
 
 
+def test_a_budget_is_the_unlimited_rollout_cut(tiny_store):
+    """What ``benchmarks/bench_shots.py`` rests on: a rollout under a budget of b shots is graded as the
+    unlimited rollout's pose at the step it asked for shot b + 1 (a policy does not know its budget)."""
+    from xspine_model.evaluation.evaluate import evaluate
+
+    cut = []
+
+    def third_shot(row, res, grade_at, plan):
+        cut.append(grade_at(res.poses[res.shot_steps[2]]))
+
+    evaluate(str(tiny_store), "expert", split="all", limit=3, shot_mode="checks", on_rollout=third_shot)
+    budget = evaluate(str(tiny_store), "expert", split="all", limit=3, shot_mode="checks", shots=2)
+    assert all(r["out_of_shots"] and r["shots"] == 2 for r in budget)
+    for r, c in zip(budget, cut, strict=True):
+        assert (r["grade"], r["inserted"]) == (c["grade"], c["inserted"])
+        assert r["depth_mm"] == pytest.approx(c["depth_mm"]) and r["angle_deg"] == pytest.approx(c["angle_deg"])
+
+
 def test_a_policy_that_never_stops_runs_to_the_budget_and_is_graded_past_the_target(tiny_store, monkeypatch):
     """Nothing but the policy and the budget ends a rollout: a policy that replays the expert and
     then keeps inserting at the expert's last pace (never done) runs every step of the budget,

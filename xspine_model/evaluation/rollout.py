@@ -144,6 +144,7 @@ class RolloutResult:
     phase: str = PHASES[0]  # the furthest phase the executed actions reached
     shots: int = 0  # bi-plane acquisitions the policy received (each renders its views once)
     out_of_shots: bool = False  # it asked for a shot past its budget, which ended it
+    shot_steps: tuple = ()  # the step of each shot taken (poses[t] is the pose it was taken at)
 
 
 def rollout(
@@ -179,17 +180,18 @@ def rollout(
     pose, poses = start.copy(), [start.copy()]
     inserting, updates, reached, furthest = False, 0, False, 0
     length = float(np.linalg.norm(tgt.target - tgt.entry)) if tgt is not None else np.inf
-    taken = taken_shots = 0
+    taken = 0
+    shot_steps: list[int] = []
     out_of_shots = False
     for t in range(steps):
         if t % query_every == 0:
             images = None
             if getattr(policy, "wants_shot", True):
-                if shots is not None and taken_shots >= shots:
+                if shots is not None and len(shot_steps) >= shots:
                     out_of_shots = True
                     break
                 images = observe(scene, pose, views, noise)
-                taken_shots += 1
+                shot_steps.append(t)
             ens.add(policy.chunk(Observation(t, images, projections, tuple(views), side, level)))
         if getattr(policy, "done", False):
             break
@@ -209,4 +211,5 @@ def rollout(
         taken = t + 1
         if tgt is not None and inserting and (pose[:3, 3] - tgt.entry) @ tgt.axis >= length - 1e-6:
             reached = True
-    return RolloutResult(pose, np.stack(poses), taken, updates, reached, PHASES[furthest], taken_shots, out_of_shots)
+    phase, n = PHASES[furthest], len(shot_steps)
+    return RolloutResult(pose, np.stack(poses), taken, updates, reached, phase, n, out_of_shots, tuple(shot_steps))

@@ -1,0 +1,157 @@
+"""Shots against completeness and dose: the shot budget swept for each policy on one rollout per case.
+
+A policy does not know its budget: the rollout ends it where it stands at the first shot it asks
+for past the budget (``evaluation.rollout``). So a rollout under a budget of N shots is the
+unlimited rollout cut at the step where it asked for shot N + 1, graded at the pose it stood at
+then; one unlimited rollout per case grades every budget (``evaluate``'s ``grade_at``; the test
+``test_a_budget_is_the_unlimited_rollout_cut`` checks this against rollouts run under the budget).
+Each case is seeded as ``xspine-model eval`` seeds it, so every policy meets the same cases.
+
+Policies (each optional): the landmark run with a shot at every step and with its check shots
+(``--shot-mode checks``), the ACT run (a shot at every step: it has no check shots yet), and the
+reference policies at every step and on their phase schedule.
+
+    XSPINE_THREADS=2 python benchmarks/bench_shots.py --store STORE --split val \\
+        --landmarks runs/landmarks --act runs/act --out benchmarks/out/shots-val --figure docs/shots-val.png
+
+Writes ``shots.parquet`` (one row per policy and budget) and ``shots.md`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from xspine_data.threads import cap_threads
+from xspine_model.evaluation.evaluate import evaluate
+
+BUDGETS = (1, 2, 3, 5, 8, 12, None)  # None: unlimited
+#: the study's own point: a shot at each of ~200 steps, 68.5 % acceptable on held-out synthetic cases
+STUDY = {"shots": 200, "acceptable %": 68.5}
+
+
+def sweep(store: str, split: str, name: str, spec: str | None, run: str | None, mode: str, repeats: int,
+          seed: int, limit: int | None, stop=None, budgets=BUDGETS) -> pd.DataFrame:  # fmt: skip
+    """One policy's rows: per budget n, acceptable %, complete %, not inserted %, out of shots %, the
+    median and mean shots taken and the mean dose (DAP mGy cm^2, K_a,r mGy) a rollout."""
+    graded: dict = {b: [] for b in budgets}
+
+    def on_rollout(row, res, grade_at, plan):
+        per_shot_dap = row["dap_gycm2"] / max(row["shots"], 1)
+        per_shot_kar = row["kar_mgy"] / max(row["shots"], 1)
+        for b in budgets:
+            if b is None or res.shots <= b:
+                g, shots, out = row, res.shots, False
+            else:  # it asked for shot b + 1 at step shot_steps[b], standing at poses[shot_steps[b]]
+                g, shots, out = grade_at(res.poses[res.shot_steps[b]]), b, True
+            graded[b].append(
+                {
+                    "acceptable": g["acceptable"],
+                    "complete": g["complete"],
+                    "inserted": g["inserted"],
+                    "out_of_shots": out,
+                    "shots": shots,
+                    "dap": shots * per_shot_dap,
+                    "kar": shots * per_shot_kar,
+                }
+            )
+
+    evaluate(store, spec, split, run=run, seed=seed, repeats=repeats, limit=limit, shot_mode=mode,
+             on_rollout=on_rollout, stop=stop)  # fmt: skip
+    rows = []
+    for b in budgets:
+        d = pd.DataFrame(graded[b])
+        rows.append(
+            {
+                "policy": name,
+                "budget": 0 if b is None else b,
+                "n": len(d),
+                "acceptable %": 100 * d.acceptable.mean(),
+                "complete %": 100 * d.complete.mean(),
+                "not inserted %": 100 * (1 - d.inserted.mean()),
+                "out of shots %": 100 * d.out_of_shots.mean(),
+                "median shots": float(np.median(d.shots)),
+                "mean shots": float(d.shots.mean()),
+                "DAP mGy cm2": 1e3 * d.dap.mean(),
+                "K_a,r mGy": d.kar.mean(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def figure(table: pd.DataFrame, path: str, title: str) -> None:
+    """Complete % and the dose-area product against the median shots a pedicle, one curve per policy
+    (a marker per budget), the study's point beside them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
+    for name, d in table.groupby("policy", sort=False):
+        d = d.sort_values("mean shots")
+        a.plot(d["median shots"], d["complete %"], "o-", label=name, ms=4)
+        b.plot(d["median shots"], d["DAP mGy cm2"], "o-", label=name, ms=4)
+    a.plot([STUDY["shots"]], [STUDY["acceptable %"]], "k*", ms=10, label="study (acceptable %, synthetic)")
+    for ax, what in ((a, "complete % (acceptable, at the planned depth)"), (b, "dose-area product, mGy cm^2")):
+        ax.set_xscale("log")
+        ax.set_xlabel("bi-plane shots a pedicle (median)")
+        ax.set_ylabel(what)
+        ax.grid(alpha=0.3)
+    b.set_yscale("log")
+    a.set_ylim(0, 102)
+    a.legend(fontsize=7, loc="lower right")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--landmarks", help="a landmark run: rolled out at every step and with its check shots")
+    ap.add_argument("--act", help="an ACT run (a shot at every step)")
+    ap.add_argument("--act-stop", help="MM,DEG,K: ACT's stop in place of the run's own (as eval's --stop)")
+    ap.add_argument("--noisy", type=float, default=2.0, help="the noisy expert's offset, mm")
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--limit", type=int)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--figure")
+    args = ap.parse_args()
+    cap_threads()
+    todo = []
+    if args.landmarks:
+        todo += [("landmarks@checks", None, args.landmarks, "checks", None)]
+        todo += [("landmarks", None, args.landmarks, "every", None)]
+    if args.act:
+        stop = None
+        if args.act_stop:
+            mm, deg, k = args.act_stop.split(",")
+            stop = (float(mm), float(deg), int(k))
+        todo.append(("act", None, args.act, "every", stop))
+    k = f"noisy-expert:{args.noisy:g}"
+    todo += [(f"{k}@phases", k, None, "checks", None), (k, k, None, "every", None)]
+    todo += [("expert@phases", "expert", None, "checks", None)]
+    parts = []
+    for name, spec, run, mode, stop in todo:
+        parts.append(sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop))
+        print(parts[-1].round(2).to_string(index=False), flush=True)
+    table = pd.concat(parts, ignore_index=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_parquet(out / "shots.parquet")
+    from xspine_model.evaluation.report import markdown
+
+    (out / "shots.md").write_text(markdown(table.set_index("policy")) + "\n")
+    if args.figure:
+        figure(table, args.figure, f"{args.store} ({args.split}), {table.n.iloc[0]} rollouts a policy")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
