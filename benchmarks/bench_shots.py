@@ -34,7 +34,7 @@ STUDY = {"shots": 200, "acceptable %": 68.5}
 
 
 def sweep(store: str, split: str, name: str, spec: str | None, run: str | None, mode: str, repeats: int,
-          seed: int, limit: int | None, stop=None, budgets=BUDGETS) -> pd.DataFrame:  # fmt: skip
+          seed: int, limit: int | None, stop=None, every: int = 1, budgets=BUDGETS) -> pd.DataFrame:  # fmt: skip
     """One policy's rows: per budget n, acceptable %, complete %, not inserted %, out of shots %, the
     median and mean shots taken and the mean dose (DAP mGy cm^2, K_a,r mGy) a rollout."""
     graded: dict = {b: [] for b in budgets}
@@ -60,7 +60,7 @@ def sweep(store: str, split: str, name: str, spec: str | None, run: str | None, 
             )
 
     evaluate(store, spec, split, run=run, seed=seed, repeats=repeats, limit=limit, shot_mode=mode,
-             on_rollout=on_rollout, stop=stop)  # fmt: skip
+             on_rollout=on_rollout, stop=stop, query_every=every)  # fmt: skip
     rows = []
     for b in budgets:
         d = pd.DataFrame(graded[b])
@@ -116,6 +116,8 @@ def main() -> None:
     ap.add_argument("--landmarks", help="a landmark run: rolled out at every step and with its check shots")
     ap.add_argument("--act", help="an ACT run (a shot at every step)")
     ap.add_argument("--act-stop", help="MM,DEG,K: ACT's stop in place of the run's own (as eval's --stop)")
+    ap.add_argument("--act-every", default="1", help="query (and shot) intervals of ACT, comma-separated: its "
+                    "chunks executed open-loop in between (at most its chunk length)")  # fmt: skip
     ap.add_argument("--noisy", type=float, default=2.0, help="the noisy expert's offset, mm")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
@@ -126,20 +128,21 @@ def main() -> None:
     cap_threads()
     todo = []
     if args.landmarks:
-        todo += [("landmarks@checks", None, args.landmarks, "checks", None)]
-        todo += [("landmarks", None, args.landmarks, "every", None)]
+        todo += [("landmarks@checks", None, args.landmarks, "checks", None, 1)]
+        todo += [("landmarks", None, args.landmarks, "every", None, 1)]
     if args.act:
         stop = None
         if args.act_stop:
             mm, deg, k = args.act_stop.split(",")
             stop = (float(mm), float(deg), int(k))
-        todo.append(("act", None, args.act, "every", stop))
+        for q in (int(x) for x in args.act_every.split(",")):
+            todo.append(("act" if q == 1 else f"act@every{q}", None, args.act, "every", stop, q))
     k = f"noisy-expert:{args.noisy:g}"
-    todo += [(f"{k}@phases", k, None, "checks", None), (k, k, None, "every", None)]
-    todo += [("expert@phases", "expert", None, "checks", None)]
+    todo += [(f"{k}@phases", k, None, "checks", None, 1), (k, k, None, "every", None, 1)]
+    todo += [("expert@phases", "expert", None, "checks", None, 1)]
     parts = []
-    for name, spec, run, mode, stop in todo:
-        parts.append(sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop))
+    for name, spec, run, mode, stop, q in todo:
+        parts.append(sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop, q))
         print(parts[-1].round(2).to_string(index=False), flush=True)
     table = pd.concat(parts, ignore_index=True)
     out = Path(args.out)
