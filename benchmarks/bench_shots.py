@@ -1,10 +1,13 @@
 """Shots against completeness and dose: the shot budget swept for each policy on one rollout per case.
 
-A policy does not know its budget: the rollout ends it where it stands at the first shot it asks
-for past the budget (``evaluation.rollout``). So a rollout under a budget of N shots is the
-unlimited rollout cut at the step where it asked for shot N + 1, graded at the pose it stood at
-then; one unlimited rollout per case grades every budget (``evaluate``'s ``grade_at``; the test
-``test_a_budget_is_the_unlimited_rollout_cut`` checks this against rollouts run under the budget).
+The rollout ends a policy where it stands at the first shot it asks for past the budget
+(``evaluation.rollout``). A policy that does not plan with its budget (every one but the landmark
+policy's check shots) then behaves alike under every budget until that shot: its rollout under a
+budget of N shots is the unlimited rollout cut at the step where it asked for shot N + 1, graded
+at the pose it stood at then. So one unlimited rollout per case grades every budget
+(``evaluate``'s ``grade_at``; ``test_a_budget_is_the_unlimited_rollout_cut`` checks this against
+rollouts run under the budget). The check shots plan with what is left (``Observation.shots_left``:
+with none left, a phase ends on the estimate alone), so they are rolled out under each budget.
 Each case is seeded as ``xspine-model eval`` seeds it, so every policy meets the same cases.
 
 Policies (each optional): the landmark run with a shot at every step and with its check shots
@@ -36,33 +39,45 @@ STUDY = {"shots": 200, "acceptable %": 68.5}
 def sweep(store: str, split: str, name: str, spec: str | None, run: str | None, mode: str, repeats: int,
           seed: int, limit: int | None, stop=None, every: int = 1, budgets=BUDGETS) -> pd.DataFrame:  # fmt: skip
     """One policy's rows: per budget n, acceptable %, complete %, not inserted %, out of shots %, the
-    median and mean shots taken and the mean dose (DAP mGy cm^2, K_a,r mGy) a rollout."""
+    median and mean shots taken and the mean dose (DAP mGy cm^2, K_a,r mGy) a rollout. The check
+    shots (``mode`` checks of a trained run) are rolled out under each budget, the rest once."""
     graded: dict = {b: [] for b in budgets}
+    kw = dict(run=run, seed=seed, repeats=repeats, limit=limit, shot_mode=mode, stop=stop, query_every=every)
+    if mode == "checks" and run is not None:  # it plans with its budget: one eval per budget
+        for b in budgets:
+            for row in evaluate(store, spec, split, shots=b, **kw):
+                graded[b].append(_graded(row, row["shots"], row["out_of_shots"], row))
+        return _rows(name, graded)
 
     def on_rollout(row, res, grade_at, plan):
-        per_shot_dap = row["dap_gycm2"] / max(row["shots"], 1)
-        per_shot_kar = row["kar_mgy"] / max(row["shots"], 1)
         for b in budgets:
             if b is None or res.shots <= b:
-                g, shots, out = row, res.shots, False
+                graded[b].append(_graded(row, res.shots, False, row))
             else:  # it asked for shot b + 1 at step shot_steps[b], standing at poses[shot_steps[b]]
-                g, shots, out = grade_at(res.poses[res.shot_steps[b]]), b, True
-            graded[b].append(
-                {
-                    "acceptable": g["acceptable"],
-                    "complete": g["complete"],
-                    "inserted": g["inserted"],
-                    "out_of_shots": out,
-                    "shots": shots,
-                    "dap": shots * per_shot_dap,
-                    "kar": shots * per_shot_kar,
-                }
-            )
+                graded[b].append(_graded(grade_at(res.poses[res.shot_steps[b]]), b, True, row))
 
-    evaluate(store, spec, split, run=run, seed=seed, repeats=repeats, limit=limit, shot_mode=mode,
-             on_rollout=on_rollout, stop=stop, query_every=every)  # fmt: skip
+    evaluate(store, spec, split, on_rollout=on_rollout, **kw)
+    return _rows(name, graded)
+
+
+def _graded(g: dict, shots: int, out: bool, row: dict) -> dict:
+    """One rollout's figures under a budget: its grading ``g``, the shots taken, whether it ran out,
+    and the dose of those shots (the row's dose a shot times the shots)."""
+    per_shot = 1.0 / max(row["shots"], 1)
+    return {
+        "acceptable": g["acceptable"],
+        "complete": g["complete"],
+        "inserted": g["inserted"],
+        "out_of_shots": out,
+        "shots": shots,
+        "dap": shots * row["dap_gycm2"] * per_shot,
+        "kar": shots * row["kar_mgy"] * per_shot,
+    }
+
+
+def _rows(name: str, graded: dict) -> pd.DataFrame:
     rows = []
-    for b in budgets:
+    for b in graded:
         d = pd.DataFrame(graded[b])
         rows.append(
             {
@@ -119,6 +134,7 @@ def main() -> None:
     ap.add_argument("--act-every", default="1", help="query (and shot) intervals of ACT, comma-separated: its "
                     "chunks executed open-loop in between (at most its chunk length)")  # fmt: skip
     ap.add_argument("--noisy", type=float, default=2.0, help="the noisy expert's offset, mm")
+    ap.add_argument("--only", help="comma-separated policy names of the sweep to run (default: all)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--limit", type=int)
@@ -140,6 +156,8 @@ def main() -> None:
     k = f"noisy-expert:{args.noisy:g}"
     todo += [(f"{k}@phases", k, None, "checks", None, 1), (k, k, None, "every", None, 1)]
     todo += [("expert@phases", "expert", None, "checks", None, 1)]
+    if args.only:
+        todo = [t for t in todo if t[0] in args.only.split(",")]
     parts = []
     for name, spec, run, mode, stop, q in todo:
         parts.append(sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop, q))

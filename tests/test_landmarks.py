@@ -337,7 +337,7 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
 def test_with_check_shots_the_control_law_finishes_a_pedicle_on_a_few_shots(tiny_store, monkeypatch):
     """Perfect landmarks, and a shot only where the controller asks for one (``check_shots``): between
     shots it moves on its own commands, so it still grades A and stops at the target depth, on a
-    handful of shots; a budget below what it asks for ends every rollout short of complete."""
+    handful of shots; and on one shot, the rest open-loop, where that shot shows it the tip."""
     import xspine_model.evaluation.evaluate as evaluate
     import xspine_model.evaluation.rollout as rollout
 
@@ -365,9 +365,14 @@ def test_with_check_shots_the_control_law_finishes_a_pedicle_on_a_few_shots(tiny
         (r["shots"], r["steps"]) for r in rows
     ]
     assert all(r["images"] == 4 * r["shots"] and not r["out_of_shots"] for r in rows)
-    short = evaluate.evaluate(str(tiny_store), None, split="all", policy=policy, limit=4, shots=2)
-    assert all(r["out_of_shots"] and r["shots"] == 2 and not r["complete"] for r in short)
-    assert all(r["max_shots"] == 2 for r in short) and all(r["max_shots"] == 0 for r in rows)
+    # one shot: the study's "two initial views", the rest open-loop on its own estimates (told that
+    # no shot is left, it asks for none); perfect landmarks and exact motion still finish the pedicle
+    one = evaluate.evaluate(str(tiny_store), None, split="all", policy=policy, limit=4, shots=1)
+    assert all(r["shots"] == 1 and not r["out_of_shots"] and r["max_shots"] == 1 for r in one)
+    # a start whose tip the one shot does not fix is never driven into the bone blind
+    assert all(r["complete"] or not r["inserted"] for r in one), [(r["grade"], r["inserted"]) for r in one]
+    assert sum(r["complete"] for r in one) >= len(one) / 2
+    assert all(r["max_shots"] == 0 for r in rows)
 
 
 def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray():

@@ -27,7 +27,9 @@ are rendered and counted; if not, the policy gets an ``Observation`` whose
 ``images`` is None and acts on what it last saw and the commands it has
 executed. With a shot budget (``shots``), a policy that asks for a shot once
 the budget is spent ends its rollout where it stands (``out_of_shots``), and
-is graded there.
+is graded there. Every observation tells the policy how many shots the
+budget still allows (``Observation.shots_left``), so that one may plan with
+them (the landmark policy's check shots do).
 
 A learned policy sees a ``policies.Observation`` only (images, projection
 matrices, side): never the plan or the pose. The reference policies are
@@ -192,7 +194,8 @@ def rollout(
                     break
                 images = observe(scene, pose, views, noise)
                 shot_steps.append(t)
-            ens.add(policy.chunk(Observation(t, images, projections, tuple(views), side, level)))
+            left = None if shots is None else shots - len(shot_steps)
+            ens.add(policy.chunk(Observation(t, images, projections, tuple(views), side, level, left)))
         if getattr(policy, "done", False):
             break
         a = harden(ens.pop(), side)

@@ -49,7 +49,8 @@ class Observation:
     projections : (V, 3, 4) float64 world mm -> homogeneous pixels, per view;
     views : the view names in that order; side : 0 left, 1 right; level : the treated
     vertebra ("T12"; a procedure knows it as it knows the side), None where unknown (only a
-    policy that does not read it, or that refuses, then runs)."""
+    policy that does not read it, or that refuses, then runs); shots_left : the shots the
+    rollout's budget still allows after this one (None: no budget), which a policy may plan with."""
 
     t: int
     images: np.ndarray
@@ -57,6 +58,7 @@ class Observation:
     views: tuple[str, ...]
     side: int
     level: str | None = None
+    shots_left: int | None = None
 
 
 def kind_module(kind: str) -> ModuleType:

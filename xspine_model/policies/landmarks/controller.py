@@ -52,6 +52,8 @@ class Controller:
         self.blind_mm = 0.0  # tip motion commanded since the last shot, mm
         self.last_worst = np.inf  # the last shot's worst residual, which blind steps keep
         self.insertion_checked = False
+        self.shots_left: int | None = None  # what the budget still allows (None: no budget)
+        self.tip_triangulated = False  # a shot has fixed the tip in 3-D (not only on a ray)
 
     # estimates
     def _point(self, k: int) -> np.ndarray | None:
@@ -140,6 +142,7 @@ class Controller:
             else self.tip + (self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else 0.0)
         )
         if tip_tri is not None:
+            self.tip_triangulated = True
             meas = tip_tri.point
             w = self.cfg.filter if self.blind_steps == 0 else 0.0
             self.tip = meas if tip_pred is None else w * tip_pred + (1 - w) * meas
@@ -257,7 +260,8 @@ class Controller:
         entry, target = self._point(ENTRY), self._point(TARGET)
         a = np.zeros(ACTION_DIM)
         a[10] = self.side
-        if self.tip is None and entry is not None and self.probed < self.cfg.probe_mm:
+        spent = self.cfg.check_shots and self.shots_left == 0  # no shot left: nothing new will be seen
+        if self.tip is None and entry is not None and self.probed < self.cfg.probe_mm and not spent:
             # no view sees the tip: the start points into the patient, so advance along the shaft until one does
             step = min(0.5 * self.stats.step_mm, self.cfg.probe_mm - self.probed)
             self.probed += step
@@ -266,6 +270,7 @@ class Controller:
             return a
         if (
             self.tip is None
+            or (spent and not self.tip_triangulated)  # no shot left to find a tip guessed on a ray: never blind
             or self.rot is None
             or entry is None
             or target is None
@@ -283,11 +288,12 @@ class Controller:
         angle = float(np.arccos(np.clip(z @ axis, -1.0, 1.0)))
         budget = self.stats.phase_steps
         self.in_phase += 1
-        if self.phase == "navigation" and measured:  # leave it only on a triangulated tip
+        # with check shots and none left, a phase ends on the estimate alone (no shot can check it)
+        if self.phase == "navigation" and (measured or spent):  # leave it only on a triangulated tip
             slack = 1.0 + self.in_phase / max(budget[0], 1)  # the tolerance widens once the phase runs long
             if np.linalg.norm(err) <= c.tol_mm * slack:
                 self.phase, self.in_phase = "orientation", 1
-        if self.phase == "orientation" and self.direction_measured:  # leave it only on a measured shaft
+        if self.phase == "orientation" and (self.direction_measured or spent):  # only on a measured shaft
             slack = 1.0 + self.in_phase / max(budget[1], 1)
             if angle <= np.deg2rad(c.tol_deg) * slack and np.linalg.norm(err) <= 2 * c.tol_mm * slack:
                 self.phase, self.in_phase = "insertion", 1

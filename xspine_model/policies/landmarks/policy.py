@@ -146,12 +146,15 @@ class LandmarkPolicy(nn.Module):
     @property
     def wants_shot(self) -> bool:
         """Whether the next step needs a new bi-plane shot: always, unless ``check_shots``; then at
-        the start and where the controller asks for one (``Controller.wants_shot``)."""
-        return not self.cfg.check_shots or self.controller is None or self.controller.wants_shot
+        the start and where the controller asks for one (``Controller.wants_shot``), never once the
+        budget is spent (it finishes on its own estimates)."""
+        c = self.controller
+        return not self.cfg.check_shots or c is None or (c.shots_left != 0 and c.wants_shot)
 
     def chunk(self, obs) -> np.ndarray:
         """(1, 11): the next action, from this observation and what the policy has seen so far; an
         observation without images (no new shot) moves on the policy's own estimates."""
         if self.controller is None:
             self.controller = Controller(self.cfg, self.stats, obs)
+        self.controller.shots_left = obs.shots_left
         return self.controller.step(None if obs.images is None else self.locate(obs))[None]
