@@ -50,7 +50,6 @@ class Controller:
         self.ghost: np.ndarray | None = None  # (V, 2) pixels of a tip detection that ignored the commands
         self.blind_steps = 0  # steps since the last shot (``Config.check_shots``)
         self.blind_mm = 0.0  # tip motion commanded since the last shot, mm
-        self.last_worst = np.inf  # the last shot's worst residual, which blind steps keep
         self.insertion_checked = False
         self.shots_left: int | None = None  # what the budget still allows (None: no budget)
         self.tip_triangulated = False  # a shot has fixed the tip in 3-D (not only on a ray)
@@ -248,11 +247,13 @@ class Controller:
             a = self.last
             self.blind_mm += float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]])))
             worst, measured = self._update(seen)
-            worst = self.last_worst if self.tip is not None else worst  # the motion is known: as sure as the shot
+            # the motion is known and the estimates hold still between shots, so a blind step has no
+            # noisy estimate to jump on: a full step (the next shot checks where it led)
+            worst = 0.0 if self.tip is not None else worst
             self.blind_steps += 1
         else:
             worst, measured = self._update(seen)
-            self.last_worst, self.blind_steps, self.blind_mm = worst, 0, 0.0
+            self.blind_steps, self.blind_mm = 0, 0.0
             self.insertion_checked = self.insertion_checked or self.phase == "insertion"
         return self._act(worst, measured)
 
