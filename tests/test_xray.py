@@ -305,6 +305,15 @@ def test_run_xray_drives_an_image_reading_policy_to_a_bead_drawn_in_the_images(c
     np.testing.assert_allclose(poses[0], pose)
     assert res["steps"] < 60 and res["graded"]  # it stopped itself, on the bead
     assert np.linalg.norm(poses[-1][:3, 3] - goal) < 1.0, (poses[-1][:3, 3], goal, policy.seen)
+    assert res["shots"] == res["steps"] + 1 and not res["out_of_shots"]  # a shot a step, and the last one it saw
+    # it reads only its first pair: asking for no other, one shot takes it to the same place
+    monkeypatch.setattr(_MarkerFollower, "wants_shot", property(lambda self: self.goal is None), raising=False)
+    one = xray.run_xray(
+        None, dotted, matrices, str(r["level"]), r["side"], str(tmp_path / "one"), store=str(st.root),
+        subject=r["subject"], start_pose=str(tmp_path / "start.json"), i0=60000.0, max_steps=60, shots=1,
+    )  # fmt: skip
+    assert one["shots"] == 1 and one["max_shots"] == 1 and not one["out_of_shots"]
+    np.testing.assert_allclose(np.load(tmp_path / "one" / "poses.npy", allow_pickle=False), poses)
 
 
 def test_bad_calibration_is_refused_before_any_rollout(case, foreign, tmp_path):

@@ -195,6 +195,10 @@ def run_xray_cmd(
     seed: int = typer.Option(0, "--seed", help="Seeds the start as eval does (with --subject)."),
     repeat: int = typer.Option(0, "--repeat", min=0, help="Which of eval's repeats' start to take."),
     max_steps: int = typer.Option(None, "--max-steps", min=1, help="Step budget (default 1.5 x the episodes' T)."),
+    shots: int = typer.Option(
+        None, "--shots", min=1, help="Shot budget (1 with --shot-mode checks: the study's two initial views)."
+    ),
+    shot_mode: str = typer.Option("every", "--shot-mode", help="every | checks (as eval's)."),
     gif: bool = typer.Option(True, "--gif/--no-gif", help="Write overlay.gif (every step)."),
 ):
     """Run a policy closed-loop on static calibrated X-rays, the cannula rendered in at every step."""
@@ -229,6 +233,8 @@ def run_xray_cmd(
         max_steps=max_steps,
         policy_spec=policy,
         gif=gif,
+        shots=shots,
+        shot_mode=shot_mode,
     )
     typer.echo(json.dumps(res, default=float))
 

@@ -43,9 +43,13 @@ def run_xray(
     max_steps: int | None = None,
     policy_spec: str | None = None,
     gif: bool = True,
+    shots: int | None = None,
+    shot_mode: str = "every",
 ) -> dict:
     """Check every input, roll the policy out on the images, write ``out`` (see the module docstring);
-    returns the result row (graded when a plan exists)."""
+    returns the result row (graded when a plan exists). ``shots``, ``shot_mode``: as ``evaluate``'s (a
+    shot re-renders the cannula into the static images; 1 shot with check shots plans the whole
+    pedicle from the first pair, the study's "two initial views")."""
     from xspine_data.episode_scene import Target, draw_start
     from xspine_data.scenes import vertebra_frame
     from xspine_data.store import Store
@@ -56,7 +60,7 @@ def run_xray(
 
     if side not in ("left", "right"):
         raise ConfigError(f"Expected side left or right. Got {side!r} instead.", option="side")
-    policy = make_policy(policy_spec, run)
+    policy = make_policy(policy_spec, run, shot_mode)
     if store is None:
         raise ConfigError(
             "run-xray needs --store: the store the policy was trained on (its [sim] settings).", option="store"
@@ -110,7 +114,7 @@ def run_xray(
         policy.script(start, tgt, ep, np.random.default_rng([case_seed or 0, 1]))
     steps = max_steps if max_steps is not None else (3 * ep.steps) // 2
     t0 = time.perf_counter()
-    res = rollout(scene, views, policy, start, tgt, steps, side=side, level=level)
+    res = rollout(scene, views, policy, start, tgt, steps, side=side, level=level, shots=shots)
     seconds = time.perf_counter() - t0
     result = {
         "run": Path(run).name if run else policy.name,
@@ -129,6 +133,9 @@ def run_xray(
         "max_steps": steps,
         "phase_reached": res.phase,
         "post_insertion_updates": res.post_insertion_updates,
+        "shots": res.shots,
+        "max_shots": shots or 0,
+        "out_of_shots": res.out_of_shots,
         "seconds": seconds,
         "graded": row is not None,
     }
