@@ -17,7 +17,8 @@ reference policies at every step and on their phase schedule.
     XSPINE_THREADS=2 python benchmarks/bench_shots.py --store STORE --split val \\
         --landmarks runs/landmarks --act runs/act --out benchmarks/out/shots-val --figure docs/shots-val.png
 
-Writes ``shots.parquet`` (one row per policy and budget) and ``shots.md`` to ``--out``.
+Writes ``shots.parquet`` (one row per policy and budget) and ``shots.md`` to ``--out``, after each
+policy; a rerun into the same ``--out`` keeps the policies already there (resumable).
 """
 
 from __future__ import annotations
@@ -158,17 +159,21 @@ def main() -> None:
     todo += [("expert@phases", "expert", None, "checks", None, 1)]
     if args.only:
         todo = [t for t in todo if t[0] in args.only.split(",")]
-    parts = []
-    for name, spec, run, mode, stop, q in todo:
-        parts.append(sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop, q))
-        print(parts[-1].round(2).to_string(index=False), flush=True)
-    table = pd.concat(parts, ignore_index=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    table.to_parquet(out / "shots.parquet")
     from xspine_model.evaluation.report import markdown
 
-    (out / "shots.md").write_text(markdown(table.set_index("policy")) + "\n")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # written as it goes, one policy at a time; a rerun keeps the policies already swept (delete to redo)
+    table = pd.read_parquet(out / "shots.parquet") if (out / "shots.parquet").exists() else pd.DataFrame()
+    for name, spec, run, mode, stop, q in todo:
+        if len(table) and name in set(table.policy):
+            print(f"{name}: kept from {out / 'shots.parquet'}", flush=True)
+            continue
+        part = sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop, q)
+        print(part.round(2).to_string(index=False), flush=True)
+        table = pd.concat([table, part], ignore_index=True)
+        table.to_parquet(out / "shots.parquet")
+        (out / "shots.md").write_text(markdown(table.set_index("policy")) + "\n")
     if args.figure:
         figure(table, args.figure, f"{args.store} ({args.split}), {table.n.iloc[0]} rollouts a policy")
     print(f"wrote {out}")

@@ -219,6 +219,27 @@ def test_with_beta_one_the_expert_drives_and_its_labels_reach_the_plan(checkpoin
         assert np.array_equal(acts[mask], np.asarray(g["chunks"][...])[5, : mask.sum()])
 
 
+def test_corrections_under_a_shot_budget_end_at_the_shot_past_it_and_keep_unlimited_keys(checkpoints, store_copy):
+    from xspine_model.dagger import corrections
+
+    act = checkpoints / "act" / "checkpoints" / "best.safetensors"
+    st = Store(store_copy)
+    unlimited = corrections.make_params(st, act, beta=1.0)
+    assert "shots" not in unlimited.to_dict()  # the keys of corrections built before budgets stand
+    assert corrections.make_params(st, act, beta=1.0, shots=3).to_dict()["shots"] == 3
+    with pytest.raises(ConfigError, match="shots"):
+        corrections.make_params(st, act, shots=-1)
+    res = corrections.build(str(store_copy), act, workers=1, beta=1.0, shots=3)
+    assert res.ok
+    rows = [r for r in st.read_table("corrections").to_pylist() if r["policy_digest"] == unlimited.policy_digest]
+    assert rows and all(r["stopped"] == "out_of_shots" for r in rows)
+    for row in rows:  # ACT asks at every step: shots at steps 0, 1, 2, and the fourth one asked for ends it
+        g = st.open_object("corrections", row["key"])
+        executed, drove = np.asarray(g["executed"][...]), np.asarray(g["expert_executed"][...])
+        assert len(executed) == 4 and row["steps"] == 4
+        assert drove[:3].all() and not drove[3] and not executed[3].any()
+
+
 def test_a_bad_checkpoint_fails_with_one_line_and_builds_nothing(store_copy, tmp_path):
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a checkpoint")

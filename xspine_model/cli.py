@@ -116,6 +116,7 @@ def corrections(
     repeats: int = typer.Option(1, "--repeats", min=1, help="Rollouts per train trajectory."),
     seed: int = typer.Option(0, "--seed", help="Seeds the starts and view offsets."),
     workers: int = typer.Option(None, "--workers", "-j", min=1, help="Worker processes (default: the cores)."),
+    shots: int = typer.Option(0, "--shots", min=0, help="Shot budget of each rollout, as eval's (0: unlimited)."),
 ):
     """Roll a policy out on the train subjects and store the expert's corrections (DAgger's data)."""
     from xspine_data.threads import cap_threads
@@ -123,7 +124,7 @@ def corrections(
     from .dagger.corrections import build
 
     cap_threads()
-    res = build(store, run, workers=workers, round=round_, beta=beta, repeats=repeats, seed=seed)
+    res = build(store, run, workers=workers, round=round_, beta=beta, repeats=repeats, seed=seed, shots=shots)
     s = res.record["stages"]["corrections"]
     typer.echo(
         f"corrections: {s['planned']} rollouts, {len(s['built'])} built, {len(s['reused'])} reused, "
@@ -152,6 +153,9 @@ def dagger(
     start: str = typer.Option("", "--start", help="A trained run or checkpoint to take as round 0."),
     round_keep: str = typer.Option("val", "--round-keep", help="A round's policy: val (lowest val loss) | last epoch."),
     workers: int = typer.Option(None, "--workers", "-j", min=1, help="Correction worker processes."),
+    shots: int = typer.Option(
+        0, "--shots", min=0, help="Shot budget of the corrections' rollouts and the val evals (0: unlimited)."
+    ),
     progress: bool = typer.Option(False, "--progress/--no-progress", help="Show a progress bar."),
 ):
     """DAgger: train, roll out, correct, retrain on the union; resumable, each round graded on val."""
@@ -163,7 +167,7 @@ def dagger(
 
     cap_threads()
     settings = DaggerSettings(
-        rounds, repeats, beta, round_epochs, round_lr, warm, eval_repeats, seed, start, round_keep
+        rounds, repeats, beta, round_epochs, round_lr, warm, eval_repeats, seed, start, round_keep, shots
     )
     rows = run_dagger(store, load_config(config), out, settings, workers=workers, progress=progress, log=typer.echo)
     for r in rows:

@@ -96,8 +96,11 @@ class CorrectionParams:
     expert's action; repeats : rollouts per trajectory; seed : of the starts; init : random |
     center; max_steps : the rollout budget (1.5 T of the store's episodes when 0); horizon :
     steps of each stored expert chunk (at least the policy's chunk); query_every and m : as in
-    eval (``make_params`` takes the policy's own m when given none); sim and episodes : the
-    store's episode settings (``evaluation.evaluate.store_settings``)."""
+    eval (``make_params`` takes the policy's own m when given none); shots : the shot budget of
+    each rollout, as eval's ``--shots`` (0: unlimited; the policy sees new images only where it
+    asks for a shot, and the first shot past the budget ends the rollout, ``stopped`` then
+    "out_of_shots"); sim and episodes : the store's episode settings
+    (``evaluation.evaluate.store_settings``)."""
 
     checkpoint: str
     policy_digest: str
@@ -110,13 +113,14 @@ class CorrectionParams:
     horizon: int = 20
     query_every: int = 1
     m: float = ACT_M
+    shots: int = 0
     sim: dict = field(default_factory=dict)
     episodes: dict = field(default_factory=dict)
 
     def __post_init__(self):
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ConfigError(f"Expected beta in [0, 1]. Got {self.beta!r} instead.", option="beta")
-        for name, lo in (("round", 0), ("repeats", 1), ("seed", 0), ("max_steps", 0), ("horizon", 1)):
+        for name, lo in (("round", 0), ("repeats", 1), ("seed", 0), ("max_steps", 0), ("horizon", 1), ("shots", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"Expected a whole number >= {lo} for {name}. Got {v!r} instead.", option=name)
@@ -126,6 +130,8 @@ class CorrectionParams:
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "checkpoint"}
         d["beta"] = float(self.beta)
+        if not self.shots:  # unlimited, as every correction was before budgets: their keys stand
+            del d["shots"]
         return d
 
     @property
@@ -273,7 +279,10 @@ def corrected_rollout(
     ``ep.views`` (as episodes store them) and the expert's corrective chunk. The policy sees its
     own views only (``rollout``'s observation); as every rollout, it ends when the policy says it
     is done or at the budget, never at the planned depth: past the target the expert's
-    correction takes the tip back to it and stops, which is how a policy learns to stop."""
+    correction takes the tip back to it and stops, which is how a policy learns to stop. Under a
+    shot budget (``p.shots``) the policy is shown the views only where it asks for a shot
+    (``wants_shot``, as ``rollout``), every pose is still recorded and labelled, and the first shot
+    asked for past the budget ends the rollout (``stopped`` "out_of_shots")."""
     from xspine_data.episode_scene import corrective_actions, path_mm
     from xspine_data.motion import apply_action
     from xspine_data.sim.quantise import dequantise, quantise
@@ -292,7 +301,7 @@ def corrected_rollout(
     ens = TemporalEnsembler(policy.horizon, p.m)
     pose = start.copy()
     rec: dict[str, list] = {k: [] for k in ("images", "poses", "chunks", "chunk_steps", "executed", "expert_executed")}
-    stopped = "budget"
+    stopped, taken = "budget", 0
     for t in range(steps):
         frames = scene.render(pose, noise)
         images = np.stack([quantise(frames[v]) for v in views])
@@ -304,7 +313,16 @@ def corrected_rollout(
         rec["chunks"].append(label)
         rec["chunk_steps"].append(min(len(expert), p.horizon))
         if t % p.query_every == 0:
-            ens.add(policy.chunk(Observation(t, dequantise(images[sel]), projections, seen, side, ep_level)))
+            shown = None
+            if getattr(policy, "wants_shot", True):
+                if p.shots and taken >= p.shots:
+                    stopped = "out_of_shots"
+                    rec["executed"].append(np.zeros(expert.shape[1]))
+                    rec["expert_executed"].append(False)
+                    break
+                shown, taken = dequantise(images[sel]), taken + 1
+            left = p.shots - taken if p.shots else None
+            ens.add(policy.chunk(Observation(t, shown, projections, seen, side, ep_level, left)))
         if getattr(policy, "done", False):
             stopped = "policy"
             rec["executed"].append(np.zeros(expert.shape[1]))

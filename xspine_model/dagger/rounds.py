@@ -71,7 +71,8 @@ class DaggerSettings:
     start : a checkpoint to take as round 0 instead of training it (""); round_keep : which
     epoch of a round after the first is its policy ("val": the lowest loss on the val split's
     expert windows, "last": the final epoch; those windows are the expert's states, which a
-    round's corrections are trained away from)."""
+    round's corrections are trained away from); shots : the shot budget of the corrections'
+    rollouts and of the val evaluations (0: unlimited), to train with the budget evaluated at."""
 
     rounds: int = 3
     repeats: int = 1
@@ -83,9 +84,11 @@ class DaggerSettings:
     seed: int = 0
     start: str = ""
     round_keep: str = "val"
+    shots: int = 0
 
     def __post_init__(self):
-        for name, lo in (("rounds", 0), ("repeats", 1), ("round_epochs", 1), ("eval_repeats", 1), ("seed", 0)):
+        whole = (("rounds", 0), ("repeats", 1), ("round_epochs", 1), ("eval_repeats", 1), ("seed", 0), ("shots", 0))
+        for name, lo in whole:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ConfigError(f"Expected a whole number >= {lo} for {name}. Got {v!r} instead.", option=name)
@@ -141,7 +144,7 @@ def dagger(
             t0 = time.perf_counter()
             res = corr.build(
                 store_root, previous, workers=workers, round=k, beta=settings.beta, repeats=settings.repeats,
-                seed=settings.seed, m=m,
+                seed=settings.seed, m=m, shots=settings.shots,
             )  # fmt: skip
             added_seconds = time.perf_counter() - t0
             failed = [u for u in res.plan.units if u.status == "failed"]
@@ -164,8 +167,9 @@ def dagger(
         if k not in done:
             evals = evaluate(
                 store_root, None, split="val", run=str(folder), seed=settings.seed, repeats=settings.eval_repeats,
-                m=m, out=str(folder / "val.parquet"), resume=True, progress=progress,
-                params={"split": "val", "repeats": settings.eval_repeats, "seed": settings.seed},
+                m=m, out=str(folder / "val.parquet"), resume=True, progress=progress, shots=settings.shots or None,
+                params={"split": "val", "repeats": settings.eval_repeats, "seed": settings.seed}
+                | ({"shots": settings.shots} if settings.shots else {}),
             )  # fmt: skip
             rows.append(_round_row(k, best, digests, store_root, beta, rcfg, train_seconds, added_seconds, evals))
             rows.sort(key=lambda r: r["round"])
