@@ -17,7 +17,8 @@ reference policies at every step and on their phase schedule.
     XSPINE_THREADS=2 python benchmarks/bench_shots.py --store STORE --split val \\
         --landmarks runs/landmarks --act runs/act --out benchmarks/out/shots-val --figure docs/shots-val.png
 
-Writes ``shots.parquet`` (one row per policy and budget) and ``shots.md`` to ``--out``, after each
+Writes ``shots.parquet`` (one row per policy and budget), ``rollouts.parquet`` (one row per policy,
+budget and case: its level, grading, shots and dose) and ``shots.md`` to ``--out``, after each
 policy; a rerun into the same ``--out`` keeps the policies already there (resumable).
 """
 
@@ -38,10 +39,11 @@ STUDY = {"shots": 200, "acceptable %": 68.5}
 
 
 def sweep(store: str, split: str, name: str, spec: str | None, run: str | None, mode: str, repeats: int,
-          seed: int, limit: int | None, stop=None, every: int = 1, budgets=BUDGETS) -> pd.DataFrame:  # fmt: skip
+          seed: int, limit: int | None, stop=None, every: int = 1, budgets=BUDGETS) -> tuple:  # fmt: skip
     """One policy's rows: per budget n, acceptable %, complete %, not inserted %, out of shots %, the
     median and mean shots taken and the mean dose (DAP mGy cm^2, K_a,r mGy) a rollout. The check
-    shots (``mode`` checks of a trained run) are rolled out under each budget, the rest once."""
+    shots (``mode`` checks of a trained run) are rolled out under each budget, the rest once.
+    Returns (those rows, the rollouts: one row per case and budget)."""
     graded: dict = {b: [] for b in budgets}
     kw = dict(run=run, seed=seed, repeats=repeats, limit=limit, shot_mode=mode, stop=stop, query_every=every)
     if mode == "checks" and run is not None:  # it plans with its budget: one eval per budget
@@ -66,6 +68,7 @@ def _graded(g: dict, shots: int, out: bool, row: dict) -> dict:
     and the dose of those shots (the row's dose a shot times the shots)."""
     per_shot = 1.0 / max(row["shots"], 1)
     return {
+        **{k: row[k] for k in ("subject", "level", "side", "trajectory", "repeat")},
         "acceptable": g["acceptable"],
         "complete": g["complete"],
         "inserted": g["inserted"],
@@ -76,7 +79,8 @@ def _graded(g: dict, shots: int, out: bool, row: dict) -> dict:
     }
 
 
-def _rows(name: str, graded: dict) -> pd.DataFrame:
+def _rows(name: str, graded: dict) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(the policy's summary rows, one per budget; its rollouts under every budget)."""
     rows = []
     for b in graded:
         d = pd.DataFrame(graded[b])
@@ -95,7 +99,8 @@ def _rows(name: str, graded: dict) -> pd.DataFrame:
                 "K_a,r mGy": d.kar.mean(),
             }
         )
-    return pd.DataFrame(rows)
+    each = [pd.DataFrame(graded[b]).assign(policy=name, budget=0 if b is None else b) for b in graded]
+    return pd.DataFrame(rows), pd.concat(each, ignore_index=True)
 
 
 def figure(table: pd.DataFrame, path: str, title: str) -> None:
@@ -134,6 +139,7 @@ def main() -> None:
     ap.add_argument("--act-stop", help="MM,DEG,K: ACT's stop in place of the run's own (as eval's --stop)")
     ap.add_argument("--act-every", default="1", help="query (and shot) intervals of ACT, comma-separated: its "
                     "chunks executed open-loop in between (at most its chunk length)")  # fmt: skip
+    ap.add_argument("--budgets", default="1,2,3,5,8,12,0", help="shot budgets to sweep, comma-separated (0: unlimited)")
     ap.add_argument("--noisy", type=float, default=2.0, help="the noisy expert's offset, mm")
     ap.add_argument("--only", help="comma-separated policy names of the sweep to run (default: all)")
     ap.add_argument("--repeats", type=int, default=1)
@@ -143,6 +149,7 @@ def main() -> None:
     ap.add_argument("--figure")
     args = ap.parse_args()
     cap_threads()
+    budgets = tuple(int(b) or None for b in args.budgets.split(","))
     todo = []
     if args.landmarks:
         todo += [("landmarks@checks", None, args.landmarks, "checks", None, 1)]
@@ -163,19 +170,26 @@ def main() -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+
     # written as it goes, one policy at a time; a rerun keeps the policies already swept (delete to redo)
-    table = pd.read_parquet(out / "shots.parquet") if (out / "shots.parquet").exists() else pd.DataFrame()
+    def read(name):
+        return pd.read_parquet(out / name) if (out / name).exists() else pd.DataFrame()
+
+    table, each = read("shots.parquet"), read("rollouts.parquet")
     for name, spec, run, mode, stop, q in todo:
         if len(table) and name in set(table.policy):
             print(f"{name}: kept from {out / 'shots.parquet'}", flush=True)
             continue
-        part = sweep(args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop, q)
+        part, rolls = sweep(
+            args.store, args.split, name, spec, run, mode, args.repeats, args.seed, args.limit, stop, q, budgets
+        )
         print(part.round(2).to_string(index=False), flush=True)
-        table = pd.concat([table, part], ignore_index=True)
+        table, each = pd.concat([table, part], ignore_index=True), pd.concat([each, rolls], ignore_index=True)
         table.to_parquet(out / "shots.parquet")
+        each.to_parquet(out / "rollouts.parquet")
         (out / "shots.md").write_text(markdown(table.set_index("policy")) + "\n")
     if args.figure:
-        figure(table, args.figure, f"{args.store} ({args.split}), {table.n.iloc[0]} rollouts a policy")
+        figure(table, args.figure, f"{Path(args.store).name} ({args.split}), {table.n.iloc[0]} rollouts a policy")
     print(f"wrote {out}")
 
 
