@@ -504,8 +504,10 @@ def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
 
     from xspine_model.policies import Observation
 
-    # the images, the calibration, and what the procedure knows (the side and the treated level)
-    assert {f.name for f in fields(Observation)} == {"t", "images", "projections", "views", "side", "level"}
+    # the images, the calibration, what the procedure knows (the side and the treated level) and the
+    # shots its budget still allows
+    fields_seen = {f.name for f in fields(Observation)}
+    assert fields_seen == {"t", "images", "projections", "views", "side", "level", "shots_left"}
 
 
 def test_landmark_training_checkpoint_and_eval_end_to_end(tiny_store, tmp_path):
