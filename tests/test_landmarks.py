@@ -288,24 +288,33 @@ def _landmark_policy(tiny_store, **cfg):
     return LandmarkPolicy(Config(width=4, **cfg), stats)
 
 
-def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch):
-    """Triangulation + phase logic + step bounds, with the detector replaced by exact projections."""
+def _spy_on_rollouts(monkeypatch) -> dict:
+    """What an oracle detector reads (``_Oracle``): each rendered pose and the views' matrices, and the
+    rollout's plan, recorded into the returned dict as eval's rollouts run."""
     import xspine_model.evaluation.evaluate as evaluate
     import xspine_model.evaluation.rollout as rollout
 
     state = {}
-    observe = rollout.observe
+    observe, real_rollout = rollout.observe, rollout.rollout
 
     def spy(scene, pose, views, noise=None):
         state["pose"], state["P"] = pose.copy(), np.stack([scene.cameras[v].P for v in views])
         return observe(scene, pose, views, noise)
 
-    real_rollout = rollout.rollout
-
     def with_target(scene, views, policy, start, tgt, *a, **k):
         state["tgt"] = tgt
         return real_rollout(scene, views, policy, start, tgt, *a, **k)
 
+    monkeypatch.setattr(rollout, "observe", spy)
+    monkeypatch.setattr(evaluate, "rollout", with_target)
+    return state
+
+
+def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch):
+    """Triangulation + phase logic + step bounds, with the detector replaced by exact projections."""
+    import xspine_model.evaluation.evaluate as evaluate
+
+    state = _spy_on_rollouts(monkeypatch)
     policy = _landmark_policy(tiny_store)
     policy.detect = _Oracle(policy, state, bad_view=0, bad_px=8.0)  # the AP view's tip 8 px off
     policy.name, policy.meta = "oracle", {}
@@ -318,8 +327,6 @@ def test_the_control_law_with_perfect_landmarks_grades_a(tiny_store, monkeypatch
         return seen
 
     policy.locate = recorded
-    monkeypatch.setattr(rollout, "observe", spy)
-    monkeypatch.setattr(evaluate, "rollout", with_target)
     monkeypatch.setattr(evaluate, "make_policy", lambda spec, run, *mode: policy)
     rows = evaluate.evaluate(str(tiny_store), None, split="all", run="oracle", limit=4)
     assert all(r["grade"] == "A" and r["inserted"] for r in rows), [(r["grade"], r["entry_mm"]) for r in rows]
@@ -339,26 +346,11 @@ def test_with_check_shots_the_control_law_finishes_a_pedicle_on_a_few_shots(tiny
     shots it moves on its own commands, so it still grades A and stops at the target depth, on a
     handful of shots; and on one shot, the rest open-loop, where that shot shows it the tip."""
     import xspine_model.evaluation.evaluate as evaluate
-    import xspine_model.evaluation.rollout as rollout
 
-    state = {}
-    observe = rollout.observe
-
-    def spy(scene, pose, views, noise=None):
-        state["pose"], state["P"] = pose.copy(), np.stack([scene.cameras[v].P for v in views])
-        return observe(scene, pose, views, noise)
-
-    real_rollout = rollout.rollout
-
-    def with_target(scene, views, policy, start, tgt, *a, **k):
-        state["tgt"] = tgt
-        return real_rollout(scene, views, policy, start, tgt, *a, **k)
-
+    state = _spy_on_rollouts(monkeypatch)
     policy = _landmark_policy(tiny_store, check_shots=True)
     policy.detect = _Oracle(policy, state)
     policy.name, policy.meta = "oracle", {}
-    monkeypatch.setattr(rollout, "observe", spy)
-    monkeypatch.setattr(evaluate, "rollout", with_target)
     rows = evaluate.evaluate(str(tiny_store), None, split="all", policy=policy, limit=4)
     assert all(r["grade"] == "A" and r["complete"] for r in rows), [(r["grade"], r["depth_error_mm"]) for r in rows]
     assert all(4 <= r["shots"] <= 10 and 3 * r["shots"] < r["steps"] for r in rows), [
