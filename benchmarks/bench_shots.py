@@ -2,17 +2,19 @@
 
 The rollout ends a policy where it stands at the first shot it asks for past the budget
 (``evaluation.rollout``). A policy that does not plan with its budget (every one but the landmark
-policy's check shots) then behaves alike under every budget until that shot: its rollout under a
+policy's and ACT's check shots) then behaves alike under every budget until that shot: its rollout under a
 budget of N shots is the unlimited rollout cut at the step where it asked for shot N + 1, graded
 at the pose it stood at then. So one unlimited rollout per case grades every budget
 (``evaluate``'s ``grade_at``; ``test_a_budget_is_the_unlimited_rollout_cut`` checks this against
 rollouts run under the budget). The check shots plan with what is left (``Observation.shots_left``:
-with none left, a phase ends on the estimate alone), so they are rolled out under each budget.
+with none left the landmark policy ends a phase on its estimate alone, ACT finishes its chunk), so
+they are rolled out under each budget.
 Each case is seeded as ``xspine-model eval`` seeds it, so every policy meets the same cases.
 
 Policies (each optional): the landmark run with a shot at every step and with its check shots
-(``--shot-mode checks``), the ACT run (a shot at every step: it has no check shots yet), and the
-reference policies at every step and on their phase schedule.
+(``--shot-mode checks``), the ACT run with a shot at every query (``--act-every``: a query every N
+steps, its chunk executed open-loop in between) and with its check shots (its chunk's predicted
+phase ends), and the reference policies at every step and on their phase schedule.
 
     XSPINE_THREADS=2 python benchmarks/bench_shots.py --store STORE --split val \\
         --landmarks runs/landmarks --act runs/act --out benchmarks/out/shots-val --figure docs/shots-val.png
@@ -135,7 +137,7 @@ def main() -> None:
     ap.add_argument("--store", required=True)
     ap.add_argument("--split", default="val")
     ap.add_argument("--landmarks", help="a landmark run: rolled out at every step and with its check shots")
-    ap.add_argument("--act", help="an ACT run (a shot at every step)")
+    ap.add_argument("--act", help="an ACT run: a shot at every query (--act-every) and with its check shots")
     ap.add_argument("--act-stop", help="MM,DEG,K: ACT's stop in place of the run's own (as eval's --stop)")
     ap.add_argument("--act-every", default="1", help="query (and shot) intervals of ACT, comma-separated: its "
                     "chunks executed open-loop in between (at most its chunk length)")  # fmt: skip
@@ -159,6 +161,7 @@ def main() -> None:
         if args.act_stop:
             mm, deg, k = args.act_stop.split(",")
             stop = (float(mm), float(deg), int(k))
+        todo.append(("act@checks", None, args.act, "checks", stop, 1))
         for q in (int(x) for x in args.act_every.split(",")):
             todo.append(("act" if q == 1 else f"act@every{q}", None, args.act, "every", stop, q))
     k = f"noisy-expert:{args.noisy:g}"

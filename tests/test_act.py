@@ -192,6 +192,48 @@ def test_act_stops_itself_on_its_own_executed_stops_only():
     assert not never.done
 
 
+def test_acts_check_shots_follow_its_own_chunks_phase_flags():
+    """``check_shots``: after a shot ACT executes its chunk's rest open-loop, asks for the next shot
+    where the chunk predicts a phase change and where it runs out, and with no shot left asks for
+    none (it finishes the chunk, then stands in its last phase); without the switch every query is
+    a shot."""
+    from xspine_model.policies import Observation
+
+    h = TINY.model.chunk
+    plan = np.zeros((h, 11))
+    plan[:, 2] = np.arange(h) + 1.0  # tell the steps apart
+    plan[:5, 7], plan[5:, 8] = 1.0, 1.0  # navigation for 5 steps, then orientation
+    m = ACT(dataclasses.replace(TINY.model, check_shots=True))
+    m._chunk = lambda obs: plan.copy()
+    m.reset()
+    images = np.zeros((4, 8, 8))
+
+    def obs(t, shot, left=None):
+        return Observation(t, images if shot else None, np.zeros((4, 3, 4)), m.views, 0, "L1", left)
+
+    assert m.wants_shot  # nothing to act on yet
+    np.testing.assert_array_equal(m.chunk(obs(0, True)), plan)
+    for t in range(1, 5):
+        assert not m.wants_shot
+        np.testing.assert_array_equal(m.chunk(obs(t, False))[: h - t], plan[t:])
+    assert m.wants_shot  # the chunk's navigation ends here
+    m.chunk(obs(5, True))
+    for t in range(1, h):
+        assert m.wants_shot == (t == 5)
+        m.chunk(obs(t, False))
+    assert m.wants_shot  # the chunk ran out
+    m.chunk(obs(0, True, left=0))
+    for _ in range(h + 3):
+        assert not m.wants_shot  # none left: the rest, then standing
+        last = m.chunk(obs(0, False, left=0))
+    assert not last[:, :7].any() and (last[:, 8] == 1.0).all()
+    every = ACT(TINY.model)
+    every._chunk = lambda obs: plan.copy()
+    every.reset()
+    every.chunk(obs(0, True))
+    assert every.wants_shot
+
+
 def test_training_overfits_one_episode(tiny_store, tmp_path):
     """The tiny config on one episode (constant lr 1e-3, 320 steps of 8): the L1 of
     normalised actions falls from ~0.85 to below 0.3 (measured 0.18-0.20 on the v3 phantoms'

@@ -419,6 +419,99 @@ def test_the_controller_finds_a_tip_no_view_sees_or_one_sees_along_a_ray():
         assert np.sign(c.tip[0]) == np.sign(x) and 40.0 < abs(c.tip[0]) < 60.0, (side, c.tip)  # at the AP field's edge
 
 
+def test_a_crop_detection_its_full_view_rules_out_is_not_the_tip():
+    """Hand-built: the LAT view sees the tip outside its crop's window, and the crop (same source)
+    reports a tip at its centre, something else. The tip is put on the full view's ray, as where
+    the crop sees nothing; two detections of one source that agree are both kept."""
+    from xspine_model.policies.landmarks import TIP, Controller, Sighting
+
+    ap, lat, P2, cfg, stats, Obs2, entry, target, anatomy2 = _hand_built()
+    crop = crop_camera(lat, np.stack([entry, target]), 128, 8.0, CarmParams().sid_mm)
+    P = np.stack([ap.P, lat.P, crop.P])
+
+    class Obs(Obs2):
+        projections, views = P, ("ap", "lat", "lat-crop")
+
+    def seen(tip_uv, views):
+        out = [Sighting(s.tri, s.views, np.vstack([s.uv, project(P[2:], s.tri.point) if s.tri else [[np.nan] * 2]]))
+               for s in anatomy2()]  # fmt: skip
+        out[TIP] = Sighting(None, views, tip_uv)
+        return out
+
+    tip = np.array([-70.0, -20.0, 45.0])  # beside the patient, in the LAT view, outside its crop and the AP view
+    uv = project(P, tip)
+    assert not Controller(cfg, stats, Obs)._inside(tip[None], [0, 2])[0]
+    assert Controller(cfg, stats, Obs)._inside(tip[None], [1])[0]
+    false = uv.copy()
+    false[2] = [64.0, 64.0]  # the crop's false tip
+    lone, both = Controller(cfg, stats, Obs), Controller(cfg, stats, Obs)
+    lone.step(seen(uv, [1]))
+    both.step(seen(false, [1, 2]))
+    ray = (tip - lat.source) / np.linalg.norm(tip - lat.source)
+    assert np.linalg.norm(np.cross(both.tip - lat.source, ray)) < 1e-6  # on the LAT view's ray
+    assert np.allclose(both.tip, lone.tip)
+    # a tip inside the crop, seen by both at the same ray: both kept
+    inside = entry + np.array([-40.0, 0.0, 0.0])
+    s = Sighting(None, [1, 2], project(P, inside))
+    assert Controller(cfg, stats, Obs)._plausible(s).views == [1, 2]
+
+
+def test_check_shots_move_an_unfixed_tip_a_bounded_distance_between_shots():
+    """Hand-built, with check shots: a probe for an unseen tip, and a tip one direction sees along a
+    ray only, each take their next shot after ``check_unfixed_mm`` of commanded motion, not at every
+    step (which spent a budget in a few probe steps) and not after the motion bound's 50 mm; a
+    triangulated tip moves on to its phase's end, which a shot checks after a long move and the
+    prediction settles after a short one (``Controller._fresh``)."""
+    from dataclasses import replace
+
+    from xspine_model.policies.landmarks import TIP, Controller, Sighting
+
+    ap, lat, P, cfg, stats, Obs, entry, target, anatomy = _hand_built()
+    cfg = replace(cfg, check_shots=True)
+    c = Controller(cfg, stats, Obs)
+    assert c.wants_shot  # nothing seen yet
+    c.step(anatomy())  # the shot sees the anatomy, not the tip: probe
+    blind = 0
+    while not c.wants_shot:
+        a = c.step(None)
+        assert a[2] == pytest.approx(0.5 * stats.step_mm) and a[7] == 1.0
+        blind += 1
+    assert blind == int(np.ceil(cfg.check_unfixed_mm / (0.5 * stats.step_mm)))
+    # the tip seen by the AP view alone: driven at most check_unfixed_mm before the next shot
+    tip = entry - np.array([0.0, 60.0, 0.0])
+    c = Controller(cfg, stats, Obs)
+    out = anatomy()
+    out[TIP] = Sighting(None, [0], project(P, tip))
+    c.step(out)
+    moved = 0.0
+    while not c.wants_shot:
+        a = c.step(None)
+        moved += float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]])))
+    assert cfg.check_unfixed_mm <= moved <= cfg.check_unfixed_mm + stats.step_mm
+    # triangulated 30 mm from the entry: open-loop to the entry's neighbourhood
+    c = Controller(cfg, stats, Obs)
+    out = anatomy()
+    tip = entry - np.array([0.0, 30.0, 0.0])
+    out[TIP] = Sighting(triangulate(P, project(P, tip)), [0, 1], project(P, tip))
+    c.step(out)
+    steps = 0
+    while not c.wants_shot and steps < 100:
+        c.step(None)
+        steps += 1
+    assert np.linalg.norm(c._predicted()[0] - entry) < 2 * cfg.tol_mm and steps > 10
+    assert c.phase == "navigation"  # 30 mm blind: its end is checked by a shot
+    # a shot that shows the tip 1 mm short of the entry: the step there ends navigation on the
+    # prediction (0.02 mm of motion error), with no second shot
+    c = Controller(cfg, stats, Obs)
+    out = anatomy()
+    tip = entry - np.array([0.0, 1.0, 0.0])
+    out[TIP] = Sighting(triangulate(P, project(P, tip)), [0, 1], project(P, tip))
+    c.step(out)
+    assert c.phase == "navigation" and not c.wants_shot
+    c.step(None)
+    assert c.phase == "orientation"
+
+
 def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe():
     """The motion check, hand-built: a tip triangulated at the same point every step while the policy
     drives it (a false positive on a fixed structure) is dropped after a few steps, the policy probes

@@ -92,7 +92,14 @@ class Config:
         ``stop_mm`` and turn it at most ``stop_deg``, ACT says it is done (``ACT.done``) and the
         rollout ends. It reads only its own commands, never the plan or the pose; ``stop_steps =
         0`` never stops (the rollout then runs to its step budget). Rollout settings, chosen on
-        val (docs/results.md, "ACT's stop chosen"): 0.4 mm, 0.1 deg, 3 steps."""
+        val (docs/results.md, "ACT's stop chosen"): 0.4 mm, 0.1 deg, 3 steps.
+    check_shots : ask for a bi-plane shot only where ACT's own chunk says it needs one
+        (``ACT.wants_shot``): at its start, where the chunk it executes open-loop predicts a phase
+        change (the phase flags are learned from the expert's labels, so the network says where
+        navigation and orientation end), and when that chunk has run out. In between it executes
+        the chunk's rest. A rollout setting (false: a shot at every query; ``xspine-model eval
+        --shot-mode checks`` turns it on for a trained run, a DAgger config's ``[model]`` for its
+        corrections)."""
 
     kind: str = "act"
     preset: str = "recipe"
@@ -114,8 +121,11 @@ class Config:
     stop_mm: float = 0.4
     stop_deg: float = 0.1
     stop_steps: int = 3
+    check_shots: bool = False
     #: settings of the rollout, not of the network: a warm start (a DAgger start too) may change them
-    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = ("ensemble_m", "probe_mm", "stop_mm", "stop_deg", "stop_steps")
+    ROLLOUT_ONLY: ClassVar[tuple[str, ...]] = (
+        "ensemble_m", "probe_mm", "stop_mm", "stop_deg", "stop_steps", "check_shots",
+    )  # fmt: skip
 
     @property
     def recipe(self) -> bool:
@@ -207,6 +217,8 @@ class Config:
         k = self.stop_steps
         if isinstance(k, bool) or not isinstance(k, int) or k < 0:
             raise ConfigError(f"Expected model stop_steps as a whole number >= 0 (0: never stop). Got {k!r} instead.")
+        if not isinstance(self.check_shots, bool):
+            raise ConfigError(f"Expected model check_shots as true or false. Got {self.check_shots!r} instead.")
         if self.probe_mm > 0 and not self.recipe:
             raise ConfigError(
                 'Expected model probe_mm = 0 with preset = "study" (the probe reads the recipe\'s '

@@ -279,6 +279,8 @@ class ACT(nn.Module):
         self.since = [np.zeros(3), True]  # the commanded tip move since the last query, all navigation
         self.tip_seen, self.in_view, self.probed = False, 0, 0.0  # the probe's
         self.still = 0  # executed insertion actions in a row without motion (the stop's)
+        self.plan: np.ndarray | None = None  # ``check_shots``: the chunk of the last shot, and its steps executed
+        self.into, self.shots_left = 0, None
 
     def executed(self, action: np.ndarray) -> None:
         """The rollout's word on the action it executed (after the ensembler; the expert's in a
@@ -287,6 +289,31 @@ class ACT(nn.Module):
         self.since[0] = self.since[0] + tip_move(action)
         self.since[1] = self.since[1] and navigating(action)
         self.still = self.still + 1 if standing(action, self.cfg.stop_mm, self.cfg.stop_deg) else 0
+
+    @property
+    def wants_shot(self) -> bool:
+        """Whether the next query needs a bi-plane shot: always, unless ``check_shots``; then at the
+        start, where the chunk of the last shot predicts a phase change at the next step (its phase
+        flags, learned from the expert's), and when that chunk has run out; never with no shot left
+        (it finishes the chunk, then stands)."""
+        if not self.cfg.check_shots or self.plan is None:
+            return True
+        if self.shots_left == 0:
+            return False
+        if self.into >= len(self.plan):
+            return True
+        phases = np.argmax(self.plan[:, 7:10], axis=1)
+        return bool(phases[self.into] != phases[self.into - 1])
+
+    def _blind(self) -> np.ndarray:
+        """(H, 11) for a query without a shot (``check_shots``): the rest of the last shot's chunk,
+        padded with standing actions of its last phase (which ACT's stop reads as an end)."""
+        rest = self.plan[self.into :]
+        out = np.zeros((self.horizon, self.cfg.action_dim))
+        out[:, 7:] = self.plan[-1, 7:]
+        out[: len(rest)] = rest
+        self.into += 1
+        return out
 
     @property
     def done(self) -> bool:
@@ -330,7 +357,18 @@ class ACT(nn.Module):
 
     @torch.no_grad()
     def chunk(self, obs) -> np.ndarray:
-        """(chunk, 11) actions in physical units for one observation (z = 0)."""
+        """(chunk, 11) actions in physical units for one observation (z = 0); without images (no
+        shot, ``check_shots``) the rest of the last shot's chunk."""
+        self.shots_left = obs.shots_left
+        if obs.images is None:
+            if self.plan is None:
+                raise ValueError("ACT was queried without images before its first shot.")
+            return self._blind()
+        out = self._chunk(obs)
+        self.plan, self.into = out, 1
+        return out
+
+    def _chunk(self, obs) -> np.ndarray:
         self.eval()
         device = next(self.parameters()).device
         x = torch.from_numpy(self.stats.normalise_images(obs.images))[None]

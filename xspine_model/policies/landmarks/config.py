@@ -91,6 +91,11 @@ class Config:
         distance commanded, exceeds ``check_mm``. A rollout setting (false: a shot at every step).
     check_mm, motion_error : that bound (mm) and the robot's relative error per mm of commanded
         tip motion (the simulator's motion is exact: the bound is what a real robot would need).
+    check_unfixed_mm : with check shots, how far (mm of commanded tip motion) the policy moves between
+        shots while the last one did not fix the tip in 3-D: while it probes for an unseen tip, and
+        while it drives a tip that one direction's views place on a ray only (at the other fields'
+        edge), whose error the motion bound does not cover. A probe with a shot every step spent a
+        budget of 5 in 5 steps of 0.9 mm on the val split.
     The treated level, which a procedure knows as it knows the side, is an input (the recipe, chosen
     on val; its switches ``level_prior`` and ``level_film`` were removed on 2026-12-24, see
     docs/policies.md, "Removed variants"). It picks the prior: the train frames of that level
@@ -126,6 +131,7 @@ class Config:
     check_shots: bool = False
     check_mm: float = 1.0
     motion_error: float = 0.02
+    check_unfixed_mm: float = 10.0
     action_dim: int = ACTION_DIM
 
     @classmethod
@@ -158,7 +164,7 @@ class Config:
         if self.stride not in (2, 4):
             raise ConfigError(f"Expected model stride 2 or 4. Got {self.stride!r} instead.")
         for name in ("shaft_mm", "sigma", "tol_mm", "tol_deg", "conf_mm", "min_baseline_deg", "reject_px", "probe_mm",
-                     "check_mm"):  # fmt: skip
+                     "check_mm", "check_unfixed_mm"):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"Expected a positive number for model {name}. Got {v!r} instead.")

@@ -27,6 +27,7 @@ class Sighting:
 
 GHOST_STEPS = 8  # the motion check's window, steps
 GHOST_MM = 3.0  # and the commanded tip motion it needs, mm (a doubtful estimate steps 0.3-1 mm)
+FRESH = 0.25  # a phase ends on a prediction within this fraction of its tolerance (``Controller._fresh``)
 
 
 class Controller:
@@ -50,9 +51,12 @@ class Controller:
         self.ghost: np.ndarray | None = None  # (V, 2) pixels of a tip detection that ignored the commands
         self.blind_steps = 0  # steps since the last shot (``Config.check_shots``)
         self.blind_mm = 0.0  # tip motion commanded since the last shot, mm
+        self.blind_rad = 0.0  # and turn, rad
+        self.direction_fixed = False  # the last shot measured the shaft's direction
         self.insertion_checked = False
         self.shots_left: int | None = None  # what the budget still allows (None: no budget)
         self.tip_triangulated = False  # a shot has fixed the tip in 3-D (not only on a ray)
+        self.tip_fixed = False  # the last shot fixed it in 3-D
 
     # estimates
     def _point(self, k: int) -> np.ndarray | None:
@@ -111,6 +115,7 @@ class Controller:
             if self.static[k][1] > 0:  # the average's spread: 1 / sqrt(sum of weights), mm
                 worst = max(worst, 1.0 / np.sqrt(self.static[k][1]))
         entry, target = self._point(ENTRY), self._point(TARGET)
+        seen = [s if k in (ENTRY, TARGET) or s.tri is not None else self._plausible(s) for k, s in enumerate(seen)]
         tip_tri, shaft_tri = seen[TIP].tri, seen[SHAFT].tri
         # orientation: measured from tip and shaft, else carried from the last command, else the planned axis as prior
         d_meas = None
@@ -157,6 +162,28 @@ class Controller:
         elif tip_pred is not None:
             self.tip = tip_pred
         return (max(worst, self.cfg.conf_mm) if self.tip is not None else np.inf), False
+
+    def _plausible(self, sighting: Sighting) -> Sighting:
+        """A sighting along one direction less the detections that another view of the same source
+        rules out. A crop shares its full view's source, so the full view's ray through the tip
+        falls at one pixel of the crop: where that pixel is outside the crop, the crop's detection
+        is some other structure (on the val split a LAT crop's false tip, 45 px from where the
+        LAT view saw it at its edge, sent the policy the wrong way along its ray)."""
+        views = list(sighting.views)
+        if len(views) < 2:
+            return sighting
+        centres = camera_centres(self.P[views])
+        out = []
+        for j, vj in enumerate(views):
+            ruled_out = False
+            for i, vi in enumerate(views):
+                if i != j and np.linalg.norm(centres[i] - centres[j]) < 1.0:
+                    ray = np.linalg.solve(self.P[vi][:, :3], np.append(sighting.uv[vi], 1.0))
+                    point = centres[i] + 100.0 * ray / np.linalg.norm(ray)
+                    ruled_out = ruled_out or not self._inside(point[None], [vj])[0]
+            if not ruled_out:
+                out.append(vj)
+        return sighting if len(out) in (0, len(views)) else Sighting(sighting.tri, out, sighting.uv)
 
     def _ray(self, sighting: Sighting) -> tuple[np.ndarray, np.ndarray]:
         """(source, unit direction) of the ray through a landmark seen in one direction only,
@@ -221,22 +248,43 @@ class Controller:
         entry, target = self._point(ENTRY), self._point(TARGET)
         if self.phase == "done":
             return False
-        if self.tip is None or self.rot is None or entry is None or target is None:
-            return True
         c, budget = self.cfg, self.stats.phase_steps
+        if self.rot is None or entry is None or target is None:
+            return True
+        if self.tip is None or not self.tip_fixed:  # probing, or driving a tip placed on one ray
+            return self.blind_mm >= c.check_unfixed_mm
         if self.blind_mm * c.motion_error > c.check_mm:
             return True
         tip, rot = self._predicted()
         axis = (target - entry) / np.linalg.norm(target - entry)
         err = float(np.linalg.norm(entry - tip))
+        a = self.last
+        mm, rad = float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]]))), float(np.linalg.norm(a[3:6]))
         if self.phase == "navigation":
-            return err <= c.tol_mm * (1.0 + (self.in_phase + 1) / max(budget[0], 1))
+            return err <= c.tol_mm * (1.0 + (self.in_phase + 1) / max(budget[0], 1)) and not self._fresh(False, mm, rad)
         if self.phase == "orientation":
             slack = 1.0 + (self.in_phase + 1) / max(budget[1], 1)
             angle = float(np.arccos(np.clip(rot[:, 2] @ axis, -1.0, 1.0)))
-            return angle <= np.deg2rad(c.tol_deg) * slack and err <= 2 * c.tol_mm * slack
+            ends = angle <= np.deg2rad(c.tol_deg) * slack and err <= 2 * c.tol_mm * slack
+            return ends and not self._fresh(True, mm, rad)
         left = float(np.linalg.norm(target - entry) - (tip - entry) @ axis)
         return not self.insertion_checked and left <= 0.25
+
+    def _fresh(self, direction: bool, mm: float = 0.0, rad: float = 0.0) -> bool:
+        """With check shots, whether the estimate the last shot measured (its tip, and with
+        ``direction`` its shaft's direction) still holds after the motion commanded since (and
+        ``mm``, ``rad`` more): its predicted error, ``motion_error`` times that motion, within
+        ``FRESH`` of the phase's tolerance. A phase may then end on the prediction: a check shot
+        that showed the tip a step short of its goal needs no second one after that step (on the
+        val split every pedicle took two shots in a row at each phase's end)."""
+        c = self.cfg
+        return (
+            c.check_shots
+            and self.tip_fixed
+            and (self.direction_fixed or not direction)
+            and (self.blind_mm + mm) * c.motion_error <= FRESH * c.tol_mm
+            and (self.blind_rad + rad) * c.motion_error <= FRESH * np.deg2rad(c.tol_deg)
+        )
 
     # control
     def step(self, seen: list | None) -> np.ndarray:
@@ -246,6 +294,7 @@ class Controller:
             seen = [Sighting(None, [], np.full((len(self.P), 2), np.nan)) for _ in range(K)]
             a = self.last
             self.blind_mm += float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]])))
+            self.blind_rad += float(np.linalg.norm(a[3:6]))
             worst, measured = self._update(seen)
             # the motion is known and the estimates hold still between shots, so a blind step has no
             # noisy estimate to jump on: a full step (the next shot checks where it led)
@@ -253,7 +302,8 @@ class Controller:
             self.blind_steps += 1
         else:
             worst, measured = self._update(seen)
-            self.blind_steps, self.blind_mm = 0, 0.0
+            self.blind_steps, self.blind_mm, self.blind_rad, self.tip_fixed = 0, 0.0, 0.0, measured
+            self.direction_fixed = self.direction_measured
             self.insertion_checked = self.insertion_checked or self.phase == "insertion"
         return self._act(worst, measured)
 
@@ -290,11 +340,12 @@ class Controller:
         budget = self.stats.phase_steps
         self.in_phase += 1
         # with check shots and none left, a phase ends on the estimate alone (no shot can check it)
-        if self.phase == "navigation" and (measured or spent):  # leave it only on a triangulated tip
+        # leave it only on a triangulated tip (or with check shots one a shot fixed a short move ago)
+        if self.phase == "navigation" and (measured or spent or self._fresh(False)):
             slack = 1.0 + self.in_phase / max(budget[0], 1)  # the tolerance widens once the phase runs long
             if np.linalg.norm(err) <= c.tol_mm * slack:
                 self.phase, self.in_phase = "orientation", 1
-        if self.phase == "orientation" and (self.direction_measured or spent):  # only on a measured shaft
+        if self.phase == "orientation" and (self.direction_measured or spent or self._fresh(True)):  # a measured shaft
             slack = 1.0 + self.in_phase / max(budget[1], 1)
             if angle <= np.deg2rad(c.tol_deg) * slack and np.linalg.norm(err) <= 2 * c.tol_mm * slack:
                 self.phase, self.in_phase = "insertion", 1
