@@ -552,6 +552,35 @@ def test_a_tip_detection_that_ignores_the_commands_is_dropped_for_the_probe():
     assert c.ghost is None and c.phase in ("insertion", "done")
 
 
+def test_with_check_shots_a_tip_seen_still_shot_after_shot_is_dropped():
+    """The motion check across shots: with check shots the tip is triangulated at the shots alone, so
+    a false tip at one point at two shots with a blind drive between them is dropped for the probe;
+    a tip that moved as commanded between the shots is kept."""
+    from dataclasses import replace
+
+    from xspine_model.policies.landmarks import TIP, Controller, Sighting
+
+    _, _, P, cfg, stats, Obs, entry, target, anatomy = _hand_built()
+    cfg = replace(cfg, check_shots=True)
+
+    def seen(tip):
+        out = anatomy()
+        out[TIP] = Sighting(triangulate(P, project(P, tip)), [0, 1], project(P, tip))
+        return out
+
+    for ghost in (True, False):
+        c, tip = Controller(cfg, stats, Obs), entry + np.array([20.0, -25.0, 5.0])
+        a = c.step(seen(tip))
+        steps = 0
+        while not c.wants_shot:
+            tip = tip + c.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]]))  # the motion is the command
+            a = c.step(None)
+            steps += 1
+        assert steps > 8
+        c.step(seen(entry + np.array([20.0, -25.0, 5.0]) if ghost else tip))
+        assert (c.ghost is not None and c.tip is None) == ghost
+
+
 def test_the_policy_never_sees_the_plan_or_the_pose(tiny_store):
     """Scrambling the plan and the pose fields handed to the rollout changes nothing it does."""
     from xspine_data.episode_scene import Target

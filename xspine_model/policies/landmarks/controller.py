@@ -27,6 +27,7 @@ class Sighting:
 
 GHOST_STEPS = 8  # the motion check's window, steps
 GHOST_MM = 3.0  # and the commanded tip motion it needs, mm (a doubtful estimate steps 0.3-1 mm)
+TRAIL_STEPS = 120  # with check shots, how far back the check may look for the last triangulated shot
 FRESH = 0.25  # a phase ends on a prediction within this fraction of its tolerance (``Controller._fresh``)
 
 
@@ -80,16 +81,22 @@ class Controller:
         ``GHOST_MM``). A detection that stays put while the cannula is driven is not the cannula (a
         false positive on some fixed structure, which the views can agree on), as a robot knows what
         it commanded. Not in insertion: a tip going into bone may be seen a step or two late at the
-        cortex (one val rollout was dropped there when the check ran in every phase)."""
+        cortex (one val rollout was dropped there when the check ran in every phase). With check
+        shots the tip is triangulated at shots only, so the window reaches back to the last shot
+        that triangulated it at least ``GHOST_STEPS`` steps before (on the val split two rollouts
+        drove a false tip, seen at the same point shot after shot, out of the patient)."""
         move = self.rot @ (a[0:3] + np.array([0.0, 0.0, a[6]])) if self.rot is not None else np.zeros(3)
         self.trail.append((None if tip_tri is None else tip_tri.point, move))
-        del self.trail[: -GHOST_STEPS - 1]
+        del self.trail[: -(TRAIL_STEPS if self.cfg.check_shots else GHOST_STEPS + 1)]
         if self.phase != "navigation" or tip_tri is None or len(self.trail) <= GHOST_STEPS:
             return True
-        then = self.trail[-1 - GHOST_STEPS][0]
-        if then is None:
+        back = [len(self.trail) - 1 - GHOST_STEPS]
+        if self.cfg.check_shots:
+            back = [i for i in range(back[0] + 1) if self.trail[i][0] is not None][-1:]
+        if not back or self.trail[back[0]][0] is None:
             return True
-        commanded = float(np.linalg.norm(sum(m for _, m in self.trail[-GHOST_STEPS:])))
+        then = self.trail[back[0]][0]
+        commanded = float(np.linalg.norm(sum(m for _, m in self.trail[back[0] + 1 :])))
         return commanded <= GHOST_MM or float(np.linalg.norm(tip_tri.point - then)) >= 0.25 * commanded
 
     def _update(self, seen: list) -> tuple[float, bool]:
