@@ -234,6 +234,27 @@ def test_acts_check_shots_follow_its_own_chunks_phase_flags():
     assert every.wants_shot
 
 
+def test_act_with_check_shots_rolls_out_on_fewer_shots_than_steps(tiny_store):
+    """End to end on the tiny store, ACT's network replaced by a chunk of small navigation moves: with
+    check shots a rollout takes one shot a chunk (its steps run open-loop), the images are the
+    views of those shots, and under a budget ACT never asks past it (it finishes its chunk, then
+    stands)."""
+    from xspine_model.evaluation.evaluate import evaluate
+
+    h = TINY.model.chunk
+    plan = np.zeros((h, 11))
+    plan[:, 2], plan[:, 7] = 0.1, 1.0  # 0.1 mm along the shaft a step, navigating
+    m = ACT(dataclasses.replace(TINY.model, check_shots=True), STATS).eval()
+    m.name, m.meta = "act@checks", {}
+    m._chunk = lambda obs: plan.copy()
+    rows = evaluate(str(tiny_store), None, split="all", policy=m, limit=2, max_steps=3 * h)
+    assert all(r["steps"] == 3 * h and r["shots"] == 3 for r in rows), [(r["steps"], r["shots"]) for r in rows]
+    assert all(r["images"] == len(m.views) * r["shots"] and r["dap_gycm2"] > 0 for r in rows)
+    capped = evaluate(str(tiny_store), None, split="all", policy=m, limit=2, max_steps=3 * h, shots=1)
+    assert all(r["shots"] == 1 and not r["out_of_shots"] and r["steps"] == 3 * h for r in capped)
+    assert all(3 * c["dap_gycm2"] == pytest.approx(r["dap_gycm2"]) for c, r in zip(capped, rows, strict=True))
+
+
 def test_training_overfits_one_episode(tiny_store, tmp_path):
     """The tiny config on one episode (constant lr 1e-3, 320 steps of 8): the L1 of
     normalised actions falls from ~0.85 to below 0.3 (measured 0.18-0.20 on the v3 phantoms'

@@ -307,7 +307,8 @@ def eval_(
         "every",
         "--shot-mode",
         help="every: a shot at every query | checks: only where the policy asks for one (landmarks: its start, "
-        "phase ends and error bound; expert, noisy-expert: each phase's start).",
+        "phase ends and error bound; ACT: its start, its chunk's phase ends and the chunk's end; expert, "
+        "noisy-expert: each phase's start).",
     ),
     limit: int = typer.Option(None, "--limit", help="At most this many trajectories."),
     max_steps: int = typer.Option(

@@ -54,7 +54,7 @@ def make_policy(spec: str | None, run: str | None, shot_mode: str = "every"):
     """A reference policy (expert, noisy-expert:K) or the trained policy of ``run``
     (a run folder: its best checkpoint, or a checkpoint file); a kind named in
     ``spec`` must be the checkpoint's. ``shot_mode`` ``checks``: the policy asks for a shot only
-    where it needs one (the landmark policy's ``check_shots``; the reference policies' ``phases``
+    where it needs one (the landmark policy's and ACT's ``check_shots``; the reference policies' ``phases``
     schedule); ``every``: a shot at every query."""
     if shot_mode not in SHOT_MODES:
         raise ConfigError(f"Expected a shot mode in {SHOT_MODES}. Got {shot_mode!r} instead.", option="shot-mode")
