@@ -90,13 +90,13 @@ class Controller:
         del self.trail[: -(TRAIL_STEPS if self.cfg.check_shots else GHOST_STEPS + 1)]
         if self.phase != "navigation" or tip_tri is None or len(self.trail) <= GHOST_STEPS:
             return True
-        back = [len(self.trail) - 1 - GHOST_STEPS]
-        if self.cfg.check_shots:
-            back = [i for i in range(back[0] + 1) if self.trail[i][0] is not None][-1:]
-        if not back or self.trail[back[0]][0] is None:
+        back = len(self.trail) - 1 - GHOST_STEPS
+        if self.cfg.check_shots:  # the last step at least GHOST_STEPS back that triangulated the tip
+            back = next((i for i in range(back, -1, -1) if self.trail[i][0] is not None), back)
+        then = self.trail[back][0]
+        if then is None:
             return True
-        then = self.trail[back[0]][0]
-        commanded = float(np.linalg.norm(sum(m for _, m in self.trail[back[0] + 1 :])))
+        commanded = float(np.linalg.norm(sum(m for _, m in self.trail[back + 1 :])))
         return commanded <= GHOST_MM or float(np.linalg.norm(tip_tri.point - then)) >= 0.25 * commanded
 
     def _update(self, seen: list) -> tuple[float, bool]:
@@ -179,25 +179,29 @@ class Controller:
         views = list(sighting.views)
         if len(views) < 2:
             return sighting
-        centres = camera_centres(self.P[views])
-        out = []
-        for j, vj in enumerate(views):
-            ruled_out = False
-            for i, vi in enumerate(views):
-                if i != j and np.linalg.norm(centres[i] - centres[j]) < 1.0:
-                    ray = np.linalg.solve(self.P[vi][:, :3], np.append(sighting.uv[vi], 1.0))
-                    point = centres[i] + 100.0 * ray / np.linalg.norm(ray)
-                    ruled_out = ruled_out or not self._inside(point[None], [vj])[0]
-            if not ruled_out:
-                out.append(vj)
+        rays = [self._view_ray(v, sighting.uv[v]) for v in views]
+        out = [
+            vj
+            for j, vj in enumerate(views)
+            if not any(
+                i != j
+                and np.linalg.norm(source - rays[j][0]) < 1.0
+                and not self._inside((source + 100.0 * ray)[None], [vj])[0]
+                for i, (source, ray) in enumerate(rays)
+            )
+        ]
         return sighting if len(out) in (0, len(views)) else Sighting(sighting.tri, out, sighting.uv)
+
+    def _view_ray(self, v: int, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(source, unit direction) of view ``v``'s ray through pixel ``uv``."""
+        ray = np.linalg.solve(self.P[v][:, :3], np.append(uv, 1.0))
+        return camera_centres(self.P[v : v + 1])[0], ray / np.linalg.norm(ray)
 
     def _ray(self, sighting: Sighting) -> tuple[np.ndarray, np.ndarray]:
         """(source, unit direction) of the ray through a landmark seen in one direction only,
         from the finest view that sees it (a crop comes after its full view)."""
         v = sighting.views[-1]
-        ray = np.linalg.solve(self.P[v][:, :3], np.append(sighting.uv[v], 1.0))
-        return camera_centres(self.P[v : v + 1])[0], ray / np.linalg.norm(ray)
+        return self._view_ray(v, sighting.uv[v])
 
     def _on_ray(self, sighting: Sighting, centre: np.ndarray, radius: float) -> np.ndarray | None:
         """The point of the landmark's ray at ``radius`` from ``centre``, on the source's side
@@ -265,8 +269,7 @@ class Controller:
         tip, rot = self._predicted()
         axis = (target - entry) / np.linalg.norm(target - entry)
         err = float(np.linalg.norm(entry - tip))
-        a = self.last
-        mm, rad = float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]]))), float(np.linalg.norm(a[3:6]))
+        mm, rad = _motion(self.last)
         if self.phase == "navigation":
             return err <= c.tol_mm * (1.0 + (self.in_phase + 1) / max(budget[0], 1)) and not self._fresh(False, mm, rad)
         if self.phase == "orientation":
@@ -299,9 +302,8 @@ class Controller:
         the policy's own last command alone."""
         if seen is None:
             seen = [Sighting(None, [], np.full((len(self.P), 2), np.nan)) for _ in range(K)]
-            a = self.last
-            self.blind_mm += float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]])))
-            self.blind_rad += float(np.linalg.norm(a[3:6]))
+            mm, rad = _motion(self.last)
+            self.blind_mm, self.blind_rad = self.blind_mm + mm, self.blind_rad + rad
             worst, measured = self._update(seen)
             # the motion is known and the estimates hold still between shots, so a blind step has no
             # noisy estimate to jump on: a full step (the next shot checks where it led)
@@ -379,6 +381,11 @@ class Controller:
         a[3:6] = self.rot.T @ turn
         self.last = a
         return a
+
+
+def _motion(a: np.ndarray) -> tuple[float, float]:
+    """(tip motion mm, turn rad) that action ``a`` commands."""
+    return float(np.linalg.norm(a[0:3] + np.array([0.0, 0.0, a[6]]))), float(np.linalg.norm(a[3:6]))
 
 
 def _blend(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
