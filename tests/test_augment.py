@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 
 from xspine_data.errors import ConfigError
-from xspine_model.datasets.augment import AugmentConfig, augment_view, augment_views, move_labels, shift
+from xspine_model.datasets.augment import (
+    FWHM_PER_SD,
+    AugmentConfig,
+    augment_view,
+    augment_views,
+    move_labels,
+    scanner_axes,
+    scanner_blur,
+    shift,
+)
 
 
 def _rng(k=0):
@@ -210,6 +219,84 @@ def test_loaders_augment_deterministically_and_keep_the_windows(tiny_store):
             gains.append(g)
     assert np.std(gains) > 0.05  # a gain drawn per view, not one fixed factor
     assert any(np.abs(moved).max() > 0 for moved in [(a[i]["uv"] - plain[i]["uv"]).numpy() for i in range(8)])
+
+
+def _moments(y):
+    """The (2, 2) covariance in pixels (u column, v row) of an image taken as a distribution."""
+    h, w = y.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    p = y / y.sum()
+    mu, mv = (p * u).sum(), (p * v).sum()
+    du, dv = u - mu, v - mv
+    return np.array([[(p * du * du).sum(), (p * du * dv).sum()], [(p * du * dv).sum(), (p * dv * dv).sum()]])
+
+
+def _delta(n=61, value=10.0):
+    x = np.zeros((n, n))
+    x[n // 2, n // 2] = value
+    return x
+
+
+def test_scanner_blur_is_a_gaussian_of_the_slice_and_kernel_along_their_axes():
+    # 2 px per mm along the body's axis (rows), 1.5 along the in-plane axis (columns); sd 1 and 0.5 mm
+    axes = np.array([[0.0, 2.0], [1.5, 0.0]])
+    y = scanner_blur(_delta(), axes, np.array([1.0, 0.5]))
+    assert y.sum() == pytest.approx(10.0, rel=1e-6)  # a blur moves line integral, it adds none
+    np.testing.assert_allclose(_moments(y), [[0.25 * 2.25 + 1 / 12, 0.0], [0.0, 4.0 + 1 / 12]], atol=0.01)
+    # a body axis tilted 30 deg in the view: the covariance turns with it
+    a = 2.0 * np.array([np.sin(np.radians(30)), np.cos(np.radians(30))])
+    y = scanner_blur(_delta(), np.array([a, [0.0, 0.0]]), np.array([1.5, 0.0]))
+    np.testing.assert_allclose(_moments(y), 2.25 * np.outer(a, a) + np.eye(2) / 12, atol=0.02)
+    # no blur: the pixel's own 1/12 px^2 leaves a point nearly a point
+    assert scanner_blur(_delta(), axes, np.zeros(2))[30, 30] > 9.9
+
+
+def test_scanner_axes_of_a_hand_built_pinhole():
+    # a camera 500 mm in front of the origin looking along +y, columns along +x, rows along -z, f = 1000 px
+    R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    centre = np.array([0.0, -500.0, 0.0])
+    K = np.array([[1000.0, 0.0, 64.0], [0.0, 1000.0, 64.0], [0.0, 0.0, 1.0]])
+    P = K @ np.hstack([R, (-R @ centre)[:, None]])
+    axes = scanner_axes(P[None], np.zeros(3))
+    # 1 mm superior: 2 px up the rows; across the ray in the axial plane (z x y = -x): 2 px to the left
+    np.testing.assert_allclose(axes[0], [[0.0, -2.0], [-2.0, 0.0]], atol=1e-9)
+    far = scanner_axes(P[None], np.array([0.0, 500.0, 0.0]))  # twice the distance: half the pixels
+    np.testing.assert_allclose(np.abs(far[0]).max(axis=1), [1.0, 1.0], atol=1e-9)
+
+
+def test_one_scanner_per_sample_blurs_every_view_at_its_own_scale():
+    cfg = AugmentConfig(slice_mm=(1.0, 3.0))
+    views = np.stack([_delta(), _delta()])
+    axes = np.array([[[0.0, 2.0], [2.0, 0.0]], [[0.0, 4.0], [4.0, 0.0]]])  # the second view magnified twice
+    out, _ = augment_views(views, cfg, _rng(3), axes)
+    var = [_moments(v.astype(np.float64))[1, 1] - 1 / 12 for v in out]
+    assert var[1] == pytest.approx(4 * var[0], rel=0.02)  # one slice thickness, seen at two scales
+    fwhm = np.sqrt(var[0]) / 2.0 * FWHM_PER_SD  # mm at 2 px per mm
+    assert 1.0 <= fwhm <= 3.0
+    assert _moments(out[0].astype(np.float64))[0, 0] < 0.1  # no kernel blur across: a pixel's own at most
+    with pytest.raises(ConfigError, match="scanner axes"):
+        augment_views(views, cfg, _rng(3))
+    assert "slice_mm" not in AugmentConfig(densities=(0.0, 2.0)).to_dict()  # an earlier run's keys
+    assert AugmentConfig(kernel_mm=(0.0, 1.0)).to_dict()["slice_mm"] == [0.0, 0.0]
+
+
+def test_the_loader_blurs_with_the_episodes_own_cameras(tiny_store):
+    from xspine_model.config import RunConfig
+    from xspine_model.policies import landmarks
+
+    base = RunConfig.from_dict({"model": {"kind": "landmarks", "width": 4}}, "r.toml")
+    aug = RunConfig.from_dict({"model": {"kind": "landmarks", "width": 4}, "augment": {"slice_mm": [3, 3]}}, "r.toml")
+    stats = landmarks.train_stats(_episodes(tiny_store), base)
+    plain, a, b = (
+        landmarks.dataset(str(tiny_store), "train", c, stats, 4, 3, None, training=True) for c in (base, aug, aug)
+    )
+    for i in range(4):
+        p, x = plain[i]["images"].numpy(), a[i]["images"].numpy()
+        assert np.array_equal(x, b[i]["images"].numpy()) and np.array_equal(a[i]["uv"], plain[i]["uv"])
+        raw_p, raw_x = (z * stats.image_std + stats.image_mean for z in (p, x))
+        for v in range(len(p)):  # smoother along the rows (the body's axis), the line integral kept
+            assert np.abs(np.diff(raw_x[v], axis=0)).mean() < np.abs(np.diff(raw_p[v], axis=0)).mean()
+            assert raw_x[v].sum() == pytest.approx(raw_p[v].sum(), rel=0.01)
 
 
 def _episodes(root):

@@ -45,6 +45,23 @@ Then what the imaging chain varies:
   out of the view becomes invisible; ACT's targets (actions) do not depend
   on where a view sits.
 
+Before both, what the scanner that made the CT varies (``slice_mm``, ``kernel_mm``): a phantom's
+views are sharp at its 1 mm voxels, and a real CT is reconstructed from slices up to 3 mm thick
+with a smoothing kernel. Blurring the volume and projecting it is blurring its projection: a line
+integral of a volume convolved with a kernel perpendicular to the ray is the projection convolved
+with the kernel's image (exact for parallel rays; within the cone's few degrees of divergence for a
+C-arm). So the scanner is modelled on the stored views, one scanner per sample (every view of it
+blurred alike, each at its own magnification):
+
+- ``slice_mm`` (lo, hi): the slice thickness, the FWHM of a Gaussian slice profile along the body's
+  axis (world +z, superior), in mm; (0, 0) is off;
+- ``kernel_mm`` (lo, hi): the reconstruction kernel's in-plane blur, FWHM in mm, across the ray in
+  the axial plane; (0, 0) is off.
+
+Each becomes a Gaussian of that FWHM in the view, through the view's pixels per mm at the pedicle
+(``scanner_axes``, from the episode's projection matrices). CT noise is left out: 10-20 HU per voxel
+averages out over the hundreds of voxels a ray crosses, far below the views' quantum noise.
+
 Seeded: a sample's augmentation is drawn from its own generator (the
 dataset's seed, the epoch and the sample index, then a stream of its own),
 so every loader worker and every layout of workers gives the same images,
@@ -82,7 +99,11 @@ _PAIRS = (
     ("density_px", 1.0, (8.0, 60.0)),
     ("bone_contrast", 1e-3, (1.0, 1.0)),
     ("texture", 0.0, (0.0, 0.0)),
+    ("slice_mm", 0.0, (0.0, 0.0)),
+    ("kernel_mm", 0.0, (0.0, 0.0)),
 )
+#: a Gaussian's FWHM over its sd, 2 sqrt(2 ln 2)
+FWHM_PER_SD = 2.0 * math.sqrt(2.0 * math.log(2.0))
 
 
 @dataclass(frozen=True)
@@ -103,6 +124,8 @@ class AugmentConfig:
     density_px: tuple[float, float] = (8.0, 60.0)
     bone_contrast: tuple[float, float] = (1.0, 1.0)
     texture: tuple[float, float] = (0.0, 0.0)
+    slice_mm: tuple[float, float] = (0.0, 0.0)
+    kernel_mm: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
         for name, lo_min, _ in _PAIRS:
@@ -141,10 +164,18 @@ class AugmentConfig:
         if self.densities == (0.0, 0.0):
             for name in ("densities", "density_peak", "density_px"):
                 out.pop(name, None)
+        if not self.scanner_on:
+            for name in _SCANNER:
+                out.pop(name)
         return out
+
+    @property
+    def scanner_on(self) -> bool:
+        return any(getattr(self, n) != (0.0, 0.0) for n in _SCANNER)
 
 
 _ANATOMY = ("tissue_mm", "distractors", "densities", "bone_contrast", "texture")
+_SCANNER = ("slice_mm", "kernel_mm")
 
 
 def _finite(x) -> bool:
@@ -253,13 +284,48 @@ def shift(img: np.ndarray, du: int, dv: int) -> np.ndarray:
 
 
 def augment_views(
-    images: np.ndarray, cfg: AugmentConfig | None, rng: np.random.Generator
+    images: np.ndarray, cfg: AugmentConfig | None, rng: np.random.Generator, axes: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(V, H, W) images, each view augmented on its own; and the (V, 2) shifts (du, dv)."""
+    """(V, H, W) images, each view augmented on its own after the sample's one scanner (``axes``: the
+    views' (V, 2, 2) ``scanner_axes``, needed when ``slice_mm`` or ``kernel_mm`` is on); and the
+    (V, 2) shifts (du, dv)."""
     if cfg is None or not cfg.on:
         return images, np.zeros((len(images), 2), np.int64)
+    if cfg.scanner_on:
+        if axes is None:
+            raise ConfigError("Expected the views' scanner axes for augment slice_mm / kernel_mm. Got none.")
+        sd = np.array([rng.uniform(*cfg.slice_mm), rng.uniform(*cfg.kernel_mm)]) / FWHM_PER_SD
+        images = np.stack([scanner_blur(v, a, sd) for v, a in zip(images, axes, strict=True)])
     out, shifts = zip(*(augment_view(v, cfg, rng) for v in images), strict=True)
     return np.stack(out), np.array(shifts, np.int64)
+
+
+def scanner_axes(projections: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """(V, 2, 2): for each view's (3, 4) projection, the pixel displacement (du, dv) of 1 mm at world
+    ``point`` along the body's axis (world +z, superior) and along the axial-plane direction across
+    the view's ray through it (the CT's in-plane blur seen side-on)."""
+    x = np.append(np.asarray(point, np.float64), 1.0)
+    out = np.empty((len(projections), 2, 2))
+    for v, P in enumerate(np.asarray(projections, np.float64)):
+        centre = np.linalg.svd(P)[2][-1]
+        ray = x[:3] - centre[:3] / centre[3]
+        across = np.cross([0.0, 0.0, 1.0], ray)
+        for k, d in enumerate((np.array([0.0, 0.0, 1.0]), across / np.linalg.norm(across))):
+            a, b = P @ x, P @ np.append(x[:3] + d, 1.0)
+            out[v, k] = b[:2] / b[2] - a[:2] / a[2]
+    return out
+
+
+def scanner_blur(x: np.ndarray, axes: np.ndarray, sd_mm: np.ndarray) -> np.ndarray:
+    """One view blurred by a Gaussian of sd ``sd_mm`` (2,) mm along each of its ``axes`` (2, 2) (pixels
+    per mm): covariance sum_k sd_k^2 a_k a_k^T in pixels, plus a pixel's own 1/12 px^2 (the Gaussian
+    integrated over the pixel), so that a blur along a tilted axis is sampled without aliasing."""
+    cov = sum(s**2 * np.outer(a, a) for s, a in zip(sd_mm, axes, strict=True)) + np.eye(2) / 12.0
+    r = int(math.ceil(4.0 * math.sqrt(float(np.linalg.eigvalsh(cov)[-1]))))  # 4 sd: 0.1 % of the variance cut
+    du, dv = np.meshgrid(np.arange(-r, r + 1.0), np.arange(-r, r + 1.0))
+    d = np.stack([du, dv], -1)
+    k = np.exp(-0.5 * np.einsum("...i,ij,...j->...", d, np.linalg.inv(cov), d))
+    return ndimage.convolve(np.asarray(x, np.float64), k / k.sum(), mode="nearest")
 
 
 def move_labels(

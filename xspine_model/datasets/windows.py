@@ -36,7 +36,7 @@ from xspine_data.dataset import Episodes
 from xspine_data.errors import InputError
 from xspine_data.store import Store
 
-from .augment import AugmentConfig, augment_views
+from .augment import AugmentConfig, augment_views, scanner_axes
 
 
 @dataclass(frozen=True)
@@ -178,6 +178,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.steps = {i: int(eps.rows[i]["steps"]) for i in self.ids}
         self._eps: Episodes | None = None  # opened in each worker
         self._augment_rng = np.random.default_rng([seed, 1])  # replaced per sample by __getitem__
+        self._axes: dict[str, np.ndarray] = {}  # each episode's scanner_axes
 
     def __len__(self) -> int:
         return self.samples
@@ -218,13 +219,25 @@ class ChunkDataset(torch.utils.data.Dataset):
         """The inputs at step t: the model's views (augmented when training with ``[augment]``),
         normalised, the side and the treated level's index (``level``: ``procedure_index``: T1 0 ... L5 16);
         ``shifts`` (V, 2): each view's in-plane shift (du, dv) in pixels."""
-        images, shifts = augment_views(ep.images_at(t)[self.view_index], self.augment, self._augment_rng)
+        images, shifts = augment_views(
+            ep.images_at(t)[self.view_index], self.augment, self._augment_rng, self.scanner_axes(ep)
+        )
         return {
             "images": torch.from_numpy(self.stats.normalise_images(images)),
             "side": torch.tensor(int(ep.actions[0, 10]), dtype=torch.long),
             "level": torch.tensor(procedure_index(ep.attrs["level"]), dtype=torch.long),
             "shifts": shifts,
         }
+
+    def scanner_axes(self, ep) -> np.ndarray | None:
+        """The model's views' pixels per mm at the planned pedicle's midpoint (``augment.scanner_axes``),
+        for the scanner augmentation; None when it is off. The cameras are fixed within an episode."""
+        if self.augment is None or not self.augment.scanner_on:
+            return None
+        if ep.id not in self._axes:
+            mid = 0.5 * (np.asarray(ep.attrs["entry_mm"], np.float64) + np.asarray(ep.attrs["target_mm"], np.float64))
+            self._axes[ep.id] = scanner_axes(ep.projections[self.view_index], mid)
+        return self._axes[ep.id]
 
     def item(self, eid: str, t: int) -> dict:
         ep = self.open(eid)
