@@ -1,5 +1,6 @@
 """Phantoms: deterministic, anatomically sized as the morphometry table says, readable as TotalSegmentator output."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -38,6 +39,9 @@ def test_uri_roundtrip():
         "phantom:seed=1,colour=red",
         "phantom:seed=1,fracture=L1:spiral",
         "phantom:seed=1,inplane=abc",
+        "phantom:seed=1,pitch=60",
+        "phantom:seed=1,kyphosis=0.1",
+        "phantom:seed=1,kyphosis=high",
     ],
 )
 def test_bad_uris_are_refused(uri):
@@ -132,6 +136,35 @@ def test_pedicle_truth_matches_the_mask(levels):
             path = entry + np.linspace(1.0, np.linalg.norm(np.array(ped["target"]) - entry), 100)[:, None] * d
             assert np.all(_sample(ph, path) == label), (level, side)  # the planned path stays in bone
             assert ped["min_clearance_mm"] > 1.0
+
+
+def test_a_pitched_kyphotic_patient_turns_whole():
+    """``pitch`` turns the whole patient about the left-right axis and ``kyphosis`` sets the curve:
+    the ground truth turns with the volume (checked on the voxel mask through the turned affine),
+    and every level's axes are the unpitched ones turned by exactly the pitch."""
+    spec = PhantomSpec(seed=5, levels=("T1", "T2"), inplane_mm=0.5, slice_mm=0.5, fov_mm=100.0, kyphosis=1.6)
+    flat, turned = make_phantom(spec), make_phantom(dataclasses.replace(spec, pitch_deg=20.0))
+    assert PhantomSpec.from_uri(turned.spec.to_uri()) == turned.spec and "pitch=20.0" in turned.spec.to_uri()
+    c, s = np.cos(np.radians(20.0)), np.sin(np.radians(20.0))
+    R = np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])  # superior (0, 0, 1) -> (0, s, c): anterior
+    for level in ("T1", "T2"):
+        a, b = flat.truth["levels"][level], turned.truth["levels"][level]
+        np.testing.assert_allclose(np.array(b["axes"]), R @ np.array(a["axes"]), atol=1e-9)
+        label = LABEL_MAPS["v2"][level]
+        offsets = []
+        for ph, t in ((flat, a), (turned, b)):  # the mask's centroid against the truth's centre
+            ijk = np.argwhere(ph.labels == label).mean(axis=0)
+            offsets.append((ph.affine @ np.append(ijk, 1.0))[:3] - np.array(t["centre"]))
+        np.testing.assert_allclose(offsets[1], R @ offsets[0], atol=0.3)
+        for ped in b["pedicles"].values():
+            d, entry, target = (np.array(ped[k]) for k in ("direction", "entry", "target"))
+            assert _sample(turned, entry + 1.0 * d) == label and _sample(turned, entry - 1.0 * d) != label
+            path = entry + np.linspace(1.0, np.linalg.norm(target - entry), 100)[:, None] * d
+            assert np.all(_sample(turned, path) == label)
+    sag = np.degrees(np.arctan2(np.array(b["axes"])[1, 2], np.array(b["axes"])[2, 2]))
+    assert sag > 40.0  # T2's superior axis 20 deg further forward than its kyphosis puts it
+    with pytest.raises(ConfigError, match="pitch"):
+        PhantomSpec(seed=1, pitch_deg=50.0)
 
 
 def test_wedge_fracture_loses_anterior_height(fine_phantom):

@@ -82,6 +82,15 @@ class PhantomSpec:
         as DICOM-derived NIfTI usually do) or "RAS".
     fov_mm : in-plane field of view (a square, mm) centred on the spine, like
         a targeted spine reconstruction; 0 covers the whole torso.
+    kyphosis : the sagittal curve's amplitude (1: the textbook curve, a tilt of
+        20 deg at T1 to -12 at T12 and back to 20 at L5); 0 draws it, 0.7-1.3.
+        Elderly and osteoporotic patients, those vertebroplasty treats, reach
+        1.5-2 (a T4-T12 Cobb angle of 50-70 deg).
+    pitch_deg : the whole patient turned about the left-right axis through the
+        requested levels, the superior end towards anterior (deg): a supine
+        patient's upper thorax, head on a pillow, against the scanner's axis. The
+        body turns with the column, so the anatomy stays whole; the CT's slices
+        stay the scanner's. 0: none.
     """
 
     seed: int
@@ -91,6 +100,8 @@ class PhantomSpec:
     slice_mm: float = 2.5
     orientation: str = "LPS"
     fov_mm: float = 0.0
+    kyphosis: float = 0.0
+    pitch_deg: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -112,6 +123,10 @@ class PhantomSpec:
             raise ConfigError(f"Expected a phantom fov of 0 (whole torso) or 60-500 mm. Got {self.fov_mm} instead.")
         if self.orientation not in ("LPS", "RAS"):
             raise ConfigError(f"Expected phantom orientation LPS or RAS. Got {self.orientation!r} instead.")
+        if not (self.kyphosis == 0 or 0.3 <= self.kyphosis <= 2.5):
+            raise ConfigError(f"Expected a phantom kyphosis of 0 (drawn) or 0.3-2.5. Got {self.kyphosis} instead.")
+        if not -45.0 <= self.pitch_deg <= 45.0:
+            raise ConfigError(f"Expected a phantom pitch within -45 to 45 deg. Got {self.pitch_deg} instead.")
 
     def to_uri(self) -> str:
         parts = [f"seed={self.seed}", f"levels={self.levels[0]}-{self.levels[-1]}"]
@@ -126,6 +141,10 @@ class PhantomSpec:
             parts.append(f"orientation={self.orientation}")
         if self.fov_mm:
             parts.append(f"fov={float(self.fov_mm)!r}")
+        if self.kyphosis:
+            parts.append(f"kyphosis={float(self.kyphosis)!r}")
+        if self.pitch_deg:
+            parts.append(f"pitch={float(self.pitch_deg)!r}")
         return "phantom:" + ",".join(parts)
 
     @classmethod
@@ -140,7 +159,7 @@ class PhantomSpec:
                 raise ConfigError(f"Expected key=value in phantom URI {uri!r}. Got {part!r} instead.")
             k, v = part.split("=", 1)
             kv[k.strip()] = v.strip()
-        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation", "fov"}
+        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation", "fov", "kyphosis", "pitch"}
         unknown = set(kv) - known
         if unknown:
             raise ConfigError(
@@ -158,8 +177,11 @@ class PhantomSpec:
             inplane = float(kv.get("inplane", 0.7))
             slice_ = float(kv.get("slice", 2.5))
             fov = float(kv.get("fov", 0.0))
+            kyphosis, pitch = float(kv.get("kyphosis", 0.0)), float(kv.get("pitch", 0.0))
         except ValueError:
-            raise ConfigError(f"Expected numeric inplane, slice and fov in phantom URI {uri!r}.") from None
+            raise ConfigError(
+                f"Expected numeric inplane, slice, fov, kyphosis and pitch in phantom URI {uri!r}."
+            ) from None
         return cls(
             seed=int(kv["seed"]),
             levels=parse_levels(kv.get("levels", "T11-L2")),
@@ -168,6 +190,8 @@ class PhantomSpec:
             slice_mm=slice_,
             orientation=kv.get("orientation", "LPS"),
             fov_mm=fov,
+            kyphosis=kyphosis,
+            pitch_deg=pitch,
         )
 
 
@@ -488,7 +512,9 @@ def _shape_level(level: str) -> str:
 
 def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra]:
     scale = rng.uniform(0.92, 1.08)
-    amplitude = rng.uniform(0.7, 1.3)
+    amplitude = rng.uniform(0.7, 1.3)  # drawn even where the spec sets it: the rest of the stream stays
+    if spec.kyphosis:
+        amplitude = spec.kyphosis
     osteoporotic = rng.random() < OSTEOPOROSIS_RATE
     hu_canc = rng.uniform(50.0, 115.0) if osteoporotic else rng.uniform(140.0, 260.0)
     hu_cort = rng.uniform(750.0, 1050.0) if osteoporotic else rng.uniform(950.0, 1300.0)
@@ -601,8 +627,11 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
 
     # grid: voxel centres in RAS index order; LPS output is an exact flip of it
     sx, sz = spec.inplane_mm, spec.slice_mm
-    z_lo = min(v.centre[2] for v in verts) - verts[-1].H / 2 - 20.0
-    z_hi = max(v.centre[2] for v in verts) + verts[0].H / 2 + 20.0
+    # a pitched patient's slab is turned: more of it, so that the turned volume still covers the levels'
+    # context front to back
+    margin = 20.0 + abs(np.sin(np.deg2rad(spec.pitch_deg))) * torso["b"]
+    z_lo = min(v.centre[2] for v in verts) - verts[-1].H / 2 - margin
+    z_hi = max(v.centre[2] for v in verts) + verts[0].H / 2 + margin
     lo = np.array([-torso["a"] - 8.0, -torso["b"] - 8.0, z_lo])
     hi = np.array([torso["a"] + 8.0, torso["b"] + 8.0, z_hi])
     if spec.fov_mm:
@@ -644,6 +673,8 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
     if spec.orientation == "LPS":
         ct, labels = ct[::-1, ::-1].copy(), labels[::-1, ::-1].copy()
         affine = affine @ _flip_xy(shape)
+    if spec.pitch_deg:
+        affine = _pitch(verts, centres.mean(axis=0) + shift, spec.pitch_deg) @ affine
     truth = _truth(spec, [v for v in verts if not v.context])
     truth["subject"] = {
         "osteoporotic": verts[0].osteoporotic,
@@ -665,6 +696,18 @@ def make_phantom(spec: PhantomSpec) -> Phantom:
         for v in verts
     }
     return Phantom(spec=spec, ct=ct, labels=labels, affine=affine, truth=truth)
+
+
+def _pitch(verts: list[_Vertebra], centre: np.ndarray, pitch_deg: float) -> np.ndarray:
+    """The (4, 4) world transform of a patient pitched by ``pitch_deg`` about the left-right axis
+    through ``centre`` (superior towards anterior), applied to the vertebrae (centres and axes) in
+    place, so that the ground truth drawn from them turns with the volume."""
+    R = _rot("x", -np.deg2rad(pitch_deg))  # as a kyphotic tilt: superior (0, 0, 1) -> (0, sin, cos)
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, centre - R @ centre
+    for v in verts:
+        v.centre, v.axes = R @ (v.centre - centre) + centre, R @ v.axes
+    return M
 
 
 #: Trabecular texture (docs/phantoms.md): correlation lengths (mm) across and along the
