@@ -45,18 +45,18 @@ Then what the imaging chain varies:
   out of the view becomes invisible; ACT's targets (actions) do not depend
   on where a view sits.
 
-Before both, what the scanner that made the CT varies (``slice_mm``, ``kernel_mm``): a phantom's
-views are sharp at its 1 mm voxels, and a real CT is reconstructed from slices up to 3 mm thick
-with a smoothing kernel. Blurring the volume and projecting it is blurring its projection: a line
-integral of a volume convolved with a kernel perpendicular to the ray is the projection convolved
-with the kernel's image (exact for parallel rays; within the cone's few degrees of divergence for a
-C-arm). So the scanner is modelled on the stored views, one scanner per sample (every view of it
-blurred alike, each at its own magnification):
+Before both, what the scanner that made the CT varies (``slice_mm``, ``kernel_mm``), added to the
+store's own (the cohort's phantoms are written at 0.7 x 0.7 x 2.5 mm, as the chest CT is; real CTs
+run from 0.6 to 3 mm slices and from sharp to soft kernels). Blurring the volume and projecting it
+is blurring its projection: a line integral of a volume convolved with a kernel perpendicular to
+the ray is the projection convolved with the kernel's image (exact for parallel rays; within the
+cone's few degrees of divergence for a C-arm). So the scanner is modelled on the stored views, one
+scanner per sample (every view of it blurred alike, each at its own magnification):
 
-- ``slice_mm`` (lo, hi): the slice thickness, the FWHM of a Gaussian slice profile along the body's
-  axis (world +z, superior), in mm; (0, 0) is off;
-- ``kernel_mm`` (lo, hi): the reconstruction kernel's in-plane blur, FWHM in mm, across the ray in
-  the axial plane; (0, 0) is off.
+- ``slice_mm`` (lo, hi): a further slice profile, the FWHM of a Gaussian along the body's axis
+  (world +z, superior), in mm; (0, 0) is off;
+- ``kernel_mm`` (lo, hi): a further in-plane blur of the reconstruction kernel, FWHM in mm, across
+  the ray in the axial plane; (0, 0) is off.
 
 Each becomes a Gaussian of that FWHM in the view, through the view's pixels per mm at the pedicle
 (``scanner_axes``, from the episode's projection matrices). CT noise is left out: 10-20 HU per voxel
