@@ -89,8 +89,9 @@ class PhantomSpec:
     pitch_deg : the whole patient turned about the left-right axis through the
         requested levels, the superior end towards anterior (deg): a supine
         patient's upper thorax, head on a pillow, against the scanner's axis. The
-        body turns with the column, so the anatomy stays whole; the CT's slices
-        stay the scanner's. 0: none.
+        body turns with the column, so the anatomy stays whole; the turn is in the
+        affine, so the slices turn too (as a tilted gantry's would) and the import
+        resamples them onto the world's grid. 0: none.
     """
 
     seed: int
