@@ -78,6 +78,7 @@ import numpy as np
 from scipy import ndimage
 
 from xspine_data.errors import ConfigError
+from xspine_data.geometry.triangulate import camera_centres
 
 #: the stored range of -ln(I/I0) (uint16 / 4096: episodes clip there)
 MAX_LINE_INTEGRAL = 16.0
@@ -304,16 +305,15 @@ def scanner_axes(projections: np.ndarray, point: np.ndarray) -> np.ndarray:
     """(V, 2, 2): for each view's (3, 4) projection, the pixel displacement (du, dv) of 1 mm at world
     ``point`` along the body's axis (world +z, superior) and along the axial-plane direction across
     the view's ray through it (the CT's in-plane blur seen side-on)."""
-    x = np.append(np.asarray(point, np.float64), 1.0)
-    out = np.empty((len(projections), 2, 2))
-    for v, P in enumerate(np.asarray(projections, np.float64)):
-        centre = np.linalg.svd(P)[2][-1]
-        ray = x[:3] - centre[:3] / centre[3]
-        across = np.cross([0.0, 0.0, 1.0], ray)
-        for k, d in enumerate((np.array([0.0, 0.0, 1.0]), across / np.linalg.norm(across))):
-            a, b = P @ x, P @ np.append(x[:3] + d, 1.0)
-            out[v, k] = b[:2] / b[2] - a[:2] / a[2]
-    return out
+    P = np.asarray(projections, np.float64)
+    x = np.asarray(point, np.float64)
+    superior = np.array([0.0, 0.0, 1.0])
+    across = np.cross(superior, x - camera_centres(P))  # (V, 3): across each view's ray, in the axial plane
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    pts = np.stack([np.broadcast_to(x, across.shape), x + np.broadcast_to(superior, across.shape), x + across], 1)
+    h = np.einsum("vij,vpj->vpi", P, np.concatenate([pts, np.ones(pts.shape[:2] + (1,))], -1))
+    uv = h[..., :2] / h[..., 2:]
+    return uv[:, 1:] - uv[:, :1]
 
 
 def scanner_blur(x: np.ndarray, axes: np.ndarray, sd_mm: np.ndarray) -> np.ndarray:
