@@ -14,7 +14,7 @@ from xspine_data.anatomy.phantom import PhantomSpec, make_phantom
 from xspine_data.cli import app
 from xspine_data.config import load_pipeline
 from xspine_data.errors import ConfigError, InputError
-from xspine_data.segment import Anchor, segment, voxelise
+from xspine_data.segment import Anchor, LevelFit, Segmentation, SegmentParams, refine, segment, voxelise
 from xspine_data.stages.ssm import model_for
 
 LEVELS = ("T12", "L1", "L2")
@@ -45,6 +45,31 @@ def test_voxelise_counts_the_voxel_centres_inside_an_ellipsoid():
     truth = ((i - 20) / 10.0) ** 2 + ((j - 20) / 7.0) ** 2 + ((k - 10) / 5.0) ** 2 <= 1.0
     # the mesh is inscribed (a hair inside the ellipsoid): only centres within ~0.01 mm of it differ
     assert np.count_nonzero(inside.ravel() != truth) <= 0.01 * truth.sum()
+
+
+def test_refine_follows_the_bone_near_the_fit_and_keeps_the_rib_and_soft_tissue_out():
+    """A hand-built bone on a 1 mm grid: a box with a 2 mm cortex (500 HU) round marrow (100 HU,
+    under the threshold), a rib-like bar 3 mm past it, and a fit one voxel off (shifted in i, short
+    of the box at both k faces). Refined, the mask is the box, voxel for voxel: the bone the fit
+    missed is taken, the soft tissue it held is dropped, the marrow is kept, the rib is not; an
+    anchor given as a mask (``fixed``) is left as it was."""
+    hu = np.zeros((44, 40, 40), np.float32)
+    box = np.zeros(hu.shape, bool)
+    box[10:30, 10:30, 10:30] = True
+    hu[box] = 500.0
+    hu[12:28, 12:28, 12:28] = 100.0  # marrow
+    hu[33:36, 15:25, 15:25] = 500.0  # the rib, 3 voxels past the box's i = 29 face
+    fitted = np.zeros(hu.shape, bool)
+    fitted[11:31, 10:30, 11:29] = True  # i one too far, k one short at each end
+    labels = np.where(fitted, STORE_IDS["L1"], 0).astype(np.uint8)
+    fits = {"L1": LevelFit("L1", np.zeros((0, 3)), np.zeros((0, 3), int), np.eye(4), 0.5)}
+    out = Segmentation(labels.copy(), np.eye(4), fits)
+    refine(out, hu, SegmentParams())
+    assert np.array_equal(out.labels == STORE_IDS["L1"], box)
+    assert out.fits["L1"].voxels == box.sum()
+    kept = Segmentation(labels.copy(), np.eye(4), fits)
+    refine(kept, hu, SegmentParams(), fixed="L1")
+    assert np.array_equal(kept.labels, labels)
 
 
 def test_a_phantom_is_segmented_back_from_a_point(case):

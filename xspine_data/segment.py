@@ -27,6 +27,8 @@ and down the column, one level at a time, until the requested levels or the volu
 5. **Masks**: each fitted surface, voxelised on the CT's grid (voxel centres inside, slice by
    slice), written as TotalSegmentator's v2 multilabel file with its label table
    (``anatomy.totalseg.write_multilabel``); an anchor given as a mask is written as given.
+6. **Refinement** (``refine``): near its fitted surface each mask follows the CT's bone voxel by
+   voxel (over ``refine_hu``), deep inside it keeps the marrow, and its holes are filled.
 
 Hand-written because no maintained library fits statistical shape models to CT bone; the pieces
 (k-d trees, trilinear sampling, Kabsch, sparse smoothing) are scipy's and numpy's.
@@ -66,6 +68,9 @@ class SegmentParams:
     max_rmse_mm: float = 2.0
     max_overlap: float = 0.2
     min_seen: float = 0.25
+    refine_hu: float = 130.0
+    refine_out_mm: float = 2.0
+    refine_in_mm: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -397,7 +402,54 @@ def segment(
             _keep(out, lv, pose, world, fitter, err, params, None, why)
             before, prev = prev_pose, lv
             prev_pose = pose if not out.fits[lv].reason else guess
+    refine(out, ct.data, params, fixed=anchor.level if given is not None else None)
     return out
+
+
+_IN_SLICE = np.zeros((3, 3, 3), bool)  # 4-connected within an axial slice (k), none across
+_IN_SLICE[:, :, 1] = ndimage.generate_binary_structure(2, 1)
+
+
+def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str | None = None) -> None:
+    """Let each kept level's voxelised fit follow the CT's bone, voxel by voxel (step 7).
+
+    Within ``refine_out_mm`` of its fitted surface, inside or out (at least one voxel along the
+    grid's coarsest axis), a voxel is the level's when its HU is over ``refine_hu``; deeper inside
+    than ``refine_in_mm`` it is the level's whatever its HU (marrow); holes are filled. A voxel near
+    two levels goes to the one it lies deepest in (signed distance). The shape model cannot follow
+    a real vertebra's processes and cortex to the voxel; the threshold can, but only near the fit,
+    which keeps the ribs, discs and vessels out. ``fixed`` (an anchor given as a mask) stays as given."""
+    spacing = np.sqrt((out.affine[:3, :3] ** 2).sum(axis=0))
+    reach = max(params.refine_out_mm, float(spacing.max()))
+    pad = np.ceil(reach / spacing).astype(int) + 1
+    ids = {STORE_IDS[lv]: lv for lv in out.kept if lv != fixed}
+    depth = np.full(out.labels.shape, np.inf, np.float32)  # signed mm to the nearest fitted surface
+    owner = np.zeros(out.labels.shape, np.uint8)
+    boxes = {}
+    for k in ids:
+        idx = np.argwhere(out.labels == k)
+        lo, hi = np.maximum(idx.min(axis=0) - pad, 0), np.minimum(idx.max(axis=0) + pad + 1, out.labels.shape)
+        box = boxes[k] = tuple(slice(a, b) for a, b in zip(lo, hi))
+        mask = out.labels[box] == k
+        signed = np.where(
+            mask,
+            -ndimage.distance_transform_edt(mask, sampling=spacing),
+            ndimage.distance_transform_edt(~mask, sampling=spacing),
+        ).astype(np.float32)
+        d, o = depth[box], owner[box]
+        nearer = signed < d
+        d[nearer], o[nearer] = signed[nearer], k
+    bone = ((depth <= reach) & (hu > params.refine_hu)) | (depth < -params.refine_in_mm)
+    for k, lv in ids.items():
+        box = boxes[k]
+        lab = out.labels[box]
+        own = owner[box] == k
+        mine = ndimage.binary_fill_holes(bone[box] & own)
+        inside = own & (depth[box] < 0)  # marrow that reaches a disc through a thin endplate: filled slice by slice
+        mine |= inside & ndimage.binary_fill_holes(mine, structure=_IN_SLICE)
+        lab[(lab == k) & ~mine] = 0
+        lab[mine & (lab == 0)] = k
+        out.fits[lv].voxels = int(np.count_nonzero(out.labels == k))
 
 
 def _keep(out: Segmentation, level: str, pose, world, fitter: _Fitter, err: float, params, given, why="") -> None:
