@@ -42,6 +42,8 @@ def test_uri_roundtrip():
         "phantom:seed=1,pitch=60",
         "phantom:seed=1,kyphosis=0.1",
         "phantom:seed=1,kyphosis=high",
+        "phantom:seed=1,canal=0.3",
+        "phantom:seed=1,canal=narrow",
     ],
 )
 def test_bad_uris_are_refused(uri):
@@ -225,3 +227,24 @@ def test_uri_keeps_float_precision():
     b = PhantomSpec.from_uri("phantom:seed=1,levels=L1,inplane=1.2000001")
     assert a != b and a.to_uri() != b.to_uri()
     assert PhantomSpec.from_uri(b.to_uri()) == b
+
+
+def test_a_narrow_canal_brings_the_pedicles_together():
+    """``canal`` scales the canal's width and nothing else is drawn differently: every level's
+    pedicles move medially by half the width lost (the pedicle sits at the canal's side), the
+    bodies are unchanged, and the cord's cross-section on the voxel grid shrinks in proportion."""
+    from xspine_data.anatomy.levels import SPINAL_CORD_V2
+
+    spec = PhantomSpec(seed=5, levels=("T6", "T7"), inplane_mm=0.5, slice_mm=1.0, fov_mm=100.0)
+    drawn, narrow = make_phantom(spec), make_phantom(dataclasses.replace(spec, canal=0.8))
+    assert PhantomSpec.from_uri(narrow.spec.to_uri()) == narrow.spec and "canal=0.8" in narrow.spec.to_uri()
+    for lv in spec.levels:
+        a, b = drawn.truth["levels"][lv], narrow.truth["levels"][lv]
+        assert b["body_mm"] == a["body_mm"] and b["canal_mm"][1] == a["canal_mm"][1]
+        assert b["canal_mm"][0] == pytest.approx(0.8 * a["canal_mm"][0])
+        for side, sign in (("left", -1.0), ("right", 1.0)):
+            moved = np.subtract(b["pedicles"][side]["isthmus_centre"], a["pedicles"][side]["isthmus_centre"])
+            medial = -sign * moved @ np.asarray(a["axes"])[:, 0]  # along the vertebra's own left-right axis
+            assert medial == pytest.approx(0.1 * a["canal_mm"][0], abs=0.3), (lv, side)
+    ratio = np.count_nonzero(narrow.labels == SPINAL_CORD_V2) / np.count_nonzero(drawn.labels == SPINAL_CORD_V2)
+    assert ratio == pytest.approx(0.8, abs=0.05)

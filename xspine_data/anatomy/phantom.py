@@ -92,6 +92,10 @@ class PhantomSpec:
         body turns with the column, so the anatomy stays whole; the turn is in the
         affine, so the slices turn too (as a tilted gantry's would) and the import
         resamples them onto the world's grid. 0: none.
+    canal : the spinal canal's width against the one drawn, for every vertebra
+        (0: as drawn, else 0.6-1.4). The pedicles sit at the canal's sides, so it
+        sets how far apart they are: a narrow patient's mid-thoracic pedicles lie
+        3-5 mm closer together than the published means put them.
     """
 
     seed: int
@@ -103,6 +107,7 @@ class PhantomSpec:
     fov_mm: float = 0.0
     kyphosis: float = 0.0
     pitch_deg: float = 0.0
+    canal: float = 0.0
 
     def __post_init__(self):
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -128,6 +133,8 @@ class PhantomSpec:
             raise ConfigError(f"Expected a phantom kyphosis of 0 (drawn) or 0.3-2.5. Got {self.kyphosis} instead.")
         if not -45.0 <= self.pitch_deg <= 45.0:
             raise ConfigError(f"Expected a phantom pitch within -45 to 45 deg. Got {self.pitch_deg} instead.")
+        if not (self.canal == 0 or 0.6 <= self.canal <= 1.4):
+            raise ConfigError(f"Expected a phantom canal of 0 (as drawn) or 0.6-1.4. Got {self.canal} instead.")
 
     def to_uri(self) -> str:
         parts = [f"seed={self.seed}", f"levels={self.levels[0]}-{self.levels[-1]}"]
@@ -146,6 +153,8 @@ class PhantomSpec:
             parts.append(f"kyphosis={float(self.kyphosis)!r}")
         if self.pitch_deg:
             parts.append(f"pitch={float(self.pitch_deg)!r}")
+        if self.canal:
+            parts.append(f"canal={float(self.canal)!r}")
         return "phantom:" + ",".join(parts)
 
     @classmethod
@@ -160,7 +169,7 @@ class PhantomSpec:
                 raise ConfigError(f"Expected key=value in phantom URI {uri!r}. Got {part!r} instead.")
             k, v = part.split("=", 1)
             kv[k.strip()] = v.strip()
-        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation", "fov", "kyphosis", "pitch"}
+        known = {"seed", "levels", "fracture", "inplane", "slice", "orientation", "fov", "kyphosis", "pitch", "canal"}
         unknown = set(kv) - known
         if unknown:
             raise ConfigError(
@@ -179,9 +188,10 @@ class PhantomSpec:
             slice_ = float(kv.get("slice", 2.5))
             fov = float(kv.get("fov", 0.0))
             kyphosis, pitch = float(kv.get("kyphosis", 0.0)), float(kv.get("pitch", 0.0))
+            canal = float(kv.get("canal", 0.0))
         except ValueError:
             raise ConfigError(
-                f"Expected numeric inplane, slice, fov, kyphosis and pitch in phantom URI {uri!r}."
+                f"Expected numeric inplane, slice, fov, kyphosis, pitch and canal in phantom URI {uri!r}."
             ) from None
         return cls(
             seed=int(kv["seed"]),
@@ -193,6 +203,7 @@ class PhantomSpec:
             fov_mm=fov,
             kyphosis=kyphosis,
             pitch_deg=pitch,
+            canal=canal,
         )
 
 
@@ -550,7 +561,7 @@ def _build_column(spec: PhantomSpec, rng: np.random.Generator) -> list[_Vertebra
                 W=m.body_width * size * j(),
                 D=m.body_depth * size * j(),
                 H=m.body_height * size * j(),
-                cw=m.canal_width * size * j(),
+                cw=m.canal_width * size * j() * (spec.canal or 1.0),  # drawn first: the stream stays
                 cd=m.canal_depth * size * j(),
                 pw=m.pedicle_width * size * rng.uniform(0.92, 1.08),
                 ph=m.pedicle_height * size * rng.uniform(0.92, 1.08),
