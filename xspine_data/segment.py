@@ -411,7 +411,7 @@ _IN_SLICE[:, :, 1] = ndimage.generate_binary_structure(2, 1)
 
 
 def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str | None = None) -> None:
-    """Let each kept level's voxelised fit follow the CT's bone, voxel by voxel (step 7).
+    """Let each kept level's voxelised fit follow the CT's bone, voxel by voxel (the last step).
 
     Within ``refine_out_mm`` of its fitted surface, inside or out (at least one voxel along the
     grid's coarsest axis), a voxel is the level's when its HU is over ``refine_hu``; deeper inside
@@ -428,6 +428,8 @@ def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str 
     boxes = {}
     for k in ids:
         idx = np.argwhere(out.labels == k)
+        if not len(idx):  # every voxel already a neighbour's: nothing to refine
+            continue
         lo, hi = np.maximum(idx.min(axis=0) - pad, 0), np.minimum(idx.max(axis=0) + pad + 1, out.labels.shape)
         box = boxes[k] = tuple(slice(a, b) for a, b in zip(lo, hi))
         mask = out.labels[box] == k
@@ -440,8 +442,7 @@ def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str 
         nearer = signed < d
         d[nearer], o[nearer] = signed[nearer], k
     bone = ((depth <= reach) & (hu > params.refine_hu)) | (depth < -params.refine_in_mm)
-    for k, lv in ids.items():
-        box = boxes[k]
+    for k, box in boxes.items():
         lab = out.labels[box]
         own = owner[box] == k
         mine = ndimage.binary_fill_holes(bone[box] & own)
@@ -449,7 +450,7 @@ def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str 
         mine |= inside & ndimage.binary_fill_holes(mine, structure=_IN_SLICE)
         lab[(lab == k) & ~mine] = 0
         lab[mine & (lab == 0)] = k
-        out.fits[lv].voxels = int(np.count_nonzero(out.labels == k))
+        out.fits[ids[k]].voxels = int(np.count_nonzero(out.labels == k))
 
 
 def _keep(out: Segmentation, level: str, pose, world, fitter: _Fitter, err: float, params, given, why="") -> None:
