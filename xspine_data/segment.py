@@ -425,13 +425,13 @@ def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str 
     ids = {STORE_IDS[lv]: lv for lv in out.kept if lv != fixed}
     depth = np.full(out.labels.shape, np.inf, np.float32)  # signed mm to the nearest fitted surface
     owner = np.zeros(out.labels.shape, np.uint8)
-    boxes = {}
+    boxes, found = {}, ndimage.find_objects(out.labels)  # each label's bounding box, in one pass
     for k in ids:
-        idx = np.argwhere(out.labels == k)
-        if not len(idx):  # every voxel already a neighbour's: nothing to refine
+        if k > len(found) or found[k - 1] is None:  # every voxel already a neighbour's: nothing to refine
             continue
-        lo, hi = np.maximum(idx.min(axis=0) - pad, 0), np.minimum(idx.max(axis=0) + pad + 1, out.labels.shape)
-        box = boxes[k] = tuple(slice(a, b) for a, b in zip(lo, hi))
+        box = boxes[k] = tuple(
+            slice(max(b.start - q, 0), min(b.stop + q, n)) for b, q, n in zip(found[k - 1], pad, out.labels.shape)
+        )
         mask = out.labels[box] == k
         signed = np.where(
             mask,
@@ -450,7 +450,7 @@ def refine(out: Segmentation, hu: np.ndarray, params: SegmentParams, fixed: str 
         mine |= inside & ndimage.binary_fill_holes(mine, structure=_IN_SLICE)
         lab[(lab == k) & ~mine] = 0
         lab[mine & (lab == 0)] = k
-        out.fits[ids[k]].voxels = int(np.count_nonzero(out.labels == k))
+        out.fits[ids[k]].voxels = int(np.count_nonzero(lab == k))  # all of the level lies in its box
 
 
 def _keep(out: Segmentation, level: str, pose, world, fitter: _Fitter, err: float, params, given, why="") -> None:
